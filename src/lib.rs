@@ -1,0 +1,32 @@
+//! # usv-vision
+//!
+//! Vision-based navigation for unmanned surface vessels in fog and sandstorms, after Ahmed
+//! et al., "Vision-Based Autonomous Navigation for Unmanned Surface Vessel in Extreme Marine
+//! Conditions": YOLOv5 detection of the target vessel (exact to the ultralytics reference),
+//! with the dehazing GAN and the visual servo built on the same foundation.
+//!
+//! Models are burn modules that load PyTorch weights saved as safetensors under their
+//! PyTorch names; the backend is picked at run time with [`device::select_device`].
+//!
+//! ```no_run
+//! use usv_vision::{device::select_device, imageio::load_rgb, yolo::Detector};
+//! let device = select_device("cpu")?;
+//! let detector = Detector::load("weights/yolov5s.safetensors", &device)?;
+//! for d in detector.detect(&load_rgb("frame.png")?)? {
+//!     println!("{} {:.2} {:?}", d.class_name, d.confidence, d.bbox);
+//! }
+//! # Ok::<(), usv_vision::Error>(())
+//! ```
+
+#![warn(missing_docs)]
+
+pub mod annotate;
+pub mod device;
+pub mod error;
+pub mod fsutil;
+pub mod imageio;
+pub mod resize;
+pub mod weights;
+pub mod yolo;
+
+pub use error::{Error, Result};

@@ -1,0 +1,321 @@
+//! PyTorch weights in safetensors files, loaded into burn modules under their PyTorch names.
+//!
+//! One loader serves every model: it walks the module's parameters (a burn [`ModuleMapper`]),
+//! asks the model for each parameter's PyTorch name, and checks name, shape and dtype itself,
+//! so a wrong file is a typed error naming the tensor, never a panic or a silent partial load.
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+
+use burn::module::{Module, ModuleMapper, Param};
+use burn::tensor::{Device, Tensor, TensorData};
+use safetensors::{Dtype, SafeTensors};
+
+use crate::error::{Error, Result};
+
+/// Metadata key naming the model family (`yolov5`, `dehaze-generator`, ...).
+pub const META_MODEL: &str = "usv_vision.model";
+/// Metadata key holding the model's config as JSON.
+pub const META_CONFIG: &str = "usv_vision.config";
+/// Metadata key holding the class names as a JSON list.
+pub const META_NAMES: &str = "usv_vision.names";
+
+/// Describes how a model's burn parameter paths map onto the PyTorch names in a file.
+pub trait TorchNames {
+    /// The PyTorch state_dict name of the parameter at `burn_path` (dot-separated field path,
+    /// with burn's `gamma`/`beta` for norm layers already turned into `weight`/`bias`).
+    fn torch_name(&self, burn_path: &str) -> String;
+
+    /// Whether a tensor of the file may stay unused (derived buffers such as
+    /// `num_batches_tracked`); anything else unused makes loading fail.
+    fn ignorable(&self, torch_name: &str) -> bool {
+        torch_name.ends_with("num_batches_tracked")
+    }
+}
+
+/// A safetensors file read and validated in memory: header, offsets and lengths checked.
+pub struct WeightsFile {
+    path: PathBuf,
+    bytes: Vec<u8>,
+    metadata: HashMap<String, String>,
+}
+
+impl std::fmt::Debug for WeightsFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WeightsFile")
+            .field("path", &self.path)
+            .field("bytes", &self.bytes.len())
+            .field("metadata", &self.metadata)
+            .finish()
+    }
+}
+
+impl WeightsFile {
+    /// Reads and validates a safetensors file.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Self::from_bytes(path, bytes)
+    }
+
+    /// Validates safetensors bytes; `path` is only used in error messages.
+    pub fn from_bytes(path: impl Into<PathBuf>, bytes: Vec<u8>) -> Result<Self> {
+        let path = path.into();
+        let corrupt = |reason: String| Error::CorruptWeights {
+            path: path.clone(),
+            reason,
+        };
+        let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
+        // `deserialize` checks every tensor's offsets against the buffer, so a truncated file
+        // fails here rather than on first use.
+        SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
+        let metadata = meta.metadata().clone().unwrap_or_default();
+        Ok(WeightsFile {
+            path,
+            bytes,
+            metadata,
+        })
+    }
+
+    /// The file's path, as given.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// A `__metadata__` entry.
+    pub fn metadata(&self, key: &str) -> Option<&str> {
+        self.metadata.get(key).map(String::as_str)
+    }
+
+    fn tensors(&self) -> SafeTensors<'_> {
+        SafeTensors::deserialize(&self.bytes).expect("validated when the file was opened")
+    }
+
+    /// Every tensor name in the file, sorted.
+    pub fn names(&self) -> Vec<String> {
+        let mut names: Vec<String> = self
+            .tensors()
+            .names()
+            .into_iter()
+            .map(String::from)
+            .collect();
+        names.sort();
+        names
+    }
+
+    /// The shape of a tensor, if the file has it.
+    pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
+        self.tensors().tensor(name).ok().map(|t| t.shape().to_vec())
+    }
+
+    /// A tensor's values as f32 (F16, BF16, F32 and F64 are accepted and cast).
+    pub fn read_f32(&self, name: &str) -> Result<(Vec<f32>, Vec<usize>)> {
+        let tensors = self.tensors();
+        let view = tensors.tensor(name).map_err(|_| Error::MissingTensors {
+            path: self.path.clone(),
+            tensors: vec![name.to_string()],
+        })?;
+        let data = view.data();
+        let values = match view.dtype() {
+            Dtype::F32 => data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+            Dtype::F16 => data
+                .chunks_exact(2)
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            Dtype::BF16 => data
+                .chunks_exact(2)
+                .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            Dtype::F64 => data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().expect("8-byte chunk")) as f32)
+                .collect(),
+            other => {
+                return Err(Error::BadDType {
+                    path: self.path.clone(),
+                    tensor: name.to_string(),
+                    dtype: format!("{other:?}"),
+                });
+            }
+        };
+        Ok((values, view.shape().to_vec()))
+    }
+
+    /// Loads every float parameter of `module` from this file, under the names `names` gives.
+    ///
+    /// Fails on the first shape or dtype mismatch, on any tensor the module needs and the file
+    /// lacks, and on any tensor of the file the module does not use (unless `names` says it
+    /// may be ignored): a wrong mapping never loads silently with random weights left in.
+    pub fn load_into<M: Module>(
+        &self,
+        module: M,
+        names: &impl TorchNames,
+        device: &Device,
+    ) -> Result<M> {
+        let mut loader = Loader {
+            file: self,
+            names,
+            device: device.clone(),
+            path: Vec::new(),
+            used: BTreeSet::new(),
+            missing: Vec::new(),
+            error: None,
+        };
+        let module = module.map(&mut loader);
+        if let Some(err) = loader.error {
+            return Err(err);
+        }
+        if !loader.missing.is_empty() {
+            return Err(Error::MissingTensors {
+                path: self.path.clone(),
+                tensors: loader.missing,
+            });
+        }
+        let unused: Vec<String> = self
+            .names()
+            .into_iter()
+            .filter(|n| !loader.used.contains(n) && !names.ignorable(n))
+            .collect();
+        if !unused.is_empty() {
+            return Err(Error::UnusedTensors {
+                path: self.path.clone(),
+                tensors: unused,
+            });
+        }
+        Ok(module)
+    }
+}
+
+struct Loader<'a, N: TorchNames> {
+    file: &'a WeightsFile,
+    names: &'a N,
+    device: Device,
+    path: Vec<String>,
+    used: BTreeSet<String>,
+    missing: Vec<String>,
+    error: Option<Error>,
+}
+
+impl<N: TorchNames> ModuleMapper for Loader<'_, N> {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        if self.error.is_some() {
+            return param;
+        }
+        let mut burn_path = self.path.clone();
+        if let Some(last) = burn_path.last_mut() {
+            // burn's norm layers say gamma/beta where PyTorch says weight/bias.
+            match last.as_str() {
+                "gamma" => *last = "weight".into(),
+                "beta" => *last = "bias".into(),
+                _ => {}
+            }
+        }
+        let name = self.names.torch_name(&burn_path.join("."));
+        let expected = param.lazy_shape().to_vec();
+        let Some(found) = self.file.shape(&name) else {
+            self.missing.push(name);
+            return param;
+        };
+        // PyTorch stores 0-d scalars where burn has [1]; accept equal element counts only for those.
+        let same = found == expected
+            || (found.iter().product::<usize>() == 1 && expected.iter().product::<usize>() == 1);
+        if !same {
+            self.error = Some(Error::ShapeMismatch {
+                path: self.file.path.clone(),
+                tensor: name,
+                expected,
+                found,
+            });
+            return param;
+        }
+        match self.file.read_f32(&name) {
+            Ok((values, _)) => {
+                self.used.insert(name);
+                let tensor =
+                    Tensor::<D>::from_data(TensorData::new(values, expected), &self.device);
+                param.map(|_| tensor)
+            }
+            Err(e) => {
+                self.error = Some(e);
+                param
+            }
+        }
+    }
+}
+
+/// Writes tensors (f32 or f16) and metadata as a safetensors file, atomically: the data goes
+/// to a temporary file beside `path` that is renamed into place only once complete.
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    metadata: HashMap<String, String>,
+    as_f16: bool,
+) -> Result<()> {
+    use safetensors::tensor::TensorView;
+    let buffers: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(name, shape, values)| {
+            let bytes = if as_f16 {
+                values
+                    .iter()
+                    .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
+                    .collect()
+            } else {
+                values.iter().flat_map(|v| v.to_le_bytes()).collect()
+            };
+            (name.clone(), shape.clone(), bytes)
+        })
+        .collect();
+    let dtype = if as_f16 { Dtype::F16 } else { Dtype::F32 };
+    let views: Vec<(String, TensorView<'_>)> = buffers
+        .iter()
+        .map(|(name, shape, bytes)| {
+            let view = TensorView::new(dtype, shape.clone(), bytes)
+                .map_err(|e| Error::InvalidInput(format!("tensor `{name}`: {e}")))?;
+            Ok((name.clone(), view))
+        })
+        .collect::<Result<_>>()?;
+    let bytes = safetensors::serialize(views, Some(metadata))
+        .map_err(|e| Error::InvalidInput(format!("serialising {}: {e}", path.display())))?;
+    crate::fsutil::write_atomic(path, &bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn random_bytes_are_a_corrupt_file() {
+        let bytes: Vec<u8> = (0..4096u32)
+            .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
+            .collect();
+        let err = WeightsFile::from_bytes("noise.bin", bytes).unwrap_err();
+        assert!(matches!(err, Error::CorruptWeights { .. }), "{err}");
+        assert!(err.to_string().contains("noise.bin"));
+    }
+
+    #[test]
+    fn truncated_file_is_rejected_at_open() {
+        let dir = std::env::temp_dir().join(format!("usv-weights-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("t.safetensors");
+        let tensors = vec![("a".to_string(), vec![2, 3], vec![1.0f32; 6])];
+        write_safetensors(&path, &tensors, HashMap::new(), true).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let err = WeightsFile::from_bytes(&path, bytes[..bytes.len() - 3].to_vec()).unwrap_err();
+        assert!(matches!(err, Error::CorruptWeights { .. }), "{err}");
+        let ok = WeightsFile::from_bytes(&path, bytes).unwrap();
+        assert_eq!(ok.read_f32("a").unwrap(), (vec![1.0; 6], vec![2, 3]));
+    }
+}

@@ -1,0 +1,88 @@
+//! The CSP-Darknet backbone of YOLOv5 v6.0+ (yaml layers 0-9).
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+
+use super::blocks::{C3, C3Config, Conv, ConvConfig, Sppf, SppfConfig};
+use super::config::Yolov5Config;
+
+/// Layers 0-9: a 6x6 stem, four stride-2 stages with C3 blocks, and SPPF.
+#[derive(Module, Debug)]
+pub struct Backbone {
+    /// `model.0`: 6x6 stride-2 stem (replaces v5.0's Focus).
+    pub stem: Conv,
+    /// `model.1`.
+    pub down1: Conv,
+    /// `model.2`.
+    pub stage1: C3,
+    /// `model.3`.
+    pub down2: Conv,
+    /// `model.4` (its output feeds the P3 path).
+    pub stage2: C3,
+    /// `model.5`.
+    pub down3: Conv,
+    /// `model.6` (its output feeds the P4 path).
+    pub stage3: C3,
+    /// `model.7`.
+    pub down4: Conv,
+    /// `model.8`.
+    pub stage4: C3,
+    /// `model.9`.
+    pub sppf: Sppf,
+}
+
+/// The three feature maps the neck consumes: strides 8, 16 and 32.
+pub struct BackboneFeatures {
+    /// Output of layer 4 (stride 8).
+    pub c3: Tensor<4>,
+    /// Output of layer 6 (stride 16).
+    pub c4: Tensor<4>,
+    /// Output of layer 9 (stride 32).
+    pub c5: Tensor<4>,
+}
+
+impl Backbone {
+    /// Builds the backbone a config describes, with freshly initialised weights.
+    pub fn init(cfg: &Yolov5Config, device: &Device) -> Self {
+        let ch = |c| cfg.channels(c);
+        let stage = |c: usize, n: usize| {
+            C3Config::new(ch(c), ch(c))
+                .with_repeats(cfg.repeats(n))
+                .init(device)
+        };
+        let down = |c_in: usize, c_out: usize| {
+            ConvConfig::new(ch(c_in), ch(c_out))
+                .with_kernel(3)
+                .with_stride(2)
+                .init(device)
+        };
+        Backbone {
+            stem: ConvConfig::new(3, ch(64))
+                .with_kernel(6)
+                .with_stride(2)
+                .with_padding(Some(2))
+                .init(device),
+            down1: down(64, 128),
+            stage1: stage(128, 3),
+            down2: down(128, 256),
+            stage2: stage(256, 6),
+            down3: down(256, 512),
+            stage3: stage(512, 9),
+            down4: down(512, 1024),
+            stage4: stage(1024, 3),
+            sppf: SppfConfig::new(ch(1024), ch(1024)).init(device),
+        }
+    }
+
+    /// Runs the backbone on a `[B, 3, H, W]` batch (H and W multiples of 32).
+    pub fn forward(&self, x: Tensor<4>) -> BackboneFeatures {
+        let x = self.down1.forward(self.stem.forward(x));
+        let x = self.down2.forward(self.stage1.forward(x));
+        let c3 = self.stage2.forward(x);
+        let c4 = self.stage3.forward(self.down3.forward(c3.clone()));
+        let c5 = self
+            .sppf
+            .forward(self.stage4.forward(self.down4.forward(c4.clone())));
+        BackboneFeatures { c3, c4, c5 }
+    }
+}

@@ -1,0 +1,218 @@
+//! The building blocks of YOLOv5: `Conv` (conv + BN + SiLU), `Bottleneck`, `C3` and `SPPF`,
+//! with the field names of the ultralytics modules so weights load under their PyTorch names.
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
+use burn::tensor::activation::silu;
+use burn::tensor::{Device, Tensor};
+
+/// ultralytics' BatchNorm epsilon (PyTorch's default is 1e-5).
+pub const BN_EPS: f64 = 1e-3;
+
+/// Config of a [`Conv`] block.
+#[derive(Config, Debug)]
+pub struct ConvConfig {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Square kernel size.
+    #[config(default = 1)]
+    pub kernel: usize,
+    /// Stride.
+    #[config(default = 1)]
+    pub stride: usize,
+    /// Padding on every side; `None` means `kernel / 2` (ultralytics' `autopad`).
+    #[config(default = "None")]
+    pub padding: Option<usize>,
+}
+
+impl ConvConfig {
+    /// Builds the block with freshly initialised weights.
+    pub fn init(&self, device: &Device) -> Conv {
+        let p = self.padding.unwrap_or(self.kernel / 2);
+        Conv {
+            conv: Conv2dConfig::new([self.c_in, self.c_out], [self.kernel, self.kernel])
+                .with_stride([self.stride, self.stride])
+                .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+                .with_bias(false)
+                .init(device),
+            bn: BatchNormConfig::new(self.c_out)
+                .with_epsilon(BN_EPS)
+                .init(device),
+        }
+    }
+}
+
+/// ultralytics `Conv`: Conv2d without bias, BatchNorm (eps 1e-3), SiLU.
+#[derive(Module, Debug)]
+pub struct Conv {
+    /// The convolution (`*.conv.weight`).
+    pub conv: Conv2d,
+    /// The batch norm (`*.bn.*`).
+    pub bn: BatchNorm,
+}
+
+impl Conv {
+    /// `silu(bn(conv(x)))`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        silu(self.bn.forward(self.conv.forward(x)))
+    }
+}
+
+/// Config of a [`Bottleneck`].
+#[derive(Config, Debug)]
+pub struct BottleneckConfig {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Adds the input to the output (only when `c_in == c_out`).
+    #[config(default = true)]
+    pub shortcut: bool,
+    /// Hidden-channel ratio; C3 uses 1.0.
+    #[config(default = 1.0)]
+    pub expansion: f64,
+}
+
+impl BottleneckConfig {
+    /// Builds the block with freshly initialised weights.
+    pub fn init(&self, device: &Device) -> Bottleneck {
+        let hidden = (self.c_out as f64 * self.expansion) as usize;
+        Bottleneck {
+            cv1: ConvConfig::new(self.c_in, hidden).init(device),
+            cv2: ConvConfig::new(hidden, self.c_out)
+                .with_kernel(3)
+                .init(device),
+            add: self.shortcut && self.c_in == self.c_out,
+        }
+    }
+}
+
+/// ultralytics `Bottleneck`: 1x1 then 3x3 conv, with an optional residual.
+#[derive(Module, Debug)]
+pub struct Bottleneck {
+    /// 1x1 reduction.
+    pub cv1: Conv,
+    /// 3x3 conv.
+    pub cv2: Conv,
+    /// Whether the input is added back.
+    pub add: bool,
+}
+
+impl Bottleneck {
+    /// `x + cv2(cv1(x))`, or without the `x` when there is no shortcut.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let y = self.cv2.forward(self.cv1.forward(x.clone()));
+        if self.add { x + y } else { y }
+    }
+}
+
+/// Config of a [`C3`] block.
+#[derive(Config, Debug)]
+pub struct C3Config {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Number of bottlenecks (already scaled by the depth multiple).
+    #[config(default = 1)]
+    pub repeats: usize,
+    /// Whether the bottlenecks are residual (backbone: yes, head: no).
+    #[config(default = true)]
+    pub shortcut: bool,
+}
+
+impl C3Config {
+    /// Builds the block with freshly initialised weights.
+    pub fn init(&self, device: &Device) -> C3 {
+        let hidden = self.c_out / 2;
+        C3 {
+            cv1: ConvConfig::new(self.c_in, hidden).init(device),
+            cv2: ConvConfig::new(self.c_in, hidden).init(device),
+            cv3: ConvConfig::new(2 * hidden, self.c_out).init(device),
+            m: (0..self.repeats)
+                .map(|_| {
+                    BottleneckConfig::new(hidden, hidden)
+                        .with_shortcut(self.shortcut)
+                        .init(device)
+                })
+                .collect(),
+        }
+    }
+}
+
+/// ultralytics `C3`: CSP bottleneck with three convolutions.
+#[derive(Module, Debug)]
+pub struct C3 {
+    /// Branch into the bottlenecks.
+    pub cv1: Conv,
+    /// The bypass branch.
+    pub cv2: Conv,
+    /// Fuses the two branches.
+    pub cv3: Conv,
+    /// The bottlenecks.
+    pub m: Vec<Bottleneck>,
+}
+
+impl C3 {
+    /// `cv3(cat(m(cv1(x)), cv2(x)))`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let bypass = self.cv2.forward(x.clone());
+        let main = self.m.iter().fold(self.cv1.forward(x), |y, b| b.forward(y));
+        self.cv3.forward(Tensor::cat(vec![main, bypass], 1))
+    }
+}
+
+/// Config of an [`Sppf`] block.
+#[derive(Config, Debug)]
+pub struct SppfConfig {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Max-pool kernel (5 in YOLOv5).
+    #[config(default = 5)]
+    pub kernel: usize,
+}
+
+impl SppfConfig {
+    /// Builds the block with freshly initialised weights.
+    pub fn init(&self, device: &Device) -> Sppf {
+        let hidden = self.c_in / 2;
+        let p = self.kernel / 2;
+        Sppf {
+            cv1: ConvConfig::new(self.c_in, hidden).init(device),
+            cv2: ConvConfig::new(hidden * 4, self.c_out).init(device),
+            pool: MaxPool2dConfig::new([self.kernel, self.kernel])
+                .with_strides([1, 1])
+                .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+                .init(),
+        }
+    }
+}
+
+/// ultralytics `SPPF`: three chained stride-1 max-pools, concatenated.
+#[derive(Module, Debug)]
+pub struct Sppf {
+    /// 1x1 reduction.
+    pub cv1: Conv,
+    /// 1x1 fusion of the four maps.
+    pub cv2: Conv,
+    /// The shared max-pool.
+    pub pool: MaxPool2d,
+}
+
+impl Sppf {
+    /// `cv2(cat(x, p(x), p(p(x)), p(p(p(x)))))` with `x = cv1(input)`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let x = self.cv1.forward(x);
+        let y1 = self.pool.forward(x.clone());
+        let y2 = self.pool.forward(y1.clone());
+        let y3 = self.pool.forward(y2.clone());
+        self.cv2.forward(Tensor::cat(vec![x, y1, y2, y3], 1))
+    }
+}

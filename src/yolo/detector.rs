@@ -1,0 +1,116 @@
+//! The detector a user calls: image in, boxes in original-image pixels out, as detect.py.
+
+use std::path::Path;
+
+use burn::tensor::Device;
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use super::letterbox::{Letterbox, LetterboxInfo, image_to_tensor, scale_boxes};
+use super::model::Yolov5;
+use super::nms::{NmsConfig, non_max_suppression};
+use super::weights::LoadedYolov5;
+use crate::error::{Error, Result};
+
+/// One detected object, in original-image pixels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Detection {
+    /// Class index.
+    pub class_id: usize,
+    /// Class name from the checkpoint.
+    #[serde(rename = "class")]
+    pub class_name: String,
+    /// `objectness * class probability`.
+    pub confidence: f32,
+    /// `[x1, y1, x2, y2]`, clipped to the image.
+    #[serde(rename = "box")]
+    pub bbox: [f32; 4],
+}
+
+/// Pre- and post-processing settings.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct DetectorConfig {
+    /// How frames are scaled and padded.
+    pub letterbox: Letterbox,
+    /// Thresholds.
+    pub nms: NmsConfig,
+}
+
+/// YOLOv5 with detect.py's letterbox and NMS around it.
+#[derive(Debug)]
+pub struct Detector {
+    model: Yolov5,
+    names: Vec<String>,
+    device: Device,
+    /// Settings used by [`Detector::detect`].
+    pub config: DetectorConfig,
+}
+
+impl Detector {
+    /// Loads a converted checkpoint with detect.py's default settings.
+    pub fn load(weights: impl AsRef<Path>, device: &Device) -> Result<Self> {
+        Ok(Self::from_loaded(Yolov5::load(weights, device)?, device))
+    }
+
+    /// Wraps an already loaded model.
+    pub fn from_loaded(loaded: LoadedYolov5, device: &Device) -> Self {
+        Detector {
+            model: loaded.model,
+            names: loaded.names,
+            device: device.clone(),
+            config: DetectorConfig::default(),
+        }
+    }
+
+    /// The network.
+    pub fn model(&self) -> &Yolov5 {
+        &self.model
+    }
+
+    /// Class names, index = class id.
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+
+    /// The id of a class name (`"boat"` is 8 in COCO).
+    pub fn class_id(&self, name: &str) -> Option<usize> {
+        self.names.iter().position(|n| n == name)
+    }
+
+    /// Letterboxes an image and runs the network: the decoded rows before NMS.
+    pub fn predict(&self, image: &RgbImage) -> Result<(Vec<f32>, LetterboxInfo)> {
+        let (boxed, info) = self.config.letterbox.apply(image)?;
+        if !boxed.width().is_multiple_of(32) || !boxed.height().is_multiple_of(32) {
+            return Err(Error::InvalidInput(format!(
+                "letterbox produced {}x{}, not multiples of 32: use a size that is",
+                boxed.width(),
+                boxed.height()
+            )));
+        }
+        let x = image_to_tensor(&boxed, &self.device);
+        let rows = self
+            .model
+            .forward(x)?
+            .try_into_vec_as::<f32>()
+            .map_err(|e| Error::Readback(format!("{e:?}")))?;
+        Ok((rows, info))
+    }
+
+    /// Detects objects; sorted by confidence, best first.
+    pub fn detect(&self, image: &RgbImage) -> Result<Vec<Detection>> {
+        let (rows, info) = self.predict(image)?;
+        let raw = non_max_suppression(&rows, self.model.num_classes() + 5, &self.config.nms);
+        let mut boxes: Vec<[f32; 4]> = raw.iter().map(|d| d.bbox).collect();
+        scale_boxes(&info, &mut boxes);
+        Ok(raw
+            .iter()
+            .zip(boxes)
+            .map(|(d, bbox)| Detection {
+                class_id: d.class_id,
+                class_name: self.names[d.class_id].clone(),
+                confidence: d.confidence,
+                bbox,
+            })
+            .collect())
+    }
+}

@@ -1,0 +1,99 @@
+//! The YOLOv5 `Detect` head: per level a 1x1 conv to `3 * (nc + 5)` channels, and the decode
+//! of those maps into boxes in input pixels.
+
+use burn::module::{Module, Param};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use super::config::{STRIDES, Yolov5Config};
+
+/// Anchors per level.
+pub const NUM_ANCHORS: usize = 3;
+
+/// `model.24`: the detection head.
+#[derive(Module, Debug)]
+pub struct Detect {
+    /// `model.24.m.{0,1,2}`: one 1x1 prediction conv per level.
+    pub m: Vec<Conv2d>,
+    /// `model.24.anchors`: `[3 levels, 3 anchors, (w, h)]` in stride units, as ultralytics
+    /// stores them (multiply by the level's stride for pixels).
+    pub anchors: Param<Tensor<3>>,
+    /// Classes predicted.
+    pub num_classes: usize,
+}
+
+impl Detect {
+    /// Builds the head for input maps of `channels` (P3, P4, P5).
+    pub fn init(cfg: &Yolov5Config, channels: [usize; 3], device: &Device) -> Self {
+        let out = NUM_ANCHORS * cfg.outputs_per_anchor();
+        let anchors: Vec<f32> = cfg
+            .anchors
+            .iter()
+            .zip(STRIDES)
+            .flat_map(|(level, s)| level.iter().map(move |a| a / s as f32))
+            .collect();
+        Detect {
+            m: channels
+                .iter()
+                .map(|&c| Conv2dConfig::new([c, out], [1, 1]).init(device))
+                .collect(),
+            anchors: Param::from_tensor(Tensor::from_data(
+                TensorData::new(anchors, [3, NUM_ANCHORS, 2]),
+                device,
+            )),
+            num_classes: cfg.num_classes,
+        }
+    }
+
+    /// The raw prediction maps, `[B, 3 * (nc + 5), H / s, W / s]` per level.
+    pub fn forward_raw(&self, features: [Tensor<4>; 3]) -> [Tensor<4>; 3] {
+        let [p3, p4, p5] = features;
+        [
+            self.m[0].forward(p3),
+            self.m[1].forward(p4),
+            self.m[2].forward(p5),
+        ]
+    }
+
+    /// Decodes raw maps into `[B, rows, nc + 5]` rows of `(cx, cy, w, h, obj, classes...)` in
+    /// input pixels, ordered level, anchor, row, column: the inference output of ultralytics.
+    pub fn decode(&self, raw: [Tensor<4>; 3]) -> Tensor<3> {
+        let levels = raw
+            .into_iter()
+            .enumerate()
+            .map(|(i, x)| self.decode_level(i, x))
+            .collect();
+        Tensor::cat(levels, 1)
+    }
+
+    fn decode_level(&self, level: usize, x: Tensor<4>) -> Tensor<3> {
+        let [b, _, ny, nx] = x.dims();
+        let no = self.num_classes + 5;
+        let na = NUM_ANCHORS;
+        let device = x.device();
+        let stride = STRIDES[level] as f32;
+        // [B, na, no, ny, nx] -> [B, na, ny, nx, no], as `view(...).permute(0, 1, 3, 4, 2)`.
+        let s = sigmoid(x.reshape([b, na, no, ny, nx]).permute([0, 1, 3, 4, 2]));
+        let xy = s.clone().slice([0..b, 0..na, 0..ny, 0..nx, 0..2]);
+        let wh = s.clone().slice([0..b, 0..na, 0..ny, 0..nx, 2..4]);
+        let rest = s.slice([0..b, 0..na, 0..ny, 0..nx, 4..no]);
+
+        // The grid already holds the -0.5 offset, as ultralytics' `_make_grid` does.
+        let grid: Vec<f32> = (0..ny)
+            .flat_map(|y| (0..nx).flat_map(move |x| [x as f32 - 0.5, y as f32 - 0.5]))
+            .collect();
+        let grid = Tensor::<5>::from_data(TensorData::new(grid, [1, 1, ny, nx, 2]), &device);
+        let anchor_grid = self
+            .anchors
+            .val()
+            .slice([level..level + 1, 0..na, 0..2])
+            .reshape([1, na, 1, 1, 2])
+            .mul_scalar(stride);
+
+        let xy = (xy.mul_scalar(2.0) + grid).mul_scalar(stride);
+        let wh2 = wh.mul_scalar(2.0);
+        let wh = wh2.clone() * wh2 * anchor_grid;
+        Tensor::cat(vec![xy, wh, rest], 4).reshape([b, na * ny * nx, no])
+    }
+}

@@ -1,0 +1,107 @@
+//! The whole YOLOv5 detection network: backbone, neck and head.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::{Device, Tensor};
+
+use super::backbone::Backbone;
+use super::config::Yolov5Config;
+use super::head::Detect;
+use super::neck::Neck;
+use crate::error::{Error, Result};
+
+/// A YOLOv5 v6.0+ P5 detection model.
+#[derive(Module, Debug)]
+pub struct Yolov5 {
+    /// Layers 0-9.
+    pub backbone: Backbone,
+    /// Layers 10-23.
+    pub neck: Neck,
+    /// Layer 24.
+    pub head: Detect,
+}
+
+impl Yolov5Config {
+    /// Builds the model with freshly initialised weights (load real ones with
+    /// [`Yolov5::load`](crate::yolo::Yolov5::load)).
+    pub fn init(&self, device: &Device) -> Result<Yolov5> {
+        self.validate()?;
+        let channels = [self.channels(256), self.channels(512), self.channels(1024)];
+        Ok(Yolov5 {
+            backbone: Backbone::init(self, device),
+            neck: Neck::init(self, device),
+            head: Detect::init(self, channels, device),
+        })
+    }
+}
+
+impl Yolov5 {
+    fn check_input(x: &Tensor<4>) -> Result<()> {
+        let [_, c, h, w] = x.dims();
+        if c != 3 || h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 {
+            return Err(Error::InvalidInput(format!(
+                "YOLOv5 takes [B, 3, H, W] with H and W positive multiples of 32, got {:?}",
+                x.dims()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The raw per-level head maps (before the sigmoid) for a `[B, 3, H, W]` batch in [0, 1].
+    pub fn forward_raw(&self, x: Tensor<4>) -> Result<[Tensor<4>; 3]> {
+        Self::check_input(&x)?;
+        Ok(self
+            .head
+            .forward_raw(self.neck.forward(self.backbone.forward(x))))
+    }
+
+    /// The decoded predictions `[B, rows, nc + 5]` (boxes as centre, size in input pixels;
+    /// objectness and class probabilities), the input of NMS.
+    pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<3>> {
+        Ok(self.head.decode(self.forward_raw(x)?))
+    }
+
+    /// Number of classes the head predicts.
+    pub fn num_classes(&self) -> usize {
+        self.head.num_classes
+    }
+}
+
+/// Counts parameters as they are once BatchNorm is folded into each convolution: conv
+/// weights, one bias per folded norm channel, and the head's conv biases (the count ultralytics
+/// publishes). Reads shapes only, so it never materialises lazily initialised weights.
+struct FusedCount {
+    path: Vec<String>,
+    total: usize,
+}
+
+impl ModuleVisitor for FusedCount {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let counted = matches!(
+            self.path.last().map(String::as_str),
+            Some("weight" | "bias" | "gamma")
+        );
+        if counted {
+            self.total += param.lazy_shape().num_elements();
+        }
+    }
+}
+
+impl Yolov5 {
+    /// Parameters with BatchNorm folded into the convolutions (yolov5s: 7,225,885).
+    pub fn fused_param_count(&self) -> usize {
+        let mut v = FusedCount {
+            path: Vec::new(),
+            total: 0,
+        };
+        self.visit(&mut v);
+        v.total
+    }
+}

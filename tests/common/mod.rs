@@ -1,0 +1,138 @@
+//! Shared helpers of the integration tests: fixtures, the reference weights, backends.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::Deserialize;
+use usv_vision::device::Backend;
+use usv_vision::yolo::Yolov5;
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A file under tests/fixtures.
+pub fn fixture(rel: &str) -> PathBuf {
+    root().join("tests/fixtures").join(rel)
+}
+
+/// weights/yolov5s.safetensors, which the README's set-up (tools/fetch_yolov5s.sh) writes.
+pub fn yolov5s_weights() -> PathBuf {
+    let p = root().join("weights/yolov5s.safetensors");
+    assert!(
+        p.exists(),
+        "{} is missing: run `bash tools/fetch_yolov5s.sh` (the README's test command does)",
+        p.display()
+    );
+    p
+}
+
+/// A fresh scratch directory for one test.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("usv-vision-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The deterministic input `tools/make_yolo_goldens.py` feeds the reference.
+pub fn pattern_input(c: usize, h: usize, w: usize, device: &Device) -> Tensor<4> {
+    let mut v = Vec::with_capacity(c * h * w);
+    for ci in 0..c as u64 {
+        for hi in 0..h as u64 {
+            for wi in 0..w as u64 {
+                let x = (ci * 7919 + hi * 104729 + wi * 31337).wrapping_mul(2654435761) % (1 << 32);
+                v.push((x >> 24) as f32 / 255.0);
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(v, [1, c, h, w]), device)
+}
+
+/// A little-endian f32 file.
+pub fn read_f32_file(path: &Path) -> Vec<f32> {
+    std::fs::read(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+/// The backends to check: every one compiled in. wgpu is skipped (with a note) where no
+/// adapter exists, unless `USV_REQUIRE_WGPU=1` (CI) makes that a failure.
+pub fn backends() -> Vec<(Backend, Device)> {
+    let mut out = Vec::new();
+    for b in Backend::ALL.into_iter().filter(|b| b.is_compiled()) {
+        match b.device() {
+            Ok(d) => out.push((b, d)),
+            Err(e)
+                if b == Backend::Wgpu
+                    && std::env::var("USV_REQUIRE_WGPU").as_deref() != Ok("1") =>
+            {
+                eprintln!("skipping wgpu: {e}");
+            }
+            Err(e) => panic!("backend {b}: {e}"),
+        }
+    }
+    if std::env::var("USV_REQUIRE_WGPU").as_deref() == Ok("1") {
+        assert!(
+            out.iter().any(|(b, _)| *b == Backend::Wgpu),
+            "USV_REQUIRE_WGPU=1 but wgpu is not compiled in"
+        );
+    }
+    out
+}
+
+/// Max abs difference between two equally long slices.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "lengths differ");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// IoU of two `[x1, y1, x2, y2]` boxes.
+pub fn iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
+    let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+    let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+    let inter = w * h;
+    let area = |r: &[f32; 4]| (r[2] - r[0]) * (r[3] - r[1]);
+    inter / (area(a) + area(b) - inter)
+}
+
+#[derive(Deserialize)]
+pub struct RawMeta {
+    pub input: [usize; 4],
+    pub shape: Vec<usize>,
+    pub min: f32,
+    pub max: f32,
+}
+
+/// Compares a model's decoded output with a golden file: max abs diff within 1e-4 of the range.
+pub fn check_raw(model: &Yolov5, device: &burn::tensor::Device, golden: &str, label: &str) {
+    let meta: RawMeta = serde_json::from_str(
+        &std::fs::read_to_string(fixture(&format!("yolo/{golden}.json"))).unwrap(),
+    )
+    .unwrap();
+    let want = read_f32_file(&fixture(&format!("yolo/{golden}.bin")));
+    let [_, c, h, w] = meta.input;
+    let out = model.forward(pattern_input(c, h, w, device)).unwrap();
+    assert_eq!(out.dims().to_vec(), meta.shape, "{label}: output shape");
+    let got = out.try_into_vec_as::<f32>().unwrap();
+    let diff = max_abs_diff(&got, &want);
+    let tol = 1e-4 * (meta.max - meta.min);
+    eprintln!("{label}: max abs diff {diff:.3e} (tolerance {tol:.3e})");
+    assert!(diff <= tol, "{label}: max abs diff {diff} > {tol}");
+    // Objectness and class probabilities on their own [0, 1] range: the same 1e-4 bound.
+    let no = meta.shape[2];
+    let score_diff = got
+        .chunks_exact(no)
+        .zip(want.chunks_exact(no))
+        .flat_map(|(a, b)| a[4..].iter().zip(&b[4..]).map(|(x, y)| (x - y).abs()))
+        .fold(0.0f32, f32::max);
+    eprintln!("{label}: scores max abs diff {score_diff:.3e}");
+    assert!(score_diff <= 1e-4, "{label}: scores differ by {score_diff}");
+}
