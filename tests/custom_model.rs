@@ -12,13 +12,17 @@ use usv_vision::yolo::Yolov5;
 fn custom_six_class_checkpoint_converts_and_matches_the_reference() {
     let dir = scratch("custom");
     let out = dir.join("custom6.safetensors");
-    let status = Command::new("python3")
+    let result = Command::new("python3")
         .arg(root().join("tools/convert_yolov5.py"))
         .arg(fixture("yolo/custom6.pt"))
         .arg(&out)
-        .status()
+        .output()
         .expect("python3 runs");
-    assert!(status.success(), "convert_yolov5.py failed");
+    assert!(
+        result.status.success(),
+        "convert_yolov5.py failed: {}",
+        String::from_utf8_lossy(&result.stderr)
+    );
     let device = select_device("cpu").unwrap();
     let loaded = Yolov5::load(&out, &device).unwrap();
     assert_eq!(loaded.config.num_classes, 6);
