@@ -14,6 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use usv_vision::annotate::draw_detections;
 use usv_vision::device::select_device;
+use usv_vision::fsutil::{output_paths, write_atomic, write_png};
 use usv_vision::imageio::load_rgb;
 use usv_vision::yolo::{Detection, Detector, Letterbox};
 use usv_vision::{Error, Result};
@@ -81,8 +82,15 @@ fn run(args: &Args) -> Result<()> {
     } else {
         ProgressBar::hidden()
     };
+    let annotations = match &args.annotate {
+        Some(dir) => output_paths(dir, &args.images, ".png")?
+            .into_iter()
+            .map(Some)
+            .collect(),
+        None => vec![None; args.images.len()],
+    };
     let mut results = Vec::with_capacity(args.images.len());
-    for path in &args.images {
+    for (path, annotation) in args.images.iter().zip(annotations) {
         bar.set_message(path.display().to_string());
         let image = load_rgb(path)?;
         let detections = detector.detect(&image)?;
@@ -102,18 +110,10 @@ fn run(args: &Args) -> Result<()> {
                 );
             }
         });
-        if let Some(dir) = &args.annotate {
+        if let Some(dest) = annotation {
             let mut out = image.clone();
             draw_detections(&mut out, &detections);
-            let stem = path
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "image".into());
-            let dest = dir.join(format!("{stem}.png"));
-            let mut png = Vec::new();
-            out.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-                .map_err(|e| Error::InvalidInput(format!("encoding {}: {e}", dest.display())))?;
-            usv_vision::fsutil::write_atomic(&dest, &png)?;
+            write_png(&dest, &out)?;
         }
         results.push((path, image.width(), image.height(), detections));
         bar.inc(1);
@@ -130,7 +130,7 @@ fn run(args: &Args) -> Result<()> {
             })
             .collect();
         let text = serde_json::to_string_pretty(&entries).expect("serialisable");
-        usv_vision::fsutil::write_atomic(json, text.as_bytes())?;
+        write_atomic(json, text.as_bytes())?;
     }
     Ok(())
 }

@@ -28,3 +28,60 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         Error::io(path, e)
     })
 }
+
+/// Encodes an image as PNG and writes it atomically.
+pub fn write_png(path: &Path, image: &image::RgbImage) -> Result<()> {
+    let mut png = Vec::new();
+    image
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| Error::InvalidInput(format!("encoding {}: {e}", path.display())))?;
+    write_atomic(path, &png)
+}
+
+/// `DIR/<stem><suffix>` for each input, refusing inputs whose stems collide (one output would
+/// silently overwrite another).
+pub fn output_paths(
+    dir: &Path,
+    inputs: &[std::path::PathBuf],
+    suffix: &str,
+) -> Result<Vec<std::path::PathBuf>> {
+    let mut seen = std::collections::HashMap::new();
+    inputs
+        .iter()
+        .map(|input| {
+            let stem = input
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .filter(|s| !s.is_empty())
+                .ok_or_else(|| {
+                    Error::InvalidInput(format!("{} has no file name", input.display()))
+                })?;
+            if let Some(first) = seen.insert(stem.clone(), input) {
+                return Err(Error::InvalidInput(format!(
+                    "{} and {} would both write {}",
+                    first.display(),
+                    input.display(),
+                    dir.join(format!("{stem}{suffix}")).display()
+                )));
+            }
+            Ok(dir.join(format!("{stem}{suffix}")))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn colliding_stems_are_refused() {
+        let dir = Path::new("out");
+        let ok = output_paths(dir, &["a/x.jpg".into(), "b/y.jpg".into()], ".png").unwrap();
+        assert_eq!(ok, [dir.join("x.png"), dir.join("y.png")]);
+        let e = output_paths(dir, &["a/x.jpg".into(), "b/x.png".into()], ".png").unwrap_err();
+        assert!(
+            e.to_string().contains("a/x.jpg") && e.to_string().contains("b/x.png"),
+            "{e}"
+        );
+    }
+}

@@ -2,8 +2,9 @@
 //!
 //! Vision-based navigation for unmanned surface vessels in fog and sandstorms, after Ahmed
 //! et al., "Vision-Based Autonomous Navigation for Unmanned Surface Vessel in Extreme Marine
-//! Conditions": YOLOv5 detection of the target vessel (exact to the ultralytics reference),
-//! with the dehazing GAN and the visual servo built on the same foundation.
+//! Conditions": the paper's dehazing GAN ([`dehaze`], exact to a PyTorch reference) with a
+//! Dark Channel Prior baseline, haze synthesis ([`haze`]) and the field's image metrics
+//! ([`metrics`]), and YOLOv5 detection of the target vessel ([`yolo`], exact to ultralytics).
 //!
 //! Models are burn modules that load PyTorch weights saved as safetensors under their
 //! PyTorch names; the backend is picked at run time with [`device::select_device`].
@@ -21,10 +22,14 @@
 #![warn(missing_docs)]
 
 pub mod annotate;
+pub mod dehaze;
 pub mod device;
 pub mod error;
 pub mod fsutil;
+pub mod haze;
 pub mod imageio;
+pub mod metrics;
+pub mod ops;
 pub mod resize;
 pub mod weights;
 pub mod yolo;

@@ -97,6 +97,74 @@ pub fn resize_bilinear_cv(src: &RgbImage, width: u32, height: u32) -> RgbImage {
     RgbImage::from_raw(width, height, dst).expect("buffer sized for the image")
 }
 
+/// OpenCV's bicubic kernel (`A = -0.75`) weights for a fractional offset `x` in [0, 1).
+fn cubic_weights(x: f32) -> [f32; 4] {
+    const A: f32 = -0.75;
+    let c0 = ((A * (x + 1.0) - 5.0 * A) * (x + 1.0) + 8.0 * A) * (x + 1.0) - 4.0 * A;
+    let c1 = ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let c2 = ((A + 2.0) * (1.0 - x) - (A + 3.0)) * (1.0 - x) * (1.0 - x) + 1.0;
+    [c0, c1, c2, 1.0 - c0 - c1 - c2]
+}
+
+/// Source indices (clamped at the borders) and weights of each output coordinate.
+fn cubic_taps(src: usize, dst: usize) -> Vec<([usize; 4], [f32; 4])> {
+    let scale = src as f64 / dst as f64;
+    (0..dst)
+        .map(|d| {
+            let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+            let s = f.floor();
+            let idx = [-1i64, 0, 1, 2].map(|k| (s as i64 + k).clamp(0, src as i64 - 1) as usize);
+            (idx, cubic_weights(f - s))
+        })
+        .collect()
+}
+
+/// Resizes an interleaved `channels`-channel f32 image (row-major, `width x height`) with
+/// OpenCV's `INTER_CUBIC` on float data (matches `cv2.resize` to about 5e-5).
+pub fn resize_bicubic_f32(
+    src: &[f32],
+    (width, height): (usize, usize),
+    channels: usize,
+    (new_width, new_height): (usize, usize),
+) -> Vec<f32> {
+    assert_eq!(
+        src.len(),
+        width * height * channels,
+        "buffer does not match its size"
+    );
+    if (width, height) == (new_width, new_height) {
+        return src.to_vec();
+    }
+    let xs = cubic_taps(width, new_width);
+    let mut rows = vec![0f32; height * new_width * channels];
+    for y in 0..height {
+        let line = &src[y * width * channels..][..width * channels];
+        let out = &mut rows[y * new_width * channels..][..new_width * channels];
+        for (d, (idx, w)) in xs.iter().enumerate() {
+            for c in 0..channels {
+                let mut acc = 0.0f32;
+                for k in 0..4 {
+                    acc += line[idx[k] * channels + c] * w[k];
+                }
+                out[d * channels + c] = acc;
+            }
+        }
+    }
+    let ys = cubic_taps(height, new_height);
+    let stride = new_width * channels;
+    let mut dst = vec![0f32; new_height * stride];
+    for (d, (idx, w)) in ys.iter().enumerate() {
+        let out = &mut dst[d * stride..][..stride];
+        for k in 0..4 {
+            let row = &rows[idx[k] * stride..][..stride];
+            for (o, v) in out.iter_mut().zip(row) {
+                *o += v * w[k];
+            }
+        }
+    }
+    dst
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -189,6 +189,20 @@ impl WeightsFile {
     }
 }
 
+/// The PyTorch name of the parameter at a burn module path.
+fn torch_path(path: &[String], names: &impl TorchNames) -> String {
+    let mut burn_path = path.to_vec();
+    if let Some(last) = burn_path.last_mut() {
+        // burn's norm layers say gamma/beta where PyTorch says weight/bias.
+        match last.as_str() {
+            "gamma" => *last = "weight".into(),
+            "beta" => *last = "bias".into(),
+            _ => {}
+        }
+    }
+    names.torch_name(&burn_path.join("."))
+}
+
 struct Loader<'a, N: TorchNames> {
     file: &'a WeightsFile,
     names: &'a N,
@@ -212,16 +226,7 @@ impl<N: TorchNames> ModuleMapper for Loader<'_, N> {
         if self.error.is_some() {
             return param;
         }
-        let mut burn_path = self.path.clone();
-        if let Some(last) = burn_path.last_mut() {
-            // burn's norm layers say gamma/beta where PyTorch says weight/bias.
-            match last.as_str() {
-                "gamma" => *last = "weight".into(),
-                "beta" => *last = "bias".into(),
-                _ => {}
-            }
-        }
-        let name = self.names.torch_name(&burn_path.join("."));
+        let name = torch_path(&self.path, self.names);
         let expected = param.lazy_shape().to_vec();
         let Some(found) = self.file.shape(&name) else {
             self.missing.push(name);
@@ -251,6 +256,136 @@ impl<N: TorchNames> ModuleMapper for Loader<'_, N> {
                 param
             }
         }
+    }
+}
+
+struct CountParams<F: Fn(&str) -> bool> {
+    keep: F,
+    path: Vec<String>,
+    total: usize,
+}
+
+impl<F: Fn(&str) -> bool> burn::module::ModuleVisitor for CountParams<F> {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if (self.keep)(self.path.last().map(String::as_str).unwrap_or("")) {
+            self.total += param.lazy_shape().num_elements();
+        }
+    }
+}
+
+/// Counts the float tensors of a module whose field name (`weight`, `gamma`, `running_var`,
+/// ...) passes `keep`. Reads shapes only: lazily initialised weights stay unmaterialised.
+pub fn count_params<M: Module>(module: &M, keep: impl Fn(&str) -> bool) -> usize {
+    let mut v = CountParams {
+        keep,
+        path: Vec::new(),
+        total: 0,
+    };
+    module.visit(&mut v);
+    v.total
+}
+
+/// Trainable parameters: everything but BatchNorm running statistics and fixed buffers.
+pub fn trainable_param_count<M: Module>(module: &M) -> usize {
+    count_params(module, |name| {
+        !matches!(name, "running_mean" | "running_var" | "anchors")
+    })
+}
+
+/// Deterministic test weights: the same numbers in Rust and in `tools/dehaze_reference.py`,
+/// so parity tests need no committed weights. Each tensor is drawn from its own PyTorch name:
+/// splitmix64 over `fnv1a(name) + i * 0x9E3779B97F4A7C15`, top 24 bits as `u` in [0, 1); then
+/// `running_var` and 1-D `weight`s are `0.5 + u`, `running_mean` is `0.2 (2u - 1)`, other 1-D
+/// tensors `0.1 (2u - 1)`, and weights `(2u - 1) sqrt(3 / fan_in)` with
+/// `fan_in = shape[1] * shape[2] * ...`, all computed in f64 and rounded to f32.
+pub mod seeded {
+    use super::*;
+    use burn::module::ModuleVisitor;
+
+    fn fnv1a(name: &str) -> u64 {
+        name.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01B3)
+        })
+    }
+
+    /// `n` values in [0, 1) derived from `name`.
+    pub fn uniform(name: &str, n: usize) -> Vec<f64> {
+        let h = fnv1a(name);
+        (0..n as u64)
+            .map(|i| {
+                let mut x = h.wrapping_add(i.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                x ^= x >> 31;
+                (x >> 40) as f64 / (1u64 << 24) as f64
+            })
+            .collect()
+    }
+
+    /// The seeded values of a tensor with this PyTorch name and shape.
+    pub fn values(name: &str, shape: &[usize]) -> Vec<f32> {
+        let n = shape.iter().product();
+        let u = uniform(name, n);
+        let f: Box<dyn Fn(f64) -> f64> = if name.ends_with("running_var") {
+            Box::new(|u| 0.5 + u)
+        } else if name.ends_with("running_mean") {
+            Box::new(|u| 0.2 * (2.0 * u - 1.0))
+        } else if shape.len() == 1 && name.ends_with("weight") {
+            Box::new(|u| 0.5 + u)
+        } else if shape.len() == 1 {
+            Box::new(|u| 0.1 * (2.0 * u - 1.0))
+        } else {
+            let fan_in: usize = shape[1..].iter().product();
+            let a = (3.0 / fan_in as f64).sqrt();
+            Box::new(move |u| (2.0 * u - 1.0) * a)
+        };
+        u.into_iter().map(|u| f(u) as f32).collect()
+    }
+
+    struct Collect<'a, N: TorchNames> {
+        names: &'a N,
+        path: Vec<String>,
+        out: Vec<(String, Vec<usize>, Vec<f32>)>,
+    }
+
+    impl<N: TorchNames> ModuleVisitor for Collect<'_, N> {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let name = torch_path(&self.path, self.names);
+            let shape = param.lazy_shape().to_vec();
+            let values = values(&name, &shape);
+            self.out.push((name, shape, values));
+        }
+    }
+
+    /// The seeded state_dict of a module, under its PyTorch names (ready for
+    /// [`write_safetensors`]).
+    pub fn state_dict<M: Module>(
+        module: &M,
+        names: &impl TorchNames,
+    ) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        let mut c = Collect {
+            names,
+            path: Vec::new(),
+            out: Vec::new(),
+        };
+        module.visit(&mut c);
+        c.out
     }
 }
 

@@ -8,14 +8,7 @@ use std::process::Command;
 use common::*;
 
 fn detect_bin() -> PathBuf {
-    // Integration tests live in target/<profile>/deps; cargo builds examples beside them.
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().unwrap().parent().unwrap();
-    let bin = dir
-        .join("examples")
-        .join(format!("detect{}", std::env::consts::EXE_SUFFIX));
-    assert!(bin.exists(), "{} not built", bin.display());
-    bin
+    example_bin("detect")
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! The whole YOLOv5 detection network: backbone, neck and head.
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 use super::backbone::Backbone;
@@ -66,42 +66,10 @@ impl Yolov5 {
     }
 }
 
-/// Counts parameters as they are once BatchNorm is folded into each convolution: conv
-/// weights, one bias per folded norm channel, and the head's conv biases (the count ultralytics
-/// publishes). Reads shapes only, so it never materialises lazily initialised weights.
-struct FusedCount {
-    path: Vec<String>,
-    total: usize,
-}
-
-impl ModuleVisitor for FusedCount {
-    fn enter_module(&mut self, name: &str, _container_type: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _name: &str, _container_type: &str) {
-        self.path.pop();
-    }
-
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        let counted = matches!(
-            self.path.last().map(String::as_str),
-            Some("weight" | "bias" | "gamma")
-        );
-        if counted {
-            self.total += param.lazy_shape().num_elements();
-        }
-    }
-}
-
 impl Yolov5 {
-    /// Parameters with BatchNorm folded into the convolutions (yolov5s: 7,225,885).
+    /// Parameters with BatchNorm folded into the convolutions, the count ultralytics publishes
+    /// (yolov5s: 7,225,885): conv weights, one bias per folded norm channel, the head's biases.
     pub fn fused_param_count(&self) -> usize {
-        let mut v = FusedCount {
-            path: Vec::new(),
-            total: 0,
-        };
-        self.visit(&mut v);
-        v.total
+        crate::weights::count_params(self, |name| matches!(name, "weight" | "bias" | "gamma"))
     }
 }

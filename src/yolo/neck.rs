@@ -1,13 +1,12 @@
 //! The PAN-FPN neck of YOLOv5 v6.0+ (yaml layers 10-23).
 
 use burn::module::Module;
-use burn::tensor::module::interpolate;
-use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
 
 use super::backbone::BackboneFeatures;
 use super::blocks::{C3, C3Config, Conv, ConvConfig};
 use super::config::Yolov5Config;
+use crate::ops::upsample2;
 
 /// Top-down then bottom-up fusion of the backbone's three maps.
 #[derive(Module, Debug)]
@@ -28,15 +27,6 @@ pub struct Neck {
     pub down4: Conv,
     /// `model.23`: the P5 output.
     pub bottom_up5: C3,
-}
-
-/// Upsamples by 2 with nearest neighbour, as `nn.Upsample(None, 2, 'nearest')`.
-fn upsample2(x: Tensor<4>) -> Tensor<4> {
-    let [_, _, h, w] = x.dims();
-    interpolate(
-        x,
-        InterpolateOptions::new(InterpolateMode::Nearest).with_output_size([2 * h, 2 * w]),
-    )
 }
 
 impl Neck {

@@ -136,3 +136,61 @@ pub fn check_raw(model: &Yolov5, device: &burn::tensor::Device, golden: &str, la
     eprintln!("{label}: scores max abs diff {score_diff:.3e}");
     assert!(score_diff <= 1e-4, "{label}: scores differ by {score_diff}");
 }
+
+/// A golden output: its `.json` (shape, range) and `.bin` (f32 values).
+#[derive(Deserialize)]
+pub struct GoldenMeta {
+    pub shape: Vec<usize>,
+    pub min: f32,
+    pub max: f32,
+}
+
+/// Compares values with a golden `.bin` under tests/fixtures: max abs diff <= `tol`.
+pub fn check_golden(got: &[f32], rel: &str, tol: f32, label: &str) {
+    let meta: GoldenMeta =
+        serde_json::from_str(&std::fs::read_to_string(fixture(&format!("{rel}.json"))).unwrap())
+            .unwrap();
+    let want = read_f32_file(&fixture(&format!("{rel}.bin")));
+    assert_eq!(
+        got.len(),
+        meta.shape.iter().product::<usize>(),
+        "{label}: element count"
+    );
+    let diff = max_abs_diff(got, &want);
+    eprintln!(
+        "{label}: max abs diff {diff:.3e} (range {:.3}..{:.3}, tolerance {tol:.1e})",
+        meta.min, meta.max
+    );
+    assert!(diff <= tol, "{label}: max abs diff {diff} > {tol}");
+}
+
+/// The dehazing tests' input: the same pattern mapped to [-1, 1].
+pub fn unit_pattern(c: usize, h: usize, w: usize, device: &Device) -> Tensor<4> {
+    pattern_input(c, h, w, device)
+        .mul_scalar(2.0)
+        .sub_scalar(1.0)
+}
+
+/// Writes the seeded (PyTorch-reproducible) weights of a module to a safetensors file.
+pub fn write_seeded<M: burn::module::Module>(
+    module: &M,
+    names: &impl usv_vision::weights::TorchNames,
+    family: &str,
+    path: &Path,
+) {
+    let tensors = usv_vision::weights::seeded::state_dict(module, names);
+    let meta = [("usv_vision.model".to_string(), family.to_string())].into();
+    usv_vision::weights::write_safetensors(path, &tensors, meta, false).unwrap();
+}
+
+/// An example binary cargo built beside the integration tests.
+pub fn example_bin(name: &str) -> PathBuf {
+    // Integration tests live in target/<profile>/deps; cargo builds examples beside them.
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap().parent().unwrap();
+    let bin = dir
+        .join("examples")
+        .join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    assert!(bin.exists(), "{} not built", bin.display());
+    bin
+}

@@ -1,0 +1,233 @@
+//! The paper's dehazing generator: a DenseNet-121 encoder and a bottleneck / transition /
+//! residual decoder with skips from the encoder and from the pooled input; tanh output.
+
+use std::path::Path;
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::pool::{AvgPool2d, AvgPool2dConfig, MaxPool2d, MaxPool2dConfig};
+use burn::tensor::activation::{leaky_relu, relu, tanh};
+use burn::tensor::{Device, Tensor};
+
+use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
+use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
+use super::{check_dehaze_family, check_frame_tensor};
+use crate::error::Result;
+use crate::weights::{TorchNames, WeightsFile};
+
+/// Model family tag in a generator file's metadata.
+pub const GENERATOR_FAMILY: &str = "dehaze-generator";
+
+/// Config of the [`Generator`]; the architecture is fixed by the paper's code.
+#[derive(Config, Debug)]
+pub struct GeneratorConfig {
+    /// Slope of the LeakyReLU after `conv_refin`.
+    #[config(default = 0.2)]
+    pub refine_slope: f64,
+}
+
+/// The dehazing generator. Input `[B, 3, H, W]` in [-1, 1] with H and W multiples of 32;
+/// output the same shape, in [-1, 1].
+#[derive(Module, Debug)]
+pub struct Generator {
+    /// DenseNet `conv0`: 7x7, stride 2, no bias (no BatchNorm follows in this model).
+    pub conv0: Conv2d,
+    /// DenseNet `pool0`: 3x3 max, stride 2.
+    pub pool0: MaxPool2d,
+    /// DenseNet `denseblock1` (6 layers).
+    pub dense_block1: DenseBlock,
+    /// DenseNet `transition1`.
+    pub trans_block1: DenseTransition,
+    /// DenseNet `denseblock2` (12 layers).
+    pub dense_block2: DenseBlock,
+    /// DenseNet `transition2`.
+    pub trans_block2: DenseTransition,
+    /// DenseNet `denseblock3` (24 layers).
+    pub dense_block3: DenseBlock,
+    /// DenseNet `transition3`.
+    pub trans_block3: DenseTransition,
+    /// Residual blocks at 1/32.
+    pub res31: BasicResBlock,
+    /// See `res31`.
+    pub res32: BasicResBlock,
+    /// 512 -> 768.
+    pub dense_block4: BottleneckBlock,
+    /// 768 -> 128, to 1/16.
+    pub trans_block4: TransitionBlock,
+    /// Residual blocks at 1/16 (387 channels).
+    pub res41: BasicResBlock,
+    /// See `res41`.
+    pub res42: BasicResBlock,
+    /// 387 -> 643.
+    pub dense_block5: BottleneckBlock,
+    /// 643 -> 128, to 1/8.
+    pub trans_block5: TransitionBlock,
+    /// Residual blocks at 1/8 (259 channels).
+    pub res51: BasicResBlock,
+    /// See `res51`.
+    pub res52: BasicResBlock,
+    /// 259 -> 387.
+    pub dense_block6: BottleneckBlock,
+    /// 387 -> 64, to 1/4.
+    pub trans_block6: TransitionBlock,
+    /// Residual blocks at 1/4 (67 channels).
+    pub res61: BasicResBlock,
+    /// See `res61`.
+    pub res62: BasicResBlock,
+    /// 67 -> 131.
+    pub dense_block7: BottleneckBlock,
+    /// 131 -> 32, to 1/2.
+    pub trans_block7: TransitionBlock,
+    /// Residual blocks at 1/2 (35 channels).
+    pub res71: BasicResBlock,
+    /// See `res71`.
+    pub res72: BasicResBlock,
+    /// 35 -> 67.
+    pub dense_block8: BottleneckBlock,
+    /// 67 -> 16, to full size.
+    pub trans_block8: TransitionBlock,
+    /// 3x3, 19 -> 20, with bias.
+    pub conv_refin: Conv2d,
+    /// 3x3, 20 -> 3, with bias.
+    pub refout: Conv2d,
+    /// Input pools for the skips: 2, 4, 8, 16.
+    pub input_pools: [AvgPool2d; 4],
+    /// LeakyReLU slope after `conv_refin`.
+    pub refine_slope: f64,
+}
+
+fn conv3x3_bias(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
+    Conv2dConfig::new([c_in, c_out], [3, 3])
+        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+        .init(device)
+}
+
+impl GeneratorConfig {
+    /// Builds the generator with freshly initialised weights.
+    pub fn init(&self, device: &Device) -> Generator {
+        let block = |c_in, layers| DenseBlockConfig::new(c_in, layers).init(device);
+        let res = |c| BasicResBlock::new(c, device);
+        let pool = |k: usize| AvgPool2dConfig::new([k, k]).init();
+        Generator {
+            conv0: Conv2dConfig::new([3, 64], [7, 7])
+                .with_stride([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(3, 3, 3, 3))
+                .with_bias(false)
+                .init(device),
+            pool0: MaxPool2dConfig::new([3, 3])
+                .with_strides([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(),
+            dense_block1: block(64, 6),
+            trans_block1: DenseTransition::new(256, 128, device),
+            dense_block2: block(128, 12),
+            trans_block2: DenseTransition::new(512, 256, device),
+            dense_block3: block(256, 24),
+            trans_block3: DenseTransition::new(1024, 512, device),
+            res31: res(512),
+            res32: res(512),
+            dense_block4: BottleneckBlock::new(512, 256, device),
+            trans_block4: TransitionBlock::new(768, 128, device),
+            res41: res(387),
+            res42: res(387),
+            dense_block5: BottleneckBlock::new(387, 256, device),
+            trans_block5: TransitionBlock::new(643, 128, device),
+            res51: res(259),
+            res52: res(259),
+            dense_block6: BottleneckBlock::new(259, 128, device),
+            trans_block6: TransitionBlock::new(387, 64, device),
+            res61: res(67),
+            res62: res(67),
+            dense_block7: BottleneckBlock::new(67, 64, device),
+            trans_block7: TransitionBlock::new(131, 32, device),
+            res71: res(35),
+            res72: res(35),
+            dense_block8: BottleneckBlock::new(35, 32, device),
+            trans_block8: TransitionBlock::new(67, 16, device),
+            conv_refin: conv3x3_bias(19, 20, device),
+            refout: conv3x3_bias(20, 3, device),
+            input_pools: [pool(2), pool(4), pool(8), pool(16)],
+            refine_slope: self.refine_slope,
+        }
+    }
+}
+
+/// Name mapping: burn's `dense_blockK.layers.{i}` is torchvision's `denselayer{i+1}`.
+pub struct GeneratorNames;
+
+impl TorchNames for GeneratorNames {
+    fn torch_name(&self, burn_path: &str) -> String {
+        let mut out = Vec::new();
+        let mut parts = burn_path.split('.').peekable();
+        while let Some(p) = parts.next() {
+            if p == "layers"
+                && let Some(i) = parts.peek().and_then(|i| i.parse::<usize>().ok())
+            {
+                parts.next();
+                out.push(format!("denselayer{}", i + 1));
+                continue;
+            }
+            out.push(p.to_string());
+        }
+        out.join(".")
+    }
+}
+
+impl Generator {
+    /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32).
+    pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
+        check_frame_tensor(&x, "generator")?;
+        let x0 = self.pool0.forward(relu(self.conv0.forward(x.clone())));
+        let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
+        let x2 = self
+            .trans_block2
+            .forward(self.dense_block2.forward(x1.clone()));
+        let x3 = self
+            .trans_block3
+            .forward(self.dense_block3.forward(x2.clone()));
+        let x3 = self.res32.forward(self.res31.forward(x3));
+        let [p2, p4, p8, p16] = self.input_pools.each_ref().map(|p| p.forward(x.clone()));
+
+        let x4 = self.trans_block4.forward(self.dense_block4.forward(x3));
+        let x42 = self
+            .res42
+            .forward(self.res41.forward(Tensor::cat(vec![x4, x2, p16], 1)));
+        let x5 = self.trans_block5.forward(self.dense_block5.forward(x42));
+        let x52 = self
+            .res52
+            .forward(self.res51.forward(Tensor::cat(vec![x5, x1, p8], 1)));
+        let x6 = self.trans_block6.forward(self.dense_block6.forward(x52));
+        let x62 = self
+            .res62
+            .forward(self.res61.forward(Tensor::cat(vec![x6, p4], 1)));
+        let x7 = self.trans_block7.forward(self.dense_block7.forward(x62));
+        let x72 = self
+            .res72
+            .forward(self.res71.forward(Tensor::cat(vec![x7, p2], 1)));
+        let x8 = self.trans_block8.forward(self.dense_block8.forward(x72));
+        let y = leaky_relu(
+            self.conv_refin.forward(Tensor::cat(vec![x8, x], 1)),
+            self.refine_slope,
+        );
+        Ok(tanh(self.refout.forward(y)))
+    }
+
+    /// Loads a generator state_dict saved as safetensors under its PyTorch names.
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Generator> {
+        let file = WeightsFile::open(path)?;
+        Self::load_file(&file, device)
+    }
+
+    /// Fills a new generator from an opened file.
+    pub fn load_file(file: &WeightsFile, device: &Device) -> Result<Generator> {
+        check_dehaze_family(file, GENERATOR_FAMILY)?;
+        file.load_into(GeneratorConfig::new().init(device), &GeneratorNames, device)
+    }
+
+    /// Trainable parameters (29,025,263; BatchNorm running statistics excluded).
+    pub fn trainable_param_count(&self) -> usize {
+        crate::weights::trainable_param_count(self)
+    }
+}

@@ -1,0 +1,244 @@
+//! Dehazing: the paper's GAN (generator and discriminator, exact to the PyTorch reference),
+//! the Dark Channel Prior baseline, and the frame handling both share.
+
+pub mod blocks;
+pub mod dcp;
+pub mod densenet;
+pub mod discriminator;
+pub mod generator;
+
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+
+pub use dcp::{DarkChannelPrior, DcpConfig};
+pub use discriminator::{Discriminator, DiscriminatorConfig, DiscriminatorHead};
+pub use generator::{Generator, GeneratorConfig};
+
+use crate::error::{Error, Result};
+use crate::resize::resize_bicubic_f32;
+use crate::weights::{META_MODEL, WeightsFile};
+
+/// Smallest frame side the generator accepts: its encoder downsamples by 32.
+pub const MIN_SIDE: u32 = 32;
+
+/// Anything that turns a hazy frame into a clearer one of the same size.
+pub trait Dehaze {
+    /// Dehazes one 8-bit RGB frame; the output has the input's size.
+    fn dehaze(&self, frame: &RgbImage) -> Result<RgbImage>;
+}
+
+/// How the GAN handles frames whose sides are not multiples of 32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ResizeMode {
+    /// The reference demo: bicubic resize to the nearest lower multiple of 32, run, bicubic
+    /// resize back.
+    #[default]
+    Reference,
+    /// Reflect-pad right and bottom up to the next multiple of 32, run, crop: every pixel kept.
+    Pad,
+}
+
+impl std::str::FromStr for ResizeMode {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "reference" => Ok(ResizeMode::Reference),
+            "pad" => Ok(ResizeMode::Pad),
+            _ => Err(Error::InvalidInput(format!(
+                "unknown resize mode `{s}`; expected reference or pad"
+            ))),
+        }
+    }
+}
+
+/// The generator applied to whole frames of any size.
+#[derive(Debug)]
+pub struct GanDehazer {
+    generator: Generator,
+    device: Device,
+    /// Frame-size handling.
+    pub mode: ResizeMode,
+}
+
+pub(crate) fn check_frame_tensor(x: &Tensor<4>, what: &str) -> Result<()> {
+    let [_, c, h, w] = x.dims();
+    if c != 3 || h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 {
+        return Err(Error::InvalidInput(format!(
+            "the {what} takes [B, 3, H, W] with H and W positive multiples of 32, got {:?}",
+            x.dims()
+        )));
+    }
+    Ok(())
+}
+
+/// Refuses files of another family with a message that says what the file is.
+pub(crate) fn check_dehaze_family(file: &WeightsFile, family: &str) -> Result<()> {
+    let wrong = |reason: String| Error::WrongModel {
+        path: file.path().to_path_buf(),
+        reason,
+    };
+    let describe = |tag: &str| match tag {
+        crate::yolo::weights::FAMILY => "a YOLOv5 detector".to_string(),
+        generator::GENERATOR_FAMILY => "a dehazing generator".to_string(),
+        discriminator::DISCRIMINATOR_FAMILY => "a dehazing discriminator".to_string(),
+        other => format!("a `{other}` model"),
+    };
+    let expected = describe(family);
+    // What the file is: its tag, or else what its tensor names look like.
+    let found = match file.metadata(META_MODEL) {
+        Some(tag) => Some(describe(tag)),
+        None if file.shape("model.0.conv.weight").is_some() => {
+            Some(describe(crate::yolo::weights::FAMILY))
+        }
+        None if file.shape("conv0.weight").is_some() => Some(describe(generator::GENERATOR_FAMILY)),
+        None if file.shape("main.0.weight").is_some() => {
+            Some(describe(discriminator::DISCRIMINATOR_FAMILY))
+        }
+        None => None,
+    };
+    match found {
+        Some(kind) if kind == expected => Ok(()),
+        Some(kind) => Err(wrong(format!("holds {kind}, not {expected}"))),
+        None => Err(wrong(format!("holds none of the tensors of {expected}"))),
+    }
+}
+
+/// 8-bit RGB to an interleaved f32 frame in [-1, 1]: `(v / 255 - 0.5) / 0.5`.
+pub fn to_unit_range(frame: &RgbImage) -> Vec<f32> {
+    frame
+        .as_raw()
+        .iter()
+        .map(|&v| (v as f32 / 255.0 - 0.5) / 0.5)
+        .collect()
+}
+
+/// An interleaved frame in [-1, 1] back to 8-bit as the reference does: `(y + 1) * 127.5`,
+/// clipped to [0, 255], truncated.
+pub fn from_unit_range(data: &[f32], width: u32, height: u32) -> RgbImage {
+    let raw = data
+        .iter()
+        .map(|&y| ((y + 1.0) * 127.5).clamp(0.0, 255.0) as u8)
+        .collect();
+    RgbImage::from_raw(width, height, raw).expect("sized for the frame")
+}
+
+fn hwc_to_tensor(data: &[f32], (w, h): (usize, usize), device: &Device) -> Tensor<4> {
+    let mut chw = vec![0f32; data.len()];
+    for (i, px) in data.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            chw[c * w * h + i] = px[c];
+        }
+    }
+    Tensor::from_data(TensorData::new(chw, [1, 3, h, w]), device)
+}
+
+fn tensor_to_hwc(t: Tensor<4>) -> Result<Vec<f32>> {
+    let [_, _, h, w] = t.dims();
+    let chw = t
+        .try_into_vec_as::<f32>()
+        .map_err(|e| Error::Readback(format!("{e:?}")))?;
+    let mut hwc = vec![0f32; chw.len()];
+    for i in 0..h * w {
+        for c in 0..3 {
+            hwc[i * 3 + c] = chw[c * h * w + i];
+        }
+    }
+    Ok(hwc)
+}
+
+/// Reflect-pads an interleaved 3-channel frame on the right and bottom (no edge repeat,
+/// numpy's `reflect`).
+fn reflect_pad(data: &[f32], (w, h): (usize, usize), (nw, nh): (usize, usize)) -> Vec<f32> {
+    let reflect = |i: usize, n: usize| if i < n { i } else { 2 * (n - 1) - i };
+    let mut out = Vec::with_capacity(nw * nh * 3);
+    for y in 0..nh {
+        let sy = reflect(y, h);
+        for x in 0..nw {
+            let sx = reflect(x, w);
+            out.extend_from_slice(&data[(sy * w + sx) * 3..][..3]);
+        }
+    }
+    out
+}
+
+impl GanDehazer {
+    /// Wraps a loaded generator.
+    pub fn new(generator: Generator, device: &Device) -> Self {
+        GanDehazer {
+            generator,
+            device: device.clone(),
+            mode: ResizeMode::default(),
+        }
+    }
+
+    /// Loads generator weights.
+    pub fn load(weights: impl AsRef<Path>, device: &Device) -> Result<Self> {
+        Ok(Self::new(Generator::load(weights, device)?, device))
+    }
+
+    /// Dehazes an interleaved RGB frame in [-1, 1]; returns the same layout and size.
+    pub fn dehaze_unit(&self, data: &[f32], (w, h): (usize, usize)) -> Result<Vec<f32>> {
+        if w < MIN_SIDE as usize || h < MIN_SIDE as usize {
+            return Err(Error::InvalidInput(format!(
+                "frame {w}x{h} is smaller than {MIN_SIDE} px on a side: the generator downsamples by 32"
+            )));
+        }
+        let run = |data: &[f32], size: (usize, usize)| {
+            tensor_to_hwc(
+                self.generator
+                    .forward(hwc_to_tensor(data, size, &self.device))?,
+            )
+        };
+        match self.mode {
+            ResizeMode::Reference => {
+                let inner = (w / 32 * 32, h / 32 * 32);
+                let small = resize_bicubic_f32(data, (w, h), 3, inner);
+                Ok(resize_bicubic_f32(&run(&small, inner)?, inner, 3, (w, h)))
+            }
+            ResizeMode::Pad => {
+                let outer = (w.div_ceil(32) * 32, h.div_ceil(32) * 32);
+                let y = run(&reflect_pad(data, (w, h), outer), outer)?;
+                let mut out = Vec::with_capacity(w * h * 3);
+                for row in 0..h {
+                    out.extend_from_slice(&y[row * outer.0 * 3..][..w * 3]);
+                }
+                Ok(out)
+            }
+        }
+    }
+}
+
+impl Dehaze for GanDehazer {
+    fn dehaze(&self, frame: &RgbImage) -> Result<RgbImage> {
+        let (w, h) = (frame.width(), frame.height());
+        let y = self.dehaze_unit(&to_unit_range(frame), (w as usize, h as usize))?;
+        Ok(from_unit_range(&y, w, h))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unit_range_round_trips_within_a_level() {
+        let img = RgbImage::from_fn(5, 3, |x, y| {
+            image::Rgb([(x * 50) as u8, (y * 100) as u8, 255])
+        });
+        let back = from_unit_range(&to_unit_range(&img), 5, 3);
+        for (a, b) in img.as_raw().iter().zip(back.as_raw()) {
+            assert!(a.abs_diff(*b) <= 1, "{a} {b}");
+        }
+    }
+
+    #[test]
+    fn reflect_pad_mirrors_without_repeating_the_edge() {
+        let data: Vec<f32> = (0..3).flat_map(|v| [v as f32; 3]).collect();
+        let padded = reflect_pad(&data, (3, 1), (5, 1));
+        let row: Vec<f32> = padded.chunks(3).map(|p| p[0]).collect();
+        assert_eq!(row, [0.0, 1.0, 2.0, 1.0, 0.0]);
+    }
+}

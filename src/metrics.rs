@@ -1,0 +1,164 @@
+//! Image-quality metrics as the field computes them: MSE on the 0-255 scale, PSNR, and SSIM
+//! exactly as scikit-image's `structural_similarity(channel_axis=2, data_range=255)`.
+
+use image::RgbImage;
+
+use crate::error::{Error, Result};
+
+/// The SSIM window.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum SsimWindow {
+    /// scikit-image's default: a 7x7 uniform window, sample covariances (N - 1).
+    #[default]
+    Uniform7,
+    /// Wang et al.'s form: an 11x11 Gaussian window, sigma 1.5, population covariances
+    /// (`gaussian_weights=True, sigma=1.5, use_sample_covariance=False`).
+    Gaussian,
+}
+
+fn check_pair(a: &RgbImage, b: &RgbImage) -> Result<()> {
+    if a.dimensions() != b.dimensions() {
+        return Err(Error::InvalidInput(format!(
+            "images differ in size: {:?} and {:?}",
+            a.dimensions(),
+            b.dimensions()
+        )));
+    }
+    if a.width() == 0 || a.height() == 0 {
+        return Err(Error::InvalidInput("images have no pixels".into()));
+    }
+    Ok(())
+}
+
+/// Mean squared error over all pixels and channels, on the 0-255 scale.
+pub fn mse(a: &RgbImage, b: &RgbImage) -> Result<f64> {
+    check_pair(a, b)?;
+    let sum: f64 = a
+        .as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
+        .sum();
+    Ok(sum / a.as_raw().len() as f64)
+}
+
+/// Peak signal-to-noise ratio in dB for peak 255 (infinite for identical images).
+pub fn psnr(a: &RgbImage, b: &RgbImage) -> Result<f64> {
+    let m = mse(a, b)?;
+    Ok(10.0 * (255.0f64 * 255.0 / m).log10())
+}
+
+/// 1-D window weights, normalised to sum 1.
+fn window(kind: SsimWindow) -> Vec<f64> {
+    match kind {
+        SsimWindow::Uniform7 => vec![1.0 / 7.0; 7],
+        SsimWindow::Gaussian => {
+            // scipy's gaussian_filter1d: radius int(truncate * sigma + 0.5) with truncate 3.5.
+            let sigma = 1.5f64;
+            let radius = (3.5 * sigma + 0.5) as i64;
+            let w: Vec<f64> = (-radius..=radius)
+                .map(|x| (-0.5 * (x * x) as f64 / (sigma * sigma)).exp())
+                .collect();
+            let s: f64 = w.iter().sum();
+            w.into_iter().map(|v| v / s).collect()
+        }
+    }
+}
+
+/// Separable correlation, kept only where the whole window fits ("valid").
+fn filter_valid(src: &[f64], w: usize, h: usize, k: &[f64]) -> (Vec<f64>, usize, usize) {
+    let n = k.len();
+    let (vw, vh) = (w + 1 - n, h + 1 - n);
+    let mut tmp = vec![0f64; vw * h];
+    for y in 0..h {
+        for x in 0..vw {
+            tmp[y * vw + x] = (0..n).map(|i| src[y * w + x + i] * k[i]).sum();
+        }
+    }
+    let mut out = vec![0f64; vw * vh];
+    for y in 0..vh {
+        for x in 0..vw {
+            out[y * vw + x] = (0..n).map(|i| tmp[(y + i) * vw + x] * k[i]).sum();
+        }
+    }
+    (out, vw, vh)
+}
+
+/// Mean structural similarity of two RGB images, the mean of the per-channel SSIMs over the
+/// pixels whose window lies inside the image (scikit-image crops the same border).
+pub fn ssim(a: &RgbImage, b: &RgbImage, kind: SsimWindow) -> Result<f64> {
+    check_pair(a, b)?;
+    let k = window(kind);
+    let (w, h) = (a.width() as usize, a.height() as usize);
+    if w < k.len() || h < k.len() {
+        return Err(Error::InvalidInput(format!(
+            "SSIM needs images of at least {0}x{0}, got {w}x{h}",
+            k.len()
+        )));
+    }
+    let np = (k.len() * k.len()) as f64;
+    let cov_norm = match kind {
+        SsimWindow::Uniform7 => np / (np - 1.0),
+        SsimWindow::Gaussian => 1.0,
+    };
+    let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
+    let mut total = 0.0;
+    for c in 0..3 {
+        let x: Vec<f64> = a
+            .as_raw()
+            .iter()
+            .skip(c)
+            .step_by(3)
+            .map(|&v| v as f64)
+            .collect();
+        let y: Vec<f64> = b
+            .as_raw()
+            .iter()
+            .skip(c)
+            .step_by(3)
+            .map(|&v| v as f64)
+            .collect();
+        let prod = |p: &[f64], q: &[f64]| p.iter().zip(q).map(|(u, v)| u * v).collect::<Vec<_>>();
+        let (ux, _, _) = filter_valid(&x, w, h, &k);
+        let (uy, _, _) = filter_valid(&y, w, h, &k);
+        let (uxx, _, _) = filter_valid(&prod(&x, &x), w, h, &k);
+        let (uyy, _, _) = filter_valid(&prod(&y, &y), w, h, &k);
+        let (uxy, vw, vh) = filter_valid(&prod(&x, &y), w, h, &k);
+        let mut s = 0.0;
+        for i in 0..vw * vh {
+            let vx = cov_norm * (uxx[i] - ux[i] * ux[i]);
+            let vy = cov_norm * (uyy[i] - uy[i] * uy[i]);
+            let vxy = cov_norm * (uxy[i] - ux[i] * uy[i]);
+            let a1 = 2.0 * ux[i] * uy[i] + c1;
+            let a2 = 2.0 * vxy + c2;
+            let b1 = ux[i] * ux[i] + uy[i] * uy[i] + c1;
+            let b2 = vx + vy + c2;
+            s += (a1 * a2) / (b1 * b2);
+        }
+        total += s / (vw * vh) as f64;
+    }
+    Ok(total / 3.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn identical_images_score_perfectly() {
+        let a = RgbImage::from_fn(20, 12, |x, y| {
+            image::Rgb([(x * 9) as u8, (y * 17) as u8, 40])
+        });
+        assert_eq!(mse(&a, &a).unwrap(), 0.0);
+        assert!(psnr(&a, &a).unwrap().is_infinite());
+        assert!((ssim(&a, &a, SsimWindow::Uniform7).unwrap() - 1.0).abs() < 1e-12);
+        assert!((ssim(&a, &a, SsimWindow::Gaussian).unwrap() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn size_mismatch_and_tiny_images_are_errors() {
+        let a = RgbImage::new(8, 8);
+        assert!(mse(&a, &RgbImage::new(8, 9)).is_err());
+        assert!(ssim(&a, &a, SsimWindow::Gaussian).is_err());
+    }
+}

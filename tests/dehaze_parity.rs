@@ -1,0 +1,155 @@
+//! The dehazing GAN against the PyTorch reference (tools/make_dehaze_goldens.py), with the
+//! seeded weights both sides derive, on every backend.
+
+mod common;
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use common::*;
+use usv_vision::dehaze::discriminator::{DISCRIMINATOR_FAMILY, DiscriminatorNames};
+use usv_vision::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames};
+use usv_vision::dehaze::{
+    Dehaze, Discriminator, DiscriminatorConfig, DiscriminatorHead, GanDehazer, Generator,
+    GeneratorConfig, ResizeMode,
+};
+use usv_vision::device::select_device;
+use usv_vision::imageio::load_rgb;
+
+/// The seeded generator as a safetensors file, written once per test process.
+pub fn seeded_generator() -> PathBuf {
+    static PATH: OnceLock<PathBuf> = OnceLock::new();
+    PATH.get_or_init(|| {
+        let path = scratch("seeded-generator").join("generator.safetensors");
+        let device = select_device("cpu").unwrap();
+        write_seeded(
+            &GeneratorConfig::new().init(&device),
+            &GeneratorNames,
+            GENERATOR_FAMILY,
+            &path,
+        );
+        path
+    })
+    .clone()
+}
+
+#[test]
+fn generator_matches_pytorch_on_every_backend() {
+    let weights = seeded_generator();
+    for (backend, device) in backends() {
+        let g = Generator::load(&weights, &device).unwrap();
+        let y = g.forward(unit_pattern(3, 64, 96, &device)).unwrap();
+        assert_eq!(y.dims(), [1, 3, 64, 96]);
+        check_golden(
+            &y.try_into_vec_as::<f32>().unwrap(),
+            "dehaze/generator",
+            1e-4,
+            &format!("generator on {backend}"),
+        );
+    }
+}
+
+#[test]
+fn discriminators_match_pytorch_on_every_backend() {
+    let dir = scratch("seeded-disc");
+    let cpu = select_device("cpu").unwrap();
+    for (head, golden) in [
+        (DiscriminatorHead::Patch, "dehaze/disc_patch"),
+        (
+            DiscriminatorHead::FullyConnected {
+                height: 160,
+                width: 224,
+            },
+            "dehaze/disc_fc",
+        ),
+    ] {
+        let config = DiscriminatorConfig::new().with_head(head);
+        let path = dir.join(format!("{}.safetensors", golden.replace('/', "_")));
+        write_seeded(
+            &config.init(&cpu).unwrap(),
+            &DiscriminatorNames,
+            DISCRIMINATOR_FAMILY,
+            &path,
+        );
+        for (backend, device) in backends() {
+            let d = Discriminator::load(&path, &config, &device).unwrap();
+            let y = d.forward(unit_pattern(3, 160, 224, &device)).unwrap();
+            check_golden(
+                &y.try_into_vec_as::<f32>().unwrap(),
+                golden,
+                1e-4,
+                &format!("{golden} on {backend}"),
+            );
+        }
+    }
+}
+
+#[test]
+fn parameter_counts_match_the_reference() {
+    let device = select_device("cpu").unwrap();
+    assert_eq!(
+        GeneratorConfig::new().init(&device).trainable_param_count(),
+        29_025_263
+    );
+    let d = DiscriminatorConfig::new().init(&device).unwrap();
+    assert_eq!(usv_vision::weights::trainable_param_count(&d), 2_571_408);
+}
+
+fn max_level_diff(a: &image::RgbImage, b: &image::RgbImage) -> u8 {
+    assert_eq!(a.dimensions(), b.dimensions());
+    a.as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .map(|(x, y)| x.abs_diff(*y))
+        .max()
+        .unwrap()
+}
+
+#[test]
+fn whole_frames_match_the_pytorch_images_within_one_level() {
+    let device = select_device("cpu").unwrap();
+    let mut gan = GanDehazer::load(seeded_generator(), &device).unwrap();
+    let frame = load_rgb(fixture("yolo/images/horses.png")).unwrap();
+    for (mode, golden) in [
+        (ResizeMode::Reference, "frame_reference.png"),
+        (ResizeMode::Pad, "frame_pad.png"),
+    ] {
+        gan.mode = mode;
+        let out = gan.dehaze(&frame).unwrap();
+        let want = load_rgb(fixture(&format!("dehaze/{golden}"))).unwrap();
+        let d = max_level_diff(&out, &want);
+        eprintln!("{mode:?}: max difference {d} levels");
+        assert!(d <= 1, "{mode:?}: {d} levels off the PyTorch image");
+    }
+}
+
+#[test]
+fn dehaze_cli_reproduces_the_pytorch_image() {
+    let bin = example_bin("dehaze");
+    let dir = scratch("dehaze-cli");
+    let out = std::process::Command::new(bin)
+        .args(["--method", "gan", "--weights"])
+        .arg(seeded_generator())
+        .args([
+            "--device",
+            "cpu",
+            "--resize-mode",
+            "reference",
+            "--side-by-side",
+            "--output",
+        ])
+        .arg(&dir)
+        .arg(fixture("yolo/images/horses.png"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got = load_rgb(dir.join("horses.png")).unwrap();
+    let want = load_rgb(fixture("dehaze/frame_reference.png")).unwrap();
+    assert!(max_level_diff(&got, &want) <= 1);
+    let compare = load_rgb(dir.join("horses.compare.png")).unwrap();
+    assert_eq!(compare.dimensions(), (2 * got.width(), got.height()));
+}
