@@ -186,7 +186,8 @@ pub fn synthesize(clear: &RgbImage, depth: &Depth, cfg: &HazeConfig) -> Result<H
         Weather::Fog => 0.0,
         Weather::Sand => 0.06,
     });
-    let cell = (w.max(h) as usize / 64).max(2);
+    // Fine grain: lattice cells of a few pixels.
+    let cell = (w.max(h) as usize / 256).max(2);
     let mut transmission = Vec::with_capacity(d.len());
     let mut out = Vec::with_capacity(d.len() * 3);
     for (i, px) in clear.as_raw().chunks_exact(3).enumerate() {
