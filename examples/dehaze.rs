@@ -10,11 +10,11 @@ use std::process::ExitCode;
 
 use clap::{Parser, ValueEnum};
 use image::RgbImage;
-use indicatif::{ProgressBar, ProgressStyle};
 use usv_vision::dehaze::{DarkChannelPrior, Dehaze, GanDehazer, ResizeMode};
 use usv_vision::device::select_device;
 use usv_vision::fsutil::{output_paths, write_png};
 use usv_vision::imageio::load_rgb;
+use usv_vision::progress::files_bar;
 use usv_vision::{Error, Result};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -71,14 +71,7 @@ fn run(args: &Args) -> Result<()> {
             Box::new(gan)
         }
     };
-    let bar = if args.images.len() > 1 {
-        ProgressBar::new(args.images.len() as u64).with_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} {per_sec} eta {eta} {msg}")
-                .expect("valid template"),
-        )
-    } else {
-        ProgressBar::hidden()
-    };
+    let bar = files_bar(args.images.len());
     let outputs = output_paths(&args.output, &args.images, ".png")?;
     let compares = output_paths(&args.output, &args.images, ".compare.png")?;
     for ((path, dest), compare_dest) in args.images.iter().zip(outputs).zip(compares) {

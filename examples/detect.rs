@@ -10,12 +10,12 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Parser;
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use usv_vision::annotate::draw_detections;
 use usv_vision::device::select_device;
 use usv_vision::fsutil::{output_paths, write_atomic, write_png};
 use usv_vision::imageio::load_rgb;
+use usv_vision::progress::files_bar;
 use usv_vision::yolo::{Detection, Detector, Letterbox};
 use usv_vision::{Error, Result};
 
@@ -74,14 +74,7 @@ fn run(args: &Args) -> Result<()> {
     detector.config.nms.conf_threshold = args.conf;
     detector.config.nms.iou_threshold = args.iou;
 
-    let bar = if args.images.len() > 1 {
-        ProgressBar::new(args.images.len() as u64).with_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} {per_sec} eta {eta} {msg}")
-                .expect("valid template"),
-        )
-    } else {
-        ProgressBar::hidden()
-    };
+    let bar = files_bar(args.images.len());
     let annotations = match &args.annotate {
         Some(dir) => output_paths(dir, &args.images, ".png")?
             .into_iter()

@@ -30,6 +30,7 @@ pub mod haze;
 pub mod imageio;
 pub mod metrics;
 pub mod ops;
+pub mod progress;
 pub mod resize;
 pub mod weights;
 pub mod yolo;

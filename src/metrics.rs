@@ -65,8 +65,9 @@ fn window(kind: SsimWindow) -> Vec<f64> {
     }
 }
 
-/// Separable correlation, kept only where the whole window fits ("valid").
-fn filter_valid(src: &[f64], w: usize, h: usize, k: &[f64]) -> (Vec<f64>, usize, usize) {
+/// Separable correlation, kept only where the whole window fits ("valid"): a
+/// `(w + 1 - n) x (h + 1 - n)` map for a window of `n`.
+fn filter_valid(src: &[f64], w: usize, h: usize, k: &[f64]) -> Vec<f64> {
     let n = k.len();
     let (vw, vh) = (w + 1 - n, h + 1 - n);
     let mut tmp = vec![0f64; vw * h];
@@ -81,7 +82,7 @@ fn filter_valid(src: &[f64], w: usize, h: usize, k: &[f64]) -> (Vec<f64>, usize,
             out[y * vw + x] = (0..n).map(|i| tmp[(y + i) * vw + x] * k[i]).sum();
         }
     }
-    (out, vw, vh)
+    out
 }
 
 /// Mean structural similarity of two RGB images, the mean of the per-channel SSIMs over the
@@ -104,26 +105,25 @@ pub fn ssim(a: &RgbImage, b: &RgbImage, kind: SsimWindow) -> Result<f64> {
     let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
     let mut total = 0.0;
     for c in 0..3 {
-        let x: Vec<f64> = a
-            .as_raw()
-            .iter()
-            .skip(c)
-            .step_by(3)
-            .map(|&v| v as f64)
-            .collect();
-        let y: Vec<f64> = b
-            .as_raw()
-            .iter()
-            .skip(c)
-            .step_by(3)
-            .map(|&v| v as f64)
-            .collect();
+        let channel = |img: &RgbImage| -> Vec<f64> {
+            img.as_raw()
+                .iter()
+                .skip(c)
+                .step_by(3)
+                .map(|&v| v as f64)
+                .collect()
+        };
+        let (x, y) = (channel(a), channel(b));
         let prod = |p: &[f64], q: &[f64]| p.iter().zip(q).map(|(u, v)| u * v).collect::<Vec<_>>();
-        let (ux, _, _) = filter_valid(&x, w, h, &k);
-        let (uy, _, _) = filter_valid(&y, w, h, &k);
-        let (uxx, _, _) = filter_valid(&prod(&x, &x), w, h, &k);
-        let (uyy, _, _) = filter_valid(&prod(&y, &y), w, h, &k);
-        let (uxy, vw, vh) = filter_valid(&prod(&x, &y), w, h, &k);
+        let [ux, uy, uxx, uyy, uxy] = [
+            x.clone(),
+            y.clone(),
+            prod(&x, &x),
+            prod(&y, &y),
+            prod(&x, &y),
+        ]
+        .map(|v| filter_valid(&v, w, h, &k));
+        let (vw, vh) = (w + 1 - k.len(), h + 1 - k.len());
         let mut s = 0.0;
         for i in 0..vw * vh {
             let vx = cov_norm * (uxx[i] - ux[i] * ux[i]);

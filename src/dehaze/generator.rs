@@ -12,9 +12,10 @@ use burn::tensor::activation::{leaky_relu, relu, tanh};
 use burn::tensor::{Device, Tensor};
 
 use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
+use super::check_dehaze_family;
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
-use super::{check_dehaze_family, check_frame_tensor};
 use crate::error::Result;
+use crate::ops::check_image_batch;
 use crate::weights::{TorchNames, WeightsFile};
 
 /// Model family tag in a generator file's metadata.
@@ -178,7 +179,7 @@ impl TorchNames for GeneratorNames {
 impl Generator {
     /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
-        check_frame_tensor(&x, "generator")?;
+        check_image_batch(&x, "the generator")?;
         let x0 = self.pool0.forward(relu(self.conv0.forward(x.clone())));
         let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
         let x2 = self

@@ -63,17 +63,6 @@ pub struct GanDehazer {
     pub mode: ResizeMode,
 }
 
-pub(crate) fn check_frame_tensor(x: &Tensor<4>, what: &str) -> Result<()> {
-    let [_, c, h, w] = x.dims();
-    if c != 3 || h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 {
-        return Err(Error::InvalidInput(format!(
-            "the {what} takes [B, 3, H, W] with H and W positive multiples of 32, got {:?}",
-            x.dims()
-        )));
-    }
-    Ok(())
-}
-
 /// Refuses files of another family with a message that says what the file is.
 pub(crate) fn check_dehaze_family(file: &WeightsFile, family: &str) -> Result<()> {
     let wrong = |reason: String| Error::WrongModel {

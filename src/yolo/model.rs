@@ -7,7 +7,8 @@ use super::backbone::Backbone;
 use super::config::Yolov5Config;
 use super::head::Detect;
 use super::neck::Neck;
-use crate::error::{Error, Result};
+use crate::error::Result;
+use crate::ops::check_image_batch;
 
 /// A YOLOv5 v6.0+ P5 detection model.
 #[derive(Module, Debug)]
@@ -35,20 +36,9 @@ impl Yolov5Config {
 }
 
 impl Yolov5 {
-    fn check_input(x: &Tensor<4>) -> Result<()> {
-        let [_, c, h, w] = x.dims();
-        if c != 3 || h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 {
-            return Err(Error::InvalidInput(format!(
-                "YOLOv5 takes [B, 3, H, W] with H and W positive multiples of 32, got {:?}",
-                x.dims()
-            )));
-        }
-        Ok(())
-    }
-
     /// The raw per-level head maps (before the sigmoid) for a `[B, 3, H, W]` batch in [0, 1].
     pub fn forward_raw(&self, x: Tensor<4>) -> Result<[Tensor<4>; 3]> {
-        Self::check_input(&x)?;
+        check_image_batch(&x, "YOLOv5")?;
         Ok(self
             .head
             .forward_raw(self.neck.forward(self.backbone.forward(x))))
