@@ -31,7 +31,9 @@ pub mod imageio;
 pub mod metrics;
 pub mod ops;
 pub mod progress;
+pub mod plot;
 pub mod resize;
+pub mod train;
 pub mod weights;
 pub mod yolo;
 

@@ -190,7 +190,7 @@ impl WeightsFile {
 }
 
 /// The PyTorch name of the parameter at a burn module path.
-fn torch_path(path: &[String], names: &impl TorchNames) -> String {
+pub fn torch_name_of(path: &[String], names: &impl TorchNames) -> String {
     let mut burn_path = path.to_vec();
     if let Some(last) = burn_path.last_mut() {
         // burn's norm layers say gamma/beta where PyTorch says weight/bias.
@@ -226,7 +226,7 @@ impl<N: TorchNames> ModuleMapper for Loader<'_, N> {
         if self.error.is_some() {
             return param;
         }
-        let name = torch_path(&self.path, self.names);
+        let name = torch_name_of(&self.path, self.names);
         let expected = param.lazy_shape().to_vec();
         let Some(found) = self.file.shape(&name) else {
             self.missing.push(name);
@@ -308,7 +308,6 @@ pub fn trainable_param_count<M: Module>(module: &M) -> usize {
 /// `fan_in = shape[1] * shape[2] * ...`, all computed in f64 and rounded to f32.
 pub mod seeded {
     use super::*;
-    use burn::module::ModuleVisitor;
 
     fn fnv1a(name: &str) -> u64 {
         name.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| {
@@ -350,42 +349,92 @@ pub mod seeded {
         u.into_iter().map(|u| f(u) as f32).collect()
     }
 
-    struct Collect<'a, N: TorchNames> {
-        names: &'a N,
-        path: Vec<String>,
-        out: Vec<(String, Vec<usize>, Vec<f32>)>,
-    }
-
-    impl<N: TorchNames> ModuleVisitor for Collect<'_, N> {
-        fn enter_module(&mut self, name: &str, _container_type: &str) {
-            self.path.push(name.to_string());
-        }
-
-        fn exit_module(&mut self, _name: &str, _container_type: &str) {
-            self.path.pop();
-        }
-
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let name = torch_path(&self.path, self.names);
-            let shape = param.lazy_shape().to_vec();
-            let values = values(&name, &shape);
-            self.out.push((name, shape, values));
-        }
-    }
-
     /// The seeded state_dict of a module, under its PyTorch names (ready for
     /// [`write_safetensors`]).
-    pub fn state_dict<M: Module>(
-        module: &M,
-        names: &impl TorchNames,
-    ) -> Vec<(String, Vec<usize>, Vec<f32>)> {
-        let mut c = Collect {
-            names,
-            path: Vec::new(),
-            out: Vec::new(),
+    pub fn state_dict<M: Module>(module: &M, names: &impl TorchNames) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        super::collect(module, names, false)
+            .expect("shapes only, nothing read back")
+            .into_iter()
+            .map(|(name, shape, _)| {
+                let v = values(&name, &shape);
+                (name, shape, v)
+            })
+            .collect()
+    }
+}
+
+struct Collect<'a, N: TorchNames> {
+    names: &'a N,
+    read: bool,
+    path: Vec<String>,
+    out: Vec<(String, Vec<usize>, Vec<f32>)>,
+    error: Option<Error>,
+}
+
+impl<N: TorchNames> burn::module::ModuleVisitor for Collect<'_, N> {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let name = torch_name_of(&self.path, self.names);
+        let shape = param.lazy_shape().to_vec();
+        let values = if self.read {
+            match param.val().inner().try_into_vec_as::<f32>() {
+                Ok(v) => v,
+                Err(e) => {
+                    self.error.get_or_insert(Error::Readback(format!("{name}: {e:?}")));
+                    Vec::new()
+                }
+            }
+        } else {
+            Vec::new()
         };
-        module.visit(&mut c);
-        c.out
+        self.out.push((name, shape, values));
+    }
+}
+
+/// Every float tensor of a module under its PyTorch names, with its shape and (when `read`)
+/// its values read back from the device.
+fn collect<M: Module>(module: &M, names: &impl TorchNames, read: bool) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+    let mut c = Collect {
+        names,
+        read,
+        path: Vec::new(),
+        out: Vec::new(),
+        error: None,
+    };
+    module.visit(&mut c);
+    match c.error {
+        Some(e) => Err(e),
+        None => Ok(c.out),
+    }
+}
+
+/// A module's state_dict under its PyTorch names, values read back from the device: what
+/// [`write_safetensors`] writes so the weights load back into PyTorch.
+pub fn state_dict<M: Module>(module: &M, names: &impl TorchNames) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+    collect(module, names, true)
+}
+
+/// The names of another mapping with a prefix in front, for files that hold several models
+/// (training checkpoints): tensors without the prefix are ignored.
+pub struct Prefixed<'a, N: TorchNames>(pub &'a str, pub &'a N);
+
+impl<N: TorchNames> TorchNames for Prefixed<'_, N> {
+    fn torch_name(&self, burn_path: &str) -> String {
+        format!("{}{}", self.0, self.1.torch_name(burn_path))
+    }
+
+    fn ignorable(&self, torch_name: &str) -> bool {
+        match torch_name.strip_prefix(self.0) {
+            Some(inner) => self.1.ignorable(inner),
+            None => true,
+        }
     }
 }
 

@@ -147,9 +147,11 @@ impl Discriminator {
     /// for the fully connected one.
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         let [b, c, h, w] = x.dims();
-        if c != 3 || h < 64 || w < 64 {
+        // The patch head needs a 3x3 map after the five stride-2 convs.
+        let min = if self.patch.is_some() { 96 } else { 64 };
+        if c != 3 || h < min || w < min {
             return Err(Error::InvalidInput(format!(
-                "the discriminator takes [B, 3, H, W] with H, W >= 64, got {:?}",
+                "the discriminator takes [B, 3, H, W] with H, W >= {min}, got {:?}",
                 x.dims()
             )));
         }

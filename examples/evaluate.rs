@@ -1,0 +1,215 @@
+//! Score a dehazing method on clear / hazy pairs, as the paper's Table II, and whether YOLOv5
+//! finds the vessel before and after.
+//!
+//! ```text
+//! cargo run --release --example evaluate -- --data DIR --method none|dcp|gan [--weights W] \
+//!     [--detector weights/yolov5s.safetensors] [--device cpu] [--json OUT.json] [--samples OUT.png]
+//! ```
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, ValueEnum};
+use image::RgbImage;
+use serde::Serialize;
+use usv_vision::annotate::{draw_detections, draw_text};
+use usv_vision::dehaze::{DarkChannelPrior, Dehaze, GanDehazer, ResizeMode};
+use usv_vision::device::select_device;
+use usv_vision::fsutil::{write_atomic, write_png};
+use usv_vision::metrics::{SsimWindow, mse, psnr, ssim};
+use usv_vision::progress::files_bar;
+use usv_vision::train::data::{PairedDataset, parse_range};
+use usv_vision::yolo::{Detection, Detector};
+use usv_vision::{Error, Result};
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
+enum Method {
+    /// The hazy frame itself.
+    None,
+    /// Dark Channel Prior.
+    Dcp,
+    /// The GAN generator (needs --weights).
+    Gan,
+}
+
+#[derive(Parser, Debug)]
+#[command(about = "Evaluate a dehazer on clear / hazy pairs (PSNR, SSIM, MSE, detection)")]
+struct Args {
+    /// Directory with Clear/N_indoor_GT.jpg and Hazed/N_indoor_hazy.jpg.
+    #[arg(long)]
+    data: PathBuf,
+    /// Method to score.
+    #[arg(long, value_enum)]
+    method: Method,
+    /// Generator weights for --method gan.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// YOLOv5 weights: also report how often a `boat` (confidence >= 0.25) is found.
+    #[arg(long)]
+    detector: Option<PathBuf>,
+    /// Backend: cpu (= flex), flex, ndarray or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Only these frame numbers, e.g. 251-275 (the held-out block).
+    #[arg(long)]
+    frames: Option<String>,
+    /// Write the means as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write a strip of hazy frames at three distances, their outputs and detections.
+    #[arg(long)]
+    samples: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct Summary {
+    n: usize,
+    psnr: f64,
+    ssim: f64,
+    mse: f64,
+    detect_clear: Option<f64>,
+    detect_hazy: Option<f64>,
+    detect_output: Option<f64>,
+}
+
+struct Row {
+    index: u32,
+    psnr: f64,
+    ssim: f64,
+    mse: f64,
+    found: Option<[bool; 3]>,
+}
+
+fn boats(detector: &Detector, frame: &RgbImage) -> Result<Vec<Detection>> {
+    let boat = detector.class_id("boat");
+    Ok(detector
+        .detect(frame)?
+        .into_iter()
+        .filter(|d| Some(d.class_id) == boat && d.confidence >= 0.25)
+        .collect())
+}
+
+fn thumb(img: &RgbImage, width: u32) -> RgbImage {
+    let h = (img.height() as u64 * width as u64 / img.width() as u64) as u32;
+    image::imageops::resize(img, width, h.max(1), image::imageops::FilterType::Triangle)
+}
+
+fn run(args: &Args) -> Result<()> {
+    let device = select_device(&args.device)?;
+    let frames = args.frames.as_deref().map(parse_range).transpose()?;
+    let data = PairedDataset::open(&args.data, None, frames.as_ref())?;
+    let dehazer: Option<Box<dyn Dehaze>> = match args.method {
+        Method::None => None,
+        Method::Dcp => Some(Box::new(DarkChannelPrior::default())),
+        Method::Gan => {
+            let w = args
+                .weights
+                .as_ref()
+                .ok_or_else(|| Error::InvalidInput("--method gan needs --weights".into()))?;
+            let mut gan = GanDehazer::load(w, &device)?;
+            gan.mode = ResizeMode::Reference;
+            Some(Box::new(gan))
+        }
+    };
+    let detector = args.detector.as_ref().map(|w| Detector::load(w, &device)).transpose()?;
+    // Three distances: the first, middle and last pair (the vessel approaches as N grows).
+    let n = data.pairs.len();
+    let sample_at = [0, n / 2, n - 1];
+    let mut samples = Vec::new();
+    let mut rows = Vec::new();
+    let bar = files_bar(n);
+    for (i, pair) in data.pairs.iter().enumerate() {
+        bar.set_message(pair.hazy_path.display().to_string());
+        let output = match &dehazer {
+            Some(d) => d.dehaze(&pair.hazy)?,
+            None => pair.hazy.clone(),
+        };
+        let found = match &detector {
+            Some(det) => {
+                let out_boats = boats(det, &output)?;
+                let f = [!boats(det, &pair.clear)?.is_empty(), !boats(det, &pair.hazy)?.is_empty(), !out_boats.is_empty()];
+                if args.samples.is_some() && sample_at.contains(&i) {
+                    samples.push((pair.hazy.clone(), output.clone(), out_boats));
+                }
+                Some(f)
+            }
+            None => {
+                if args.samples.is_some() && sample_at.contains(&i) {
+                    samples.push((pair.hazy.clone(), output.clone(), Vec::new()));
+                }
+                None
+            }
+        };
+        rows.push(Row {
+            index: pair.index,
+            psnr: psnr(&output, &pair.clear)?,
+            ssim: ssim(&output, &pair.clear, SsimWindow::Uniform7)?,
+            mse: mse(&output, &pair.clear)?,
+            found,
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+
+    let mean = |f: &dyn Fn(&Row) -> f64| rows.iter().map(f).sum::<f64>() / rows.len() as f64;
+    let frac = |k: usize| detector.as_ref().map(|_| mean(&|r: &Row| r.found.map_or(0.0, |f| f[k] as u8 as f64)));
+    let summary = Summary {
+        n: rows.len(),
+        psnr: mean(&|r| r.psnr),
+        ssim: mean(&|r| r.ssim),
+        mse: mean(&|r| r.mse),
+        detect_clear: frac(0),
+        detect_hazy: frac(1),
+        detect_output: frac(2),
+    };
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}%", v * 100.0));
+    println!("frames {}-{} of {}", rows[0].index, rows[rows.len() - 1].index, args.data.display());
+    println!("| method | n | PSNR (dB) | SSIM | MSE | boat found: clear | hazy | output |");
+    println!("|---|---|---|---|---|---|---|---|");
+    println!(
+        "| {:?} | {} | {:.2} | {:.3} | {:.2} | {} | {} | {} |",
+        args.method,
+        summary.n,
+        summary.psnr,
+        summary.ssim,
+        summary.mse,
+        pct(summary.detect_clear),
+        pct(summary.detect_hazy),
+        pct(summary.detect_output)
+    );
+    if let Some(json) = &args.json {
+        write_atomic(json, serde_json::to_string_pretty(&summary).expect("serialisable").as_bytes())?;
+    }
+    if let Some(path) = &args.samples {
+        let w = 380;
+        let tiles: Vec<(RgbImage, RgbImage)> = samples
+            .iter()
+            .map(|(hazy, out, dets)| {
+                let mut out = out.clone();
+                draw_detections(&mut out, dets);
+                (thumb(hazy, w), thumb(&out, w))
+            })
+            .collect();
+        let th = tiles.iter().map(|t| t.0.height()).max().unwrap_or(1);
+        let mut strip = RgbImage::from_pixel(w * tiles.len() as u32, 2 * th + 40, image::Rgb([255; 3]));
+        for (k, (hazy, out)) in tiles.iter().enumerate() {
+            image::imageops::replace(&mut strip, hazy, (k as u32 * w) as i64, 20);
+            image::imageops::replace(&mut strip, out, (k as u32 * w) as i64, (th + 40) as i64);
+        }
+        let black = image::Rgb([0, 0, 0]);
+        draw_text(&mut strip, 4, 4, "hazy (far -> near)", 1, black);
+        draw_text(&mut strip, 4, th as i64 + 24, &format!("{:?} output + YOLOv5 boats", args.method), 1, black);
+        write_png(path, &strip)?;
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(&Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("evaluate: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,168 @@
+//! Train the dehazing GAN on clear / hazy pairs.
+//!
+//! ```text
+//! cargo run --release --example train_dehazer -- --data DIR --epochs N --size WxH [--device cpu] \
+//!     [--resume CKPT] --out OUT.safetensors
+//! ```
+//! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg`; `--data` may be given more
+//! than once (one generator for several conditions). Writes OUT (the generator, fp16, PyTorch
+//! names), OUT's checkpoint `OUT.ckpt.safetensors` after every epoch (both nets and optimisers:
+//! `--resume` it), and the losses as `OUT.losses.csv` and `OUT.losses.png`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressStyle};
+use usv_vision::device::select_device;
+use usv_vision::fsutil::{write_atomic, write_png};
+use usv_vision::train::data::{PairedDataset, parse_range};
+use usv_vision::train::perceptual::Perceptual;
+use usv_vision::train::{TrainConfig, Trainer};
+use usv_vision::{Error, Result};
+
+#[derive(Parser, Debug)]
+#[command(about = "Train the paper's dehazing GAN")]
+struct Args {
+    /// Data directory with Clear/ and Hazed/ (repeatable).
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
+    /// Epochs to train in total (a resumed run continues up to this).
+    #[arg(long)]
+    epochs: usize,
+    /// Training size WxH, multiples of 32 (the paper: 1024x1024).
+    #[arg(long, default_value = "256x192")]
+    size: String,
+    /// Backend: cpu (= flex), flex, ndarray or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Continue from this checkpoint.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Generator weights to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Leave these frame numbers out (a validation block), e.g. 251-275.
+    #[arg(long)]
+    exclude: Option<String>,
+    /// Frames per step.
+    #[arg(long, default_value_t = 1)]
+    batch_size: usize,
+    /// Weight of the L1 loss.
+    #[arg(long, default_value_t = 1.0)]
+    l1_weight: f32,
+    /// Weight of the pixel MSE loss.
+    #[arg(long, default_value_t = 1.0)]
+    mse_weight: f32,
+    /// Weight of the adversarial loss.
+    #[arg(long, default_value_t = 1.0)]
+    adv_weight: f32,
+    /// VGG-16 feature weights (torchvision names) for the perceptual term.
+    #[arg(long)]
+    perceptual: Option<PathBuf>,
+    /// Weight of the perceptual term (the code uses 0.6).
+    #[arg(long, default_value_t = 0.6)]
+    perceptual_weight: f32,
+    /// Random crops of the training size instead of resizing whole frames.
+    #[arg(long)]
+    crop: bool,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write the generator in f32 instead of fp16.
+    #[arg(long)]
+    f32: bool,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize)> {
+    let bad = || Error::InvalidInput(format!("--size `{s}` is not WxH"));
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    Ok((w.parse().map_err(|_| bad())?, h.parse().map_err(|_| bad())?))
+}
+
+fn sibling(out: &Path, suffix: &str) -> PathBuf {
+    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    out.with_file_name(format!("{stem}{suffix}"))
+}
+
+fn run(args: &Args) -> Result<()> {
+    let device = select_device(&args.device)?;
+    let exclude = args.exclude.as_deref().map(parse_range).transpose()?;
+    let mut data = PairedDataset { pairs: Vec::new() };
+    for dir in &args.data {
+        data.pairs.extend(PairedDataset::open(dir, exclude.as_ref(), None)?.pairs);
+    }
+    let perceptual = args
+        .perceptual
+        .as_ref()
+        .map(|p| Perceptual::load(p, &device.clone().autodiff()))
+        .transpose()?;
+    let checkpoint = sibling(&args.out, ".ckpt.safetensors");
+    let mut trainer = match &args.resume {
+        Some(ckpt) => Trainer::resume(ckpt, perceptual, &device)?,
+        None => {
+            let config = TrainConfig {
+                size: parse_size(&args.size)?,
+                batch_size: args.batch_size,
+                l1_weight: args.l1_weight,
+                mse_weight: args.mse_weight,
+                adv_weight: args.adv_weight,
+                perceptual_weight: if args.perceptual.is_some() { args.perceptual_weight } else { 0.0 },
+                crop: args.crop,
+                seed: args.seed,
+                ..TrainConfig::default()
+            };
+            Trainer::new(config, perceptual, &device)?
+        }
+    };
+    eprintln!(
+        "training on {} pairs at {}x{}, epochs {}..={}, checkpoint {}",
+        data.pairs.len(),
+        trainer.config.size.0,
+        trainer.config.size.1,
+        trainer.epoch + 1,
+        args.epochs,
+        checkpoint.display()
+    );
+    let steps_per_epoch = data.pairs.len().div_ceil(trainer.config.batch_size) as u64;
+    let remaining = args.epochs.saturating_sub(trainer.epoch) as u64 * steps_per_epoch;
+    let bar = ProgressBar::new(remaining).with_style(
+        ProgressStyle::with_template("{bar:25} {pos}/{len} steps {msg} eta {eta}").expect("valid template"),
+    );
+    let started = Instant::now();
+    while trainer.epoch < args.epochs {
+        let epoch = trainer.epoch + 1;
+        trainer.epoch(&data, |l| {
+            let rate = bar.position() as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            bar.set_message(format!(
+                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3}) D {:.3} {rate:.2} steps/s",
+                args.epochs, l.step, l.g, l.l1, l.d
+            ));
+            bar.inc(1);
+        })?;
+        trainer.save_checkpoint(&checkpoint)?;
+        trainer.save_generator(&args.out, !args.f32)?;
+        write_atomic(&sibling(&args.out, ".losses.csv"), trainer.history_csv().as_bytes())?;
+        write_png(&sibling(&args.out, ".losses.png"), &trainer.loss_plot())?;
+        bar.suspend(|| eprintln!("epoch {epoch} done in {:.0?}", started.elapsed()));
+    }
+    bar.finish_and_clear();
+    println!(
+        "wrote {} ({} epochs), {}",
+        args.out.display(),
+        trainer.epoch,
+        checkpoint.display()
+    );
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(&Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("train_dehazer: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

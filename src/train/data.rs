@@ -1,0 +1,108 @@
+//! Paired training data: `Clear/N_indoor_GT.jpg` with `Hazed/N_indoor_hazy.jpg`, matched by N
+//! (the layout of the paper's USV_Dataset).
+
+use std::collections::BTreeMap;
+use std::ops::RangeInclusive;
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+
+use crate::error::{Error, Result};
+use crate::imageio::load_rgb;
+
+/// One clear / hazy pair.
+#[derive(Debug, Clone)]
+pub struct Pair {
+    /// Frame number N.
+    pub index: u32,
+    /// The clear frame's file.
+    pub clear_path: PathBuf,
+    /// The hazy frame's file.
+    pub hazy_path: PathBuf,
+    /// The clear frame.
+    pub clear: RgbImage,
+    /// The hazy frame.
+    pub hazy: RgbImage,
+}
+
+/// All pairs of a data directory, decoded.
+#[derive(Debug)]
+pub struct PairedDataset {
+    /// Pairs in order of N.
+    pub pairs: Vec<Pair>,
+}
+
+fn numbered(dir: &Path, suffix: &str) -> Result<BTreeMap<u32, PathBuf>> {
+    let mut out = BTreeMap::new();
+    let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+    for entry in entries {
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
+        if let Some(n) = name.strip_suffix(suffix).and_then(|n| n.parse::<u32>().ok()) {
+            out.insert(n, path);
+        }
+    }
+    Ok(out)
+}
+
+impl PairedDataset {
+    /// Lists `DIR/Clear` and `DIR/Hazed` (`N_indoor_GT.jpg`, `N_indoor_hazy.jpg`), pairs them by
+    /// N, skips the numbers in `exclude` (a held-out validation block), and decodes every frame.
+    /// A frame without its partner, an unreadable frame or an empty directory is an error naming
+    /// the file.
+    pub fn open(dir: &Path, exclude: Option<&RangeInclusive<u32>>, keep_only: Option<&RangeInclusive<u32>>) -> Result<Self> {
+        let bad = |path: &Path, reason: String| Error::BadImage {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let clear = numbered(&dir.join("Clear"), "_indoor_GT.jpg")?;
+        let hazy = numbered(&dir.join("Hazed"), "_indoor_hazy.jpg")?;
+        for (n, p) in &clear {
+            if !hazy.contains_key(n) {
+                return Err(bad(p, format!("no hazy partner {n}_indoor_hazy.jpg in {}", dir.join("Hazed").display())));
+            }
+        }
+        for (n, p) in &hazy {
+            if !clear.contains_key(n) {
+                return Err(bad(p, format!("no clear partner {n}_indoor_GT.jpg in {}", dir.join("Clear").display())));
+            }
+        }
+        let wanted = |n: &u32| exclude.is_none_or(|r| !r.contains(n)) && keep_only.is_none_or(|r| r.contains(n));
+        let mut pairs = Vec::new();
+        for (n, clear_path) in clear.into_iter().filter(|(n, _)| wanted(n)) {
+            let hazy_path = hazy[&n].clone();
+            let (c, h) = (load_rgb(&clear_path)?, load_rgb(&hazy_path)?);
+            if c.dimensions() != h.dimensions() {
+                return Err(bad(
+                    &hazy_path,
+                    format!("is {:?}, its clear partner {:?}", h.dimensions(), c.dimensions()),
+                ));
+            }
+            pairs.push(Pair {
+                index: n,
+                clear_path,
+                hazy_path,
+                clear: c,
+                hazy: h,
+            });
+        }
+        if pairs.is_empty() {
+            return Err(Error::InvalidInput(format!(
+                "{}: no N_indoor_GT.jpg / N_indoor_hazy.jpg pairs in Clear/ and Hazed/",
+                dir.display()
+            )));
+        }
+        Ok(PairedDataset { pairs })
+    }
+}
+
+/// Parses `A-B` (inclusive) or a single `N`.
+pub fn parse_range(s: &str) -> Result<RangeInclusive<u32>> {
+    let bad = || Error::InvalidInput(format!("`{s}` is not a frame range like 251-275"));
+    let (a, b) = s.split_once('-').unwrap_or((s, s));
+    let (a, b) = (a.trim().parse().map_err(|_| bad())?, b.trim().parse().map_err(|_| bad())?);
+    if a > b {
+        return Err(bad());
+    }
+    Ok(a..=b)
+}

@@ -1,0 +1,468 @@
+//! Training the dehazing GAN with burn's autodiff, as the paper's code does: generator loss
+//! `w_l1 L1 + w_mse MSE + w_adv BCE(D(G(x)), 1)` (+ an optional VGG-16 perceptual term with
+//! user-supplied weights), discriminator loss `BCE(D(y), 1) + BCE(D(pool(G(x))), 0)` with an
+//! image pool of 10, Adam (G 1e-4, D 0.8e-4), joint random 90-degree rotations.
+//!
+//! A checkpoint is one safetensors file holding both nets (`generator.*`, `discriminator.*`,
+//! PyTorch names), both optimisers' moments (`adam_g.*`, `adam_d.*`) and, in its metadata, the
+//! config, the epoch and the loss history: training resumes exactly where it stopped.
+
+pub mod adam;
+pub mod data;
+pub mod perceptual;
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::dehaze::discriminator::{DISCRIMINATOR_FAMILY, DiscriminatorNames};
+use crate::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames};
+use crate::dehaze::{Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, to_unit_range};
+use crate::error::{Error, Result};
+use crate::resize::resize_bicubic_f32;
+use crate::weights::{META_MODEL, Prefixed, WeightsFile, state_dict, write_safetensors};
+use adam::{Adam, AdamConfig};
+use data::PairedDataset;
+use perceptual::Perceptual;
+
+/// What training does; the defaults are the paper's (text form of the loss).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Training frame size `(width, height)`, multiples of 32.
+    pub size: (usize, usize),
+    /// Frames per step.
+    pub batch_size: usize,
+    /// Weight of the L1 term.
+    pub l1_weight: f32,
+    /// Weight of the pixel MSE term.
+    pub mse_weight: f32,
+    /// Weight of the adversarial BCE term.
+    pub adv_weight: f32,
+    /// Weight of the VGG-16 relu3_1 perceptual term (needs feature weights).
+    pub perceptual_weight: f32,
+    /// Generator learning rate.
+    pub lr_g: f64,
+    /// Discriminator learning rate.
+    pub lr_d: f64,
+    /// Past fakes kept for the discriminator.
+    pub pool_size: usize,
+    /// Crop a random window of `size` instead of resizing the whole frame to it.
+    pub crop: bool,
+    /// Joint random rotations by multiples of 90 degrees.
+    pub rotate: bool,
+    /// Seed of every random choice.
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            size: (256, 192),
+            batch_size: 1,
+            l1_weight: 1.0,
+            mse_weight: 1.0,
+            adv_weight: 1.0,
+            perceptual_weight: 0.0,
+            lr_g: 1e-4,
+            lr_d: 0.8e-4,
+            pool_size: 10,
+            crop: false,
+            rotate: true,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks the settings.
+    pub fn validate(&self) -> Result<()> {
+        let (w, h) = self.size;
+        if w < 96 || h < 96 || w % 32 != 0 || h % 32 != 0 {
+            return Err(Error::InvalidConfig(format!(
+                "training size {w}x{h} must be multiples of 32, at least 96 (the PatchGAN's minimum)"
+            )));
+        }
+        if self.batch_size == 0 || !(self.lr_g > 0.0 && self.lr_d > 0.0) {
+            return Err(Error::InvalidConfig("batch size and learning rates must be positive".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Losses of one step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepLosses {
+    /// Epoch (from 1).
+    pub epoch: usize,
+    /// Global step (from 1).
+    pub step: u64,
+    /// Total generator loss.
+    pub g: f32,
+    /// Discriminator loss.
+    pub d: f32,
+    /// L1 term.
+    pub l1: f32,
+    /// Pixel MSE term.
+    pub mse: f32,
+    /// Adversarial term.
+    pub adv: f32,
+}
+
+/// A tiny deterministic generator (splitmix64) for sampling, rotations and the pool.
+#[derive(Debug, Clone)]
+pub struct Rng(u64);
+
+impl Rng {
+    /// Seeded.
+    pub fn new(seed: u64) -> Self {
+        Rng(seed ^ 0x853C_49E6_748F_EA9B)
+    }
+
+    /// Next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `0..n`.
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n.max(1) as u64) as usize
+    }
+
+    /// Uniform in [0, 1).
+    pub fn unit(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// pix2pix's image pool: once full, half the time the discriminator sees an older fake.
+#[derive(Debug)]
+pub struct ImagePool {
+    capacity: usize,
+    images: Vec<Tensor<4>>,
+}
+
+impl ImagePool {
+    /// A pool of `capacity` fakes (0 disables it).
+    pub fn new(capacity: usize) -> Self {
+        ImagePool {
+            capacity,
+            images: Vec::new(),
+        }
+    }
+
+    /// Stores `fake` (detached) and returns it or, with probability 0.5 once full, an older
+    /// one it replaces.
+    pub fn query(&mut self, fake: Tensor<4>, rng: &mut Rng) -> Tensor<4> {
+        let fake = fake.detach();
+        if self.capacity == 0 {
+            return fake;
+        }
+        if self.images.len() < self.capacity {
+            self.images.push(fake.clone());
+            return fake;
+        }
+        if rng.unit() > 0.5 {
+            let i = rng.below(self.capacity);
+            std::mem::replace(&mut self.images[i], fake)
+        } else {
+            fake
+        }
+    }
+}
+
+fn bce(p: Tensor<4>, target: f32) -> Tensor<1> {
+    // PyTorch's BCELoss clamps the logs at -100; clamping p does the same job.
+    let p = p.clamp(1e-7, 1.0 - 1e-7);
+    let loss = if target >= 0.5 { p.log().neg() } else { p.neg().add_scalar(1.0).log().neg() };
+    loss.mean()
+}
+
+fn scalar(t: &Tensor<1>) -> Result<f32> {
+    t.clone()
+        .inner()
+        .try_into_vec_as::<f32>()
+        .map_err(|e| Error::Readback(format!("{e:?}")))
+        .map(|v| v[0])
+}
+
+/// The GAN being trained, its optimisers and its history.
+pub struct Trainer {
+    /// Settings.
+    pub config: TrainConfig,
+    /// The generator (on the autodiff device).
+    pub generator: Generator,
+    /// The discriminator (on the autodiff device).
+    pub discriminator: Discriminator,
+    adam_g: Adam,
+    adam_d: Adam,
+    pool: ImagePool,
+    perceptual: Option<Perceptual>,
+    device: Device,
+    /// Epochs completed.
+    pub epoch: usize,
+    /// Every step's losses so far.
+    pub history: Vec<StepLosses>,
+}
+
+/// Checkpoint metadata.
+#[derive(Serialize, Deserialize)]
+struct CheckpointMeta {
+    config: TrainConfig,
+    epoch: usize,
+    step_g: u64,
+    step_d: u64,
+    history: Vec<StepLosses>,
+}
+
+const META_TRAIN: &str = "usv_vision.train";
+const CHECKPOINT_FAMILY: &str = "dehaze-gan-checkpoint";
+
+impl Trainer {
+    /// A fresh GAN on `device` (its autodiff form is used).
+    pub fn new(config: TrainConfig, perceptual: Option<Perceptual>, device: &Device) -> Result<Self> {
+        config.validate()?;
+        let device = device.clone().autodiff();
+        // The backend's generator draws the initial weights: seeded, a run is reproducible.
+        device.seed(config.seed);
+        Ok(Trainer {
+            generator: GeneratorConfig::new().init(&device),
+            discriminator: DiscriminatorConfig::new().init(&device)?,
+            adam_g: Adam::new(AdamConfig::new(config.lr_g)),
+            adam_d: Adam::new(AdamConfig::new(config.lr_d)),
+            pool: ImagePool::new(config.pool_size),
+            perceptual,
+            device,
+            epoch: 0,
+            history: Vec::new(),
+            config,
+        })
+    }
+
+    /// Resumes from a checkpoint written by [`Trainer::save_checkpoint`].
+    pub fn resume(path: &Path, perceptual: Option<Perceptual>, device: &Device) -> Result<Self> {
+        let file = WeightsFile::open(path)?;
+        if file.metadata(META_MODEL) != Some(CHECKPOINT_FAMILY) {
+            return Err(Error::WrongModel {
+                path: path.to_path_buf(),
+                reason: "not a training checkpoint of train_dehazer".into(),
+            });
+        }
+        let meta: CheckpointMeta = serde_json::from_str(file.metadata(META_TRAIN).unwrap_or("")).map_err(|e| {
+            Error::WrongModel {
+                path: path.to_path_buf(),
+                reason: format!("checkpoint metadata: {e}"),
+            }
+        })?;
+        let mut t = Trainer::new(meta.config.clone(), perceptual, device)?;
+        // `train()` re-applies gradient tracking to the freshly loaded tensors.
+        t.generator = file.load_into(t.generator, &Prefixed("generator.", &GeneratorNames), &t.device)?.train();
+        t.discriminator = file
+            .load_into(t.discriminator, &Prefixed("discriminator.", &DiscriminatorNames), &t.device)?
+            .train();
+        t.adam_g = Adam::restore(AdamConfig::new(meta.config.lr_g), meta.step_g, &file, "adam_g.")?;
+        t.adam_d = Adam::restore(AdamConfig::new(meta.config.lr_d), meta.step_d, &file, "adam_d.")?;
+        for i in 0.. {
+            let Ok((values, shape)) = file.read_f32(&format!("pool.{i}")) else { break };
+            let dims: [usize; 4] = shape.try_into().map_err(|_| Error::WrongModel {
+                path: path.to_path_buf(),
+                reason: format!("pool.{i} is not a 4-d image batch"),
+            })?;
+            t.pool.images.push(Tensor::from_data(TensorData::new(values, dims), &t.device));
+        }
+        t.epoch = meta.epoch;
+        t.history = meta.history;
+        Ok(t)
+    }
+
+    /// Writes both nets, both optimisers and the history, atomically. (`valid()` first folds
+    /// burn's per-thread BatchNorm running-statistic updates in: a plain visit would read them
+    /// one step stale.)
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        let mut tensors = Vec::new();
+        let mut shapes = BTreeMap::new();
+        for (prefix, sd) in [
+            ("generator.", state_dict(&self.generator.valid(), &GeneratorNames)?),
+            ("discriminator.", state_dict(&self.discriminator.valid(), &DiscriminatorNames)?),
+        ] {
+            for (name, shape, values) in sd {
+                shapes.insert(name.clone(), shape.clone());
+                tensors.push((format!("{prefix}{name}"), shape, values));
+            }
+        }
+        for (i, img) in self.pool.images.iter().enumerate() {
+            let values = img.clone().inner().try_into_vec_as::<f32>().map_err(|e| Error::Readback(format!("{e:?}")))?;
+            tensors.push((format!("pool.{i}"), img.dims().to_vec(), values));
+        }
+        tensors.extend(self.adam_g.tensors("adam_g.", &shapes));
+        tensors.extend(self.adam_d.tensors("adam_d.", &shapes));
+        let meta = CheckpointMeta {
+            config: self.config.clone(),
+            epoch: self.epoch,
+            step_g: self.adam_g.step,
+            step_d: self.adam_d.step,
+            history: self.history.clone(),
+        };
+        let mut metadata = HashMap::new();
+        metadata.insert(META_MODEL.to_string(), CHECKPOINT_FAMILY.to_string());
+        metadata.insert(META_TRAIN.to_string(), serde_json::to_string(&meta).expect("serialisable"));
+        write_safetensors(path, &tensors, metadata, false)
+    }
+
+    /// Writes the generator alone, under its PyTorch names (loads into PyTorch and into
+    /// [`Generator::load`]); fp16 halves the size.
+    pub fn save_generator(&self, path: &Path, fp16: bool) -> Result<()> {
+        let tensors = state_dict(&self.generator.valid(), &GeneratorNames)?;
+        let mut metadata = HashMap::new();
+        metadata.insert(META_MODEL.to_string(), GENERATOR_FAMILY.to_string());
+        metadata.insert(
+            "usv_vision.train".to_string(),
+            serde_json::json!({"epochs": self.epoch, "config": self.config}).to_string(),
+        );
+        write_safetensors(path, &tensors, metadata, fp16)
+    }
+
+    /// Also the discriminator, for completeness.
+    pub fn save_discriminator(&self, path: &Path) -> Result<()> {
+        let tensors = state_dict(&self.discriminator.valid(), &DiscriminatorNames)?;
+        let metadata = [(META_MODEL.to_string(), DISCRIMINATOR_FAMILY.to_string())].into();
+        write_safetensors(path, &tensors, metadata, false)
+    }
+
+    fn sample(&self, pair: (&RgbImage, &RgbImage), rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
+        let (w, h) = self.config.size;
+        let (mut clear, mut hazy) = (pair.0.clone(), pair.1.clone());
+        if self.config.rotate {
+            let k = rng.below(4);
+            let rot = |img: &RgbImage| match k {
+                1 => image::imageops::rotate90(img),
+                2 => image::imageops::rotate180(img),
+                3 => image::imageops::rotate270(img),
+                _ => img.clone(),
+            };
+            clear = rot(&clear);
+            hazy = rot(&hazy);
+        }
+        let (fw, fh) = (clear.width() as usize, clear.height() as usize);
+        if self.config.crop && fw >= w && fh >= h {
+            let (x0, y0) = (rng.below(fw - w + 1) as u32, rng.below(fh - h + 1) as u32);
+            let crop = |img: &RgbImage| image::imageops::crop_imm(img, x0, y0, w as u32, h as u32).to_image();
+            return (to_unit_range(&crop(&clear)), to_unit_range(&crop(&hazy)));
+        }
+        let resize = |img: &RgbImage| resize_bicubic_f32(&to_unit_range(img), (fw, fh), 3, (w, h));
+        (resize(&clear), resize(&hazy))
+    }
+
+    fn batch(&self, frames: &[Vec<f32>]) -> Tensor<4> {
+        let (w, h) = self.config.size;
+        let mut chw: Vec<f32> = Vec::with_capacity(frames.len() * 3 * w * h);
+        for f in frames {
+            for c in 0..3 {
+                chw.extend(f.iter().skip(c).step_by(3).copied());
+            }
+        }
+        Tensor::from_data(TensorData::new(chw, [frames.len(), 3, h, w]), &self.device)
+    }
+
+    /// One optimisation step of D then G on a batch of pairs.
+    pub fn step(&mut self, pairs: &[(&RgbImage, &RgbImage)], rng: &mut Rng) -> Result<StepLosses> {
+        let (clear, hazy): (Vec<_>, Vec<_>) = pairs.iter().map(|p| self.sample(*p, rng)).unzip();
+        let (y, x) = (self.batch(&clear), self.batch(&hazy));
+        let c = &self.config;
+        let fake = self.generator.forward(x)?;
+
+        // Discriminator: real against (pooled) fake.
+        let pooled = self.pool.query(fake.clone(), rng);
+        let d_loss = bce(self.discriminator.forward(y.clone())?, 1.0) + bce(self.discriminator.forward(pooled)?, 0.0);
+        let d_grads = d_loss.backward();
+        self.discriminator = self.adam_d.step(self.discriminator.clone(), &d_grads, &DiscriminatorNames)?;
+
+        // Generator: reconstruction against the clear frame, and fooling the updated D.
+        let diff = fake.clone() - y.clone();
+        let l1 = diff.clone().abs().mean();
+        let mse = diff.clone().powi_scalar(2).mean();
+        let adv = bce(self.discriminator.forward(fake.clone())?, 1.0);
+        let mut g_loss = l1.clone().mul_scalar(c.l1_weight) + mse.clone().mul_scalar(c.mse_weight) + adv.clone().mul_scalar(c.adv_weight);
+        if let (Some(p), true) = (&self.perceptual, c.perceptual_weight > 0.0) {
+            g_loss = g_loss + p.loss(fake, y).mul_scalar(c.perceptual_weight);
+        }
+        let g_grads = g_loss.backward();
+        self.generator = self.adam_g.step(self.generator.clone(), &g_grads, &GeneratorNames)?;
+
+        let losses = StepLosses {
+            epoch: self.epoch + 1,
+            step: self.adam_g.step,
+            g: scalar(&g_loss)?,
+            d: scalar(&d_loss)?,
+            l1: scalar(&l1)?,
+            mse: scalar(&mse)?,
+            adv: scalar(&adv)?,
+        };
+        if !(losses.g.is_finite() && losses.d.is_finite()) {
+            return Err(Error::InvalidInput(format!("training diverged at step {}: {losses:?}", losses.step)));
+        }
+        self.history.push(losses);
+        Ok(losses)
+    }
+
+    /// One pass over the data in a seeded random order; `on_step` sees each step's losses.
+    pub fn epoch(&mut self, data: &PairedDataset, mut on_step: impl FnMut(&StepLosses)) -> Result<()> {
+        let mut rng = Rng::new(self.config.seed.wrapping_add(self.epoch as u64 * 1_000_003));
+        let mut order: Vec<usize> = (0..data.pairs.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, rng.below(i + 1));
+        }
+        for chunk in order.chunks(self.config.batch_size) {
+            let pairs: Vec<_> = chunk.iter().map(|&i| (&data.pairs[i].clear, &data.pairs[i].hazy)).collect();
+            let losses = self.step(&pairs, &mut rng)?;
+            on_step(&losses);
+        }
+        self.epoch += 1;
+        Ok(())
+    }
+
+    /// The losses as CSV (`epoch,step,g,d,l1,mse,adv`).
+    pub fn history_csv(&self) -> String {
+        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv\n");
+        for h in &self.history {
+            s.push_str(&format!("{},{},{},{},{},{},{}\n", h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv));
+        }
+        s
+    }
+
+    /// The paper's loss figure: generator and discriminator loss per step (smoothed).
+    pub fn loss_plot(&self) -> RgbImage {
+        let smooth = |f: fn(&StepLosses) -> f32| -> Vec<(f64, f64)> {
+            let k = (self.history.len() / 100).max(1);
+            self.history
+                .chunks(k)
+                .map(|c| (c[c.len() - 1].step as f64, c.iter().map(|h| f(h) as f64).sum::<f64>() / c.len() as f64))
+                .collect()
+        };
+        crate::plot::line_plot(
+            "GAN training losses",
+            "step",
+            &[
+                crate::plot::Series {
+                    label: "generator",
+                    color: image::Rgb([220, 50, 47]),
+                    points: smooth(|h| h.g),
+                },
+                crate::plot::Series {
+                    label: "discriminator",
+                    color: image::Rgb([38, 139, 210]),
+                    points: smooth(|h| h.d),
+                },
+            ],
+            900,
+            420,
+        )
+    }
+}

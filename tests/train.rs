@@ -1,0 +1,113 @@
+//! Training the dehazing GAN: end to end, resumable exactly, clear errors on bad data, and the
+//! shipped weights.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+use usv_vision::Error;
+use usv_vision::dehaze::generator::GeneratorNames;
+use usv_vision::dehaze::{Dehaze, GanDehazer, Generator};
+use usv_vision::device::select_device;
+use usv_vision::haze::{Depth, HazeConfig, Weather, synthesize};
+use usv_vision::imageio::load_rgb;
+use usv_vision::train::data::PairedDataset;
+use usv_vision::train::{TrainConfig, Trainer};
+use burn::module::Module;
+use usv_vision::weights::state_dict;
+
+/// A tiny paired dataset in the USV_Dataset layout, from fixture photos and synthetic fog.
+fn tiny_dataset(dir: &Path) {
+    std::fs::create_dir_all(dir.join("Clear")).unwrap();
+    std::fs::create_dir_all(dir.join("Hazed")).unwrap();
+    for (n, name) in [(1, "giraffe.png"), (2, "horses.png"), (3, "person.png")] {
+        let clear = load_rgb(fixture(&format!("yolo/images/{name}"))).unwrap();
+        let clear = image::imageops::resize(&clear, 96, 80, image::imageops::FilterType::Triangle);
+        let depth = Depth::Map(vec![120.0; 96 * 80]);
+        let hazy = synthesize(&clear, &depth, &HazeConfig::new(Weather::Fog, 200.0)).unwrap().image;
+        clear.save(dir.join(format!("Clear/{n}_indoor_GT.jpg"))).unwrap();
+        hazy.save(dir.join(format!("Hazed/{n}_indoor_hazy.jpg"))).unwrap();
+    }
+}
+
+fn config() -> TrainConfig {
+    TrainConfig {
+        size: (96, 96),
+        seed: 5,
+        ..TrainConfig::default()
+    }
+}
+
+fn generator_values(t: &Trainer) -> Vec<f32> {
+    state_dict(&t.generator.valid(), &GeneratorNames).unwrap().into_iter().flat_map(|(_, _, v)| v).collect()
+}
+
+#[test]
+fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
+    let dir = scratch("train");
+    tiny_dataset(&dir.join("data"));
+    let data = PairedDataset::open(&dir.join("data"), Some(&(3..=3)), None).unwrap();
+    assert_eq!(data.pairs.iter().map(|p| p.index).collect::<Vec<_>>(), [1, 2], "frame 3 held out");
+    let device = select_device("cpu").unwrap();
+
+    // Two epochs straight through.
+    let mut straight = Trainer::new(config(), None, &device).unwrap();
+    for _ in 0..2 {
+        straight.epoch(&data, |_| {}).unwrap();
+    }
+    // One epoch, a checkpoint, a fresh process state, the second epoch.
+    let mut first = Trainer::new(config(), None, &device).unwrap();
+    first.epoch(&data, |_| {}).unwrap();
+    let ckpt = dir.join("run.ckpt.safetensors");
+    first.save_checkpoint(&ckpt).unwrap();
+    drop(first);
+    let mut resumed = Trainer::resume(&ckpt, None, &device).unwrap();
+    assert_eq!(resumed.epoch, 1);
+    resumed.epoch(&data, |_| {}).unwrap();
+
+    assert_eq!(straight.history.len(), 4);
+    assert_eq!(resumed.history, straight.history, "resumed losses differ from an uninterrupted run");
+    let (a, b) = (generator_values(&straight), generator_values(&resumed));
+    assert_eq!(a.len(), b.len());
+    let diff = max_abs_diff(&a, &b);
+    assert!(diff == 0.0, "resumed weights differ by {diff}");
+
+    // The generator file loads back, and the losses are written as CSV and a plot.
+    let out = dir.join("g.safetensors");
+    resumed.save_generator(&out, true).unwrap();
+    let g = GanDehazer::new(Generator::load(&out, &device).unwrap(), &device);
+    let frame = load_rgb(dir.join("data/Hazed/1_indoor_hazy.jpg")).unwrap();
+    assert_eq!(g.dehaze(&frame).unwrap().dimensions(), frame.dimensions());
+    let csv = resumed.history_csv();
+    assert_eq!(csv.lines().count(), 5);
+    assert!(csv.starts_with("epoch,step,g_loss,d_loss"));
+    let plot = resumed.loss_plot();
+    assert!(plot.pixels().any(|p| p.0 == [220, 50, 47]), "generator curve drawn");
+}
+
+#[test]
+fn bad_training_data_is_reported_by_name() {
+    let dir = scratch("train-bad");
+    tiny_dataset(&dir);
+    std::fs::remove_file(dir.join("Hazed/2_indoor_hazy.jpg")).unwrap();
+    let e = PairedDataset::open(&dir, None, None).unwrap_err().to_string();
+    assert!(e.contains("2_indoor_GT.jpg") && e.contains("2_indoor_hazy.jpg"), "{e}");
+
+    std::fs::write(dir.join("Hazed/2_indoor_hazy.jpg"), b"not a jpeg").unwrap();
+    let e = PairedDataset::open(&dir, None, None).unwrap_err();
+    assert!(matches!(e, Error::BadImage { .. }) && e.to_string().contains("2_indoor_hazy.jpg"), "{e}");
+
+    let empty = scratch("train-empty");
+    std::fs::create_dir_all(empty.join("Clear")).unwrap();
+    std::fs::create_dir_all(empty.join("Hazed")).unwrap();
+    assert!(PairedDataset::open(&empty, None, None).unwrap_err().to_string().contains("no N_indoor_GT.jpg"));
+    let e = PairedDataset::open(&dir.join("missing"), None, None).unwrap_err();
+    assert!(matches!(e, Error::Io { .. }), "{e}");
+
+    let bad = TrainConfig {
+        size: (100, 64),
+        ..TrainConfig::default()
+    };
+    assert!(Trainer::new(bad, None, &select_device("cpu").unwrap()).is_err());
+}
