@@ -111,7 +111,11 @@ fn run(args: &Args) -> Result<()> {
             Some(Box::new(gan))
         }
     };
-    let detector = args.detector.as_ref().map(|w| Detector::load(w, &device)).transpose()?;
+    let detector = args
+        .detector
+        .as_ref()
+        .map(|w| Detector::load(w, &device))
+        .transpose()?;
     // Three distances: the first, middle and last pair (the vessel approaches as N grows).
     let n = data.pairs.len();
     let sample_at = [0, n / 2, n - 1];
@@ -127,7 +131,11 @@ fn run(args: &Args) -> Result<()> {
         let found = match &detector {
             Some(det) => {
                 let out_boats = boats(det, &output)?;
-                let f = [!boats(det, &pair.clear)?.is_empty(), !boats(det, &pair.hazy)?.is_empty(), !out_boats.is_empty()];
+                let f = [
+                    !boats(det, &pair.clear)?.is_empty(),
+                    !boats(det, &pair.hazy)?.is_empty(),
+                    !out_boats.is_empty(),
+                ];
                 if args.samples.is_some() && sample_at.contains(&i) {
                     samples.push((pair.hazy.clone(), output.clone(), out_boats));
                 }
@@ -152,7 +160,11 @@ fn run(args: &Args) -> Result<()> {
     bar.finish_and_clear();
 
     let mean = |f: &dyn Fn(&Row) -> f64| rows.iter().map(f).sum::<f64>() / rows.len() as f64;
-    let frac = |k: usize| detector.as_ref().map(|_| mean(&|r: &Row| r.found.map_or(0.0, |f| f[k] as u8 as f64)));
+    let frac = |k: usize| {
+        detector
+            .as_ref()
+            .map(|_| mean(&|r: &Row| r.found.map_or(0.0, |f| f[k] as u8 as f64)))
+    };
     let summary = Summary {
         n: rows.len(),
         psnr: mean(&|r| r.psnr),
@@ -163,7 +175,12 @@ fn run(args: &Args) -> Result<()> {
         detect_output: frac(2),
     };
     let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}%", v * 100.0));
-    println!("frames {}-{} of {}", rows[0].index, rows[rows.len() - 1].index, args.data.display());
+    println!(
+        "frames {}-{} of {}",
+        rows[0].index,
+        rows[rows.len() - 1].index,
+        args.data.display()
+    );
     println!("| method | n | PSNR (dB) | SSIM | MSE | boat found: clear | hazy | output |");
     println!("|---|---|---|---|---|---|---|---|");
     println!(
@@ -178,7 +195,12 @@ fn run(args: &Args) -> Result<()> {
         pct(summary.detect_output)
     );
     if let Some(json) = &args.json {
-        write_atomic(json, serde_json::to_string_pretty(&summary).expect("serialisable").as_bytes())?;
+        write_atomic(
+            json,
+            serde_json::to_string_pretty(&summary)
+                .expect("serialisable")
+                .as_bytes(),
+        )?;
     }
     if let Some(path) = &args.samples {
         let w = 380;
@@ -191,14 +213,22 @@ fn run(args: &Args) -> Result<()> {
             })
             .collect();
         let th = tiles.iter().map(|t| t.0.height()).max().unwrap_or(1);
-        let mut strip = RgbImage::from_pixel(w * tiles.len() as u32, 2 * th + 40, image::Rgb([255; 3]));
+        let mut strip =
+            RgbImage::from_pixel(w * tiles.len() as u32, 2 * th + 40, image::Rgb([255; 3]));
         for (k, (hazy, out)) in tiles.iter().enumerate() {
             image::imageops::replace(&mut strip, hazy, (k as u32 * w) as i64, 20);
             image::imageops::replace(&mut strip, out, (k as u32 * w) as i64, (th + 40) as i64);
         }
         let black = image::Rgb([0, 0, 0]);
         draw_text(&mut strip, 4, 4, "hazy (far -> near)", 1, black);
-        draw_text(&mut strip, 4, th as i64 + 24, &format!("{:?} output + YOLOv5 boats", args.method), 1, black);
+        draw_text(
+            &mut strip,
+            4,
+            th as i64 + 24,
+            &format!("{:?} output + YOLOv5 boats", args.method),
+            1,
+            black,
+        );
         write_png(path, &strip)?;
     }
     Ok(())

@@ -82,7 +82,10 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
 }
 
 fn sibling(out: &Path, suffix: &str) -> PathBuf {
-    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let stem = out
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     out.with_file_name(format!("{stem}{suffix}"))
 }
 
@@ -91,7 +94,8 @@ fn run(args: &Args) -> Result<()> {
     let exclude = args.exclude.as_deref().map(parse_range).transpose()?;
     let mut data = PairedDataset { pairs: Vec::new() };
     for dir in &args.data {
-        data.pairs.extend(PairedDataset::open(dir, exclude.as_ref(), None)?.pairs);
+        data.pairs
+            .extend(PairedDataset::open(dir, exclude.as_ref(), None)?.pairs);
     }
     let perceptual = args
         .perceptual
@@ -108,7 +112,11 @@ fn run(args: &Args) -> Result<()> {
                 l1_weight: args.l1_weight,
                 mse_weight: args.mse_weight,
                 adv_weight: args.adv_weight,
-                perceptual_weight: if args.perceptual.is_some() { args.perceptual_weight } else { 0.0 },
+                perceptual_weight: if args.perceptual.is_some() {
+                    args.perceptual_weight
+                } else {
+                    0.0
+                },
                 crop: args.crop,
                 seed: args.seed,
                 ..TrainConfig::default()
@@ -128,7 +136,8 @@ fn run(args: &Args) -> Result<()> {
     let steps_per_epoch = data.pairs.len().div_ceil(trainer.config.batch_size) as u64;
     let remaining = args.epochs.saturating_sub(trainer.epoch) as u64 * steps_per_epoch;
     let bar = ProgressBar::new(remaining).with_style(
-        ProgressStyle::with_template("{bar:25} {pos}/{len} steps {msg} eta {eta}").expect("valid template"),
+        ProgressStyle::with_template("{bar:25} {pos}/{len} steps {msg} eta {eta}")
+            .expect("valid template"),
     );
     let started = Instant::now();
     while trainer.epoch < args.epochs {
@@ -143,7 +152,10 @@ fn run(args: &Args) -> Result<()> {
         })?;
         trainer.save_checkpoint(&checkpoint)?;
         trainer.save_generator(&args.out, !args.f32)?;
-        write_atomic(&sibling(&args.out, ".losses.csv"), trainer.history_csv().as_bytes())?;
+        write_atomic(
+            &sibling(&args.out, ".losses.csv"),
+            trainer.history_csv().as_bytes(),
+        )?;
         write_png(&sibling(&args.out, ".losses.png"), &trainer.loss_plot())?;
         bar.suspend(|| eprintln!("epoch {epoch} done in {:.0?}", started.elapsed()));
     }

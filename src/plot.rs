@@ -26,16 +26,40 @@ fn line(img: &mut RgbImage, (x0, y0): (f64, f64), (x1, y1): (f64, f64), color: R
 }
 
 /// Plots series on shared axes with a title, axis ranges written at the corners and a legend.
-pub fn line_plot(title: &str, x_label: &str, series: &[Series], width: u32, height: u32) -> RgbImage {
+pub fn line_plot(
+    title: &str,
+    x_label: &str,
+    series: &[Series],
+    width: u32,
+    height: u32,
+) -> RgbImage {
     let mut img = RgbImage::from_pixel(width, height, Rgb([255, 255, 255]));
     let (left, right, top, bottom) = (70.0, width as f64 - 20.0, 40.0, height as f64 - 40.0);
     let finite = |v: &f64| v.is_finite();
-    let xs = series.iter().flat_map(|s| s.points.iter().map(|p| p.0)).filter(finite);
-    let ys = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(finite);
-    let (xmin, xmax) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
-    let (ymin, ymax) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
-    let (xmin, xmax) = if xmin < xmax { (xmin, xmax) } else { (0.0, 1.0) };
-    let (ymin, ymax) = if ymin < ymax { (ymin, ymax) } else { (ymin.min(0.0), ymin.max(0.0) + 1.0) };
+    let xs = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.0))
+        .filter(finite);
+    let ys = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.1))
+        .filter(finite);
+    let (xmin, xmax) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
+    let (ymin, ymax) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
+    let (xmin, xmax) = if xmin < xmax {
+        (xmin, xmax)
+    } else {
+        (0.0, 1.0)
+    };
+    let (ymin, ymax) = if ymin < ymax {
+        (ymin, ymax)
+    } else {
+        (ymin.min(0.0), ymin.max(0.0) + 1.0)
+    };
     let axis = Rgb([0, 0, 0]);
     line(&mut img, (left, bottom), (right, bottom), axis);
     line(&mut img, (left, top), (left, bottom), axis);
@@ -45,11 +69,39 @@ pub fn line_plot(title: &str, x_label: &str, series: &[Series], width: u32, heig
     }
     draw_text(&mut img, left as i64, 12, title, 2, axis);
     draw_text(&mut img, 4, top as i64, &format!("{ymax:.3}"), 1, axis);
-    draw_text(&mut img, 4, bottom as i64 - 8, &format!("{ymin:.3}"), 1, axis);
-    draw_text(&mut img, left as i64, bottom as i64 + 8, &format!("{xmin:.0}"), 1, axis);
+    draw_text(
+        &mut img,
+        4,
+        bottom as i64 - 8,
+        &format!("{ymin:.3}"),
+        1,
+        axis,
+    );
+    draw_text(
+        &mut img,
+        left as i64,
+        bottom as i64 + 8,
+        &format!("{xmin:.0}"),
+        1,
+        axis,
+    );
     let xr = format!("{xmax:.0}");
-    draw_text(&mut img, right as i64 - 8 * xr.len() as i64, bottom as i64 + 8, &xr, 1, axis);
-    draw_text(&mut img, (left + right) as i64 / 2 - 4 * x_label.len() as i64, bottom as i64 + 22, x_label, 1, axis);
+    draw_text(
+        &mut img,
+        right as i64 - 8 * xr.len() as i64,
+        bottom as i64 + 8,
+        &xr,
+        1,
+        axis,
+    );
+    draw_text(
+        &mut img,
+        (left + right) as i64 / 2 - 4 * x_label.len() as i64,
+        bottom as i64 + 22,
+        x_label,
+        1,
+        axis,
+    );
     let map = |(x, y): (f64, f64)| {
         (
             left + (x - xmin) / (xmax - xmin) * (right - left),
@@ -57,13 +109,24 @@ pub fn line_plot(title: &str, x_label: &str, series: &[Series], width: u32, heig
         )
     };
     for (i, s) in series.iter().enumerate() {
-        let pts: Vec<(f64, f64)> = s.points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).map(map).collect();
+        let pts: Vec<(f64, f64)> = s
+            .points
+            .iter()
+            .copied()
+            .filter(|p| p.0.is_finite() && p.1.is_finite())
+            .map(map)
+            .collect();
         for w in pts.windows(2) {
             line(&mut img, w[0], w[1], s.color);
         }
         let ly = top as i64 + 10 + 14 * i as i64;
         for d in 0..3 {
-            line(&mut img, (right - 150.0, (ly + 3 + d) as f64), (right - 130.0, (ly + 3 + d) as f64), s.color);
+            line(
+                &mut img,
+                (right - 150.0, (ly + 3 + d) as f64),
+                (right - 130.0, (ly + 3 + d) as f64),
+                s.color,
+            );
         }
         draw_text(&mut img, right as i64 - 124, ly, s.label, 1, axis);
     }

@@ -20,6 +20,9 @@ pub const META_CONFIG: &str = "usv_vision.config";
 /// Metadata key holding the class names as a JSON list.
 pub const META_NAMES: &str = "usv_vision.names";
 
+/// One tensor of a state_dict: PyTorch name, shape, values (row-major f32).
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
 /// Describes how a model's burn parameter paths map onto the PyTorch names in a file.
 pub trait TorchNames {
     /// The PyTorch state_dict name of the parameter at `burn_path` (dot-separated field path,
@@ -351,7 +354,7 @@ pub mod seeded {
 
     /// The seeded state_dict of a module, under its PyTorch names (ready for
     /// [`write_safetensors`]).
-    pub fn state_dict<M: Module>(module: &M, names: &impl TorchNames) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    pub fn state_dict<M: Module>(module: &M, names: &impl TorchNames) -> Vec<NamedTensor> {
         super::collect(module, names, false)
             .expect("shapes only, nothing read back")
             .into_iter()
@@ -367,7 +370,7 @@ struct Collect<'a, N: TorchNames> {
     names: &'a N,
     read: bool,
     path: Vec<String>,
-    out: Vec<(String, Vec<usize>, Vec<f32>)>,
+    out: Vec<NamedTensor>,
     error: Option<Error>,
 }
 
@@ -387,7 +390,8 @@ impl<N: TorchNames> burn::module::ModuleVisitor for Collect<'_, N> {
             match param.val().inner().try_into_vec_as::<f32>() {
                 Ok(v) => v,
                 Err(e) => {
-                    self.error.get_or_insert(Error::Readback(format!("{name}: {e:?}")));
+                    self.error
+                        .get_or_insert(Error::Readback(format!("{name}: {e:?}")));
                     Vec::new()
                 }
             }
@@ -400,7 +404,7 @@ impl<N: TorchNames> burn::module::ModuleVisitor for Collect<'_, N> {
 
 /// Every float tensor of a module under its PyTorch names, with its shape and (when `read`)
 /// its values read back from the device.
-fn collect<M: Module>(module: &M, names: &impl TorchNames, read: bool) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+fn collect<M: Module>(module: &M, names: &impl TorchNames, read: bool) -> Result<Vec<NamedTensor>> {
     let mut c = Collect {
         names,
         read,
@@ -417,7 +421,7 @@ fn collect<M: Module>(module: &M, names: &impl TorchNames, read: bool) -> Result
 
 /// A module's state_dict under its PyTorch names, values read back from the device: what
 /// [`write_safetensors`] writes so the weights load back into PyTorch.
-pub fn state_dict<M: Module>(module: &M, names: &impl TorchNames) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+pub fn state_dict<M: Module>(module: &M, names: &impl TorchNames) -> Result<Vec<NamedTensor>> {
     collect(module, names, true)
 }
 
@@ -442,7 +446,7 @@ impl<N: TorchNames> TorchNames for Prefixed<'_, N> {
 /// to a temporary file beside `path` that is renamed into place only once complete.
 pub fn write_safetensors(
     path: &Path,
-    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    tensors: &[NamedTensor],
     metadata: HashMap<String, String>,
     as_f16: bool,
 ) -> Result<()> {

@@ -5,6 +5,7 @@ mod common;
 
 use std::path::Path;
 
+use burn::module::Module;
 use common::*;
 use usv_vision::Error;
 use usv_vision::dehaze::generator::GeneratorNames;
@@ -14,7 +15,6 @@ use usv_vision::haze::{Depth, HazeConfig, Weather, synthesize};
 use usv_vision::imageio::load_rgb;
 use usv_vision::train::data::PairedDataset;
 use usv_vision::train::{TrainConfig, Trainer};
-use burn::module::Module;
 use usv_vision::weights::state_dict;
 
 /// A tiny paired dataset in the USV_Dataset layout, from fixture photos and synthetic fog.
@@ -25,9 +25,14 @@ fn tiny_dataset(dir: &Path) {
         let clear = load_rgb(fixture(&format!("yolo/images/{name}"))).unwrap();
         let clear = image::imageops::resize(&clear, 96, 80, image::imageops::FilterType::Triangle);
         let depth = Depth::Map(vec![120.0; 96 * 80]);
-        let hazy = synthesize(&clear, &depth, &HazeConfig::new(Weather::Fog, 200.0)).unwrap().image;
-        clear.save(dir.join(format!("Clear/{n}_indoor_GT.jpg"))).unwrap();
-        hazy.save(dir.join(format!("Hazed/{n}_indoor_hazy.jpg"))).unwrap();
+        let hazy = synthesize(&clear, &depth, &HazeConfig::new(Weather::Fog, 200.0))
+            .unwrap()
+            .image;
+        clear
+            .save(dir.join(format!("Clear/{n}_indoor_GT.jpg")))
+            .unwrap();
+        hazy.save(dir.join(format!("Hazed/{n}_indoor_hazy.jpg")))
+            .unwrap();
     }
 }
 
@@ -40,7 +45,11 @@ fn config() -> TrainConfig {
 }
 
 fn generator_values(t: &Trainer) -> Vec<f32> {
-    state_dict(&t.generator.valid(), &GeneratorNames).unwrap().into_iter().flat_map(|(_, _, v)| v).collect()
+    state_dict(&t.generator.valid(), &GeneratorNames)
+        .unwrap()
+        .into_iter()
+        .flat_map(|(_, _, v)| v)
+        .collect()
 }
 
 #[test]
@@ -48,7 +57,11 @@ fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
     let dir = scratch("train");
     tiny_dataset(&dir.join("data"));
     let data = PairedDataset::open(&dir.join("data"), Some(&(3..=3)), None).unwrap();
-    assert_eq!(data.pairs.iter().map(|p| p.index).collect::<Vec<_>>(), [1, 2], "frame 3 held out");
+    assert_eq!(
+        data.pairs.iter().map(|p| p.index).collect::<Vec<_>>(),
+        [1, 2],
+        "frame 3 held out"
+    );
     let device = select_device("cpu").unwrap();
 
     // Two epochs straight through.
@@ -67,7 +80,10 @@ fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
     resumed.epoch(&data, |_| {}).unwrap();
 
     assert_eq!(straight.history.len(), 4);
-    assert_eq!(resumed.history, straight.history, "resumed losses differ from an uninterrupted run");
+    assert_eq!(
+        resumed.history, straight.history,
+        "resumed losses differ from an uninterrupted run"
+    );
     let (a, b) = (generator_values(&straight), generator_values(&resumed));
     assert_eq!(a.len(), b.len());
     let diff = max_abs_diff(&a, &b);
@@ -83,7 +99,10 @@ fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
     assert_eq!(csv.lines().count(), 5);
     assert!(csv.starts_with("epoch,step,g_loss,d_loss"));
     let plot = resumed.loss_plot();
-    assert!(plot.pixels().any(|p| p.0 == [220, 50, 47]), "generator curve drawn");
+    assert!(
+        plot.pixels().any(|p| p.0 == [220, 50, 47]),
+        "generator curve drawn"
+    );
 }
 
 #[test]
@@ -91,17 +110,30 @@ fn bad_training_data_is_reported_by_name() {
     let dir = scratch("train-bad");
     tiny_dataset(&dir);
     std::fs::remove_file(dir.join("Hazed/2_indoor_hazy.jpg")).unwrap();
-    let e = PairedDataset::open(&dir, None, None).unwrap_err().to_string();
-    assert!(e.contains("2_indoor_GT.jpg") && e.contains("2_indoor_hazy.jpg"), "{e}");
+    let e = PairedDataset::open(&dir, None, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("2_indoor_GT.jpg") && e.contains("2_indoor_hazy.jpg"),
+        "{e}"
+    );
 
     std::fs::write(dir.join("Hazed/2_indoor_hazy.jpg"), b"not a jpeg").unwrap();
     let e = PairedDataset::open(&dir, None, None).unwrap_err();
-    assert!(matches!(e, Error::BadImage { .. }) && e.to_string().contains("2_indoor_hazy.jpg"), "{e}");
+    assert!(
+        matches!(e, Error::BadImage { .. }) && e.to_string().contains("2_indoor_hazy.jpg"),
+        "{e}"
+    );
 
     let empty = scratch("train-empty");
     std::fs::create_dir_all(empty.join("Clear")).unwrap();
     std::fs::create_dir_all(empty.join("Hazed")).unwrap();
-    assert!(PairedDataset::open(&empty, None, None).unwrap_err().to_string().contains("no N_indoor_GT.jpg"));
+    assert!(
+        PairedDataset::open(&empty, None, None)
+            .unwrap_err()
+            .to_string()
+            .contains("no N_indoor_GT.jpg")
+    );
     let e = PairedDataset::open(&dir.join("missing"), None, None).unwrap_err();
     assert!(matches!(e, Error::Io { .. }), "{e}");
 

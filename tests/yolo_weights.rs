@@ -11,7 +11,7 @@ use usv_vision::device::select_device;
 use usv_vision::weights::{WeightsFile, write_safetensors};
 use usv_vision::yolo::{Yolov5, Yolov5Config};
 
-type Tensors = Vec<(String, Vec<usize>, Vec<f32>)>;
+type Tensors = Vec<usv_vision::weights::NamedTensor>;
 
 fn read_all(path: &Path) -> (Tensors, HashMap<String, String>) {
     let file = WeightsFile::open(path).unwrap();

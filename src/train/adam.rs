@@ -72,7 +72,10 @@ impl<N: TorchNames> ModuleMapper for Update<'_, N> {
         let value = param.val().inner();
         let device = value.device();
         let shape = value.shape();
-        let read = |t: Tensor<D>| t.try_into_vec_as::<f32>().map_err(|e| Error::Readback(format!("{name}: {e:?}")));
+        let read = |t: Tensor<D>| {
+            t.try_into_vec_as::<f32>()
+                .map_err(|e| Error::Readback(format!("{name}: {e:?}")))
+        };
         let (g, mut p) = match (read(grad), read(value)) {
             (Ok(g), Ok(p)) => (g, p),
             (Err(e), _) | (_, Err(e)) => {
@@ -82,7 +85,11 @@ impl<N: TorchNames> ModuleMapper for Update<'_, N> {
         };
         let c = self.adam.config;
         let t = self.adam.step as i32;
-        let (m, v) = self.adam.moments.entry(name).or_insert_with(|| (vec![0.0; g.len()], vec![0.0; g.len()]));
+        let (m, v) = self
+            .adam
+            .moments
+            .entry(name)
+            .or_insert_with(|| (vec![0.0; g.len()], vec![0.0; g.len()]));
         let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
         let step = (c.lr * (1.0 - c.beta2.powi(t)).sqrt() / (1.0 - c.beta1.powi(t))) as f32;
         let eps_hat = (c.eps * (1.0 - c.beta2.powi(t)).sqrt()) as f32;
@@ -91,7 +98,8 @@ impl<N: TorchNames> ModuleMapper for Update<'_, N> {
             v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
             p[i] -= step * m[i] / (v[i].sqrt() + eps_hat);
         }
-        let updated = Tensor::<D>::from_data(TensorData::new(p, shape), &device.autodiff()).require_grad();
+        let updated =
+            Tensor::<D>::from_data(TensorData::new(p, shape), &device.autodiff()).require_grad();
         param.map(|_| updated)
     }
 }
@@ -107,7 +115,12 @@ impl Adam {
     }
 
     /// One step on every parameter of `module` that has a gradient in `grads`.
-    pub fn step<M: Module>(&mut self, module: M, grads: &Gradients, names: &impl TorchNames) -> Result<M> {
+    pub fn step<M: Module>(
+        &mut self,
+        module: M,
+        grads: &Gradients,
+        names: &impl TorchNames,
+    ) -> Result<M> {
         self.step += 1;
         let mut u = Update {
             adam: self,
@@ -124,7 +137,11 @@ impl Adam {
     }
 
     /// The moments as checkpoint tensors: `{prefix}m.{name}`, `{prefix}v.{name}`.
-    pub fn tensors(&self, prefix: &str, shapes: &BTreeMap<String, Vec<usize>>) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    pub fn tensors(
+        &self,
+        prefix: &str,
+        shapes: &BTreeMap<String, Vec<usize>>,
+    ) -> Vec<crate::weights::NamedTensor> {
         let mut out = Vec::new();
         for (name, (m, v)) in &self.moments {
             let shape = shapes.get(name).cloned().unwrap_or_else(|| vec![m.len()]);
@@ -135,7 +152,12 @@ impl Adam {
     }
 
     /// Restores the moments a checkpoint holds under `prefix`.
-    pub fn restore(config: AdamConfig, step: u64, file: &WeightsFile, prefix: &str) -> Result<Self> {
+    pub fn restore(
+        config: AdamConfig,
+        step: u64,
+        file: &WeightsFile,
+        prefix: &str,
+    ) -> Result<Self> {
         let mut moments = BTreeMap::new();
         for name in file.names() {
             if let Some(param) = name.strip_prefix(&format!("{prefix}m.")) {

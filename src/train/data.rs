@@ -37,8 +37,13 @@ fn numbered(dir: &Path, suffix: &str) -> Result<BTreeMap<u32, PathBuf>> {
     let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
     for entry in entries {
         let path = entry.map_err(|e| Error::io(dir, e))?.path();
-        let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
-        if let Some(n) = name.strip_suffix(suffix).and_then(|n| n.parse::<u32>().ok()) {
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        if let Some(n) = name
+            .strip_suffix(suffix)
+            .and_then(|n| n.parse::<u32>().ok())
+        {
             out.insert(n, path);
         }
     }
@@ -50,7 +55,11 @@ impl PairedDataset {
     /// N, skips the numbers in `exclude` (a held-out validation block), and decodes every frame.
     /// A frame without its partner, an unreadable frame or an empty directory is an error naming
     /// the file.
-    pub fn open(dir: &Path, exclude: Option<&RangeInclusive<u32>>, keep_only: Option<&RangeInclusive<u32>>) -> Result<Self> {
+    pub fn open(
+        dir: &Path,
+        exclude: Option<&RangeInclusive<u32>>,
+        keep_only: Option<&RangeInclusive<u32>>,
+    ) -> Result<Self> {
         let bad = |path: &Path, reason: String| Error::BadImage {
             path: path.to_path_buf(),
             reason,
@@ -59,15 +68,29 @@ impl PairedDataset {
         let hazy = numbered(&dir.join("Hazed"), "_indoor_hazy.jpg")?;
         for (n, p) in &clear {
             if !hazy.contains_key(n) {
-                return Err(bad(p, format!("no hazy partner {n}_indoor_hazy.jpg in {}", dir.join("Hazed").display())));
+                return Err(bad(
+                    p,
+                    format!(
+                        "no hazy partner {n}_indoor_hazy.jpg in {}",
+                        dir.join("Hazed").display()
+                    ),
+                ));
             }
         }
         for (n, p) in &hazy {
             if !clear.contains_key(n) {
-                return Err(bad(p, format!("no clear partner {n}_indoor_GT.jpg in {}", dir.join("Clear").display())));
+                return Err(bad(
+                    p,
+                    format!(
+                        "no clear partner {n}_indoor_GT.jpg in {}",
+                        dir.join("Clear").display()
+                    ),
+                ));
             }
         }
-        let wanted = |n: &u32| exclude.is_none_or(|r| !r.contains(n)) && keep_only.is_none_or(|r| r.contains(n));
+        let wanted = |n: &u32| {
+            exclude.is_none_or(|r| !r.contains(n)) && keep_only.is_none_or(|r| r.contains(n))
+        };
         let mut pairs = Vec::new();
         for (n, clear_path) in clear.into_iter().filter(|(n, _)| wanted(n)) {
             let hazy_path = hazy[&n].clone();
@@ -75,7 +98,11 @@ impl PairedDataset {
             if c.dimensions() != h.dimensions() {
                 return Err(bad(
                     &hazy_path,
-                    format!("is {:?}, its clear partner {:?}", h.dimensions(), c.dimensions()),
+                    format!(
+                        "is {:?}, its clear partner {:?}",
+                        h.dimensions(),
+                        c.dimensions()
+                    ),
                 ));
             }
             pairs.push(Pair {
@@ -100,7 +127,10 @@ impl PairedDataset {
 pub fn parse_range(s: &str) -> Result<RangeInclusive<u32>> {
     let bad = || Error::InvalidInput(format!("`{s}` is not a frame range like 251-275"));
     let (a, b) = s.split_once('-').unwrap_or((s, s));
-    let (a, b) = (a.trim().parse().map_err(|_| bad())?, b.trim().parse().map_err(|_| bad())?);
+    let (a, b) = (
+        a.trim().parse().map_err(|_| bad())?,
+        b.trim().parse().map_err(|_| bad())?,
+    );
     if a > b {
         return Err(bad());
     }

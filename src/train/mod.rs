@@ -21,7 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::dehaze::discriminator::{DISCRIMINATOR_FAMILY, DiscriminatorNames};
 use crate::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames};
-use crate::dehaze::{Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, to_unit_range};
+use crate::dehaze::{
+    Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, to_unit_range,
+};
 use crate::error::{Error, Result};
 use crate::resize::resize_bicubic_f32;
 use crate::weights::{META_MODEL, Prefixed, WeightsFile, state_dict, write_safetensors};
@@ -87,7 +89,9 @@ impl TrainConfig {
             )));
         }
         if self.batch_size == 0 || !(self.lr_g > 0.0 && self.lr_d > 0.0) {
-            return Err(Error::InvalidConfig("batch size and learning rates must be positive".into()));
+            return Err(Error::InvalidConfig(
+                "batch size and learning rates must be positive".into(),
+            ));
         }
         Ok(())
     }
@@ -181,7 +185,11 @@ impl ImagePool {
 fn bce(p: Tensor<4>, target: f32) -> Tensor<1> {
     // PyTorch's BCELoss clamps the logs at -100; clamping p does the same job.
     let p = p.clamp(1e-7, 1.0 - 1e-7);
-    let loss = if target >= 0.5 { p.log().neg() } else { p.neg().add_scalar(1.0).log().neg() };
+    let loss = if target >= 0.5 {
+        p.log().neg()
+    } else {
+        p.neg().add_scalar(1.0).log().neg()
+    };
     loss.mean()
 }
 
@@ -227,7 +235,11 @@ const CHECKPOINT_FAMILY: &str = "dehaze-gan-checkpoint";
 
 impl Trainer {
     /// A fresh GAN on `device` (its autodiff form is used).
-    pub fn new(config: TrainConfig, perceptual: Option<Perceptual>, device: &Device) -> Result<Self> {
+    pub fn new(
+        config: TrainConfig,
+        perceptual: Option<Perceptual>,
+        device: &Device,
+    ) -> Result<Self> {
         config.validate()?;
         let device = device.clone().autodiff();
         // The backend's generator draws the initial weights: seeded, a run is reproducible.
@@ -255,27 +267,50 @@ impl Trainer {
                 reason: "not a training checkpoint of train_dehazer".into(),
             });
         }
-        let meta: CheckpointMeta = serde_json::from_str(file.metadata(META_TRAIN).unwrap_or("")).map_err(|e| {
-            Error::WrongModel {
+        let meta: CheckpointMeta = serde_json::from_str(file.metadata(META_TRAIN).unwrap_or(""))
+            .map_err(|e| Error::WrongModel {
                 path: path.to_path_buf(),
                 reason: format!("checkpoint metadata: {e}"),
-            }
-        })?;
+            })?;
         let mut t = Trainer::new(meta.config.clone(), perceptual, device)?;
         // `train()` re-applies gradient tracking to the freshly loaded tensors.
-        t.generator = file.load_into(t.generator, &Prefixed("generator.", &GeneratorNames), &t.device)?.train();
-        t.discriminator = file
-            .load_into(t.discriminator, &Prefixed("discriminator.", &DiscriminatorNames), &t.device)?
+        t.generator = file
+            .load_into(
+                t.generator,
+                &Prefixed("generator.", &GeneratorNames),
+                &t.device,
+            )?
             .train();
-        t.adam_g = Adam::restore(AdamConfig::new(meta.config.lr_g), meta.step_g, &file, "adam_g.")?;
-        t.adam_d = Adam::restore(AdamConfig::new(meta.config.lr_d), meta.step_d, &file, "adam_d.")?;
+        t.discriminator = file
+            .load_into(
+                t.discriminator,
+                &Prefixed("discriminator.", &DiscriminatorNames),
+                &t.device,
+            )?
+            .train();
+        t.adam_g = Adam::restore(
+            AdamConfig::new(meta.config.lr_g),
+            meta.step_g,
+            &file,
+            "adam_g.",
+        )?;
+        t.adam_d = Adam::restore(
+            AdamConfig::new(meta.config.lr_d),
+            meta.step_d,
+            &file,
+            "adam_d.",
+        )?;
         for i in 0.. {
-            let Ok((values, shape)) = file.read_f32(&format!("pool.{i}")) else { break };
+            let Ok((values, shape)) = file.read_f32(&format!("pool.{i}")) else {
+                break;
+            };
             let dims: [usize; 4] = shape.try_into().map_err(|_| Error::WrongModel {
                 path: path.to_path_buf(),
                 reason: format!("pool.{i} is not a 4-d image batch"),
             })?;
-            t.pool.images.push(Tensor::from_data(TensorData::new(values, dims), &t.device));
+            t.pool
+                .images
+                .push(Tensor::from_data(TensorData::new(values, dims), &t.device));
         }
         t.epoch = meta.epoch;
         t.history = meta.history;
@@ -289,8 +324,14 @@ impl Trainer {
         let mut tensors = Vec::new();
         let mut shapes = BTreeMap::new();
         for (prefix, sd) in [
-            ("generator.", state_dict(&self.generator.valid(), &GeneratorNames)?),
-            ("discriminator.", state_dict(&self.discriminator.valid(), &DiscriminatorNames)?),
+            (
+                "generator.",
+                state_dict(&self.generator.valid(), &GeneratorNames)?,
+            ),
+            (
+                "discriminator.",
+                state_dict(&self.discriminator.valid(), &DiscriminatorNames)?,
+            ),
         ] {
             for (name, shape, values) in sd {
                 shapes.insert(name.clone(), shape.clone());
@@ -298,7 +339,11 @@ impl Trainer {
             }
         }
         for (i, img) in self.pool.images.iter().enumerate() {
-            let values = img.clone().inner().try_into_vec_as::<f32>().map_err(|e| Error::Readback(format!("{e:?}")))?;
+            let values = img
+                .clone()
+                .inner()
+                .try_into_vec_as::<f32>()
+                .map_err(|e| Error::Readback(format!("{e:?}")))?;
             tensors.push((format!("pool.{i}"), img.dims().to_vec(), values));
         }
         tensors.extend(self.adam_g.tensors("adam_g.", &shapes));
@@ -312,7 +357,10 @@ impl Trainer {
         };
         let mut metadata = HashMap::new();
         metadata.insert(META_MODEL.to_string(), CHECKPOINT_FAMILY.to_string());
-        metadata.insert(META_TRAIN.to_string(), serde_json::to_string(&meta).expect("serialisable"));
+        metadata.insert(
+            META_TRAIN.to_string(),
+            serde_json::to_string(&meta).expect("serialisable"),
+        );
         write_safetensors(path, &tensors, metadata, false)
     }
 
@@ -353,7 +401,9 @@ impl Trainer {
         let (fw, fh) = (clear.width() as usize, clear.height() as usize);
         if self.config.crop && fw >= w && fh >= h {
             let (x0, y0) = (rng.below(fw - w + 1) as u32, rng.below(fh - h + 1) as u32);
-            let crop = |img: &RgbImage| image::imageops::crop_imm(img, x0, y0, w as u32, h as u32).to_image();
+            let crop = |img: &RgbImage| {
+                image::imageops::crop_imm(img, x0, y0, w as u32, h as u32).to_image()
+            };
             return (to_unit_range(&crop(&clear)), to_unit_range(&crop(&hazy)));
         }
         let resize = |img: &RgbImage| resize_bicubic_f32(&to_unit_range(img), (fw, fh), 3, (w, h));
@@ -380,21 +430,28 @@ impl Trainer {
 
         // Discriminator: real against (pooled) fake.
         let pooled = self.pool.query(fake.clone(), rng);
-        let d_loss = bce(self.discriminator.forward(y.clone())?, 1.0) + bce(self.discriminator.forward(pooled)?, 0.0);
+        let d_loss = bce(self.discriminator.forward(y.clone())?, 1.0)
+            + bce(self.discriminator.forward(pooled)?, 0.0);
         let d_grads = d_loss.backward();
-        self.discriminator = self.adam_d.step(self.discriminator.clone(), &d_grads, &DiscriminatorNames)?;
+        self.discriminator =
+            self.adam_d
+                .step(self.discriminator.clone(), &d_grads, &DiscriminatorNames)?;
 
         // Generator: reconstruction against the clear frame, and fooling the updated D.
         let diff = fake.clone() - y.clone();
         let l1 = diff.clone().abs().mean();
         let mse = diff.clone().powi_scalar(2).mean();
         let adv = bce(self.discriminator.forward(fake.clone())?, 1.0);
-        let mut g_loss = l1.clone().mul_scalar(c.l1_weight) + mse.clone().mul_scalar(c.mse_weight) + adv.clone().mul_scalar(c.adv_weight);
+        let mut g_loss = l1.clone().mul_scalar(c.l1_weight)
+            + mse.clone().mul_scalar(c.mse_weight)
+            + adv.clone().mul_scalar(c.adv_weight);
         if let (Some(p), true) = (&self.perceptual, c.perceptual_weight > 0.0) {
             g_loss = g_loss + p.loss(fake, y).mul_scalar(c.perceptual_weight);
         }
         let g_grads = g_loss.backward();
-        self.generator = self.adam_g.step(self.generator.clone(), &g_grads, &GeneratorNames)?;
+        self.generator = self
+            .adam_g
+            .step(self.generator.clone(), &g_grads, &GeneratorNames)?;
 
         let losses = StepLosses {
             epoch: self.epoch + 1,
@@ -406,21 +463,31 @@ impl Trainer {
             adv: scalar(&adv)?,
         };
         if !(losses.g.is_finite() && losses.d.is_finite()) {
-            return Err(Error::InvalidInput(format!("training diverged at step {}: {losses:?}", losses.step)));
+            return Err(Error::InvalidInput(format!(
+                "training diverged at step {}: {losses:?}",
+                losses.step
+            )));
         }
         self.history.push(losses);
         Ok(losses)
     }
 
     /// One pass over the data in a seeded random order; `on_step` sees each step's losses.
-    pub fn epoch(&mut self, data: &PairedDataset, mut on_step: impl FnMut(&StepLosses)) -> Result<()> {
+    pub fn epoch(
+        &mut self,
+        data: &PairedDataset,
+        mut on_step: impl FnMut(&StepLosses),
+    ) -> Result<()> {
         let mut rng = Rng::new(self.config.seed.wrapping_add(self.epoch as u64 * 1_000_003));
         let mut order: Vec<usize> = (0..data.pairs.len()).collect();
         for i in (1..order.len()).rev() {
             order.swap(i, rng.below(i + 1));
         }
         for chunk in order.chunks(self.config.batch_size) {
-            let pairs: Vec<_> = chunk.iter().map(|&i| (&data.pairs[i].clear, &data.pairs[i].hazy)).collect();
+            let pairs: Vec<_> = chunk
+                .iter()
+                .map(|&i| (&data.pairs[i].clear, &data.pairs[i].hazy))
+                .collect();
             let losses = self.step(&pairs, &mut rng)?;
             on_step(&losses);
         }
@@ -432,7 +499,10 @@ impl Trainer {
     pub fn history_csv(&self) -> String {
         let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv\n");
         for h in &self.history {
-            s.push_str(&format!("{},{},{},{},{},{},{}\n", h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv));
+            s.push_str(&format!(
+                "{},{},{},{},{},{},{}\n",
+                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv
+            ));
         }
         s
     }
@@ -443,7 +513,12 @@ impl Trainer {
             let k = (self.history.len() / 100).max(1);
             self.history
                 .chunks(k)
-                .map(|c| (c[c.len() - 1].step as f64, c.iter().map(|h| f(h) as f64).sum::<f64>() / c.len() as f64))
+                .map(|c| {
+                    (
+                        c[c.len() - 1].step as f64,
+                        c.iter().map(|h| f(h) as f64).sum::<f64>() / c.len() as f64,
+                    )
+                })
                 .collect()
         };
         crate::plot::line_plot(

@@ -29,8 +29,14 @@ impl TorchNames for VggNames {
     fn torch_name(&self, burn_path: &str) -> String {
         const INDEX: [usize; 5] = [0, 2, 5, 7, 10];
         let mut parts = burn_path.splitn(3, '.');
-        match (parts.next(), parts.next().and_then(|i| i.parse::<usize>().ok()), parts.next()) {
-            (Some("convs"), Some(i), Some(rest)) if i < 5 => format!("features.{}.{rest}", INDEX[i]),
+        match (
+            parts.next(),
+            parts.next().and_then(|i| i.parse::<usize>().ok()),
+            parts.next(),
+        ) {
+            (Some("convs"), Some(i), Some(rest)) if i < 5 => {
+                format!("features.{}.{rest}", INDEX[i])
+            }
             _ => burn_path.to_string(),
         }
     }
@@ -60,18 +66,32 @@ impl Perceptual {
                 .init(device)
         };
         let vgg = Vgg16Relu31 {
-            convs: vec![conv(3, 64), conv(64, 64), conv(64, 128), conv(128, 128), conv(128, 256)],
+            convs: vec![
+                conv(3, 64),
+                conv(64, 64),
+                conv(64, 128),
+                conv(128, 128),
+                conv(128, 256),
+            ],
             pool: MaxPool2dConfig::new([2, 2]).init(),
         };
-        let vgg = WeightsFile::open(path)?.load_into(vgg, &VggNames, device)?.no_grad();
+        let vgg = WeightsFile::open(path)?
+            .load_into(vgg, &VggNames, device)?
+            .no_grad();
         Ok(Perceptual { vgg })
     }
 
     fn features(&self, x: Tensor<4>) -> Tensor<4> {
         let device = x.device();
         // [-1, 1] -> ImageNet-normalised [0, 1].
-        let mean = Tensor::<4>::from_data(TensorData::new(vec![0.485f32, 0.456, 0.406], [1, 3, 1, 1]), &device);
-        let std = Tensor::<4>::from_data(TensorData::new(vec![0.229f32, 0.224, 0.225], [1, 3, 1, 1]), &device);
+        let mean = Tensor::<4>::from_data(
+            TensorData::new(vec![0.485f32, 0.456, 0.406], [1, 3, 1, 1]),
+            &device,
+        );
+        let std = Tensor::<4>::from_data(
+            TensorData::new(vec![0.229f32, 0.224, 0.225], [1, 3, 1, 1]),
+            &device,
+        );
         let x = (x.add_scalar(1.0).mul_scalar(0.5) - mean) / std;
         let c = &self.vgg.convs;
         let x = relu(c[1].forward(relu(c[0].forward(x))));
@@ -81,6 +101,8 @@ impl Perceptual {
 
     /// `MSE(vgg(fake), vgg(real))`.
     pub fn loss(&self, fake: Tensor<4>, real: Tensor<4>) -> Tensor<1> {
-        (self.features(fake) - self.features(real.detach())).powi_scalar(2).mean()
+        (self.features(fake) - self.features(real.detach()))
+            .powi_scalar(2)
+            .mean()
     }
 }
