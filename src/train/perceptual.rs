@@ -106,3 +106,58 @@ impl Perceptual {
             .mean()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::weights::{seeded, write_safetensors};
+
+    #[test]
+    fn perceptual_loss_loads_torchvision_names_and_trains() {
+        let device = Device::flex().autodiff();
+        let conv = |c_in, c_out| Conv2dConfig::new([c_in, c_out], [3, 3]).init(&device);
+        let shape = Vgg16Relu31 {
+            convs: vec![
+                conv(3, 64),
+                conv(64, 64),
+                conv(64, 128),
+                conv(128, 128),
+                conv(128, 256),
+            ],
+            pool: MaxPool2dConfig::new([2, 2]).init(),
+        };
+        let mut tensors = seeded::state_dict(&shape, &VggNames);
+        let names: Vec<&str> = tensors.iter().map(|t| t.0.as_str()).collect();
+        assert!(
+            names.contains(&"features.10.bias") && names.contains(&"features.5.weight"),
+            "{names:?}"
+        );
+        // The rest of a torchvision VGG-16 may ride along unused.
+        tensors.push(("features.12.weight".into(), vec![2], vec![0.0; 2]));
+        let dir = std::env::temp_dir().join(format!("usv-vgg-{}", std::process::id()));
+        let path = dir.join("vgg.safetensors");
+        write_safetensors(&path, &tensors, Default::default(), true).unwrap();
+        let p = Perceptual::load(&path, &device).unwrap();
+
+        let x = Tensor::<4>::random(
+            [1, 3, 32, 32],
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        let y = Tensor::<4>::random(
+            [1, 3, 32, 32],
+            burn::tensor::Distribution::Uniform(-1.0, 1.0),
+            &device,
+        );
+        let same = p.loss(x.clone(), x.clone()).into_scalar::<f32>();
+        assert_eq!(same, 0.0);
+        let x = x.require_grad();
+        let loss = p.loss(x.clone(), y);
+        assert!(loss.clone().into_scalar::<f32>() > 0.0);
+        let grads = loss.backward();
+        assert!(
+            x.grad(&grads).is_some(),
+            "the loss back-propagates into the generator's output"
+        );
+    }
+}
