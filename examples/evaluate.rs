@@ -62,7 +62,7 @@ struct Args {
 }
 
 #[derive(Serialize)]
-struct Summary {
+struct Summary<'a> {
     n: usize,
     psnr: f64,
     ssim: f64,
@@ -70,8 +70,11 @@ struct Summary {
     detect_clear: Option<f64>,
     detect_hazy: Option<f64>,
     detect_output: Option<f64>,
+    /// Per frame, for checking a subset later.
+    frames: &'a [Row],
 }
 
+#[derive(Serialize)]
 struct Row {
     index: u32,
     psnr: f64,
@@ -173,6 +176,7 @@ fn run(args: &Args) -> Result<()> {
         detect_clear: frac(0),
         detect_hazy: frac(1),
         detect_output: frac(2),
+        frames: &rows,
     };
     let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}%", v * 100.0));
     println!(

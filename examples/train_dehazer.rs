@@ -89,6 +89,16 @@ fn sibling(out: &Path, suffix: &str) -> PathBuf {
     out.with_file_name(format!("{stem}{suffix}"))
 }
 
+/// Writes the generator, the loss CSV and the loss plot beside `--out`.
+fn export(trainer: &Trainer, args: &Args) -> Result<()> {
+    trainer.save_generator(&args.out, !args.f32)?;
+    write_atomic(
+        &sibling(&args.out, ".losses.csv"),
+        trainer.history_csv().as_bytes(),
+    )?;
+    write_png(&sibling(&args.out, ".losses.png"), &trainer.loss_plot())
+}
+
 fn run(args: &Args) -> Result<()> {
     let device = select_device(&args.device)?;
     let exclude = args.exclude.as_deref().map(parse_range).transpose()?;
@@ -140,14 +150,20 @@ fn run(args: &Args) -> Result<()> {
             .expect("valid template"),
     );
     let started = Instant::now();
+    // Without a terminal the bar is hidden: log a line every 25 steps instead.
+    let log_lines = !std::io::IsTerminal::is_terminal(&std::io::stderr());
     while trainer.epoch < args.epochs {
         let epoch = trainer.epoch + 1;
         trainer.epoch(&data, |l| {
             let rate = bar.position() as f64 / started.elapsed().as_secs_f64().max(1e-9);
-            bar.set_message(format!(
+            let msg = format!(
                 "epoch {epoch}/{} step {} G {:.3} (L1 {:.3}) D {:.3} {rate:.2} steps/s",
                 args.epochs, l.step, l.g, l.l1, l.d
-            ));
+            );
+            if log_lines && l.step % 25 == 0 {
+                eprintln!("{msg}");
+            }
+            bar.set_message(msg);
             bar.inc(1);
         })?;
         trainer.save_checkpoint(&checkpoint)?;
@@ -160,6 +176,10 @@ fn run(args: &Args) -> Result<()> {
         bar.suspend(|| eprintln!("epoch {epoch} done in {:.0?}", started.elapsed()));
     }
     bar.finish_and_clear();
+    if remaining == 0 {
+        // Nothing left to train (a resumed, finished run): export the checkpoint's generator.
+        export(&trainer, args)?;
+    }
     println!(
         "wrote {} ({} epochs), {}",
         args.out.display(),

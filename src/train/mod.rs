@@ -367,7 +367,20 @@ impl Trainer {
     /// Writes the generator alone, under its PyTorch names (loads into PyTorch and into
     /// [`Generator::load`]); fp16 halves the size.
     pub fn save_generator(&self, path: &Path, fp16: bool) -> Result<()> {
-        let tensors = state_dict(&self.generator.valid(), &GeneratorNames)?;
+        let mut tensors = state_dict(&self.generator.valid(), &GeneratorNames)?;
+        // PyTorch's strict `load_state_dict` also wants each BatchNorm's step counter.
+        let counters: Vec<_> = tensors
+            .iter()
+            .filter_map(|(n, _, _)| n.strip_suffix(".running_mean"))
+            .map(|bn| {
+                (
+                    format!("{bn}.num_batches_tracked"),
+                    Vec::new(),
+                    vec![self.adam_g.step as f32],
+                )
+            })
+            .collect();
+        tensors.extend(counters);
         let mut metadata = HashMap::new();
         metadata.insert(META_MODEL.to_string(), GENERATOR_FAMILY.to_string());
         metadata.insert(

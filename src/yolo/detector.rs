@@ -80,13 +80,7 @@ impl Detector {
     /// Letterboxes an image and runs the network: the decoded rows before NMS.
     pub fn predict(&self, image: &RgbImage) -> Result<(Vec<f32>, LetterboxInfo)> {
         let (boxed, info) = self.config.letterbox.apply(image)?;
-        if !boxed.width().is_multiple_of(32) || !boxed.height().is_multiple_of(32) {
-            return Err(Error::InvalidInput(format!(
-                "letterbox produced {}x{}, not multiples of 32: use a size that is",
-                boxed.width(),
-                boxed.height()
-            )));
-        }
+        // The network refuses sides that are not multiples of 32 (a fixed size that is not).
         let x = image_to_tensor(&boxed, &self.device);
         let rows = self
             .model

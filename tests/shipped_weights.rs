@@ -1,0 +1,120 @@
+//! The trained dehazing generators in weights/: they load, and score as weights/README.md and
+//! the README's table say (checked on the held-out frames when ../shared is beside the clone).
+
+mod common;
+
+use std::path::PathBuf;
+
+use common::*;
+use serde::Deserialize;
+use usv_vision::dehaze::{Dehaze, GanDehazer};
+use usv_vision::device::select_device;
+use usv_vision::imageio::load_rgb;
+use usv_vision::metrics::{SsimWindow, mse, psnr, ssim};
+
+const CONDITIONS: [(&str, &str); 2] = [("fog", "Foggy"), ("sand", "Sand_Storm")];
+
+fn shipped(name: &str) -> PathBuf {
+    root().join(format!("weights/dehaze-{name}.safetensors"))
+}
+
+#[test]
+fn shipped_generators_load_and_dehaze() {
+    let device = select_device("cpu").unwrap();
+    let frame = load_rgb(fixture("yolo/images/giraffe.png")).unwrap();
+    for (name, _) in CONDITIONS {
+        let bytes = std::fs::metadata(shipped(name)).unwrap().len();
+        assert!(bytes <= 60 * 1000 * 1000, "{name}: {bytes} bytes");
+        let gan = GanDehazer::load(shipped(name), &device).unwrap();
+        let out = gan.dehaze(&frame).unwrap();
+        assert_eq!(out.dimensions(), frame.dimensions());
+        let first = out.get_pixel(0, 0).0;
+        assert!(
+            out.pixels().any(|p| p.0 != first),
+            "{name}: a constant image"
+        );
+    }
+}
+
+#[derive(Deserialize)]
+struct Eval {
+    frames: Vec<FrameScore>,
+}
+
+#[derive(Deserialize)]
+struct FrameScore {
+    index: u32,
+    psnr: f64,
+    ssim: f64,
+    mse: f64,
+}
+
+#[test]
+fn shipped_generators_score_as_recorded_on_held_out_frames() {
+    let data = root().join("../shared/data/usv_dataset_train");
+    if !data.exists() {
+        assert!(
+            std::env::var("USV_REQUIRE_SHARED").as_deref() != Ok("1"),
+            "USV_REQUIRE_SHARED=1 but {} is missing",
+            data.display()
+        );
+        eprintln!(
+            "skipping: {} is not beside this clone (the paper's data is not shipped)",
+            data.display()
+        );
+        return;
+    }
+    let device = select_device("cpu").unwrap();
+    for (name, dir) in CONDITIONS {
+        let recorded: Eval = serde_json::from_str(
+            &std::fs::read_to_string(root().join(format!("weights/eval/{name}-gan.json"))).unwrap(),
+        )
+        .unwrap();
+        let gan = GanDehazer::load(shipped(name), &device).unwrap();
+        // Every sixth held-out frame: a spot check of the recorded table, not a re-run of it.
+        for want in recorded.frames.iter().step_by(6) {
+            let clear =
+                load_rgb(data.join(format!("{dir}/Clear/{}_indoor_GT.jpg", want.index))).unwrap();
+            let hazy =
+                load_rgb(data.join(format!("{dir}/Hazed/{}_indoor_hazy.jpg", want.index))).unwrap();
+            let out = gan.dehaze(&hazy).unwrap();
+            let got = [
+                psnr(&out, &clear).unwrap(),
+                ssim(&out, &clear, SsimWindow::Uniform7).unwrap(),
+                mse(&out, &clear).unwrap(),
+            ];
+            eprintln!(
+                "{name} frame {}: PSNR {:.3} SSIM {:.4} MSE {:.2}",
+                want.index, got[0], got[1], got[2]
+            );
+            assert!(
+                (got[0] - want.psnr).abs() < 0.05,
+                "{name} {}: PSNR {} vs {}",
+                want.index,
+                got[0],
+                want.psnr
+            );
+            assert!(
+                (got[1] - want.ssim).abs() < 2e-3,
+                "{name} {}: SSIM {} vs {}",
+                want.index,
+                got[1],
+                want.ssim
+            );
+            assert!(
+                (got[2] - want.mse).abs() < 0.01 * want.mse,
+                "{name} {}: MSE {} vs {}",
+                want.index,
+                got[2],
+                want.mse
+            );
+            let hazy_psnr = psnr(&hazy, &clear).unwrap();
+            assert!(
+                got[0] > hazy_psnr,
+                "{name} {}: the GAN ({}) does not beat the hazy frame ({hazy_psnr})",
+                want.index,
+                got[0]
+            );
+        }
+    }
+}
