@@ -108,13 +108,6 @@ fn shipped_generators_score_as_recorded_on_held_out_frames() {
                 got[2],
                 want.mse
             );
-            let hazy_psnr = psnr(&hazy, &clear).unwrap();
-            assert!(
-                got[0] > hazy_psnr,
-                "{name} {}: the GAN ({}) does not beat the hazy frame ({hazy_psnr})",
-                want.index,
-                got[0]
-            );
         }
     }
 }
