@@ -23,6 +23,27 @@ pub struct Vgg16Relu31 {
     pub pool: MaxPool2d,
 }
 
+impl Vgg16Relu31 {
+    /// The layers, freshly initialised (their weights come from a file).
+    pub fn new(device: &Device) -> Self {
+        let conv = |c_in, c_out| {
+            Conv2dConfig::new([c_in, c_out], [3, 3])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(device)
+        };
+        Vgg16Relu31 {
+            convs: vec![
+                conv(3, 64),
+                conv(64, 64),
+                conv(64, 128),
+                conv(128, 128),
+                conv(128, 256),
+            ],
+            pool: MaxPool2dConfig::new([2, 2]).init(),
+        }
+    }
+}
+
 struct VggNames;
 
 impl TorchNames for VggNames {
@@ -60,21 +81,7 @@ pub struct Perceptual {
 impl Perceptual {
     /// Loads VGG-16 feature weights onto `device` (the training device).
     pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
-        let conv = |c_in, c_out| {
-            Conv2dConfig::new([c_in, c_out], [3, 3])
-                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-                .init(device)
-        };
-        let vgg = Vgg16Relu31 {
-            convs: vec![
-                conv(3, 64),
-                conv(64, 64),
-                conv(64, 128),
-                conv(128, 128),
-                conv(128, 256),
-            ],
-            pool: MaxPool2dConfig::new([2, 2]).init(),
-        };
+        let vgg = Vgg16Relu31::new(device);
         let vgg = WeightsFile::open(path)?
             .load_into(vgg, &VggNames, device)?
             .no_grad();
@@ -115,17 +122,7 @@ mod tests {
     #[test]
     fn perceptual_loss_loads_torchvision_names_and_trains() {
         let device = Device::flex().autodiff();
-        let conv = |c_in, c_out| Conv2dConfig::new([c_in, c_out], [3, 3]).init(&device);
-        let shape = Vgg16Relu31 {
-            convs: vec![
-                conv(3, 64),
-                conv(64, 64),
-                conv(64, 128),
-                conv(128, 128),
-                conv(128, 256),
-            ],
-            pool: MaxPool2dConfig::new([2, 2]).init(),
-        };
+        let shape = Vgg16Relu31::new(&device);
         let mut tensors = seeded::state_dict(&shape, &VggNames);
         let names: Vec<&str> = tensors.iter().map(|t| t.0.as_str()).collect();
         assert!(
