@@ -12,6 +12,7 @@ use clap::{Parser, ValueEnum};
 use image::RgbImage;
 use usv_vision::dehaze::{DarkChannelPrior, Dehaze, GanDehazer, ResizeMode};
 use usv_vision::device::select_device;
+use usv_vision::error::exit_with;
 use usv_vision::fsutil::{output_paths, write_png};
 use usv_vision::imageio::load_rgb;
 use usv_vision::progress::files_bar;
@@ -98,11 +99,5 @@ fn run(args: &Args) -> Result<()> {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    match run(&args) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("dehaze: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    exit_with("dehaze", run(&args))
 }

@@ -13,6 +13,7 @@ use clap::Parser;
 use serde::Serialize;
 use usv_vision::annotate::draw_detections;
 use usv_vision::device::select_device;
+use usv_vision::error::exit_with;
 use usv_vision::fsutil::{output_paths, write_atomic, write_png};
 use usv_vision::imageio::load_rgb;
 use usv_vision::progress::files_bar;
@@ -134,11 +135,5 @@ fn path_str(p: &Path) -> &str {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    match run(&args) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("detect: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    exit_with("detect", run(&args))
 }

@@ -15,6 +15,7 @@ use serde::Serialize;
 use usv_vision::annotate::{draw_detections, draw_text};
 use usv_vision::dehaze::{DarkChannelPrior, Dehaze, GanDehazer, ResizeMode};
 use usv_vision::device::select_device;
+use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::metrics::{SsimWindow, mse, psnr, ssim};
 use usv_vision::progress::files_bar;
@@ -239,11 +240,5 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    match run(&Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("evaluate: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    exit_with("evaluate", run(&Args::parse()))
 }

@@ -12,6 +12,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use usv_vision::Result;
+use usv_vision::error::exit_with;
 use usv_vision::fsutil::{output_paths, write_png};
 use usv_vision::haze::{Depth, HazeConfig, Weather, synthesize};
 use usv_vision::imageio::load_rgb;
@@ -67,11 +68,5 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    match run(&Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("synth_haze: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    exit_with("synth_haze", run(&Args::parse()))
 }

@@ -11,7 +11,10 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+
 use std::time::Instant;
+use usv_vision::error::exit_with;
+use usv_vision::error::exit_with;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -190,11 +193,5 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    match run(&Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("train_dehazer: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    exit_with("train_dehazer", run(&Args::parse()))
 }

@@ -20,6 +20,21 @@ pub const META_CONFIG: &str = "usv_vision.config";
 /// Metadata key holding the class names as a JSON list.
 pub const META_NAMES: &str = "usv_vision.names";
 
+/// The `enter_module` / `exit_module` pair of a burn visitor or mapper that keeps the module
+/// path in a `path: Vec<String>` field (how PyTorch names are found).
+macro_rules! track_path {
+    () => {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+    };
+}
+pub(crate) use track_path;
+
 /// One tensor of a state_dict: PyTorch name, shape, values (row-major f32).
 pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
 
@@ -217,13 +232,7 @@ struct Loader<'a, N: TorchNames> {
 }
 
 impl<N: TorchNames> ModuleMapper for Loader<'_, N> {
-    fn enter_module(&mut self, name: &str, _container_type: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _name: &str, _container_type: &str) {
-        self.path.pop();
-    }
+    track_path!();
 
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         if self.error.is_some() {
@@ -269,13 +278,7 @@ struct CountParams<F: Fn(&str) -> bool> {
 }
 
 impl<F: Fn(&str) -> bool> burn::module::ModuleVisitor for CountParams<F> {
-    fn enter_module(&mut self, name: &str, _container_type: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _name: &str, _container_type: &str) {
-        self.path.pop();
-    }
+    track_path!();
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         if (self.keep)(self.path.last().map(String::as_str).unwrap_or("")) {
@@ -375,13 +378,7 @@ struct Collect<'a, N: TorchNames> {
 }
 
 impl<N: TorchNames> burn::module::ModuleVisitor for Collect<'_, N> {
-    fn enter_module(&mut self, name: &str, _container_type: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _name: &str, _container_type: &str) {
-        self.path.pop();
-    }
+    track_path!();
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let name = torch_name_of(&self.path, self.names);
