@@ -11,14 +11,12 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-
 use std::time::Instant;
-use usv_vision::error::exit_with;
-use usv_vision::error::exit_with;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use usv_vision::device::select_device;
+use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::train::perceptual::Perceptual;
