@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use burn::module::{Module, ModuleMapper, Param};
 use burn::tensor::{Device, Tensor, TensorData};
+use safetensors::tensor::TensorInfo;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{Error, Result};
@@ -56,6 +57,10 @@ pub struct WeightsFile {
     path: PathBuf,
     bytes: Vec<u8>,
     metadata: HashMap<String, String>,
+    /// The header, parsed once: every lookup reads it instead of re-parsing the JSON.
+    index: HashMap<String, TensorInfo>,
+    /// Where the tensor data begins (after the 8-byte length and the header).
+    data_start: usize,
 }
 
 impl std::fmt::Debug for WeightsFile {
@@ -83,15 +88,23 @@ impl WeightsFile {
             path: path.clone(),
             reason,
         };
-        let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
+        let (header_len, meta) =
+            SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
         // `deserialize` checks every tensor's offsets against the buffer, so a truncated file
         // fails here rather than on first use.
         SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
         let metadata = meta.metadata().clone().unwrap_or_default();
+        let index = meta
+            .tensors()
+            .into_iter()
+            .map(|(name, info)| (name, info.clone()))
+            .collect();
         Ok(WeightsFile {
             path,
             bytes,
             metadata,
+            index,
+            data_start: 8 + header_len,
         })
     }
 
@@ -105,36 +118,28 @@ impl WeightsFile {
         self.metadata.get(key).map(String::as_str)
     }
 
-    fn tensors(&self) -> SafeTensors<'_> {
-        SafeTensors::deserialize(&self.bytes).expect("validated when the file was opened")
-    }
-
     /// Every tensor name in the file, sorted.
     pub fn names(&self) -> Vec<String> {
-        let mut names: Vec<String> = self
-            .tensors()
-            .names()
-            .into_iter()
-            .map(String::from)
-            .collect();
+        let mut names: Vec<String> = self.index.keys().cloned().collect();
         names.sort();
         names
     }
 
     /// The shape of a tensor, if the file has it.
     pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
-        self.tensors().tensor(name).ok().map(|t| t.shape().to_vec())
+        self.index.get(name).map(|info| info.shape.clone())
     }
 
     /// A tensor's values as f32 (F16, BF16, F32 and F64 are accepted and cast).
     pub fn read_f32(&self, name: &str) -> Result<(Vec<f32>, Vec<usize>)> {
-        let tensors = self.tensors();
-        let view = tensors.tensor(name).map_err(|_| Error::MissingTensors {
+        let info = self.index.get(name).ok_or_else(|| Error::MissingTensors {
             path: self.path.clone(),
             tensors: vec![name.to_string()],
         })?;
-        let data = view.data();
-        let values = match view.dtype() {
+        let (start, end) = info.data_offsets;
+        // In bounds: `deserialize` checked every offset when the file was opened.
+        let data = &self.bytes[self.data_start + start..self.data_start + end];
+        let values = match info.dtype {
             Dtype::F32 => data
                 .chunks_exact(4)
                 .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
@@ -159,7 +164,7 @@ impl WeightsFile {
                 });
             }
         };
-        Ok((values, view.shape().to_vec()))
+        Ok((values, info.shape.clone()))
     }
 
     /// Loads every float parameter of `module` from this file, under the names `names` gives.
