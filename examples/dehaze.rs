@@ -9,8 +9,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, ValueEnum};
-use image::RgbImage;
-use usv_vision::dehaze::{DarkChannelPrior, Dehaze, GanDehazer, ResizeMode};
+use usv_vision::annotate::hstack;
+use usv_vision::dehaze::{DehazeMethod, Dehazer, ResizeMode};
 use usv_vision::device::select_device;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{output_paths, write_png};
@@ -52,26 +52,25 @@ struct Args {
     images: Vec<PathBuf>,
 }
 
-fn side_by_side(a: &RgbImage, b: &RgbImage) -> RgbImage {
-    let mut out = RgbImage::new(a.width() + b.width(), a.height().max(b.height()));
-    image::imageops::replace(&mut out, a, 0, 0);
-    image::imageops::replace(&mut out, b, a.width() as i64, 0);
-    out
-}
-
 fn run(args: &Args) -> Result<()> {
-    let dehazer: Box<dyn Dehaze> = match args.method {
-        Method::Dcp => Box::new(DarkChannelPrior::default()),
-        Method::Gan => {
-            let weights = args.weights.as_ref().ok_or_else(|| {
-                Error::InvalidInput("--method gan needs --weights GENERATOR.safetensors".into())
-            })?;
-            let device = select_device(&args.device)?;
-            let mut gan = GanDehazer::load(weights, &device)?;
-            gan.mode = args.resize_mode.parse::<ResizeMode>()?;
-            Box::new(gan)
-        }
+    let method = match args.method {
+        Method::Dcp => DehazeMethod::Dcp,
+        Method::Gan => DehazeMethod::Gan,
     };
+    if method == DehazeMethod::Gan && args.weights.is_none() {
+        return Err(Error::InvalidInput(
+            "--method gan needs --weights GENERATOR.safetensors".into(),
+        ));
+    }
+    let mode = args.resize_mode.parse::<ResizeMode>()?;
+    let device = match method {
+        DehazeMethod::Gan => select_device(&args.device)?,
+        _ => burn::tensor::Device::flex(),
+    };
+    let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
+    if let Dehazer::Gan(gan) = &mut dehazer {
+        gan.mode = mode;
+    }
     let bar = files_bar(args.images.len());
     let outputs = output_paths(&args.output, &args.images, ".png")?;
     let compares = output_paths(&args.output, &args.images, ".compare.png")?;
@@ -79,16 +78,19 @@ fn run(args: &Args) -> Result<()> {
         bar.set_message(path.display().to_string());
         let frame = load_rgb(path)?;
         // Everything is computed before anything is written: a failed frame leaves no file.
-        let out = dehazer.dehaze(&frame).map_err(|e| match e {
-            Error::InvalidInput(reason) => Error::BadImage {
-                path: path.clone(),
-                reason,
-            },
-            other => other,
-        })?;
+        let out = dehazer
+            .apply(&frame)
+            .map(|o| o.expect("a method was chosen"))
+            .map_err(|e| match e {
+                Error::InvalidInput(reason) => Error::BadImage {
+                    path: path.clone(),
+                    reason,
+                },
+                other => other,
+            })?;
         write_png(&dest, &out)?;
         if args.side_by_side {
-            write_png(&compare_dest, &side_by_side(&frame, &out))?;
+            write_png(&compare_dest, &hstack(&[&frame, &out]))?;
         }
         bar.suspend(|| println!("{} -> {}", path.display(), dest.display()));
         bar.inc(1);

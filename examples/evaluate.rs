@@ -13,7 +13,7 @@ use clap::{Parser, ValueEnum};
 use image::RgbImage;
 use serde::Serialize;
 use usv_vision::annotate::{draw_detections, draw_text};
-use usv_vision::dehaze::{DarkChannelPrior, Dehaze, GanDehazer, ResizeMode};
+use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::select_device;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
@@ -102,19 +102,16 @@ fn run(args: &Args) -> Result<()> {
     let device = select_device(&args.device)?;
     let frames = args.frames.as_deref().map(parse_range).transpose()?;
     let data = PairedDataset::open(&args.data, None, frames.as_ref())?;
-    let dehazer: Option<Box<dyn Dehaze>> = match args.method {
-        Method::None => None,
-        Method::Dcp => Some(Box::new(DarkChannelPrior::default())),
-        Method::Gan => {
-            let w = args
-                .weights
-                .as_ref()
-                .ok_or_else(|| Error::InvalidInput("--method gan needs --weights".into()))?;
-            let mut gan = GanDehazer::load(w, &device)?;
-            gan.mode = ResizeMode::Reference;
-            Some(Box::new(gan))
-        }
+    let method = match args.method {
+        Method::None => DehazeMethod::None,
+        Method::Dcp => DehazeMethod::Dcp,
+        Method::Gan => DehazeMethod::Gan,
     };
+    if method == DehazeMethod::Gan && args.weights.is_none() {
+        return Err(Error::InvalidInput("--method gan needs --weights".into()));
+    }
+    // The GAN in the reference demo's resize mode (its default).
+    let dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
     let detector = args
         .detector
         .as_ref()
@@ -128,10 +125,9 @@ fn run(args: &Args) -> Result<()> {
     let bar = files_bar(n);
     for (i, pair) in data.pairs.iter().enumerate() {
         bar.set_message(pair.hazy_path.display().to_string());
-        let output = match &dehazer {
-            Some(d) => d.dehaze(&pair.hazy)?,
-            None => pair.hazy.clone(),
-        };
+        let output = dehazer
+            .apply(&pair.hazy)?
+            .unwrap_or_else(|| pair.hazy.clone());
         let found = match &detector {
             Some(det) => {
                 let out_boats = boats(det, &output)?;

@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run --release --example train_dehazer -- --data DIR --epochs N --size WxH [--device cpu] \
-//!     [--resume CKPT] --out OUT.safetensors
+//!     [--resume CKPT | --init G.safetensors] --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg`; `--data` may be given more
 //! than once (one generator for several conditions). Writes OUT (the generator, fp16, PyTorch
@@ -41,6 +41,9 @@ struct Args {
     /// Continue from this checkpoint.
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// Start the generator from these weights (fine-tuning) instead of a random init.
+    #[arg(long, conflicts_with = "resume")]
+    init: Option<PathBuf>,
     /// Generator weights to write.
     #[arg(long)]
     out: PathBuf,
@@ -132,7 +135,11 @@ fn run(args: &Args) -> Result<()> {
                 seed: args.seed,
                 ..TrainConfig::default()
             };
-            Trainer::new(config, perceptual, &device)?
+            let mut t = Trainer::new(config, perceptual, &device)?;
+            if let Some(init) = &args.init {
+                t.init_generator(init)?;
+            }
+            t
         }
     };
     eprintln!(

@@ -65,3 +65,29 @@ pub fn draw_detections(img: &mut RgbImage, detections: &[Detection]) {
         draw_text(img, x1 + 2, ly + 2, &label, scale, Rgb([255, 255, 255]));
     }
 }
+
+/// Places images side by side (top-aligned) on a white background.
+pub fn hstack(images: &[&RgbImage]) -> RgbImage {
+    let w = images.iter().map(|i| i.width()).sum();
+    let h = images.iter().map(|i| i.height()).max().unwrap_or(0);
+    let mut out = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let mut x = 0i64;
+    for img in images {
+        image::imageops::replace(&mut out, *img, x, 0);
+        x += img.width() as i64;
+    }
+    out
+}
+
+/// Stacks images top to bottom (left-aligned) on a white background.
+pub fn vstack(images: &[&RgbImage]) -> RgbImage {
+    let w = images.iter().map(|i| i.width()).max().unwrap_or(0);
+    let h = images.iter().map(|i| i.height()).sum();
+    let mut out = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let mut y = 0i64;
+    for img in images {
+        image::imageops::replace(&mut out, *img, 0, y);
+        y += img.height() as i64;
+    }
+    out
+}

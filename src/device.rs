@@ -23,6 +23,16 @@ impl Backend {
     /// Every backend, compiled in or not.
     pub const ALL: [Backend; 3] = [Backend::Flex, Backend::NdArray, Backend::Wgpu];
 
+    /// Every backend compiled in whose device can start here (a wgpu without an adapter is
+    /// left out), with its device: what benchmarks sweep.
+    pub fn available() -> Vec<(Backend, Device)> {
+        Backend::ALL
+            .into_iter()
+            .filter(|b| b.is_compiled())
+            .filter_map(|b| Some((b, b.device().ok()?)))
+            .collect()
+    }
+
     /// The name used on command lines.
     pub fn name(self) -> &'static str {
         match self {

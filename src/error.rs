@@ -89,6 +89,21 @@ pub enum Error {
         /// Why it cannot be used.
         reason: String,
     },
+    /// An input above a configured size limit, refused before anything is allocated for it.
+    #[error("{what}: {found} {unit}, above the limit of {limit}")]
+    TooLarge {
+        /// What was too large (and where).
+        what: String,
+        /// Its size.
+        found: u64,
+        /// The limit.
+        limit: u64,
+        /// The unit of both.
+        unit: &'static str,
+    },
+    /// A controller was stepped with a time step that is zero, negative or not finite.
+    #[error("time step {0} s: it must be positive and finite")]
+    BadTimeStep(f32),
     /// A tensor could not be read back from the device.
     #[error("reading a tensor back from the device failed: {0}")]
     Readback(String),

@@ -8,6 +8,7 @@
 use image::RgbImage;
 
 use crate::error::{Error, Result};
+use crate::rng::hash01;
 
 /// Koschmieder's constant: contrast falls to 2 % at the visibility distance.
 pub const KOSCHMIEDER: f32 = 3.912;
@@ -99,15 +100,6 @@ pub struct Hazed {
     pub image: RgbImage,
     /// Transmission per pixel, row-major.
     pub transmission: Vec<f32>,
-}
-
-fn hash01(seed: u64, x: u64, y: u64) -> f32 {
-    let mut v =
-        seed ^ x.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ y.wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
-    v = (v ^ (v >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    v = (v ^ (v >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    v ^= v >> 31;
-    (v >> 40) as f32 / (1u64 << 24) as f32
 }
 
 /// Smooth value noise in [-1, 1]: bilinear between seeded lattice values `cell` px apart,

@@ -6,6 +6,7 @@ use std::path::Path;
 use image::{DynamicImage, RgbImage};
 
 use crate::error::{Error, Result};
+use crate::limits::{MAX_IMAGE_PIXELS, check_pixels};
 
 /// Converts any decoded image to 8-bit RGB the way `cv2.imread(path, IMREAD_COLOR)` does:
 /// grey is replicated, alpha is dropped (not composited), 16-bit samples keep their high byte.
@@ -28,20 +29,59 @@ pub fn to_rgb8(image: DynamicImage) -> RgbImage {
     }
 }
 
-/// Reads an image file as 8-bit RGB; an undecodable or empty image is an error naming it.
+/// Reads an image file as 8-bit RGB; an undecodable or empty image is an error naming it, and
+/// so is one above [`MAX_IMAGE_PIXELS`] (refused from its header, before decoding).
 pub fn load_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
+    load_rgb_with_limit(path, MAX_IMAGE_PIXELS)
+}
+
+/// [`load_rgb`] with a pixel limit of its own.
+pub fn load_rgb_with_limit(path: impl AsRef<Path>, max_pixels: u64) -> Result<RgbImage> {
     let path = path.as_ref();
-    let bad = |reason: String| Error::BadImage {
-        path: path.to_path_buf(),
-        reason,
-    };
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_rgb(&bytes, max_pixels).map_err(|e| match e {
+        Error::InvalidInput(reason) => Error::BadImage {
+            path: path.to_path_buf(),
+            reason,
+        },
+        Error::TooLarge {
+            what: _,
+            found,
+            limit,
+            unit,
+        } => Error::TooLarge {
+            what: path.display().to_string(),
+            found,
+            limit,
+            unit,
+        },
+        other => other,
+    })
+}
+
+/// Decodes an encoded image (PNG, JPEG, ...) held in memory to 8-bit RGB; one above
+/// `max_pixels` is refused from its header, before decoding, and the decoder's allocations
+/// are bounded too.
+pub fn decode_rgb(bytes: &[u8], max_pixels: u64) -> Result<RgbImage> {
+    let bad = |reason: String| Error::InvalidInput(reason);
     if bytes.is_empty() {
         return Err(bad("the file is empty".into()));
     }
-    let image = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| bad(e.to_string()))?
+    let reader = || {
+        image::ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| bad(e.to_string()))
+    };
+    let (w, h) = reader()?
+        .into_dimensions()
+        .map_err(|e| bad(format!("cannot decode: {e}")))?;
+    check_pixels("image", w as u64, h as u64, max_pixels)?;
+    let mut reader = reader()?;
+    let mut limits = image::Limits::default();
+    // 16-bit RGBA is the widest sample layout: 8 bytes a pixel.
+    limits.max_alloc = Some(max_pixels.saturating_mul(8).max(1 << 20));
+    reader.limits(limits);
+    let image = reader
         .decode()
         .map_err(|e| bad(format!("cannot decode: {e}")))?;
     if image.width() == 0 || image.height() == 0 {

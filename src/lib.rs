@@ -4,7 +4,9 @@
 //! et al., "Vision-Based Autonomous Navigation for Unmanned Surface Vessel in Extreme Marine
 //! Conditions": the paper's dehazing GAN ([`dehaze`], exact to a PyTorch reference) with a
 //! Dark Channel Prior baseline, haze synthesis ([`haze`]) and the field's image metrics
-//! ([`metrics`]), and YOLOv5 detection of the target vessel ([`yolo`], exact to ultralytics).
+//! ([`metrics`]), YOLOv5 detection of the target vessel ([`yolo`], exact to ultralytics), the
+//! visual servo that steers to it ([`servo`], wired by [`pipeline`]) and a closed-loop
+//! simulator of the MBZIRC scene to prove the whole chain ([`sim`]).
 //!
 //! Models are burn modules that load PyTorch weights saved as safetensors under their
 //! PyTorch names; the backend is picked at run time with [`device::select_device`].
@@ -26,13 +28,19 @@ pub mod dehaze;
 pub mod device;
 pub mod error;
 pub mod fsutil;
+pub mod fuzz;
 pub mod haze;
 pub mod imageio;
+pub mod limits;
 pub mod metrics;
 pub mod ops;
+pub mod pipeline;
 pub mod plot;
 pub mod progress;
 pub mod resize;
+pub mod rng;
+pub mod servo;
+pub mod sim;
 pub mod train;
 pub mod weights;
 pub mod yolo;

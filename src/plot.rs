@@ -33,6 +33,22 @@ pub fn line_plot(
     width: u32,
     height: u32,
 ) -> RgbImage {
+    plot(title, x_label, series, width, height, false)
+}
+
+/// Plots `(east, north)` paths in metres with equal scales on both axes: a top view.
+pub fn top_view(title: &str, series: &[Series], width: u32, height: u32) -> RgbImage {
+    plot(title, "east (m)", series, width, height, true)
+}
+
+fn plot(
+    title: &str,
+    x_label: &str,
+    series: &[Series],
+    width: u32,
+    height: u32,
+    equal_aspect: bool,
+) -> RgbImage {
     let mut img = RgbImage::from_pixel(width, height, Rgb([255, 255, 255]));
     let (left, right, top, bottom) = (70.0, width as f64 - 20.0, 40.0, height as f64 - 40.0);
     let finite = |v: &f64| v.is_finite();
@@ -59,6 +75,15 @@ pub fn line_plot(
         (ymin, ymax)
     } else {
         (ymin.min(0.0), ymin.max(0.0) + 1.0)
+    };
+    let (xmin, xmax, ymin, ymax) = if equal_aspect {
+        // Widen the narrower range so a metre is as long across as up.
+        let per_px = ((xmax - xmin) / (right - left)).max((ymax - ymin) / (bottom - top));
+        let (xc, yc) = ((xmin + xmax) / 2.0, (ymin + ymax) / 2.0);
+        let (hx, hy) = (per_px * (right - left) / 2.0, per_px * (bottom - top) / 2.0);
+        (xc - hx, xc + hx, yc - hy, yc + hy)
+    } else {
+        (xmin, xmax, ymin, ymax)
     };
     let axis = Rgb([0, 0, 0]);
     line(&mut img, (left, bottom), (right, bottom), axis);

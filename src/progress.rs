@@ -12,3 +12,11 @@ pub fn files_bar(n: usize) -> ProgressBar {
             .expect("valid template"),
     )
 }
+
+/// A bar over simulated seconds, with the run's state in its message.
+pub fn sim_bar(max_s: f32) -> ProgressBar {
+    ProgressBar::new(max_s.ceil().max(1.0) as u64).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} sim s, {elapsed} elapsed {msg}")
+            .expect("valid template"),
+    )
+}

@@ -76,7 +76,24 @@ impl std::fmt::Debug for WeightsFile {
 impl WeightsFile {
     /// Reads and validates a safetensors file.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        Self::open_with_limit(path, crate::limits::MAX_WEIGHTS_BYTES)
+    }
+
+    /// Reads and validates a safetensors file of at most `max_bytes`: a larger file is refused
+    /// before it is read.
+    pub fn open_with_limit(path: impl AsRef<Path>, max_bytes: u64) -> Result<Self> {
         let path = path.as_ref();
+        let len = std::fs::metadata(path)
+            .map_err(|e| Error::io(path, e))?
+            .len();
+        if len > max_bytes {
+            return Err(Error::TooLarge {
+                what: format!("weights file {}", path.display()),
+                found: len,
+                limit: max_bytes,
+                unit: "bytes",
+            });
+        }
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         Self::from_bytes(path, bytes)
     }
@@ -123,6 +140,14 @@ impl WeightsFile {
         let mut names: Vec<String> = self.index.keys().cloned().collect();
         names.sort();
         names
+    }
+
+    /// How many values all tensors together hold.
+    pub fn total_elements(&self) -> u64 {
+        self.index
+            .values()
+            .map(|info| info.shape.iter().map(|&d| d as u64).product::<u64>())
+            .sum()
     }
 
     /// The shape of a tensor, if the file has it.

@@ -24,6 +24,8 @@ pub struct DcpConfig {
     pub radius: usize,
     /// Guided-filter regularisation on a [0, 1] grey guide (1e-4).
     pub eps: f32,
+    /// Largest frame accepted, pixels ([`crate::limits::MAX_IMAGE_PIXELS`]).
+    pub max_pixels: u64,
 }
 
 impl Default for DcpConfig {
@@ -35,6 +37,7 @@ impl Default for DcpConfig {
             airlight_fraction: 0.001,
             radius: 60,
             eps: 1e-4,
+            max_pixels: crate::limits::MAX_IMAGE_PIXELS,
         }
     }
 }
@@ -152,6 +155,7 @@ impl DarkChannelPrior {
         if w == 0 || h == 0 {
             return Err(Error::InvalidInput("frame has no pixels".into()));
         }
+        crate::limits::check_pixels("frame", w as u64, h as u64, c.max_pixels)?;
         let img: Vec<f32> = frame.as_raw().iter().map(|&v| v as f32 / 255.0).collect();
         let r = c.patch / 2;
         let min_rgb = |scale: [f32; 3]| -> Vec<f32> {

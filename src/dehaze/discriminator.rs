@@ -183,8 +183,16 @@ impl Discriminator {
         config: &DiscriminatorConfig,
         device: &Device,
     ) -> Result<Self> {
-        let file = WeightsFile::open(path)?;
-        check_dehaze_family(&file, DISCRIMINATOR_FAMILY)?;
+        Self::load_file(&WeightsFile::open(path)?, config, device)
+    }
+
+    /// Fills a new discriminator from an opened file.
+    pub fn load_file(
+        file: &WeightsFile,
+        config: &DiscriminatorConfig,
+        device: &Device,
+    ) -> Result<Self> {
+        check_dehaze_family(file, DISCRIMINATOR_FAMILY)?;
         file.load_into(config.init(device)?, &DiscriminatorNames, device)
     }
 }

@@ -61,6 +61,8 @@ pub struct GanDehazer {
     device: Device,
     /// Frame-size handling.
     pub mode: ResizeMode,
+    /// Largest frame accepted, pixels ([`crate::limits::MAX_GAN_PIXELS`] by default).
+    pub max_pixels: u64,
 }
 
 /// Refuses files of another family with a message that says what the file is.
@@ -160,6 +162,7 @@ impl GanDehazer {
             generator,
             device: device.clone(),
             mode: ResizeMode::default(),
+            max_pixels: crate::limits::MAX_GAN_PIXELS,
         }
     }
 
@@ -173,6 +176,13 @@ impl GanDehazer {
         if w < MIN_SIDE as usize || h < MIN_SIDE as usize {
             return Err(Error::InvalidInput(format!(
                 "frame {w}x{h} is smaller than {MIN_SIDE} px on a side: the generator downsamples by 32"
+            )));
+        }
+        crate::limits::check_pixels("frame", w as u64, h as u64, self.max_pixels)?;
+        if data.len() != w * h * 3 {
+            return Err(Error::InvalidInput(format!(
+                "{} values for a {w}x{h} RGB frame",
+                data.len()
             )));
         }
         let run = |data: &[f32], size: (usize, usize)| {
@@ -205,6 +215,88 @@ impl Dehaze for GanDehazer {
         let (w, h) = (frame.width(), frame.height());
         let y = self.dehaze_unit(&to_unit_range(frame), (w as usize, h as usize))?;
         Ok(from_unit_range(&y, w, h))
+    }
+}
+
+/// Which dehazer runs before detection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DehazeMethod {
+    /// None: the camera frame goes to the detector as it is.
+    None,
+    /// The Dark Channel Prior (no weights).
+    Dcp,
+    /// The paper's GAN generator (needs weights).
+    Gan,
+}
+
+impl std::str::FromStr for DehazeMethod {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "none" => Ok(DehazeMethod::None),
+            "dcp" => Ok(DehazeMethod::Dcp),
+            "gan" => Ok(DehazeMethod::Gan),
+            _ => Err(Error::InvalidInput(format!(
+                "unknown dehazer `{s}`; expected none, dcp or gan"
+            ))),
+        }
+    }
+}
+
+impl DehazeMethod {
+    /// `none`, `dcp` or `gan`.
+    pub fn name(self) -> &'static str {
+        match self {
+            DehazeMethod::None => "none",
+            DehazeMethod::Dcp => "dcp",
+            DehazeMethod::Gan => "gan",
+        }
+    }
+}
+
+/// A dehazer chosen at run time.
+#[derive(Debug)]
+pub enum Dehazer {
+    /// Pass frames through.
+    None,
+    /// Dark Channel Prior.
+    Dcp(DarkChannelPrior),
+    /// The GAN (boxed: it is large).
+    Gan(Box<GanDehazer>),
+}
+
+impl Dehazer {
+    /// Builds the dehazer of a method; `weights` is the generator for [`DehazeMethod::Gan`].
+    pub fn load(method: DehazeMethod, weights: Option<&Path>, device: &Device) -> Result<Self> {
+        Ok(match method {
+            DehazeMethod::None => Dehazer::None,
+            DehazeMethod::Dcp => Dehazer::Dcp(DarkChannelPrior::default()),
+            DehazeMethod::Gan => {
+                let w = weights.ok_or_else(|| {
+                    Error::InvalidInput("the gan dehazer needs generator weights".into())
+                })?;
+                Dehazer::Gan(Box::new(GanDehazer::load(w, device)?))
+            }
+        })
+    }
+
+    /// Which method this is.
+    pub fn method(&self) -> DehazeMethod {
+        match self {
+            Dehazer::None => DehazeMethod::None,
+            Dehazer::Dcp(_) => DehazeMethod::Dcp,
+            Dehazer::Gan(_) => DehazeMethod::Gan,
+        }
+    }
+
+    /// The dehazed frame, or `None` when this is [`Dehazer::None`] (use the input).
+    pub fn apply(&self, frame: &RgbImage) -> Result<Option<RgbImage>> {
+        match self {
+            Dehazer::None => Ok(None),
+            Dehazer::Dcp(d) => d.dehaze(frame).map(Some),
+            Dehazer::Gan(g) => g.dehaze(frame).map(Some),
+        }
     }
 }
 

@@ -26,6 +26,7 @@ use crate::dehaze::{
 };
 use crate::error::{Error, Result};
 use crate::resize::resize_bicubic_f32;
+pub use crate::rng::Rng;
 use crate::weights::{META_MODEL, Prefixed, WeightsFile, state_dict, write_safetensors};
 use adam::{Adam, AdamConfig};
 use data::PairedDataset;
@@ -114,36 +115,6 @@ pub struct StepLosses {
     pub mse: f32,
     /// Adversarial term.
     pub adv: f32,
-}
-
-/// A tiny deterministic generator (splitmix64) for sampling, rotations and the pool.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
-
-impl Rng {
-    /// Seeded.
-    pub fn new(seed: u64) -> Self {
-        Rng(seed ^ 0x853C_49E6_748F_EA9B)
-    }
-
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `0..n`.
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.next_u64() % n.max(1) as u64) as usize
-    }
-
-    /// Uniform in [0, 1).
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
 }
 
 /// pix2pix's image pool: once full, half the time the discriminator sees an older fake.
@@ -256,6 +227,14 @@ impl Trainer {
             history: Vec::new(),
             config,
         })
+    }
+
+    /// Starts the generator from trained weights (fine-tuning) instead of its random init.
+    pub fn init_generator(&mut self, path: &Path) -> Result<()> {
+        let file = WeightsFile::open(path)?;
+        crate::dehaze::check_dehaze_family(&file, GENERATOR_FAMILY)?;
+        self.generator = file.load_into(self.generator.clone(), &GeneratorNames, &self.device)?;
+        Ok(())
     }
 
     /// Resumes from a checkpoint written by [`Trainer::save_checkpoint`].

@@ -42,6 +42,22 @@ pub struct BackboneFeatures {
 }
 
 impl Backbone {
+    /// Folds every norm (see [`Conv::fuse`]).
+    pub fn fuse(self) -> Self {
+        Backbone {
+            stem: self.stem.fuse(),
+            down1: self.down1.fuse(),
+            stage1: self.stage1.fuse(),
+            down2: self.down2.fuse(),
+            stage2: self.stage2.fuse(),
+            down3: self.down3.fuse(),
+            stage3: self.stage3.fuse(),
+            down4: self.down4.fuse(),
+            stage4: self.stage4.fuse(),
+            sppf: self.sppf.fuse(),
+        }
+    }
+
     /// Builds the backbone a config describes, with freshly initialised weights.
     pub fn init(cfg: &Yolov5Config, device: &Device) -> Self {
         let ch = |c| cfg.channels(c);

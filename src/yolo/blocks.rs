@@ -2,7 +2,7 @@
 //! with the field names of the ultralytics modules so weights load under their PyTorch names.
 
 use burn::config::Config;
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
@@ -43,6 +43,7 @@ impl ConvConfig {
             bn: BatchNormConfig::new(self.c_out)
                 .with_epsilon(BN_EPS)
                 .init(device),
+            fused: false,
         }
     }
 }
@@ -54,12 +55,37 @@ pub struct Conv {
     pub conv: Conv2d,
     /// The batch norm (`*.bn.*`).
     pub bn: BatchNorm,
+    /// The norm is folded into `conv` (see [`Conv::fuse`]): `bn` is skipped.
+    pub fused: bool,
 }
 
 impl Conv {
-    /// `silu(bn(conv(x)))`.
+    /// `silu(bn(conv(x)))`, or `silu(conv(x))` once fused.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        silu(self.bn.forward(self.conv.forward(x)))
+        let y = self.conv.forward(x);
+        silu(if self.fused { y } else { self.bn.forward(y) })
+    }
+
+    /// Folds the (inference-mode) batch norm into the convolution, as ultralytics'
+    /// `fuse_conv_and_bn` does: `w' = w * s`, `b' = beta - mean * s` with
+    /// `s = gamma / sqrt(var + eps)`. One pass over the activations fewer per layer; for
+    /// inference only (the weights no longer match the checkpoint's names).
+    pub fn fuse(mut self) -> Self {
+        if self.fused {
+            return self;
+        }
+        let bn = &self.bn;
+        let scale = bn.gamma.val() / (bn.running_var.value() + bn.epsilon).sqrt();
+        let c = scale.dims()[0];
+        let weight = self.conv.weight.val() * scale.clone().reshape([c, 1, 1, 1]);
+        let mut bias = bn.beta.val() - bn.running_mean.value() * scale;
+        if let Some(b) = &self.conv.bias {
+            bias = bias + b.val();
+        }
+        self.conv.weight = Param::from_tensor(weight);
+        self.conv.bias = Some(Param::from_tensor(bias));
+        self.fused = true;
+        self
     }
 }
 
@@ -104,6 +130,15 @@ pub struct Bottleneck {
 }
 
 impl Bottleneck {
+    /// Folds the norms of both convolutions.
+    pub fn fuse(self) -> Self {
+        Bottleneck {
+            cv1: self.cv1.fuse(),
+            cv2: self.cv2.fuse(),
+            add: self.add,
+        }
+    }
+
     /// `x + cv2(cv1(x))`, or without the `x` when there is no shortcut.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let y = self.cv2.forward(self.cv1.forward(x.clone()));
@@ -159,6 +194,16 @@ pub struct C3 {
 }
 
 impl C3 {
+    /// Folds every norm of the block.
+    pub fn fuse(self) -> Self {
+        C3 {
+            cv1: self.cv1.fuse(),
+            cv2: self.cv2.fuse(),
+            cv3: self.cv3.fuse(),
+            m: self.m.into_iter().map(Bottleneck::fuse).collect(),
+        }
+    }
+
     /// `cv3(cat(m(cv1(x)), cv2(x)))`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let bypass = self.cv2.forward(x.clone());
@@ -207,6 +252,15 @@ pub struct Sppf {
 }
 
 impl Sppf {
+    /// Folds the norms of both convolutions.
+    pub fn fuse(self) -> Self {
+        Sppf {
+            cv1: self.cv1.fuse(),
+            cv2: self.cv2.fuse(),
+            pool: self.pool,
+        }
+    }
+
     /// `cv2(cat(x, p(x), p(p(x)), p(p(p(x)))))` with `x = cv1(input)`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let x = self.cv1.forward(x);

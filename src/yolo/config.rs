@@ -112,6 +112,16 @@ impl Yolov5Config {
         Ok(())
     }
 
+    /// About how many parameters the model has (within ~10 % for n/s/m/l/x: the body scales
+    /// with `width^2` and weakly with depth, the head with the classes), known before anything
+    /// is allocated.
+    pub fn approx_params(&self) -> f64 {
+        let w = self.width_multiple;
+        let body = 46.5e6 * w * w * (0.4 + 0.6 * self.depth_multiple);
+        let head = (256.0 + 512.0 + 1024.0) * w * 3.0 * (self.num_classes as f64 + 5.0);
+        body + head
+    }
+
     /// Builds the config a converted checkpoint's metadata describes.
     pub fn from_checkpoint(c: &CheckpointConfig) -> Result<Self> {
         if c.anchors.len() != 3 || c.anchors.iter().any(|a| a.len() != 6) {

@@ -11,6 +11,7 @@ use super::model::Yolov5;
 use super::nms::{NmsConfig, non_max_suppression};
 use super::weights::LoadedYolov5;
 use crate::error::{Error, Result};
+use crate::limits::check_pixels;
 
 /// One detected object, in original-image pixels.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -28,12 +29,24 @@ pub struct Detection {
 }
 
 /// Pre- and post-processing settings.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct DetectorConfig {
     /// How frames are scaled and padded.
     pub letterbox: Letterbox,
     /// Thresholds.
     pub nms: NmsConfig,
+    /// Largest frame accepted, pixels ([`crate::limits::MAX_IMAGE_PIXELS`] by default).
+    pub max_pixels: u64,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        DetectorConfig {
+            letterbox: Letterbox::default(),
+            nms: NmsConfig::default(),
+            max_pixels: crate::limits::MAX_IMAGE_PIXELS,
+        }
+    }
 }
 
 /// YOLOv5 with detect.py's letterbox and NMS around it.
@@ -52,17 +65,17 @@ impl Detector {
         Ok(Self::from_loaded(Yolov5::load(weights, device)?, device))
     }
 
-    /// Wraps an already loaded model.
+    /// Wraps an already loaded model, folding its norms for inference.
     pub fn from_loaded(loaded: LoadedYolov5, device: &Device) -> Self {
         Detector {
-            model: loaded.model,
+            model: loaded.model.fuse(),
             names: loaded.names,
             device: device.clone(),
             config: DetectorConfig::default(),
         }
     }
 
-    /// The network.
+    /// The network, in its inference form (BatchNorm folded: [`Yolov5::fuse`]).
     pub fn model(&self) -> &Yolov5 {
         &self.model
     }
@@ -79,6 +92,10 @@ impl Detector {
 
     /// Letterboxes an image and runs the network: the decoded rows before NMS.
     pub fn predict(&self, image: &RgbImage) -> Result<(Vec<f32>, LetterboxInfo)> {
+        let limit = self.config.max_pixels;
+        check_pixels("frame", image.width() as u64, image.height() as u64, limit)?;
+        let (h, w) = self.config.letterbox.new_shape;
+        check_pixels("letterbox target", w as u64, h as u64, limit)?;
         let (boxed, info) = self.config.letterbox.apply(image)?;
         // The network refuses sides that are not multiples of 32 (a fixed size that is not).
         let x = image_to_tensor(&boxed, &self.device);

@@ -82,6 +82,12 @@ impl Letterbox {
                 self.stride
             )));
         }
+        crate::limits::check_pixels(
+            "letterbox target",
+            nw as u64,
+            nh as u64,
+            crate::limits::MAX_IMAGE_PIXELS,
+        )?;
         let mut r = (nh as f64 / h as f64).min(nw as f64 / w as f64);
         if !self.scale_up {
             r = r.min(1.0);

@@ -50,6 +50,17 @@ impl Yolov5 {
         Ok(self.head.decode(self.forward_raw(x)?))
     }
 
+    /// The inference form: every BatchNorm folded into its convolution, so each `Conv` is one
+    /// convolution with bias and a SiLU. Same outputs (to float rounding); for inference only,
+    /// since the folded weights no longer match the checkpoint's tensors.
+    pub fn fuse(self) -> Self {
+        Yolov5 {
+            backbone: self.backbone.fuse(),
+            neck: self.neck.fuse(),
+            head: self.head,
+        }
+    }
+
     /// Number of classes the head predicts.
     pub fn num_classes(&self) -> usize {
         self.head.num_classes

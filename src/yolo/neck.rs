@@ -30,6 +30,20 @@ pub struct Neck {
 }
 
 impl Neck {
+    /// Folds every norm (see [`super::blocks::Conv::fuse`]).
+    pub fn fuse(self) -> Self {
+        Neck {
+            lateral5: self.lateral5.fuse(),
+            top_down4: self.top_down4.fuse(),
+            lateral4: self.lateral4.fuse(),
+            top_down3: self.top_down3.fuse(),
+            down3: self.down3.fuse(),
+            bottom_up4: self.bottom_up4.fuse(),
+            down4: self.down4.fuse(),
+            bottom_up5: self.bottom_up5.fuse(),
+        }
+    }
+
     /// Builds the neck a config describes, with freshly initialised weights.
     pub fn init(cfg: &Yolov5Config, device: &Device) -> Self {
         let ch = |c| cfg.channels(c);

@@ -105,13 +105,14 @@ pub fn non_max_suppression(rows: &[f32], no: usize, cfg: &NmsConfig) -> Vec<RawD
     let mut suppressed = vec![false; candidates.len()];
     let mut kept = Vec::new();
     for i in 0..candidates.len() {
+        // `max_det` of 0 keeps nothing, as torchvision's slice does (found by fuzzing).
+        if kept.len() >= cfg.max_det {
+            break;
+        }
         if suppressed[i] {
             continue;
         }
         kept.push(candidates[i]);
-        if kept.len() == cfg.max_det {
-            break;
-        }
         for j in i + 1..candidates.len() {
             if !suppressed[j] && iou(&shifted[i], &shifted[j]) > cfg.iou_threshold {
                 suppressed[j] = true;

@@ -90,6 +90,19 @@ impl Yolov5 {
         device: &Device,
     ) -> Result<Yolov5> {
         check_family(file)?;
+        // Every parameter must come from the file: a config several times larger than the file
+        // holds (a corrupt or hostile header) is refused before its model is allocated.
+        let holds = file.total_elements() as f64;
+        let needs = config.approx_params();
+        if needs > 4.0 * holds + 1e6 {
+            return Err(Error::WrongModel {
+                path: file.path().to_path_buf(),
+                reason: format!(
+                    "its config (depth {}, width {}, {} classes) needs about {needs:.0} parameters, the file holds only {holds:.0} values",
+                    config.depth_multiple, config.width_multiple, config.num_classes
+                ),
+            });
+        }
         file.load_into(config.init(device)?, &Yolov5Names, device)
     }
 }

@@ -1,0 +1,57 @@
+//! The convolution core on the real layer shapes of yolov5s at 640x640 and of the generator at
+//! 512x384, on each compiled CPU backend (and wgpu when an adapter exists). Each iteration
+//! convolves a fresh random input (set up outside the timing) and reads the result back.
+//!
+//! `cargo bench --features ndarray --bench conv`
+
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Distribution, Tensor};
+use criterion::{BatchSize, BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use usv_vision::device::Backend;
+
+/// `(label, c_in, c_out, kernel, stride, input height, input width)`.
+const LAYERS: &[(&str, usize, usize, usize, usize, usize, usize)] = &[
+    ("yolov5s.stem k6s2", 3, 32, 6, 2, 640, 640),
+    ("yolov5s.down1 k3s2", 32, 64, 3, 2, 320, 320),
+    ("yolov5s.stage1 1x1", 64, 32, 1, 1, 160, 160),
+    ("yolov5s.stage1 k3", 32, 32, 3, 1, 160, 160),
+    ("yolov5s.stage2 k3", 64, 64, 3, 1, 80, 80),
+    ("yolov5s.down3 k3s2", 128, 256, 3, 2, 80, 80),
+    ("yolov5s.stage3 k3", 128, 128, 3, 1, 40, 40),
+    ("yolov5s.stage4 k3", 256, 256, 3, 1, 20, 20),
+    ("yolov5s.sppf 1x1", 1024, 512, 1, 1, 20, 20),
+    ("generator.conv0 k7s2", 3, 64, 7, 2, 384, 512),
+    ("generator.dense1 1x1", 160, 128, 1, 1, 96, 128),
+    ("generator.dense1 k3", 128, 32, 3, 1, 96, 128),
+    ("generator.dense3 k3", 128, 32, 3, 1, 24, 32),
+    ("generator.decoder k3", 384, 256, 3, 1, 48, 64),
+];
+
+fn bench_conv(c: &mut Criterion) {
+    for (backend, device) in Backend::available() {
+        let name = backend.name();
+        let mut group = c.benchmark_group(format!("conv/{name}"));
+        group.sample_size(10);
+        group.warm_up_time(std::time::Duration::from_secs(1));
+        group.measurement_time(std::time::Duration::from_secs(3));
+        for &(label, ci, co, k, s, h, w) in LAYERS {
+            let (oh, ow) = ((h + 2 * (k / 2) - k) / s + 1, (w + 2 * (k / 2) - k) / s + 1);
+            group.throughput(Throughput::Elements((2 * co * ci * k * k * oh * ow) as u64));
+            let weight = Tensor::<4>::random([co, ci, k, k], Distribution::Default, &device);
+            let bias = Tensor::<1>::random([co], Distribution::Default, &device);
+            let options = ConvOptions::new([s, s], [k / 2, k / 2], [1, 1], 1);
+            group.bench_function(BenchmarkId::from_parameter(label), |b| {
+                b.iter_batched(
+                    || Tensor::<4>::random([1, ci, h, w], Distribution::Default, &device),
+                    |x| conv2d(x, weight.clone(), Some(bias.clone()), options.clone()).into_data(),
+                    BatchSize::PerIteration,
+                )
+            });
+        }
+        group.finish();
+    }
+}
+
+criterion_group!(benches, bench_conv);
+criterion_main!(benches);

@@ -1,0 +1,180 @@
+//! Times one model on one backend, each run on a fresh random input (a backend may reuse the
+//! result of a repeated input: that is never timed), with 2 warm-up runs, as
+//! `../shared/peers/ort_bench.py` times ONNX Runtime.
+//!
+//! ```text
+//! cargo run --release --example bench -- --model yolov5n|yolov5s|generator|discriminator
+//!     --size WxH [--device cpu|flex|ndarray|wgpu] [--runs N] [--unfused]
+//! ```
+//!
+//! Prints one line ending in `median_ms=<m> min_ms=<m> gflops=<g>` (achieved GFLOP/s). The
+//! FLOP counts: YOLOv5 as ultralytics reports them at 640x640 (n 4.5, s 16.5 GFLOP), the
+//! generator as measured for issue #6 at 512x384 (77 GFLOP), both scaled by the pixel count
+//! (every layer is a convolution over the frame); the discriminator counted layer by layer.
+
+use std::time::Instant;
+
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::{Device, Distribution, Tensor};
+use clap::Parser;
+use usv_vision::dehaze::{DiscriminatorConfig, GeneratorConfig};
+use usv_vision::device::select_device;
+use usv_vision::error::exit_with;
+use usv_vision::yolo::Yolov5Config;
+use usv_vision::{Error, Result};
+
+#[derive(Parser, Debug)]
+#[command(about = "Time a model on a backend: median and min over fresh random inputs")]
+struct Args {
+    /// yolov5n, yolov5s, generator or discriminator.
+    #[arg(long)]
+    model: String,
+    /// Input size WxH (multiples of 32).
+    #[arg(long)]
+    size: String,
+    /// Backend: cpu (= flex), flex, ndarray or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Timed runs (after 2 warm-ups).
+    #[arg(long, default_value_t = 10)]
+    runs: usize,
+    /// YOLOv5 without BatchNorm folding (the checkpoint's form).
+    #[arg(long)]
+    unfused: bool,
+}
+
+/// Multiply-adds times two of a chain of convolutions on an `h x w` input.
+fn chain_flops(convs: &[&Conv2d], (mut h, mut w): (usize, usize)) -> f64 {
+    let mut flops = 0.0;
+    for c in convs {
+        let [co, ci, kh, kw] = c.weight.dims();
+        let (pt, pl, pb, pr) = match c.padding {
+            PaddingConfig2d::Explicit(t, l, b, r) => (t, l, b, r),
+            _ => (0, 0, 0, 0),
+        };
+        h = (h + pt + pb - kh) / c.stride[0] + 1;
+        w = (w + pl + pr - kw) / c.stride[1] + 1;
+        flops += 2.0 * (co * ci * kh * kw * h * w) as f64;
+    }
+    flops
+}
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
+type Forward = Box<dyn Fn(Tensor<4>) -> Result<Vec<f32>>>;
+
+fn build(args: &Args, device: &Device, (h, w): (usize, usize)) -> Result<(Forward, f64)> {
+    let read = |t: burn::tensor::TensorData| {
+        t.try_into_vec_as::<f32>()
+            .map_err(|e| Error::Readback(format!("{e:?}")))
+    };
+    let area = (h * w) as f64;
+    Ok(match args.model.as_str() {
+        "yolov5n" | "yolov5s" => {
+            let preset = &args.model[6..];
+            let model = Yolov5Config::preset(preset)?.init(device)?;
+            let model = if args.unfused { model } else { model.fuse() };
+            let published = if preset == "n" { 4.5e9 } else { 16.5e9 };
+            let f: Forward = Box::new(move |x| read(model.forward(x)?.into_data()));
+            (f, published * area / (640.0 * 640.0))
+        }
+        "generator" => {
+            let g = GeneratorConfig::new().init(device);
+            let f: Forward = Box::new(move |x| read(g.forward(x)?.into_data()));
+            (f, 77e9 * area / (512.0 * 384.0))
+        }
+        "discriminator" => {
+            let d = DiscriminatorConfig::new().init(device)?;
+            let mut convs: Vec<&Conv2d> = vec![&d.stem];
+            convs.extend(d.blocks.iter().map(|b| &b.conv));
+            convs.push(&d.conv6);
+            convs.extend(d.patch.iter());
+            let flops = chain_flops(&convs, (h, w));
+            let f: Forward = Box::new(move |x| read(d.forward(x)?.into_data()));
+            (f, flops)
+        }
+        other => {
+            return Err(Error::InvalidInput(format!(
+                "unknown model `{other}`; expected yolov5n, yolov5s, generator or discriminator"
+            )));
+        }
+    })
+}
+
+fn bench(args: &Args) -> Result<()> {
+    let (w, h) = args
+        .size
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+        .filter(|(w, h)| *w >= 32 && *h >= 32 && w % 32 == 0 && h % 32 == 0)
+        .ok_or_else(|| {
+            Error::InvalidInput(format!(
+                "--size {} is not WxH in multiples of 32",
+                args.size
+            ))
+        })?;
+    if args.runs == 0 {
+        return Err(Error::InvalidInput("--runs must be at least 1".into()));
+    }
+    let device = select_device(&args.device)?;
+    let (forward, flops) = build(args, &device, (h, w))?;
+    // The generator and discriminator take [-1, 1], YOLOv5 [0, 1]; timing does not care.
+    let input = || Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
+    let mut last: Option<Vec<f32>> = None;
+    let mut times = Vec::with_capacity(args.runs);
+    for run in 0..args.runs + 2 {
+        let x = input();
+        // Make sure the input exists before the clock starts.
+        let _ = x.clone().slice([0..1, 0..1, 0..1, 0..1]).into_data();
+        let t = Instant::now();
+        let out = forward(x)?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        if out.iter().any(|v| !v.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "run {run}: the output has non-finite values"
+            )));
+        }
+        if last.as_ref() == Some(&out) {
+            return Err(Error::InvalidInput(format!(
+                "run {run}: the output equals the previous one for a fresh input (a cached result?)"
+            )));
+        }
+        last = Some(out);
+        if run >= 2 {
+            times.push(ms);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = if times.len() % 2 == 1 {
+        times[times.len() / 2]
+    } else {
+        (times[times.len() / 2 - 1] + times[times.len() / 2]) / 2.0
+    };
+    println!(
+        "model={} size={w}x{h} device={} fused={} runs={} threads={} gflop={:.2} peak_rss_mib={:.0} median_ms={median:.1} min_ms={:.1} gflops={:.1}",
+        args.model,
+        args.device,
+        !args.unfused && args.model.starts_with("yolo"),
+        args.runs,
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        flops / 1e9,
+        peak_rss_mib(),
+        times[0],
+        flops / (median / 1e3) / 1e9
+    );
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    exit_with("bench", bench(&Args::parse()))
+}

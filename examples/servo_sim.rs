@@ -1,0 +1,300 @@
+//! The project's main job: a USV finds a dhow through fog or a sandstorm and steers to it,
+//! in closed loop (render -> dehaze -> detect -> servo -> thrust -> 3-DOF motion).
+//!
+//! ```text
+//! cargo run --release --example servo_sim -- [--weather clear|fog|sand] [--visibility M]
+//!     [--dehaze none|dcp|gan] [--weights G] [--detector weights/yolov5s.safetensors]
+//!     [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
+//! ```
+//!
+//! With no arguments: fog at 150 m visibility, the Dark Channel Prior dehazing, seed 0.
+
+use std::path::PathBuf;
+
+use clap::Parser;
+use image::{Rgb, RgbImage};
+use usv_vision::annotate::{draw_detections, draw_text, hstack, vstack};
+use usv_vision::dehaze::{DehazeMethod, Dehazer};
+use usv_vision::device::select_device;
+use usv_vision::error::exit_with;
+use usv_vision::fsutil::{write_atomic, write_png};
+use usv_vision::pipeline::{Pipeline, StageTimes};
+use usv_vision::plot::{Series, line_plot, top_view};
+use usv_vision::progress::sim_bar;
+use usv_vision::servo::{Servo, ServoConfig};
+use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::yolo::Detector;
+use usv_vision::{Error, Result};
+
+#[derive(Parser, Debug)]
+#[command(about = "Closed-loop visual servoing of a USV towards a dhow in fog or sand")]
+struct Args {
+    /// Weather: clear, fog or sand.
+    #[arg(long, default_value = "fog")]
+    weather: String,
+    /// Meteorological visibility, metres.
+    #[arg(long, default_value_t = 150.0)]
+    visibility: f32,
+    /// Dehazer before detection: none, dcp or gan.
+    #[arg(long, default_value = "dcp")]
+    dehaze: String,
+    /// Generator weights for --dehaze gan [default: weights/dehaze-sand.safetensors in sand,
+    /// weights/dehaze-fog.safetensors otherwise].
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// YOLOv5 weights.
+    #[arg(long, default_value = "weights/yolov5s.safetensors")]
+    detector: PathBuf,
+    /// Seed of the scenario (geometry, camera noise, sea motion).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Longest run, simulated seconds.
+    #[arg(long, default_value_t = 150.0)]
+    max_time: f32,
+    /// Backend: cpu (= flex), flex, ndarray or wgpu.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Write the outcome as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write DIR/frame_NNNN.png per processed frame: hazy | dehazed | boxes.
+    #[arg(long)]
+    frames: Option<PathBuf>,
+    /// Write a plot: top view of both tracks, pixel error and thrusts over time.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+}
+
+/// The JSON the issue specifies, plus the scenario that made it.
+#[derive(serde::Serialize)]
+struct Report<'a> {
+    reached: bool,
+    time_s: f32,
+    final_distance_m: f32,
+    min_distance_m: f32,
+    detected_fraction: f32,
+    collision: bool,
+    lost_events: usize,
+    weather: &'a str,
+    visibility_m: f32,
+    dehaze: &'a str,
+    seed: u64,
+    frames: usize,
+    mean_stage_ms: StageTimes,
+}
+
+fn labelled(img: &RgbImage, label: &str) -> RgbImage {
+    let mut out = img.clone();
+    let w = label.len() as i64 * 16 + 8;
+    for y in 0..22u32.min(out.height()) {
+        for x in 0..(w as u32).min(out.width()) {
+            out.put_pixel(x, y, Rgb([0, 0, 0]));
+        }
+    }
+    draw_text(&mut out, 4, 3, label, 2, Rgb([255, 255, 255]));
+    out
+}
+
+fn frame_panel(rec: &FrameRecord, dehaze: &str) -> RgbImage {
+    let p = rec.perception;
+    let cleaned = p.dehazed.as_ref().unwrap_or(rec.camera);
+    let mut boxes = cleaned.clone();
+    draw_detections(&mut boxes, &p.detections);
+    let hud = format!(
+        "t {:.1} s  range {:.0} m  error {}",
+        rec.time_s,
+        rec.distance_m,
+        p.observation
+            .pixel_error_px
+            .map_or("-".to_string(), |e| format!("{e:+.0} px"))
+    );
+    let mut boxes = labelled(&boxes, "boxes");
+    let y = boxes.height() as i64 - 20;
+    draw_text(&mut boxes, 6, y, &hud, 2, Rgb([255, 255, 0]));
+    let middle = if dehaze == "none" {
+        "no dehazing".to_string()
+    } else {
+        format!("dehazed ({dehaze})")
+    };
+    hstack(&[
+        &labelled(rec.camera, "camera"),
+        &labelled(cleaned, &middle),
+        &boxes,
+    ])
+}
+
+fn plot(outcome: &SimOutcome, title: &str) -> RgbImage {
+    let tr = &outcome.trace;
+    let usv = tr
+        .iter()
+        .map(|s| (s.usv.x as f64, s.usv.y as f64))
+        .collect();
+    let target = tr
+        .iter()
+        .map(|s| (s.target.x as f64, s.target.y as f64))
+        .collect();
+    let top = top_view(
+        title,
+        &[
+            Series {
+                label: "USV",
+                color: Rgb([20, 90, 200]),
+                points: usv,
+            },
+            Series {
+                label: "target",
+                color: Rgb([200, 60, 30]),
+                points: target,
+            },
+        ],
+        560,
+        520,
+    );
+    let t = |f: &dyn Fn(&usv_vision::sim::TraceSample) -> Option<f32>| -> Vec<(f64, f64)> {
+        tr.iter()
+            .filter_map(|s| f(s).map(|v| (s.time_s as f64, v as f64)))
+            .collect()
+    };
+    let error = line_plot(
+        "pixel error (px)",
+        "time (s)",
+        &[Series {
+            label: "cx - box",
+            color: Rgb([120, 40, 160]),
+            points: t(&|s| s.pixel_error_px),
+        }],
+        620,
+        260,
+    );
+    let thrust = line_plot(
+        "thrust (N)",
+        "time (s)",
+        &[
+            Series {
+                label: "left",
+                color: Rgb([30, 140, 60]),
+                points: t(&|s| Some(s.thrust.left_n)),
+            },
+            Series {
+                label: "right",
+                color: Rgb([220, 120, 0]),
+                points: t(&|s| Some(s.thrust.right_n)),
+            },
+        ],
+        620,
+        260,
+    );
+    hstack(&[&top, &vstack(&[&error, &thrust])])
+}
+
+fn run_sim(args: &Args) -> Result<()> {
+    let weather: SimWeather = args.weather.parse()?;
+    let method: DehazeMethod = args.dehaze.parse()?;
+    if !(args.max_time > 0.0 && args.max_time.is_finite()) {
+        return Err(Error::InvalidInput(format!(
+            "--max-time {} must be positive",
+            args.max_time
+        )));
+    }
+    let device = select_device(&args.device)?;
+    let weights = args.weights.clone().unwrap_or_else(|| {
+        PathBuf::from(match weather {
+            SimWeather::Sand => "weights/dehaze-sand.safetensors",
+            _ => "weights/dehaze-fog.safetensors",
+        })
+    });
+    let dehazer = Dehazer::load(method, Some(&weights), &device)?;
+    let detector = Detector::load(&args.detector, &device)?;
+    let mut config = ScenarioConfig::random(weather, args.visibility, args.seed);
+    config.max_time_s = args.max_time;
+    let mut servo_config = ServoConfig {
+        focal_px: config.camera.focal_px(),
+        ..ServoConfig::default()
+    };
+    if let Some(boat) = detector.class_id("boat") {
+        servo_config.selector.classes = vec![boat];
+    }
+    let mut pipeline = Pipeline::new(dehazer, detector, Servo::new(servo_config)?);
+    if let Some(dir) = &args.frames {
+        std::fs::create_dir_all(dir).map_err(|e| Error::Io {
+            path: dir.clone(),
+            source: e,
+        })?;
+    }
+    let bar = sim_bar(config.max_time_s);
+    let outcome = run(&config, &mut pipeline, |rec| {
+        bar.set_position(rec.time_s as u64);
+        bar.set_message(format!(
+            "range {:.0} m, {}",
+            rec.distance_m,
+            if rec.perception.observation.target.is_some() {
+                "target seen"
+            } else {
+                "no target"
+            }
+        ));
+        if let Some(dir) = &args.frames {
+            write_png(
+                &dir.join(format!("frame_{:04}.png", rec.index)),
+                &frame_panel(rec, method.name()),
+            )?;
+        }
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    for e in &outcome.events {
+        eprintln!("event: {e:?}");
+    }
+    let report = Report {
+        reached: outcome.reached,
+        time_s: outcome.time_s,
+        final_distance_m: outcome.final_distance_m,
+        min_distance_m: outcome.min_distance_m,
+        detected_fraction: outcome.detected_fraction,
+        collision: outcome.collision,
+        lost_events: outcome.lost_events,
+        weather: weather.name(),
+        visibility_m: args.visibility,
+        dehaze: method.name(),
+        seed: args.seed,
+        frames: outcome.frames,
+        mean_stage_ms: outcome.mean_times,
+    };
+    println!(
+        "weather={} visibility_m={} dehaze={} seed={} reached={} time_s={:.1} final_distance_m={:.1} min_distance_m={:.1} detected_fraction={:.2} collision={} lost_events={}",
+        report.weather,
+        report.visibility_m,
+        report.dehaze,
+        report.seed,
+        report.reached,
+        report.time_s,
+        report.final_distance_m,
+        report.min_distance_m,
+        report.detected_fraction,
+        report.collision,
+        report.lost_events
+    );
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&report).expect("plain data serialises");
+        write_atomic(path, text.as_bytes())?;
+    }
+    if let Some(path) = &args.plot {
+        let title = format!(
+            "{} {} m, dehaze {}: {}",
+            weather.name(),
+            args.visibility,
+            method.name(),
+            if outcome.reached {
+                "reached"
+            } else {
+                "not reached"
+            }
+        );
+        write_png(path, &plot(&outcome, &title))?;
+    }
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    exit_with("servo_sim", run_sim(&Args::parse()))
+}

@@ -1,0 +1,125 @@
+//! The perception-to-thrust chain: camera frame -> dehazer (none, DCP or GAN) -> detector ->
+//! target -> thrust command, on any backend, timing each stage.
+//!
+//! # Wiring it to ROS 2 (the MBZIRC simulator or a real USV)
+//!
+//! | ROS 2 | here |
+//! |---|---|
+//! | `/usv/slot0/image_raw` (`sensor_msgs/Image`, `rgb8`, 640x480) | `image::RgbImage::from_raw(w, h, msg.data)` -> [`Pipeline::perceive`], once per frame, from the camera callback |
+//! | `/usv/imu/data` `angular_velocity.z` (rad/s) | [`Odometry::yaw_rate_rps`] |
+//! | forward speed from odometry or GPS velocity (m/s, body x) | [`Odometry::surge_mps`] |
+//! | a wall-clock timer at a fixed rate (20 Hz here) | [`Pipeline::control`] with the timer's `dt` |
+//! | `/usv/left/thrust/cmd_thrust` (`std_msgs/Float64`, newtons) | [`Command::thrust`]`.left_n` |
+//! | `/usv/right/thrust/cmd_thrust` (`std_msgs/Float64`, newtons) | [`Command::thrust`]`.right_n` |
+//! | a diagnostics or log topic | [`Perception::events`] and [`Perception::times`] |
+//!
+//! Perception is slow (hundreds of milliseconds on a CPU) and control is fast: run
+//! `perceive` on the camera thread and `control` on a timer, sharing the pipeline behind a
+//! mutex or splitting it (the [`Servo`] is `Clone` and cheap to lock). The servo carries the
+//! pixel error forward between frames with the gyro, so the control rate need not wait for
+//! the detector.
+
+use std::time::Instant;
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::dehaze::Dehazer;
+use crate::error::Result;
+use crate::servo::{Command, Observation, Odometry, Servo, ServoEvent};
+use crate::yolo::{Detection, Detector};
+
+/// Anything that finds boxes in a frame: the YOLOv5 [`Detector`], or a stand-in in tests.
+pub trait Detect {
+    /// Detections in original-frame pixels, best first.
+    fn detect(&self, frame: &RgbImage) -> Result<Vec<Detection>>;
+}
+
+impl Detect for Detector {
+    fn detect(&self, frame: &RgbImage) -> Result<Vec<Detection>> {
+        Detector::detect(self, frame)
+    }
+}
+
+/// Wall-clock time of each stage of one frame, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StageTimes {
+    /// Dehazing.
+    pub dehaze_ms: f64,
+    /// Detection (letterbox, network, NMS).
+    pub detect_ms: f64,
+    /// Target selection and servo update.
+    pub servo_ms: f64,
+}
+
+/// What one frame produced.
+#[derive(Debug, Clone)]
+pub struct Perception {
+    /// The dehazed frame (`None` when no dehazer runs).
+    pub dehazed: Option<RgbImage>,
+    /// Every detection in the frame the detector saw.
+    pub detections: Vec<Detection>,
+    /// The target the servo chose and its pixel error.
+    pub observation: Observation,
+    /// Servo events raised since the last frame (lost, reacquired, arrived, ...).
+    pub events: Vec<ServoEvent>,
+    /// Stage timings.
+    pub times: StageTimes,
+}
+
+/// Dehazer, detector and servo, wired in order.
+#[derive(Debug)]
+pub struct Pipeline<D: Detect = Detector> {
+    /// Cleans each frame first.
+    pub dehazer: Dehazer,
+    /// Finds the target.
+    pub detector: D,
+    /// Steers on it.
+    pub servo: Servo,
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+impl<D: Detect> Pipeline<D> {
+    /// Wires the three stages.
+    pub fn new(dehazer: Dehazer, detector: D, servo: Servo) -> Self {
+        Pipeline {
+            dehazer,
+            detector,
+            servo,
+        }
+    }
+
+    /// Runs one camera frame through dehazing, detection and target selection.
+    pub fn perceive(&mut self, frame: &RgbImage) -> Result<Perception> {
+        let t0 = Instant::now();
+        let dehazed = self.dehazer.apply(frame)?;
+        let dehaze_ms = ms_since(t0);
+        let t1 = Instant::now();
+        let detections = self.detector.detect(dehazed.as_ref().unwrap_or(frame))?;
+        let detect_ms = ms_since(t1);
+        let t2 = Instant::now();
+        let observation = self
+            .servo
+            .observe(&detections, (frame.width(), frame.height()))?;
+        let servo_ms = ms_since(t2);
+        Ok(Perception {
+            dehazed,
+            detections,
+            observation,
+            events: self.servo.take_events(),
+            times: StageTimes {
+                dehaze_ms,
+                detect_ms,
+                servo_ms,
+            },
+        })
+    }
+
+    /// One control step: the thrust command for the vessel's measured motion.
+    pub fn control(&mut self, odometry: Odometry, dt: f32) -> Result<Command> {
+        self.servo.step(odometry, dt)
+    }
+}

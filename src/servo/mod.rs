@@ -1,0 +1,562 @@
+//! Image-based visual servoing (IBVS), the paper's controller made fit for a real vessel.
+//!
+//! The paper steers on `e = F_d - F_o`, the image centre minus the target box's centre, with a
+//! PID. [`Servo`] does that in an outer loop ([`ServoConfig::heading`]: error to yaw-rate
+//! command), closes inner loops on the gyro's yaw rate and the measured speed, and allocates
+//! surge force and yaw moment to the two thrusters within their limits ([`ThrustAllocator`]).
+//! Between camera frames the error is carried forward with the gyro (turning left by `dpsi`
+//! moves the target right by `f tan`), so a slow detector does not make the loop oscillate.
+//! It also does what the paper leaves out: forward speed that slows as the box grows, arrival
+//! at a box size or estimated range, target selection among several boxes, and a lost-target
+//! policy (hold heading, then turn towards where it was last seen, then stop) whose
+//! transitions are reported as [`ServoEvent`]s. Every command is finite and within the limits.
+
+pub mod allocator;
+pub mod pid;
+pub mod target;
+
+pub use allocator::{Thrust, ThrustAllocator};
+pub use pid::{Pid, PidConfig};
+pub use target::{TargetSelector, iou};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::yolo::Detection;
+use pid::check_finite;
+
+/// Units of the pixel error fed to the heading PID.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ErrorUnits {
+    /// Pixels, as in the paper (gains per pixel).
+    Pixels,
+    /// Pixels divided by half the image width: gains carry over between resolutions.
+    Normalized,
+}
+
+/// When the USV has arrived.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum Arrival {
+    /// The box's height reaches this fraction of the frame's height.
+    BoxFraction(f32),
+    /// The range estimated from the box height and the target's known height
+    /// (`range = fy * height / box_height`) falls to this many metres.
+    Range {
+        /// Height of the target vessel above the waterline, metres.
+        vessel_height_m: f32,
+        /// Arrival range, metres.
+        range_m: f32,
+    },
+}
+
+/// What to do when the target is not seen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LostPolicy {
+    /// Seconds allowed to find the target at the start, sweeping the bow left, right and
+    /// back (a quarter, a half and a quarter of the time) at the search yaw rate and speed.
+    pub acquire_s: f32,
+    /// Seconds to hold the heading at search speed after losing the target.
+    pub hold_s: f32,
+    /// Seconds to turn towards the side the target was last seen on, after holding.
+    pub search_s: f32,
+    /// Yaw rate while searching, rad/s.
+    pub search_yaw_rate: f32,
+    /// Forward speed while holding or searching, m/s.
+    pub search_speed_mps: f32,
+}
+
+impl Default for LostPolicy {
+    fn default() -> Self {
+        LostPolicy {
+            acquire_s: 12.0,
+            hold_s: 4.0,
+            search_s: 12.0,
+            search_yaw_rate: 0.15,
+            search_speed_mps: 0.8,
+        }
+    }
+}
+
+/// Everything the servo needs to know.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServoConfig {
+    /// Units of the pixel error.
+    pub units: ErrorUnits,
+    /// Outer loop: pixel error to yaw-rate command (rad/s).
+    pub heading: PidConfig,
+    /// Inner loop: yaw-rate error (rad/s) to yaw moment (N m), added to a drag feed-forward.
+    pub yaw_rate: PidConfig,
+    /// Speed loop: speed error (m/s) to surge force (N), added to a drag feed-forward.
+    pub surge: PidConfig,
+    /// Linear and quadratic surge drag of the hull, for the feed-forward (51.3, 72.4).
+    pub surge_drag: [f32; 2],
+    /// Linear yaw drag, for the feed-forward (400).
+    pub yaw_drag: f32,
+    /// Forward speed while the target is far, m/s.
+    pub cruise_speed_mps: f32,
+    /// Forward speed just before arrival, m/s.
+    pub approach_speed_mps: f32,
+    /// Range (or box fraction, scaled the same way) at which slowing down starts: this many
+    /// times the arrival range.
+    pub slow_down_factor: f32,
+    /// Arrival rule.
+    pub arrival: Arrival,
+    /// The camera's focal length, pixels (554.3 for the MBZIRC VGA camera).
+    pub focal_px: f32,
+    /// Target selection.
+    pub selector: TargetSelector,
+    /// Lost-target behaviour.
+    pub lost: LostPolicy,
+    /// Thrusters.
+    pub allocator: ThrustAllocator,
+}
+
+impl Default for ServoConfig {
+    /// Tuned for the MBZIRC USV, its VGA camera and a dhow 15 m high.
+    fn default() -> Self {
+        ServoConfig {
+            units: ErrorUnits::Normalized,
+            heading: PidConfig {
+                rate_limit: Some(0.6),
+                integral_limit: Some(0.05),
+                ..PidConfig::new(0.55, 0.03, 0.04, 0.4)
+            },
+            yaw_rate: PidConfig::new(3000.0, 400.0, 0.0, 2400.0),
+            surge: PidConfig::new(600.0, 60.0, 0.0, 1700.0),
+            surge_drag: [51.3, 72.4],
+            yaw_drag: 400.0,
+            cruise_speed_mps: 2.5,
+            approach_speed_mps: 0.8,
+            slow_down_factor: 2.0,
+            arrival: Arrival::Range {
+                vessel_height_m: 15.0,
+                range_m: 40.0,
+            },
+            focal_px: 554.3,
+            selector: TargetSelector::default(),
+            lost: LostPolicy::default(),
+            allocator: ThrustAllocator::default(),
+        }
+    }
+}
+
+impl ServoConfig {
+    /// Checks every part.
+    pub fn validate(&self) -> Result<()> {
+        self.heading.validate()?;
+        self.yaw_rate.validate()?;
+        self.surge.validate()?;
+        self.allocator.validate()?;
+        let l = &self.lost;
+        let nonneg = |v: f32| v.is_finite() && v >= 0.0;
+        let arrival_ok = match self.arrival {
+            Arrival::BoxFraction(f) => f > 0.0 && f <= 1.0,
+            Arrival::Range {
+                vessel_height_m,
+                range_m,
+            } => {
+                vessel_height_m > 0.0
+                    && vessel_height_m.is_finite()
+                    && range_m > 0.0
+                    && range_m.is_finite()
+            }
+        };
+        let ok = self.surge_drag.iter().all(|v| nonneg(*v))
+            && nonneg(self.yaw_drag)
+            && nonneg(self.cruise_speed_mps)
+            && nonneg(self.approach_speed_mps)
+            && self.slow_down_factor.is_finite()
+            && self.slow_down_factor > 1.0
+            && self.focal_px.is_finite()
+            && self.focal_px > 0.0
+            && arrival_ok
+            && nonneg(l.acquire_s)
+            && nonneg(l.hold_s)
+            && nonneg(l.search_s)
+            && nonneg(l.search_yaw_rate)
+            && nonneg(l.search_speed_mps);
+        if ok {
+            Ok(())
+        } else {
+            Err(Error::InvalidConfig(format!(
+                "servo config: speeds, drags, times and rates must be finite and >= 0, the focal length and arrival > 0, the slow-down factor > 1 ({self:?})"
+            )))
+        }
+    }
+}
+
+/// What the servo is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TrackState {
+    /// Not seen yet: sweeping the bow left and right for [`LostPolicy::acquire_s`].
+    Acquiring,
+    /// Steering on the target.
+    Tracking,
+    /// Target lost: holding the heading.
+    Holding,
+    /// Target lost: turning towards the side it was last seen on.
+    Searching,
+    /// Gave up: zero thrust until the target shows again.
+    Stopped,
+    /// Arrived: braking to a stop and holding the heading.
+    Arrived,
+}
+
+/// A change of [`TrackState`] worth telling the operator about.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ServoEvent {
+    /// The target was seen for the first time.
+    Acquired {
+        /// Servo time, seconds.
+        time_s: f64,
+    },
+    /// The target vanished.
+    Lost {
+        /// Servo time, seconds.
+        time_s: f64,
+    },
+    /// Holding ran out: searching towards the side last seen.
+    SearchStarted {
+        /// Servo time, seconds.
+        time_s: f64,
+        /// Turning left (counter-clockwise).
+        towards_left: bool,
+    },
+    /// Searching ran out (or the target was never found): stopped.
+    GaveUp {
+        /// Servo time, seconds.
+        time_s: f64,
+    },
+    /// The target was found again.
+    Reacquired {
+        /// Servo time, seconds.
+        time_s: f64,
+        /// How long it was gone.
+        after_s: f64,
+    },
+    /// Arrived near the target.
+    Arrived {
+        /// Servo time, seconds.
+        time_s: f64,
+        /// The range estimate at arrival (with [`Arrival::Range`]), metres.
+        range_estimate_m: Option<f32>,
+    },
+}
+
+/// The vessel's own motion, from the IMU and GPS/odometry.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Odometry {
+    /// Yaw rate, rad/s, counter-clockwise positive (IMU `angular_velocity.z`).
+    pub yaw_rate_rps: f32,
+    /// Forward speed through the water, m/s.
+    pub surge_mps: f32,
+}
+
+/// One control output.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Command {
+    /// Thrusts for the two thrusters.
+    pub thrust: Thrust,
+    /// Yaw-rate command of the outer loop, rad/s.
+    pub yaw_rate_cmd: f32,
+    /// Speed command, m/s.
+    pub speed_cmd: f32,
+    /// State after this step.
+    pub state: TrackState,
+    /// The current pixel error `cx - box centre` (carried forward with the gyro), pixels.
+    pub pixel_error_px: Option<f32>,
+}
+
+impl Command {
+    /// Whether every number is finite and both thrusts lie within `limits`: what a node can
+    /// check before it publishes.
+    pub fn is_safe(&self, limits: &ThrustAllocator) -> bool {
+        let within =
+            |v: f32| v.is_finite() && v >= limits.reverse_limit_n && v <= limits.forward_limit_n;
+        within(self.thrust.left_n)
+            && within(self.thrust.right_n)
+            && self.yaw_rate_cmd.is_finite()
+            && self.speed_cmd.is_finite()
+            && self.pixel_error_px.is_none_or(f32::is_finite)
+    }
+}
+
+/// What one camera frame told the servo.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// The box chosen as the target.
+    pub target: Option<Detection>,
+    /// Its pixel error `cx - box centre`.
+    pub pixel_error_px: Option<f32>,
+    /// The range estimate, metres (with [`Arrival::Range`]).
+    pub range_estimate_m: Option<f32>,
+}
+
+/// Most events kept until [`Servo::take_events`] drains them.
+pub const MAX_PENDING_EVENTS: usize = 256;
+
+/// The controller and its memory.
+#[derive(Debug, Clone)]
+pub struct Servo {
+    config: ServoConfig,
+    heading: Pid,
+    yaw: Pid,
+    surge: Pid,
+    state: TrackState,
+    time_s: f64,
+    last_seen_s: Option<f64>,
+    lost_since_s: f64,
+    last_box: Option<[f32; 4]>,
+    /// Bearing of the target to the right of the optical axis at its last sighting, and the
+    /// yaw turned since.
+    bearing: Option<(f32, f32)>,
+    frame: (f32, f32),
+    closeness: f32,
+    events: Vec<ServoEvent>,
+}
+
+impl Servo {
+    /// A servo at rest, not yet having seen the target.
+    pub fn new(config: ServoConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(Servo {
+            heading: Pid::new(config.heading.clone())?,
+            yaw: Pid::new(config.yaw_rate.clone())?,
+            surge: Pid::new(config.surge.clone())?,
+            config,
+            state: TrackState::Acquiring,
+            time_s: 0.0,
+            last_seen_s: None,
+            lost_since_s: 0.0,
+            last_box: None,
+            bearing: None,
+            frame: (640.0, 480.0),
+            closeness: 0.0,
+            events: Vec::new(),
+        })
+    }
+
+    /// Its settings.
+    pub fn config(&self) -> &ServoConfig {
+        &self.config
+    }
+
+    /// What it is doing.
+    pub fn state(&self) -> TrackState {
+        self.state
+    }
+
+    /// Seconds of servo time (the sum of the steps' `dt`).
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    /// The events since the last call, oldest first.
+    pub fn take_events(&mut self) -> Vec<ServoEvent> {
+        std::mem::take(&mut self.events)
+    }
+
+    /// Back to the state of [`Servo::new`].
+    pub fn reset(&mut self) {
+        *self = Servo::new(self.config.clone()).expect("validated at construction");
+    }
+
+    fn range_estimate(&self, b: [f32; 4]) -> Option<f32> {
+        match self.config.arrival {
+            Arrival::Range {
+                vessel_height_m, ..
+            } => Some(self.config.focal_px * vessel_height_m / (b[3] - b[1]).max(1e-3)),
+            Arrival::BoxFraction(_) => None,
+        }
+    }
+
+    /// Feeds one camera frame's detections (`frame` is its `(width, height)`).
+    pub fn observe(&mut self, detections: &[Detection], frame: (u32, u32)) -> Result<Observation> {
+        if frame.0 == 0 || frame.1 == 0 {
+            return Err(Error::InvalidInput(format!(
+                "frame {}x{} has no pixels",
+                frame.0, frame.1
+            )));
+        }
+        let (w, h) = (frame.0 as f32, frame.1 as f32);
+        self.frame = (w, h);
+        let target = self
+            .config
+            .selector
+            .select(detections, self.last_box, w)
+            .cloned();
+        let Some(t) = target else {
+            if self.state == TrackState::Tracking {
+                self.state = TrackState::Holding;
+                self.lost_since_s = self.time_s;
+                self.push_event(ServoEvent::Lost {
+                    time_s: self.time_s,
+                });
+            }
+            return Ok(Observation {
+                target: None,
+                pixel_error_px: None,
+                range_estimate_m: None,
+            });
+        };
+        let b = t.bbox;
+        let cx = (b[0] + b[2]) / 2.0;
+        let f = self.config.focal_px;
+        self.bearing = Some((((cx - w / 2.0) / f).atan(), 0.0));
+        self.last_box = Some(b);
+        let range = self.range_estimate(b);
+        self.closeness = match (self.config.arrival, range) {
+            (Arrival::Range { range_m, .. }, Some(r)) => {
+                let slow = range_m * self.config.slow_down_factor;
+                ((slow - r) / (slow - range_m)).clamp(0.0, 1.0)
+            }
+            (Arrival::BoxFraction(frac), _) => {
+                let seen = (b[3] - b[1]) / h;
+                let slow = frac / self.config.slow_down_factor;
+                ((seen - slow) / (frac - slow)).clamp(0.0, 1.0)
+            }
+            _ => 0.0,
+        };
+        match self.state {
+            TrackState::Acquiring => self.push_event(ServoEvent::Acquired {
+                time_s: self.time_s,
+            }),
+            TrackState::Holding | TrackState::Searching | TrackState::Stopped => {
+                self.push_event(ServoEvent::Reacquired {
+                    time_s: self.time_s,
+                    after_s: self.time_s - self.lost_since_s,
+                })
+            }
+            TrackState::Tracking | TrackState::Arrived => {}
+        }
+        if self.state != TrackState::Arrived {
+            self.state = TrackState::Tracking;
+            if self.closeness >= 1.0 {
+                self.state = TrackState::Arrived;
+                self.push_event(ServoEvent::Arrived {
+                    time_s: self.time_s,
+                    range_estimate_m: range,
+                });
+            }
+        }
+        self.last_seen_s = Some(self.time_s);
+        Ok(Observation {
+            pixel_error_px: Some(w / 2.0 - cx),
+            target: Some(t),
+            range_estimate_m: range,
+        })
+    }
+
+    /// The current pixel error, carried forward from the last sighting with the yaw turned.
+    fn pixel_error(&self) -> Option<f32> {
+        let (bearing, turned) = self.bearing?;
+        let b = (bearing + turned).clamp(-1.5, 1.5);
+        Some(-self.config.focal_px * b.tan())
+    }
+
+    /// One control step of `dt` seconds with the vessel's measured motion.
+    pub fn step(&mut self, odometry: Odometry, dt: f32) -> Result<Command> {
+        pid::check_dt(dt)?;
+        check_finite("yaw rate", odometry.yaw_rate_rps)?;
+        check_finite("surge speed", odometry.surge_mps)?;
+        self.time_s += dt as f64;
+        if let Some((_, turned)) = &mut self.bearing {
+            // Bounded: a finite but absurd gyro reading times a long step would otherwise
+            // overflow to infinity and then to NaN (found by fuzzing).
+            *turned =
+                (*turned + (odometry.yaw_rate_rps * dt).clamp(-10.0, 10.0)).clamp(-10.0, 10.0);
+        }
+        let lost_for = (self.time_s - self.lost_since_s) as f32;
+        let policy = self.config.lost.clone();
+        match self.state {
+            TrackState::Acquiring if self.time_s as f32 > policy.acquire_s => {
+                self.state = TrackState::Stopped;
+                self.push_event(ServoEvent::GaveUp {
+                    time_s: self.time_s,
+                });
+            }
+            TrackState::Holding if lost_for > policy.hold_s => {
+                self.state = TrackState::Searching;
+                self.push_event(ServoEvent::SearchStarted {
+                    time_s: self.time_s,
+                    towards_left: self.last_seen_left(),
+                });
+            }
+            TrackState::Searching if lost_for > policy.hold_s + policy.search_s => {
+                self.state = TrackState::Stopped;
+                self.push_event(ServoEvent::GaveUp {
+                    time_s: self.time_s,
+                });
+            }
+            _ => {}
+        }
+        let c = &self.config;
+        let (yaw_rate_cmd, speed_cmd, error) = match self.state {
+            TrackState::Tracking => {
+                let err = self.pixel_error().unwrap_or(0.0);
+                let measured = match c.units {
+                    ErrorUnits::Pixels => -err,
+                    ErrorUnits::Normalized => -err / (self.frame.0 / 2.0),
+                };
+                let r = self.heading.update(0.0, measured, dt)?;
+                // Slow down when close, and when the target is far off the bow.
+                let off_axis = (err.abs() / (self.frame.0 / 2.0)).min(1.0);
+                let v = c.cruise_speed_mps
+                    + (c.approach_speed_mps - c.cruise_speed_mps) * self.closeness;
+                (r, v * (1.0 - 0.6 * off_axis), Some(err))
+            }
+            TrackState::Acquiring => {
+                let phase = self.time_s as f32 / policy.acquire_s.max(1e-3);
+                let sign = if (0.25..0.75).contains(&phase) {
+                    -1.0
+                } else {
+                    1.0
+                };
+                (sign * policy.search_yaw_rate, policy.search_speed_mps, None)
+            }
+            TrackState::Holding => (0.0, policy.search_speed_mps, None),
+            TrackState::Searching => {
+                let sign = if self.last_seen_left() { 1.0 } else { -1.0 };
+                (sign * policy.search_yaw_rate, policy.search_speed_mps, None)
+            }
+            TrackState::Stopped => (0.0, 0.0, None),
+            TrackState::Arrived => (0.0, 0.0, self.pixel_error()),
+        };
+        if self.state != TrackState::Tracking {
+            self.heading.reset();
+        }
+        let thrust = if self.state == TrackState::Stopped {
+            self.yaw.reset();
+            self.surge.reset();
+            Thrust::default()
+        } else {
+            let [xu, xuu] = c.surge_drag;
+            let surge_ff = xu * speed_cmd + xuu * speed_cmd * speed_cmd.abs();
+            let surge = surge_ff + self.surge.update(speed_cmd, odometry.surge_mps, dt)?;
+            let moment = c.yaw_drag * yaw_rate_cmd
+                + self.yaw.update(yaw_rate_cmd, odometry.yaw_rate_rps, dt)?;
+            c.allocator.allocate(surge, moment)?
+        };
+        Ok(Command {
+            thrust,
+            yaw_rate_cmd,
+            speed_cmd,
+            state: self.state,
+            pixel_error_px: error,
+        })
+    }
+
+    /// Records an event; a caller that never drains them keeps only the latest
+    /// [`MAX_PENDING_EVENTS`].
+    fn push_event(&mut self, event: ServoEvent) {
+        if self.events.len() >= MAX_PENDING_EVENTS {
+            self.events.remove(0);
+        }
+        self.events.push(event);
+    }
+
+    /// Whether the target was last seen left of the bow (where to search).
+    fn last_seen_left(&self) -> bool {
+        self.bearing.is_some_and(|(b, turned)| b + turned < 0.0)
+    }
+}

@@ -1,0 +1,374 @@
+//! One closed-loop run: render the camera frame, run the pipeline, apply its thrust to the
+//! USV, move the target, repeat; with the outcome measured the way the JSON reports it.
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use super::camera::PinholeCamera;
+use super::dynamics::{UsvParams, UsvState, rectangles_overlap};
+use super::render::{CameraPose, Pose, Renderer};
+use super::vessel::{Dhow, DhowConfig};
+use crate::error::{Error, Result};
+use crate::haze::{HazeConfig, Weather};
+use crate::pipeline::{Detect, Perception, Pipeline, StageTimes};
+use crate::rng::Rng;
+use crate::servo::{Odometry, ServoEvent, Thrust, TrackState};
+
+/// The weather of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SimWeather {
+    /// No haze.
+    Clear,
+    /// Grey fog.
+    Fog,
+    /// A brown dust storm.
+    Sand,
+}
+
+impl std::str::FromStr for SimWeather {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "clear" => Ok(SimWeather::Clear),
+            "fog" => Ok(SimWeather::Fog),
+            "sand" | "sandstorm" => Ok(SimWeather::Sand),
+            _ => Err(Error::InvalidInput(format!(
+                "unknown weather `{s}`; expected clear, fog or sand"
+            ))),
+        }
+    }
+}
+
+impl SimWeather {
+    /// `clear`, `fog` or `sand`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SimWeather::Clear => "clear",
+            SimWeather::Fog => "fog",
+            SimWeather::Sand => "sand",
+        }
+    }
+}
+
+/// Everything that defines a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScenarioConfig {
+    /// Weather.
+    pub weather: SimWeather,
+    /// Meteorological visibility, metres (ignored in clear weather).
+    pub visibility_m: f32,
+    /// Initial distance between the vessels' centres, metres.
+    pub start_range_m: f32,
+    /// Initial bearing of the target off the USV's bow, degrees, left positive.
+    pub bearing_deg: f32,
+    /// Target's course relative to the initial line of sight from the USV, degrees (90:
+    /// crossing from right to left, 0: heading straight away).
+    pub target_course_deg: f32,
+    /// Target's speed, m/s (about one knot).
+    pub target_speed_mps: f32,
+    /// Seed of the camera noise, the sea state and the sand texture.
+    pub seed: u64,
+    /// Longest run, simulated seconds.
+    pub max_time_s: f32,
+    /// Physics step, seconds.
+    pub physics_dt_s: f32,
+    /// Control rate, Hz.
+    pub control_hz: f32,
+    /// Camera frames processed per second (the detector's rate, not the sensor's 60 Hz).
+    pub camera_hz: f32,
+    /// Simulated seconds after arrival, to check that the USV stops short of the target.
+    pub settle_s: f32,
+    /// The run ends this long after the servo gives up.
+    pub give_up_s: f32,
+    /// Arrival counts as reaching the target only within this true distance, metres.
+    pub reach_distance_m: f32,
+    /// Amplitude of the hull's pitch and roll in the waves, degrees.
+    pub sea_motion_deg: f32,
+    /// The camera.
+    pub camera: PinholeCamera,
+    /// The target.
+    pub dhow: DhowConfig,
+    /// The USV.
+    pub usv: UsvParams,
+}
+
+impl ScenarioConfig {
+    /// A run in this weather: the target 120 m away, 15 degrees off the bow, crossing.
+    pub fn new(weather: SimWeather, visibility_m: f32, seed: u64) -> Self {
+        ScenarioConfig {
+            weather,
+            visibility_m,
+            start_range_m: 120.0,
+            bearing_deg: 15.0,
+            target_course_deg: 75.0,
+            target_speed_mps: 0.514,
+            seed,
+            max_time_s: 150.0,
+            physics_dt_s: 0.01,
+            control_hz: 20.0,
+            camera_hz: 2.0,
+            settle_s: 8.0,
+            give_up_s: 10.0,
+            reach_distance_m: 60.0,
+            sea_motion_deg: 0.4,
+            camera: PinholeCamera::default(),
+            dhow: DhowConfig::default(),
+            usv: UsvParams::default(),
+        }
+    }
+
+    /// A run whose geometry is drawn from the seed: range 100-140 m, bearing within 30
+    /// degrees, the target crossing at 45-135 degrees to the line of sight.
+    pub fn random(weather: SimWeather, visibility_m: f32, seed: u64) -> Self {
+        let mut rng = Rng::new(seed ^ 0x5CE7_A210);
+        let side = if rng.unit() < 0.5 { 1.0 } else { -1.0 };
+        ScenarioConfig {
+            start_range_m: rng.uniform(100.0, 140.0) as f32,
+            bearing_deg: rng.uniform(-30.0, 30.0) as f32,
+            target_course_deg: side * rng.uniform(45.0, 135.0) as f32,
+            ..ScenarioConfig::new(weather, visibility_m, seed)
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let pos = |v: f32| v.is_finite() && v > 0.0;
+        let fin = |v: f32| v.is_finite();
+        let ok = pos(self.start_range_m)
+            && fin(self.bearing_deg)
+            && fin(self.target_course_deg)
+            && fin(self.target_speed_mps)
+            && pos(self.max_time_s)
+            && self.max_time_s <= 86_400.0
+            && pos(self.physics_dt_s)
+            && pos(self.control_hz)
+            && pos(self.camera_hz)
+            && self.control_hz * self.physics_dt_s <= 1.0
+            && self.camera_hz * self.physics_dt_s <= 1.0
+            && self.settle_s >= 0.0
+            && self.give_up_s >= 0.0
+            && pos(self.reach_distance_m)
+            && fin(self.sea_motion_deg)
+            && (self.weather == SimWeather::Clear || pos(self.visibility_m));
+        if !ok {
+            return Err(Error::InvalidConfig(format!(
+                "scenario: times, rates, ranges and visibility must be positive and finite, the run at most a day, rates at most 1 / physics step ({self:?})"
+            )));
+        }
+        self.camera.validate()?;
+        self.usv.validate()
+    }
+
+    fn haze(&self) -> Option<HazeConfig> {
+        let weather = match self.weather {
+            SimWeather::Clear => return None,
+            SimWeather::Fog => Weather::Fog,
+            SimWeather::Sand => Weather::Sand,
+        };
+        Some(HazeConfig {
+            seed: self.seed,
+            ..HazeConfig::new(weather, self.visibility_m)
+        })
+    }
+}
+
+/// The state of both vessels at one control step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TraceSample {
+    /// Simulated time, seconds.
+    pub time_s: f32,
+    /// The USV.
+    pub usv: Pose,
+    /// The target.
+    pub target: Pose,
+    /// The pixel error the servo steered on.
+    pub pixel_error_px: Option<f32>,
+    /// The thrust applied.
+    pub thrust: Thrust,
+    /// The servo's state.
+    pub state: TrackState,
+}
+
+/// One processed camera frame, handed to the caller as it happens.
+#[derive(Debug)]
+pub struct FrameRecord<'a> {
+    /// Frame number, from 0.
+    pub index: usize,
+    /// Simulated time, seconds.
+    pub time_s: f32,
+    /// What the camera delivered.
+    pub camera: &'a RgbImage,
+    /// What the pipeline made of it.
+    pub perception: &'a Perception,
+    /// The target's true box, when it is in view.
+    pub truth: Option<[f32; 4]>,
+    /// True distance between the vessels' centres, metres.
+    pub distance_m: f32,
+}
+
+/// How a run went.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SimOutcome {
+    /// The servo arrived, within [`ScenarioConfig::reach_distance_m`] of the target, with no
+    /// collision.
+    pub reached: bool,
+    /// Simulated time at arrival, or at the end of the run when it did not arrive, seconds.
+    pub time_s: f32,
+    /// Centre-to-centre distance at the end, metres.
+    pub final_distance_m: f32,
+    /// Smallest centre-to-centre distance, metres.
+    pub min_distance_m: f32,
+    /// Fraction of processed frames in which the servo found its target.
+    pub detected_fraction: f32,
+    /// The hulls touched.
+    pub collision: bool,
+    /// How often the target was lost after being tracked.
+    pub lost_events: usize,
+    /// Every servo event, in order.
+    pub events: Vec<ServoEvent>,
+    /// Frames processed.
+    pub frames: usize,
+    /// Mean stage times over the frames, milliseconds.
+    pub mean_times: StageTimes,
+    /// Both vessels at every control step.
+    pub trace: Vec<TraceSample>,
+}
+
+fn gaussian(rng: &mut Rng, sigma: f32) -> f32 {
+    rng.normal() as f32 * sigma
+}
+
+/// Runs one scenario with a pipeline, calling `on_frame` for every processed frame.
+pub fn run<D: Detect>(
+    config: &ScenarioConfig,
+    pipeline: &mut Pipeline<D>,
+    mut on_frame: impl FnMut(&FrameRecord) -> Result<()>,
+) -> Result<SimOutcome> {
+    config.validate()?;
+    let renderer = Renderer::new(config.camera.clone())?;
+    let dhow = Dhow::new(config.dhow.clone())?;
+    let haze = config.haze();
+    let dt = config.physics_dt_s;
+    let control_every = (1.0 / (config.control_hz * dt)).round().max(1.0) as usize;
+    let camera_every = (1.0 / (config.camera_hz * dt)).round().max(1.0) as usize;
+    let control_dt = control_every as f32 * dt;
+    let mut rng = Rng::new(config.seed);
+    let phase = [rng.uniform(0.0, 6.3) as f32, rng.uniform(0.0, 6.3) as f32];
+
+    // The USV at the origin; the target at the given bearing, crossing the line of sight.
+    let bearing = config.bearing_deg.to_radians();
+    let mut usv = UsvState {
+        pose: Pose {
+            x: 0.0,
+            y: 0.0,
+            yaw: -bearing,
+        },
+        ..UsvState::default()
+    };
+    let mut target = Pose {
+        x: config.start_range_m,
+        y: 0.0,
+        yaw: config.target_course_deg.to_radians(),
+    };
+    let distance = |a: &Pose, b: &Pose| (a.x - b.x).hypot(a.y - b.y);
+    let mut min_distance = distance(&usv.pose, &target);
+    let mut final_distance = min_distance;
+    let (mut frames, mut detected, mut collision) = (0usize, 0usize, false);
+    let mut times = StageTimes::default();
+    let mut events = Vec::new();
+    let mut trace = Vec::new();
+    let mut command = pipeline.servo.step(Odometry::default(), control_dt)?;
+    let mut arrived_at: Option<f32> = None;
+    let mut gave_up_at: Option<f32> = None;
+    let steps = (config.max_time_s / dt).ceil() as usize;
+    let mut time = 0.0f32;
+    for k in 0..steps {
+        time = k as f32 * dt;
+        if k % camera_every == 0 {
+            let motion = config.sea_motion_deg.to_radians();
+            let camera_pose = CameraPose {
+                pose: usv.pose,
+                pitch: motion * (time * std::f32::consts::TAU / 3.3 + phase[0]).sin(),
+                roll: motion * (time * std::f32::consts::TAU / 2.7 + phase[1]).sin(),
+            };
+            let noise_seed = config.seed.wrapping_mul(0x9E37_79B9).wrapping_add(k as u64);
+            let frame = renderer.render(&camera_pose, &target, &dhow, haze.as_ref(), noise_seed)?;
+            let perception = pipeline.perceive(&frame.image)?;
+            frames += 1;
+            detected += perception.observation.target.is_some() as usize;
+            times.dehaze_ms += perception.times.dehaze_ms;
+            times.detect_ms += perception.times.detect_ms;
+            times.servo_ms += perception.times.servo_ms;
+            events.extend(perception.events.iter().cloned());
+            on_frame(&FrameRecord {
+                index: frames - 1,
+                time_s: time,
+                camera: &frame.image,
+                perception: &perception,
+                truth: frame.truth,
+                distance_m: distance(&usv.pose, &target),
+            })?;
+        }
+        if k % control_every == 0 {
+            let odometry = Odometry {
+                yaw_rate_rps: usv.r + gaussian(&mut rng, 0.002),
+                surge_mps: usv.u + gaussian(&mut rng, 0.02),
+            };
+            command = pipeline.control(odometry, control_dt)?;
+            events.extend(pipeline.servo.take_events());
+            trace.push(TraceSample {
+                time_s: time,
+                usv: usv.pose,
+                target,
+                pixel_error_px: command.pixel_error_px,
+                thrust: command.thrust,
+                state: command.state,
+            });
+            match command.state {
+                TrackState::Arrived if arrived_at.is_none() => arrived_at = Some(time),
+                TrackState::Stopped if gave_up_at.is_none() => gave_up_at = Some(time),
+                TrackState::Stopped => {}
+                _ => gave_up_at = None,
+            }
+        }
+        usv = config.usv.step(&usv, command.thrust, dt);
+        let (s, c) = target.yaw.sin_cos();
+        target.x += config.target_speed_mps * c * dt;
+        target.y += config.target_speed_mps * s * dt;
+        final_distance = distance(&usv.pose, &target);
+        min_distance = min_distance.min(final_distance);
+        let target_size = [config.dhow.length_m, config.dhow.beam_m];
+        if rectangles_overlap(&usv.pose, config.usv.hull_m, &target, target_size) {
+            collision = true;
+            break;
+        }
+        if arrived_at.is_some_and(|t| time >= t + config.settle_s)
+            || gave_up_at.is_some_and(|t| time >= t + config.give_up_s)
+        {
+            break;
+        }
+    }
+    let n = frames.max(1) as f64;
+    let lost_events = events
+        .iter()
+        .filter(|e| matches!(e, ServoEvent::Lost { .. }))
+        .count();
+    let reached = arrived_at.is_some() && !collision && final_distance <= config.reach_distance_m;
+    Ok(SimOutcome {
+        reached,
+        time_s: arrived_at.unwrap_or(time),
+        final_distance_m: final_distance,
+        min_distance_m: min_distance,
+        detected_fraction: detected as f32 / frames.max(1) as f32,
+        collision,
+        lost_events,
+        events,
+        frames,
+        mean_times: StageTimes {
+            dehaze_ms: times.dehaze_ms / n,
+            detect_ms: times.detect_ms / n,
+            servo_ms: times.servo_ms / n,
+        },
+        trace,
+    })
+}

@@ -1,0 +1,244 @@
+//! Closed-loop runs of the whole chain (render -> detector -> servo -> thrust -> dynamics)
+//! with the real yolov5s COCO model: clear weather from several headings and ranges, a
+//! detection dropout the lost-target policy recovers from, and determinism for a seed.
+
+mod common;
+
+use std::cell::Cell;
+use std::process::Command;
+
+use image::RgbImage;
+use usv_vision::Result;
+use usv_vision::dehaze::Dehazer;
+use usv_vision::device::select_device;
+use usv_vision::pipeline::{Detect, Pipeline};
+use usv_vision::servo::{Servo, ServoConfig, ServoEvent};
+use usv_vision::sim::{ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::yolo::{Detection, Detector};
+
+use common::*;
+
+fn detector() -> Detector {
+    Detector::load(yolov5s_weights(), &select_device("cpu").unwrap()).unwrap()
+}
+
+fn servo() -> Servo {
+    Servo::new(ServoConfig::default()).unwrap()
+}
+
+/// A clear-weather scenario; the camera processed once a second keeps the test short (the
+/// servo carries the error forward with the gyro between frames).
+fn clear(range: f32, bearing: f32, course: f32) -> ScenarioConfig {
+    ScenarioConfig {
+        start_range_m: range,
+        bearing_deg: bearing,
+        target_course_deg: course,
+        camera_hz: 1.0,
+        max_time_s: 120.0,
+        ..ScenarioConfig::new(SimWeather::Clear, 1000.0, 3)
+    }
+}
+
+fn check_reached(label: &str, o: &SimOutcome) {
+    assert!(
+        o.reached && !o.collision,
+        "{label}: reached {} collision {} final {:.1} m min {:.1} m detected {:.2} events {:?}",
+        o.reached,
+        o.collision,
+        o.final_distance_m,
+        o.min_distance_m,
+        o.detected_fraction,
+        o.events
+    );
+    // It stopped near the target, short of it.
+    assert!(
+        o.final_distance_m > 20.0 && o.final_distance_m < 60.0,
+        "{label}: {o:?}"
+    );
+}
+
+#[test]
+fn clear_weather_reaches_the_target_from_several_headings_and_ranges() {
+    let mut pipeline = Pipeline::new(Dehazer::None, detector(), servo());
+    for (range, bearing, course) in [
+        (80.0, 30.0, 90.0),
+        (130.0, -30.0, -60.0),
+        (150.0, 0.0, 120.0),
+        (100.0, 20.0, 40.0),
+    ] {
+        pipeline.servo.reset();
+        let o = run(&clear(range, bearing, course), &mut pipeline, |_| Ok(())).unwrap();
+        let label = format!("range {range} bearing {bearing} course {course}");
+        eprintln!(
+            "{label}: time {:.1} s final {:.1} m detected {:.2}",
+            o.time_s, o.final_distance_m, o.detected_fraction
+        );
+        check_reached(&label, &o);
+        assert!(
+            o.detected_fraction > 0.8,
+            "{label}: {}",
+            o.detected_fraction
+        );
+        // A frame or two can be missed near the target; no longer outage.
+        assert!(o.lost_events <= 1, "{label}: {:?}", o.events);
+    }
+}
+
+/// The real detector with every frame in a time window blanked, as a camera glitch would.
+struct Dropout {
+    inner: Detector,
+    frame: Cell<usize>,
+    blank: std::ops::Range<usize>,
+}
+
+impl Detect for Dropout {
+    fn detect(&self, frame: &RgbImage) -> Result<Vec<Detection>> {
+        let k = self.frame.get();
+        self.frame.set(k + 1);
+        if self.blank.contains(&k) {
+            Ok(Vec::new())
+        } else {
+            self.inner.detect(frame)
+        }
+    }
+}
+
+#[test]
+fn a_detection_dropout_is_recovered_by_the_lost_target_policy() {
+    // Frames 10-16 (1 Hz) are empty: longer than the 4 s hold, so the servo searches.
+    let detector = Dropout {
+        inner: detector(),
+        frame: Cell::new(0),
+        blank: 10..17,
+    };
+    let mut pipeline = Pipeline::new(Dehazer::None, detector, servo());
+    let o = run(&clear(130.0, 10.0, 80.0), &mut pipeline, |_| Ok(())).unwrap();
+    check_reached("dropout", &o);
+    assert_eq!(o.lost_events, 1, "{:?}", o.events);
+    let kinds: Vec<&str> = o
+        .events
+        .iter()
+        .map(|e| match e {
+            ServoEvent::Acquired { .. } => "acquired",
+            ServoEvent::Lost { .. } => "lost",
+            ServoEvent::SearchStarted { .. } => "search",
+            ServoEvent::GaveUp { .. } => "gave up",
+            ServoEvent::Reacquired { .. } => "reacquired",
+            ServoEvent::Arrived { .. } => "arrived",
+        })
+        .collect();
+    assert_eq!(
+        kinds,
+        ["acquired", "lost", "search", "reacquired", "arrived"]
+    );
+}
+
+#[test]
+fn a_run_is_deterministic_for_a_seed_and_differs_across_seeds() {
+    let mut pipeline = Pipeline::new(Dehazer::None, detector(), servo());
+    let short = |seed| ScenarioConfig {
+        max_time_s: 4.0,
+        ..ScenarioConfig::random(SimWeather::Sand, 300.0, seed)
+    };
+    let mut frames = Vec::new();
+    let a = run(&short(5), &mut pipeline, |r| {
+        frames.push(r.camera.clone());
+        Ok(())
+    })
+    .unwrap();
+    pipeline.servo.reset();
+    let mut again = Vec::new();
+    let b = run(&short(5), &mut pipeline, |r| {
+        again.push(r.camera.clone());
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(frames, again);
+    assert_eq!(
+        serde_json::to_string(&a.trace).unwrap(),
+        serde_json::to_string(&b.trace).unwrap()
+    );
+    pipeline.servo.reset();
+    let mut other = Vec::new();
+    run(&short(6), &mut pipeline, |r| {
+        other.push(r.camera.clone());
+        Ok(())
+    })
+    .unwrap();
+    assert_ne!(frames[0], other[0]);
+}
+
+#[test]
+fn servo_sim_writes_the_json_plot_and_frames_of_the_interface() {
+    let dir = scratch("servo-sim");
+    let (json, plot, frames) = (
+        dir.join("out.json"),
+        dir.join("plot.png"),
+        dir.join("frames"),
+    );
+    let out = Command::new(example_bin("servo_sim"))
+        .current_dir(root())
+        .args([
+            "--weather",
+            "sand",
+            "--visibility",
+            "300",
+            "--dehaze",
+            "dcp",
+            "--seed",
+            "2",
+            "--max-time",
+            "2",
+            "--device",
+            "cpu",
+            "--json",
+        ])
+        .arg(&json)
+        .arg("--plot")
+        .arg(&plot)
+        .arg("--frames")
+        .arg(&frames)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    for key in ["reached", "collision"] {
+        assert!(v[key].is_boolean(), "{key}: {v}");
+    }
+    for key in [
+        "time_s",
+        "final_distance_m",
+        "min_distance_m",
+        "detected_fraction",
+    ] {
+        assert!(v[key].is_number(), "{key}: {v}");
+    }
+    assert!(v["lost_events"].is_u64());
+    assert_eq!(v["reached"], false, "2 s is too short to arrive");
+    let plot = image::open(&plot).unwrap();
+    assert!(plot.width() > 800 && plot.height() > 400);
+    let first = image::open(frames.join("frame_0000.png")).unwrap();
+    assert_eq!((first.width(), first.height()), (3 * 640, 480));
+    assert!(frames.join("frame_0003.png").exists() && !frames.join("frame_0005.png").exists());
+    // Wrong input is an error naming it, not a panic.
+    for (flag, value, needle) in [
+        ("--weather", "snow", "snow"),
+        ("--dehaze", "magic", "magic"),
+        ("--max-time", "-1", "max-time"),
+    ] {
+        let out = Command::new(example_bin("servo_sim"))
+            .current_dir(root())
+            .arg(format!("{flag}={value}"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(needle) && !err.contains("panicked"),
+            "{err}"
+        );
+    }
+}

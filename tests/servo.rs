@@ -1,0 +1,410 @@
+//! The servo's parts against their specifications: PID step response, wind-up, limits and
+//! bad time steps; the allocator's limits; target selection; arrival and the lost-target
+//! policy with its events.
+
+use usv_vision::Error;
+use usv_vision::servo::{
+    Arrival, Odometry, Pid, PidConfig, Servo, ServoConfig, ServoEvent, TargetSelector, Thrust,
+    ThrustAllocator, TrackState,
+};
+use usv_vision::yolo::Detection;
+
+/// A first-order plant `dx/dt = (gain * u - x) / tau`, integrated exactly over a step.
+fn plant(x: f32, u: f32, gain: f32, tau: f32, dt: f32) -> f32 {
+    let target = gain * u;
+    target + (x - target) * (-dt / tau).exp()
+}
+
+#[test]
+fn pid_step_response_settles_without_steady_state_error() {
+    let mut pid = Pid::new(PidConfig::new(2.0, 1.5, 0.1, 10.0)).unwrap();
+    let (dt, mut x, mut peak) = (0.01, 0.0f32, 0.0f32);
+    let mut settled_at = None;
+    for k in 0..3000 {
+        let u = pid.update(1.0, x, dt).unwrap();
+        x = plant(x, u, 1.0, 1.0, dt);
+        peak = peak.max(x);
+        if (x - 1.0).abs() > 0.02 {
+            settled_at = None;
+        } else if settled_at.is_none() {
+            settled_at = Some(k as f32 * dt);
+        }
+    }
+    assert!((x - 1.0).abs() < 1e-3, "final {x}");
+    assert!(peak < 1.2, "overshoot to {peak}");
+    let settled = settled_at.expect("settles within 2 %");
+    assert!(settled < 6.0, "settles at {settled} s");
+    // Pure proportional control of the same plant leaves the classic offset 1 / (1 + kp).
+    let mut p = Pid::new(PidConfig::new(2.0, 0.0, 0.0, 10.0)).unwrap();
+    let mut y = 0.0;
+    for _ in 0..3000 {
+        y = plant(y, p.update(1.0, y, dt).unwrap(), 1.0, 1.0, dt);
+    }
+    assert!((y - 2.0 / 3.0).abs() < 1e-3, "P-only {y}");
+}
+
+#[test]
+fn anti_windup_releases_saturation_at_once() {
+    // The plant can reach 0.5 at full output, the setpoint is 1: the integral must not grow
+    // while saturated, so when the setpoint drops the output leaves the limit immediately.
+    let config = PidConfig::new(1.0, 2.0, 0.0, 1.0);
+    let mut pid = Pid::new(config.clone()).unwrap();
+    let (dt, mut x) = (0.01, 0.0f32);
+    for _ in 0..2000 {
+        let u = pid.update(1.0, x, dt).unwrap();
+        assert!((-1.0..=1.0).contains(&u));
+        x = plant(x, u, 0.5, 0.5, dt);
+    }
+    assert!(
+        pid.integral_term() <= 1.0 + 1e-4,
+        "integral wound up to {}",
+        pid.integral_term()
+    );
+    let mut steps_to_leave = None;
+    for k in 0..500 {
+        let u = pid.update(0.0, x, dt).unwrap();
+        x = plant(x, u, 0.5, 0.5, dt);
+        if u < 0.99 && steps_to_leave.is_none() {
+            steps_to_leave = Some(k);
+        }
+    }
+    assert!(
+        steps_to_leave.unwrap() <= 5,
+        "left saturation after {steps_to_leave:?} steps"
+    );
+    assert!(x.abs() < 0.02, "settles at the new setpoint, {x}");
+    // The integral clamp bounds the term even when the output is not saturated.
+    let mut clamped = Pid::new(PidConfig {
+        integral_limit: Some(0.1),
+        ..PidConfig::new(0.0, 5.0, 0.0, 10.0)
+    })
+    .unwrap();
+    for _ in 0..1000 {
+        clamped.update(1.0, 0.0, 0.01).unwrap();
+    }
+    assert!((clamped.integral_term() - 0.1).abs() < 1e-5);
+}
+
+#[test]
+fn outputs_respect_limits_and_rate_limits() {
+    let mut pid = Pid::new(PidConfig {
+        output_limits: [-2.0, 3.0],
+        rate_limit: Some(5.0),
+        ..PidConfig::new(50.0, 10.0, 1.0, 1.0)
+    })
+    .unwrap();
+    let dt = 0.02;
+    let mut last: Option<f32> = None;
+    for k in 0..400 {
+        // A square wave of setpoints and a noisy measurement.
+        let setpoint = if (k / 50) % 2 == 0 { 10.0 } else { -10.0 };
+        let measurement = ((k * 7919) % 13) as f32 * 0.1;
+        let u = pid.update(setpoint, measurement, dt).unwrap();
+        assert!((-2.0..=3.0).contains(&u), "{u}");
+        if let Some(l) = last {
+            assert!((u - l).abs() <= 5.0 * dt + 1e-5, "rate {} per step", u - l);
+        }
+        last = Some(u);
+    }
+}
+
+#[test]
+fn derivative_acts_on_the_measurement_through_a_filter() {
+    // A setpoint jump gives no derivative kick.
+    let mut d_only = Pid::new(PidConfig::new(0.0, 0.0, 1.0, 100.0)).unwrap();
+    d_only.update(0.0, 0.0, 0.01).unwrap();
+    assert_eq!(d_only.update(5.0, 0.0, 0.01).unwrap(), 0.0);
+    // A measurement step is differentiated, and the low-pass spreads it out.
+    let mut raw = Pid::new(PidConfig {
+        derivative_tau_s: 0.0,
+        ..PidConfig::new(0.0, 0.0, 1.0, 1e6)
+    })
+    .unwrap();
+    let mut filtered = Pid::new(PidConfig::new(0.0, 0.0, 1.0, 1e6)).unwrap();
+    for pid in [&mut raw, &mut filtered] {
+        pid.update(0.0, 0.0, 0.01).unwrap();
+    }
+    let kick_raw = raw.update(0.0, 1.0, 0.01).unwrap();
+    let kick_filtered = filtered.update(0.0, 1.0, 0.01).unwrap();
+    assert!((kick_raw + 100.0).abs() < 1e-3, "{kick_raw}");
+    assert!(
+        kick_filtered < 0.0 && kick_filtered > -10.0,
+        "{kick_filtered}"
+    );
+}
+
+#[test]
+fn bad_time_steps_and_inputs_are_errors_and_leave_the_state_alone() {
+    let config = PidConfig::new(1.0, 1.0, 0.5, 10.0);
+    let mut a = Pid::new(config.clone()).unwrap();
+    let mut b = Pid::new(config).unwrap();
+    a.update(1.0, 0.2, 0.1).unwrap();
+    b.update(1.0, 0.2, 0.1).unwrap();
+    for dt in [0.0, -0.01, f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        assert!(
+            matches!(a.update(1.0, 0.3, dt), Err(Error::BadTimeStep(_))),
+            "dt {dt}"
+        );
+    }
+    for (sp, m) in [(f32::NAN, 0.0), (0.0, f32::INFINITY), (f32::MAX, -f32::MAX)] {
+        assert!(a.update(sp, m, 0.1).is_err(), "{sp} {m}");
+    }
+    assert_eq!(
+        a.update(1.0, 0.3, 0.1).unwrap(),
+        b.update(1.0, 0.3, 0.1).unwrap()
+    );
+    // Configs that cannot be a controller are refused.
+    for bad in [
+        PidConfig::new(-1.0, 0.0, 0.0, 1.0),
+        PidConfig::new(f32::NAN, 0.0, 0.0, 1.0),
+        PidConfig::new(1.0, 0.0, 0.0, 0.0),
+        PidConfig {
+            rate_limit: Some(0.0),
+            ..PidConfig::new(1.0, 0.0, 0.0, 1.0)
+        },
+    ] {
+        assert!(matches!(Pid::new(bad), Err(Error::InvalidConfig(_))));
+    }
+    // The servo refuses them too.
+    let mut servo = Servo::new(ServoConfig::default()).unwrap();
+    assert!(matches!(
+        servo.step(Odometry::default(), 0.0),
+        Err(Error::BadTimeStep(_))
+    ));
+    let nan = Odometry {
+        yaw_rate_rps: f32::NAN,
+        surge_mps: 0.0,
+    };
+    assert!(servo.step(nan, 0.05).is_err());
+}
+
+#[test]
+fn allocator_stays_in_limits_and_keeps_yaw_first() {
+    let a = ThrustAllocator::default();
+    let values = [
+        -1e9f32, -5000.0, -1500.0, -300.0, 0.0, 250.0, 900.0, 1437.2, 3000.0, 1e9,
+    ];
+    for &surge in &values {
+        for &moment in &values {
+            let t = a.allocate(surge, moment).unwrap();
+            for v in [t.left_n, t.right_n] {
+                assert!((-1000.0..=718.6).contains(&v), "{surge} {moment} -> {t:?}");
+            }
+        }
+    }
+    // Full forward thrust requested with a turn: the turn is kept, the surge gives way.
+    let t = a.allocate(5000.0, 500.0).unwrap();
+    let (surge, moment) = a.wrench(t);
+    assert!((moment - 500.0).abs() < 1e-2, "{moment}");
+    assert!(surge < 1437.2 && surge > 1000.0);
+    // Within the limits it is exact.
+    let t = a.allocate(600.0, -200.0).unwrap();
+    let (surge, moment) = a.wrench(t);
+    assert!((surge - 600.0).abs() < 1e-3 && (moment + 200.0).abs() < 1e-3);
+    assert!(a.allocate(f32::NAN, 0.0).is_err() && a.allocate(0.0, f32::INFINITY).is_err());
+    assert_eq!(a.allocate(0.0, 0.0).unwrap(), Thrust::default());
+}
+
+fn det(class_id: usize, confidence: f32, bbox: [f32; 4]) -> Detection {
+    Detection {
+        class_id,
+        class_name: format!("class{class_id}"),
+        confidence,
+        bbox,
+    }
+}
+
+#[test]
+fn target_selection_filters_class_then_follows_the_track_then_confidence() {
+    let sel = TargetSelector::default();
+    let boat_a = det(8, 0.5, [100.0, 200.0, 140.0, 240.0]);
+    let boat_b = det(8, 0.9, [500.0, 200.0, 560.0, 250.0]);
+    let plane = det(4, 0.99, [300.0, 100.0, 350.0, 150.0]);
+    let faint = det(8, 0.1, [110.0, 200.0, 150.0, 240.0]);
+    let broken = det(8, 0.95, [f32::NAN, 0.0, 10.0, 10.0]);
+    let inverted = det(8, 0.97, [50.0, 50.0, 10.0, 10.0]);
+    let all = [
+        boat_a.clone(),
+        boat_b.clone(),
+        plane,
+        faint,
+        broken,
+        inverted,
+    ];
+    // No track yet: the most confident valid boat.
+    assert_eq!(sel.select(&all, None, 640.0), Some(&boat_b));
+    // Tracking the left boat: continuity beats confidence.
+    let last = Some([102.0, 201.0, 141.0, 239.0]);
+    assert_eq!(sel.select(&all, last, 640.0), Some(&boat_a));
+    // The tracked one is gone: back to confidence.
+    assert_eq!(sel.select(&all[1..], last, 640.0), Some(&boat_b));
+    assert_eq!(sel.select(&all[2..3], None, 640.0), None);
+}
+
+fn boat(cx: f32, height: f32) -> Detection {
+    det(
+        8,
+        0.8,
+        [
+            cx - height / 2.0,
+            240.0 - height / 2.0,
+            cx + height / 2.0,
+            240.0 + height / 2.0,
+        ],
+    )
+}
+
+const STILL: Odometry = Odometry {
+    yaw_rate_rps: 0.0,
+    surge_mps: 0.0,
+};
+
+#[test]
+fn heading_command_turns_towards_the_target_and_speed_drops_near_it() {
+    let mut servo = Servo::new(ServoConfig::default()).unwrap();
+    // Target left of centre: positive error (cx - box), a left (positive) yaw-rate command,
+    // and more right thrust than left.
+    let obs = servo.observe(&[boat(200.0, 40.0)], (640, 480)).unwrap();
+    assert_eq!(obs.pixel_error_px, Some(120.0));
+    let cmd = servo.step(STILL, 0.05).unwrap();
+    assert!(
+        cmd.yaw_rate_cmd > 0.0 && cmd.thrust.right_n > cmd.thrust.left_n,
+        "{cmd:?}"
+    );
+    assert_eq!(
+        servo.take_events(),
+        vec![ServoEvent::Acquired { time_s: 0.0 }]
+    );
+    // Turning left by the bearing carries the error to zero between frames.
+    let bearing = (120.0f32 / 554.3).atan();
+    let turned = servo
+        .step(
+            Odometry {
+                yaw_rate_rps: bearing / 0.05,
+                surge_mps: 0.0,
+            },
+            0.05,
+        )
+        .unwrap();
+    assert!(turned.pixel_error_px.unwrap().abs() < 0.5, "{turned:?}");
+    // Far (small box) -> cruise speed; near (range 60 m of a 15 m high vessel) -> slower.
+    let mut far = Servo::new(ServoConfig::default()).unwrap();
+    far.observe(&[boat(320.0, 40.0)], (640, 480)).unwrap();
+    let far_cmd = far.step(STILL, 0.05).unwrap();
+    let mut near = Servo::new(ServoConfig::default()).unwrap();
+    near.observe(&[boat(320.0, 554.3 * 15.0 / 60.0)], (640, 480))
+        .unwrap();
+    let near_cmd = near.step(STILL, 0.05).unwrap();
+    assert!((far_cmd.speed_cmd - 2.5).abs() < 1e-4, "{far_cmd:?}");
+    assert!(
+        near_cmd.speed_cmd < 2.0 && near_cmd.speed_cmd > 0.8,
+        "{near_cmd:?}"
+    );
+}
+
+#[test]
+fn arrival_by_range_or_box_fraction_brakes_to_a_stop() {
+    let mut servo = Servo::new(ServoConfig::default()).unwrap();
+    // 15 m high at 39 m: inside the 40 m arrival range.
+    servo
+        .observe(&[boat(330.0, 554.3 * 15.0 / 39.0)], (640, 480))
+        .unwrap();
+    let cmd = servo
+        .step(
+            Odometry {
+                yaw_rate_rps: 0.0,
+                surge_mps: 2.0,
+            },
+            0.05,
+        )
+        .unwrap();
+    assert_eq!(cmd.state, TrackState::Arrived);
+    assert_eq!(cmd.speed_cmd, 0.0);
+    assert!(
+        cmd.thrust.left_n < 0.0 && cmd.thrust.right_n < 0.0,
+        "brakes: {cmd:?}"
+    );
+    let events = servo.take_events();
+    assert!(
+        matches!(events.last(), Some(ServoEvent::Arrived { range_estimate_m: Some(r), .. }) if (r - 39.0).abs() < 0.01)
+    );
+    let mut by_fraction = Servo::new(ServoConfig {
+        arrival: Arrival::BoxFraction(0.5),
+        ..ServoConfig::default()
+    })
+    .unwrap();
+    by_fraction
+        .observe(&[boat(320.0, 200.0)], (640, 480))
+        .unwrap();
+    assert_eq!(by_fraction.state(), TrackState::Tracking);
+    by_fraction
+        .observe(&[boat(320.0, 250.0)], (640, 480))
+        .unwrap();
+    assert_eq!(by_fraction.state(), TrackState::Arrived);
+}
+
+#[test]
+fn lost_target_holds_then_searches_towards_its_side_then_stops() {
+    let config = ServoConfig::default();
+    let policy = config.lost.clone();
+    let mut servo = Servo::new(config).unwrap();
+    let dt = 0.05;
+    // Seen on the right (box centre 500 px) for a second.
+    for _ in 0..20 {
+        servo.observe(&[boat(500.0, 40.0)], (640, 480)).unwrap();
+        servo.step(STILL, dt).unwrap();
+    }
+    servo.take_events();
+    servo.observe(&[], (640, 480)).unwrap();
+    let mut states = Vec::new();
+    let mut t = 0.0;
+    while t < policy.hold_s + policy.search_s + 1.0 {
+        let cmd = servo.step(STILL, dt).unwrap();
+        states.push((t, cmd));
+        t += dt;
+    }
+    let at = |s: f32| states.iter().find(|(t, _)| *t >= s).unwrap().1;
+    let hold = at(policy.hold_s / 2.0);
+    assert_eq!(hold.state, TrackState::Holding);
+    assert_eq!(hold.yaw_rate_cmd, 0.0);
+    let search = at(policy.hold_s + 1.0);
+    assert_eq!(search.state, TrackState::Searching);
+    assert!(
+        search.yaw_rate_cmd < 0.0,
+        "turns right, where it was last seen: {search:?}"
+    );
+    let stop = at(policy.hold_s + policy.search_s + 0.5);
+    assert_eq!(stop.state, TrackState::Stopped);
+    assert_eq!(stop.thrust, Thrust::default());
+    let events = servo.take_events();
+    assert!(matches!(events[0], ServoEvent::Lost { .. }), "{events:?}");
+    assert!(matches!(
+        events[1],
+        ServoEvent::SearchStarted {
+            towards_left: false,
+            ..
+        }
+    ));
+    assert!(matches!(events[2], ServoEvent::GaveUp { .. }));
+    // It comes back: tracking again, with the outage reported.
+    servo.observe(&[boat(300.0, 40.0)], (640, 480)).unwrap();
+    assert_eq!(servo.state(), TrackState::Tracking);
+    match &servo.take_events()[..] {
+        [ServoEvent::Reacquired { after_s, .. }] => {
+            assert!((*after_s as f32 - (policy.hold_s + policy.search_s + 1.0)).abs() < 0.2)
+        }
+        other => panic!("{other:?}"),
+    }
+    // Never seen at all: it gives up after the acquisition time.
+    let mut blind = Servo::new(ServoConfig::default()).unwrap();
+    let mut last = None;
+    for _ in 0..((policy.acquire_s + 1.0) / dt) as usize {
+        blind.observe(&[], (640, 480)).unwrap();
+        last = Some(blind.step(STILL, dt).unwrap());
+    }
+    assert_eq!(last.unwrap().state, TrackState::Stopped);
+    assert!(matches!(
+        blind.take_events()[..],
+        [ServoEvent::GaveUp { .. }]
+    ));
+}
