@@ -204,6 +204,12 @@ fn run_sim(args: &Args) -> Result<()> {
         })
     });
     let dehazer = Dehazer::load(method, Some(&weights), &device)?;
+    if !args.detector.exists() {
+        return Err(Error::InvalidInput(format!(
+            "{} is missing: `bash tools/fetch_yolov5s.sh` fetches and converts yolov5s (see the README's set-up)",
+            args.detector.display()
+        )));
+    }
     let detector = Detector::load(&args.detector, &device)?;
     let mut config = ScenarioConfig::random(weather, args.visibility, args.seed);
     config.max_time_s = args.max_time;
