@@ -1,12 +1,12 @@
 //! The building blocks of YOLOv5: `Conv` (conv + BN + SiLU), `Bottleneck`, `C3` and `SPPF`,
 //! with the field names of the ultralytics modules so weights load under their PyTorch names.
 
+use crate::ops::silu_inference;
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor};
 
 /// ultralytics' BatchNorm epsilon (PyTorch's default is 1e-5).
@@ -63,7 +63,7 @@ impl Conv {
     /// `silu(bn(conv(x)))`, or `silu(conv(x))` once fused.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let y = self.conv.forward(x);
-        silu(if self.fused { y } else { self.bn.forward(y) })
+        silu_inference(if self.fused { y } else { self.bn.forward(y) })
     }
 
     /// Folds the (inference-mode) batch norm into the convolution, as ultralytics'
