@@ -34,7 +34,10 @@ pub fn check_image_batch(x: &Tensor<4>, model: &str) -> Result<()> {
 #[inline(always)]
 fn exp_poly(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * std::f32::consts::LOG2_E).round();
+    // Round to nearest by adding and subtracting 1.5 * 2^23: plain float arithmetic, where
+    // `f32::round` is a libm call on baseline x86-64 and stops the loop from vectorising.
+    const SHIFT: f32 = 12_582_912.0;
+    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
     // ln 2 split in two for an exact reduction.
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
     let p = 1.0
