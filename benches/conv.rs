@@ -1,8 +1,9 @@
 //! The convolution core on the real layer shapes of yolov5s at 640x640 and of the generator at
-//! 512x384, on each compiled CPU backend (and wgpu when an adapter exists). Each iteration
-//! convolves a fresh random input (set up outside the timing) and reads the result back.
+//! 512x384, on each compiled CPU backend (and wgpu when an adapter exists), and on this crate's
+//! own CPU core ([`usv_vision::conv`]) with each kernel the CPU runs. Each iteration convolves a
+//! fresh random input (set up outside the timing) and reads the result back.
 //!
-//! `cargo bench --features ndarray --bench conv`
+//! `cargo bench --features ndarray --bench conv` (`-- conv/core` for the core alone)
 
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
@@ -28,16 +29,25 @@ const LAYERS: &[(&str, usize, usize, usize, usize, usize, usize)] = &[
     ("generator.decoder k3", 384, 256, 3, 1, 48, 64),
 ];
 
+/// Ten samples in about four seconds; throughput in FLOP (multiply-adds times two) of the
+/// layer `(c_in, c_out, kernel, stride, h, w)` with `kernel / 2` padding.
+fn configure(
+    group: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+    (ci, co, k, s, h, w): (usize, usize, usize, usize, usize, usize),
+) {
+    group.sample_size(10);
+    group.warm_up_time(std::time::Duration::from_secs(1));
+    group.measurement_time(std::time::Duration::from_secs(3));
+    let (oh, ow) = ((h + 2 * (k / 2) - k) / s + 1, (w + 2 * (k / 2) - k) / s + 1);
+    group.throughput(Throughput::Elements((2 * co * ci * k * k * oh * ow) as u64));
+}
+
 fn bench_conv(c: &mut Criterion) {
     for (backend, device) in Backend::available() {
         let name = backend.name();
         let mut group = c.benchmark_group(format!("conv/{name}"));
-        group.sample_size(10);
-        group.warm_up_time(std::time::Duration::from_secs(1));
-        group.measurement_time(std::time::Duration::from_secs(3));
         for &(label, ci, co, k, s, h, w) in LAYERS {
-            let (oh, ow) = ((h + 2 * (k / 2) - k) / s + 1, (w + 2 * (k / 2) - k) / s + 1);
-            group.throughput(Throughput::Elements((2 * co * ci * k * k * oh * ow) as u64));
+            configure(&mut group, (ci, co, k, s, h, w));
             let weight = Tensor::<4>::random([co, ci, k, k], Distribution::Default, &device);
             let bias = Tensor::<1>::random([co], Distribution::Default, &device);
             let options = ConvOptions::new([s, s], [k / 2, k / 2], [1, 1], 1);
@@ -53,5 +63,46 @@ fn bench_conv(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench_conv);
+/// The same layers on the crate's core: packed weights, fused bias (+ SiLU, as in YOLOv5).
+fn bench_core(c: &mut Criterion) {
+    use usv_vision::conv::{Activation, Isa, PackedConv};
+    let mut rng = usv_vision::rng::Rng::new(1);
+    for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+        if !isa.supported() {
+            continue;
+        }
+        let mut group = c.benchmark_group(format!("conv/core-{isa:?}").to_lowercase());
+        for &(label, ci, co, k, s, h, w) in LAYERS {
+            configure(&mut group, (ci, co, k, s, h, w));
+            let weight: Vec<f32> = (0..co * ci * k * k)
+                .map(|_| rng.uniform(-0.1, 0.1) as f32)
+                .collect();
+            let bias: Vec<f32> = (0..co).map(|_| rng.uniform(-0.1, 0.1) as f32).collect();
+            let conv = PackedConv::new(
+                &weight,
+                [co, ci, k, k],
+                Some(&bias),
+                s,
+                k / 2,
+                Activation::Silu,
+                isa,
+            )
+            .expect("a valid layer");
+            group.bench_function(BenchmarkId::from_parameter(label), |b| {
+                b.iter_batched(
+                    || {
+                        (0..ci * h * w)
+                            .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                            .collect::<Vec<_>>()
+                    },
+                    |x| conv.forward(&x, 1, h, w).expect("valid input").0,
+                    BatchSize::PerIteration,
+                )
+            });
+        }
+        group.finish();
+    }
+}
+
+criterion_group!(benches, bench_core, bench_conv);
 criterion_main!(benches);

@@ -39,7 +39,9 @@ struct Args {
     /// Timed runs (after 2 warm-ups).
     #[arg(long, default_value_t = 10)]
     runs: usize,
-    /// YOLOv5 without BatchNorm folding (the checkpoint's form).
+    /// The checkpoint's form, on burn's own operations: YOLOv5 without BatchNorm folding, the
+    /// generator without its inference form (on the CPU backend the default forms run this
+    /// crate's convolution core, `usv_vision::conv`).
     #[arg(long)]
     unfused: bool,
 }
@@ -90,6 +92,7 @@ fn build(args: &Args, device: &Device, (h, w): (usize, usize)) -> Result<(Forwar
         }
         "generator" => {
             let g = GeneratorConfig::new().init(device);
+            let g = if args.unfused { g } else { g.for_inference() };
             let f: Forward = Box::new(move |x| read(g.forward(x)?.into_data()));
             (f, 77e9 * area / (512.0 * 384.0))
         }
@@ -164,7 +167,7 @@ fn bench(args: &Args) -> Result<()> {
         "model={} size={w}x{h} device={} fused={} runs={} threads={} gflop={:.2} peak_rss_mib={:.0} median_ms={median:.1} min_ms={:.1} gflops={:.1}",
         args.model,
         args.device,
-        !args.unfused && args.model.starts_with("yolo"),
+        !args.unfused && args.model != "discriminator",
         args.runs,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         flops / 1e9,

@@ -24,6 +24,7 @@
 #![warn(missing_docs)]
 
 pub mod annotate;
+pub mod conv;
 pub mod dehaze;
 pub mod device;
 pub mod error;

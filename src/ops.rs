@@ -1,14 +1,38 @@
 //! Small tensor operations several models share.
 
-use burn::tensor::Tensor;
+use burn::tensor::{Tensor, TensorData};
 
 use crate::error::{Error, Result};
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
 /// Nearest-neighbour upsampling by 2, as PyTorch's `'nearest'` (`nn.Upsample(None, 2)`).
+/// On the CPU backend each row is doubled and written twice on the host buffer (burn-flex's
+/// generic interpolation copies one element at a time).
 pub fn upsample2(x: Tensor<4>) -> Tensor<4> {
-    let [_, _, h, w] = x.dims();
+    use rayon::prelude::*;
+    let [n, c, h, w] = x.dims();
+    if crate::conv::on_core(&x) && h > 0 && w > 0 {
+        let doubled = crate::conv::with_host_values(&x, |v| {
+            let mut out = vec![0f32; n * c * 4 * h * w];
+            out.par_chunks_mut(4 * h * w)
+                .zip(v.par_chunks(h * w))
+                .for_each(|(plane, src)| {
+                    for (rows, row) in plane.chunks_exact_mut(4 * w).zip(src.chunks_exact(w)) {
+                        let (top, bottom) = rows.split_at_mut(2 * w);
+                        for (pair, &v) in top.chunks_exact_mut(2).zip(row) {
+                            pair.fill(v);
+                        }
+                        bottom.copy_from_slice(top);
+                    }
+                });
+            out
+        });
+        if let Some(out) = doubled {
+            let device = x.device();
+            return Tensor::from_data(TensorData::new(out, [n, c, 2 * h, 2 * w]), &device);
+        }
+    }
     interpolate(
         x,
         InterpolateOptions::new(InterpolateMode::Nearest).with_output_size([2 * h, 2 * w]),
@@ -35,16 +59,20 @@ pub fn check_image_batch(x: &Tensor<4>, model: &str) -> Result<()> {
 fn exp_poly(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     // Round to nearest by adding and subtracting 1.5 * 2^23: plain float arithmetic, where
-    // `f32::round` is a libm call on baseline x86-64 and stops the loop from vectorising.
+    // `f32::round` is a libm call on baseline x86-64 and stops the loop from vectorising. The
+    // sum's low mantissa bits are then `n` itself, so `2^n` is built with integer arithmetic
+    // on the bits, not with a (saturating, scalar) float-to-int cast.
     const SHIFT: f32 = 12_582_912.0;
-    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = t - SHIFT;
     // ln 2 split in two for an exact reduction.
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (0.166_666_67 + r * (0.041_666_41 + r * (0.008_333_5 + r * 0.001_392_9)))));
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    let n_bits = t.to_bits().wrapping_sub(SHIFT.to_bits());
+    p * f32::from_bits(n_bits.wrapping_add(127) << 23)
 }
 
 /// SiLU, `x * sigmoid(x)`, for inference. On the CPU backend (burn-flex) it runs in place on
@@ -52,27 +80,107 @@ fn exp_poly(x: f32) -> f32 {
 /// path computes `exp` one scalar at a time and makes three passes, which a profile of
 /// yolov5s@640 showed as 40 % of the forward. Elsewhere (GPU, autodiff) it is burn's `silu`.
 pub fn silu_inference<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    map_in_place(x, silu_in_place, burn::tensor::activation::silu)
+}
+
+/// The logistic sigmoid for inference, as [`silu_inference`] does SiLU: in place with the
+/// vectorised exponential on the CPU backend, burn's `sigmoid` elsewhere.
+pub fn sigmoid_inference<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    map_in_place(x, sigmoid_in_place, burn::tensor::activation::sigmoid)
+}
+
+/// `f` over the host buffer of an f32 burn-flex tensor, split over threads; `fallback`
+/// (burn's op) elsewhere.
+fn map_in_place<const D: usize>(
+    x: Tensor<D>,
+    f: fn(&mut [f32]),
+    fallback: fn(Tensor<D>) -> Tensor<D>,
+) -> Tensor<D> {
     use rayon::prelude::*;
     let device = x.device();
     if device != burn::tensor::Device::flex() || x.dtype() != burn::tensor::DType::F32 {
-        return burn::tensor::activation::silu(x);
+        return fallback(x);
     }
     let shape = x.shape();
     let mut v = x
         .into_data()
         .try_into_vec::<f32>()
         .expect("an f32 tensor reads back as f32");
-    v.par_chunks_mut(16 * 1024).for_each(|chunk| {
-        for x in chunk {
+    v.par_chunks_mut(16 * 1024).for_each(f);
+    Tensor::from_data(burn::tensor::TensorData::new(v, shape), &device)
+}
+
+/// SiLU over a slice, in place, with the vectorised exponential (see [`silu_inference`]).
+pub fn silu_in_place(values: &mut [f32]) {
+    #[inline(always)]
+    fn silu(values: &mut [f32]) {
+        for x in values {
             *x /= 1.0 + exp_poly(-*x);
         }
-    });
-    Tensor::from_data(burn::tensor::TensorData::new(v, shape), &device)
+    }
+    multiversion(values, silu)
+}
+
+/// The logistic sigmoid over a slice, in place (see [`sigmoid_inference`]).
+pub fn sigmoid_in_place(values: &mut [f32]) {
+    #[inline(always)]
+    fn sigmoid(values: &mut [f32]) {
+        for x in values {
+            *x = 1.0 / (1.0 + exp_poly(-*x));
+        }
+    }
+    multiversion(values, sigmoid)
+}
+
+/// Runs an element-wise loop compiled for AVX-512 or AVX2 where the CPU has them: the crate
+/// itself targets baseline x86-64, whose SSE2 code runs it at a quarter of the width.
+/// `body` is a generic (a function item, inlined), not a pointer, so each copy compiles it
+/// for its own instruction set.
+#[inline(always)]
+fn multiversion<F: Fn(&mut [f32]) + Copy>(values: &mut [f32], body: F) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512<F: Fn(&mut [f32])>(values: &mut [f32], body: F) {
+            body(values)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<F: Fn(&mut [f32])>(values: &mut [f32], body: F) {
+            body(values)
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the feature, just checked.
+            return unsafe { avx512(values, body) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { avx2(values, body) };
+        }
+    }
+    body(values)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn upsampling_on_the_host_equals_burns_nearest() {
+        let device = burn::tensor::Device::flex();
+        let x = Tensor::<4>::random([2, 3, 5, 7], burn::tensor::Distribution::Default, &device);
+        let ours = upsample2(x.clone()).into_data();
+        let burns = interpolate(
+            x,
+            InterpolateOptions::new(InterpolateMode::Nearest).with_output_size([10, 14]),
+        )
+        .into_data();
+        assert_eq!(ours.shape(), burns.shape());
+        assert_eq!(
+            ours.as_slice::<f32>().unwrap(),
+            burns.as_slice::<f32>().unwrap()
+        );
+    }
 
     #[test]
     fn polynomial_exp_and_silu_match_the_library_ones() {
@@ -96,7 +204,7 @@ mod tests {
             .into_data()
             .try_into_vec::<f32>()
             .unwrap();
-        let reference = burn::tensor::activation::silu(t)
+        let reference = burn::tensor::activation::silu(t.clone())
             .into_data()
             .try_into_vec::<f32>()
             .unwrap();
@@ -105,6 +213,17 @@ mod tests {
                 (a - b).abs() <= 1e-6 * (1.0 + b.abs()),
                 "silu({x}): {a} vs {b}"
             );
+        }
+        let fast = sigmoid_inference(t.clone())
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        let reference = burn::tensor::activation::sigmoid(t)
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        for ((x, a), b) in xs.iter().zip(&fast).zip(&reference) {
+            assert!((a - b).abs() <= 1e-6, "sigmoid({x}): {a} vs {b}");
         }
     }
 }

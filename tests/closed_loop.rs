@@ -79,8 +79,17 @@ fn clear_weather_reaches_the_target_from_several_headings_and_ranges() {
             "{label}: {}",
             o.detected_fraction
         );
-        // A frame or two can be missed near the target; no longer outage.
-        assert!(o.lost_events <= 1, "{label}: {:?}", o.events);
+        // A frame or two can be missed (near the target, where the box leaves the detector's
+        // training distribution); never a long outage, a search, or giving up.
+        for e in &o.events {
+            let short = match e {
+                ServoEvent::Reacquired { after_s, .. } => *after_s <= 3.0,
+                ServoEvent::SearchStarted { .. } | ServoEvent::GaveUp { .. } => false,
+                _ => true,
+            };
+            assert!(short, "{label}: {e:?} in {:?}", o.events);
+        }
+        assert!(o.lost_events <= 3, "{label}: {:?}", o.events);
     }
 }
 

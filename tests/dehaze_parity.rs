@@ -38,14 +38,18 @@ fn generator_matches_pytorch_on_every_backend() {
     let weights = seeded_generator();
     for (backend, device) in backends() {
         let g = Generator::load(&weights, &device).unwrap();
-        let y = g.forward(unit_pattern(3, 64, 96, &device)).unwrap();
-        assert_eq!(y.dims(), [1, 3, 64, 96]);
-        check_golden(
-            &y.try_into_vec_as::<f32>().unwrap(),
-            "dehaze/generator",
-            1e-4,
-            &format!("generator on {backend}"),
-        );
+        // The checkpoint's form on burn's operations, and the inference form (norms folded,
+        // the CPU convolution core on flex) that the dehazer runs.
+        for (form, g) in [("", g.clone()), (" (inference form)", g.for_inference())] {
+            let y = g.forward(unit_pattern(3, 64, 96, &device)).unwrap();
+            assert_eq!(y.dims(), [1, 3, 64, 96]);
+            check_golden(
+                &y.try_into_vec_as::<f32>().unwrap(),
+                "dehaze/generator",
+                1e-4,
+                &format!("generator{form} on {backend}"),
+            );
+        }
     }
 }
 

@@ -49,6 +49,13 @@ fn raw_head_output_matches_pytorch_on_every_backend() {
             "raw_s",
             &format!("yolov5s on {backend}"),
         );
+        // The inference form the detector runs: norms folded, the CPU core on flex.
+        check_raw(
+            &loaded.model.fuse(),
+            &device,
+            "raw_s",
+            &format!("yolov5s fused on {backend}"),
+        );
     }
 }
 

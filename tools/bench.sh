@@ -29,6 +29,7 @@ for r in $(seq "$rounds"); do
 done
 # Once each: the unfused form, the other models, the other CPU backend.
 peak "$bin" --model yolov5s --size 640x640 --device flex --runs "$runs" --unfused
+peak "$bin" --model generator --size 512x384 --device flex --runs "$runs" --unfused
 peak "$bin" --model yolov5n --size 640x640 --device flex --runs "$runs"
 peak "$bin" --model discriminator --size 256x256 --device flex --runs "$runs"
 peak "$bin" --model generator --size 1120x832 --device flex --runs 3

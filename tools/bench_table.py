@@ -23,7 +23,8 @@ for line in open(sys.argv[1]):
         model, size = ORT_MODEL[name]
         ort[(model, size)].append((float(kv["median_ms"]), float(kv["process_peak_mib"]), 10))
     else:
-        backend = kv["device"] + ("" if kv.get("fused", "false") == "true" or not kv["model"].startswith("yolo") else " (unfused)")
+        unfused = kv.get("fused", "true") == "false" and kv["model"] != "discriminator"
+        backend = kv["device"] + (" (checkpoint form, burn ops)" if unfused else "")
         ours[(kv["model"], kv["size"], backend)].append(
             (float(kv["median_ms"]), float(kv["gflops"]), float(kv["gflop"]), float(kv["process_peak_mib"]), int(kv["runs"])))
 

@@ -8,6 +8,7 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
 
+use crate::conv::{Activation, CoreConv, Cores, PackedConv, chain, on_core, pack_all};
 use crate::ops::upsample2;
 
 fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -17,6 +18,19 @@ fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
         .init(device)
 }
 
+/// `conv2(relu(conv1(x)))`, with a ReLU on `x` first when `relu_input`, packed for the CPU
+/// core (the decoder's two-convolution blocks).
+fn relu_pair(conv1: &Conv2d, conv2: &Conv2d, relu_input: bool) -> Cores<2> {
+    let first = CoreConv::new(PackedConv::from_conv2d(conv1, Activation::Relu)?);
+    let first = if relu_input {
+        first.after_relu()?
+    } else {
+        first
+    };
+    let second = CoreConv::new(PackedConv::from_conv2d(conv2, Activation::Identity)?);
+    pack_all([Some(first), Some(second)])
+}
+
 /// `BottleneckBlock(in, out)`: outputs `cat(x, conv2(relu(conv1(relu(x)))))`, in + out channels.
 #[derive(Module, Debug)]
 pub struct BottleneckBlock {
@@ -24,6 +38,9 @@ pub struct BottleneckBlock {
     pub conv1: Conv2d,
     /// 3x3, 4 out -> out.
     pub conv2: Conv2d,
+    /// Inference form for the CPU core: ReLU, conv1 + ReLU, conv2.
+    #[module(skip)]
+    pub core: Cores<2>,
 }
 
 impl BottleneckBlock {
@@ -34,11 +51,21 @@ impl BottleneckBlock {
                 .with_bias(false)
                 .init(device),
             conv2: conv3x3(4 * c_out, c_out, device),
+            core: None,
         }
+    }
+
+    /// Packs the block for the CPU core (a no-op off burn-flex).
+    pub fn for_inference(mut self) -> Self {
+        self.core = relu_pair(&self.conv1, &self.conv2, true);
+        self
     }
 
     /// See the type.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
+            return Tensor::cat(vec![x.clone(), chain(core, x)], 1);
+        }
         let y = self
             .conv2
             .forward(relu(self.conv1.forward(relu(x.clone()))));
@@ -78,6 +105,9 @@ impl Projection {
 pub struct TransitionBlock {
     /// The 1x1 transposed-conv projection.
     pub conv1: Projection,
+    /// Inference form for the CPU core: ReLU in front of the projection.
+    #[module(skip)]
+    pub core: Cores<1>,
 }
 
 impl TransitionBlock {
@@ -85,11 +115,30 @@ impl TransitionBlock {
     pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
         TransitionBlock {
             conv1: Projection::new(c_in, c_out, device),
+            core: None,
         }
+    }
+
+    /// Packs the block for the CPU core (a no-op off burn-flex).
+    pub fn for_inference(mut self) -> Self {
+        self.core = (|| {
+            let w = self.conv1.weight.val().swap_dims(0, 1);
+            if !on_core(&w) {
+                return None;
+            }
+            let shape = w.dims();
+            let w = w.into_data().try_into_vec::<f32>().ok()?;
+            let conv = PackedConv::new_then(&w, shape, None, None, 1, 0, Activation::Identity)?;
+            pack_all([CoreConv::new(conv).after_relu()])
+        })();
+        self
     }
 
     /// See the type.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
+            return upsample2(chain(core, x));
+        }
         upsample2(self.conv1.forward(relu(x)))
     }
 }
@@ -101,6 +150,9 @@ pub struct BasicResBlock {
     pub conv1: Conv2d,
     /// Second 3x3 conv.
     pub conv2: Conv2d,
+    /// Inference form for the CPU core: conv1 + ReLU, conv2.
+    #[module(skip)]
+    pub core: Cores<2>,
 }
 
 impl BasicResBlock {
@@ -109,11 +161,21 @@ impl BasicResBlock {
         BasicResBlock {
             conv1: conv3x3(c, c, device),
             conv2: conv3x3(c, c, device),
+            core: None,
         }
+    }
+
+    /// Packs the block for the CPU core (a no-op off burn-flex).
+    pub fn for_inference(mut self) -> Self {
+        self.core = relu_pair(&self.conv1, &self.conv2, false);
+        self
     }
 
     /// See the type.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
+            return relu(x.clone() + chain(core, x));
+        }
         relu(x.clone() + self.conv2.forward(relu(self.conv1.forward(x))))
     }
 }

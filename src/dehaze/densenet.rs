@@ -9,6 +9,10 @@ use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use crate::conv::{
+    Activation, CoreConv, Cores, PackedConv, batch_norm_affine, chain, on_core, pack_all,
+};
+
 /// DenseNet-121's growth rate: channels each dense layer adds.
 pub const GROWTH: usize = 32;
 /// Bottleneck width multiplier of a dense layer (`bn_size`).
@@ -25,6 +29,10 @@ pub struct DenseLayer {
     pub norm2: BatchNorm,
     /// 3x3 conv producing the new features.
     pub conv2: Conv2d,
+    /// Inference form for the CPU core ([`DenseLayer::for_inference`]): norm1 + ReLU in
+    /// front of conv1, norm2 + ReLU folded into it, then conv2.
+    #[module(skip)]
+    pub core: Cores<2>,
 }
 
 impl DenseLayer {
@@ -40,11 +48,32 @@ impl DenseLayer {
                 .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
                 .with_bias(false)
                 .init(device),
+            core: None,
         }
+    }
+
+    /// Packs the layer for the CPU core with both norms folded (inference only: the norms'
+    /// running statistics are baked in). A no-op off burn-flex.
+    pub fn for_inference(mut self) -> Self {
+        self.core = (|| {
+            let (s1, t1) = batch_norm_affine(&self.norm1)?;
+            let (s2, t2) = batch_norm_affine(&self.norm2)?;
+            let conv1 =
+                PackedConv::from_conv2d_then(&self.conv1, Some((&s2, &t2)), Activation::Relu)?;
+            let conv2 = PackedConv::from_conv2d(&self.conv2, Activation::Identity)?;
+            pack_all([
+                CoreConv::new(conv1).after(s1, t1),
+                Some(CoreConv::new(conv2)),
+            ])
+        })();
+        self
     }
 
     /// The layer's new features (not concatenated).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
+            return chain(core, x);
+        }
         let y = self.conv1.forward(relu(self.norm1.forward(x)));
         self.conv2.forward(relu(self.norm2.forward(y)))
     }
@@ -84,12 +113,67 @@ pub struct DenseBlock {
 }
 
 impl DenseBlock {
+    /// Every layer in its inference form (see [`DenseLayer::for_inference`]).
+    pub fn for_inference(self) -> Self {
+        DenseBlock {
+            layers: self
+                .layers
+                .into_iter()
+                .map(DenseLayer::for_inference)
+                .collect(),
+        }
+    }
+
     /// Input and every layer's features, concatenated.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if on_core(&x)
+            && let Some(y) = self.forward_in_place(&x)
+        {
+            return y;
+        }
         self.layers.iter().fold(x, |features, layer| {
             let new = layer.forward(features.clone());
             Tensor::cat(vec![features, new], 1)
         })
+    }
+}
+
+impl DenseBlock {
+    /// The block on the CPU core with its activations in one buffer: the output's channels
+    /// are allocated once and each layer writes its 32 new channels in place after the ones it
+    /// read (NCHW keeps an image's leading channels contiguous), so the growing concatenation
+    /// is never copied. `None` when a layer is not packed.
+    fn forward_in_place(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
+        let cores: Vec<&[CoreConv; 2]> = self
+            .layers
+            .iter()
+            .map(|l| l.core.as_deref())
+            .collect::<Option<_>>()?;
+        let [n, c, h, w] = x.dims();
+        let hw = h * w;
+        let total = c + GROWTH * cores.len();
+        let mid_channels = cores.first().map_or(0, |[c1, _]| c1.c_out());
+        let mut out = vec![0f32; n * total * hw];
+        crate::conv::with_host_values(x, |v| {
+            for (dst, src) in out.chunks_exact_mut(total * hw).zip(v.chunks_exact(c * hw)) {
+                dst[..c * hw].copy_from_slice(src);
+            }
+        })?;
+        let mut mid = vec![0f32; mid_channels * hw];
+        for image in out.chunks_exact_mut(total * hw) {
+            for (i, [c1, c2]) in cores.iter().enumerate() {
+                let seen = c + i * GROWTH;
+                let (features, rest) = image.split_at_mut(seen * hw);
+                c1.forward_image(features, h, w, &mut mid).ok()?;
+                c2.forward_image(&mid, h, w, &mut rest[..GROWTH * hw])
+                    .ok()?;
+            }
+        }
+        let device = x.device();
+        Some(Tensor::from_data(
+            burn::tensor::TensorData::new(out, [n, total, h, w]),
+            &device,
+        ))
     }
 }
 
@@ -102,6 +186,9 @@ pub struct DenseTransition {
     pub conv: Conv2d,
     /// 2x2, stride-2 average pool.
     pub pool: AvgPool2d,
+    /// Inference form for the CPU core: the norm + ReLU in front of the conv.
+    #[module(skip)]
+    pub core: Cores<1>,
 }
 
 impl DenseTransition {
@@ -113,11 +200,25 @@ impl DenseTransition {
                 .with_bias(false)
                 .init(device),
             pool: AvgPool2dConfig::new([2, 2]).init(),
+            core: None,
         }
+    }
+
+    /// Packs the transition for the CPU core with the norm folded (inference only).
+    pub fn for_inference(mut self) -> Self {
+        self.core = (|| {
+            let (s, t) = batch_norm_affine(&self.norm)?;
+            let conv = PackedConv::from_conv2d(&self.conv, Activation::Identity)?;
+            pack_all([CoreConv::new(conv).after(s, t)])
+        })();
+        self
     }
 
     /// `pool(conv(relu(norm(x))))`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
+            return self.pool.forward(chain(core, x));
+        }
         self.pool
             .forward(self.conv.forward(relu(self.norm.forward(x))))
     }

@@ -14,6 +14,7 @@ use burn::tensor::{Device, Tensor};
 use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
 use super::check_dehaze_family;
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
+use crate::conv::{Activation, CoreConv, Cores, PackedConv, on_core, pack_all};
 use crate::error::Result;
 use crate::ops::check_image_batch;
 use crate::weights::{TorchNames, WeightsFile};
@@ -97,6 +98,10 @@ pub struct Generator {
     pub input_pools: [AvgPool2d; 4],
     /// LeakyReLU slope after `conv_refin`.
     pub refine_slope: f64,
+    /// `conv0` (+ ReLU), `conv_refin` and `refout` packed for the CPU core
+    /// ([`Generator::for_inference`]).
+    #[module(skip)]
+    pub core: Cores<3>,
 }
 
 fn conv3x3_bias(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -151,6 +156,7 @@ impl GeneratorConfig {
             refout: conv3x3_bias(20, 3, device),
             input_pools: [pool(2), pool(4), pool(8), pool(16)],
             refine_slope: self.refine_slope,
+            core: None,
         }
     }
 }
@@ -180,7 +186,12 @@ impl Generator {
     /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         check_image_batch(&x, "the generator")?;
-        let x0 = self.pool0.forward(relu(self.conv0.forward(x.clone())));
+        let core = self.core.as_deref().filter(|_| on_core(&x));
+        let x0 = match core {
+            Some([c0, ..]) => c0.forward(x.clone())?,
+            None => relu(self.conv0.forward(x.clone())),
+        };
+        let x0 = self.pool0.forward(x0);
         let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
         let x2 = self
             .trans_block2
@@ -208,11 +219,59 @@ impl Generator {
             .res72
             .forward(self.res71.forward(Tensor::cat(vec![x7, p2], 1)));
         let x8 = self.trans_block8.forward(self.dense_block8.forward(x72));
-        let y = leaky_relu(
-            self.conv_refin.forward(Tensor::cat(vec![x8, x], 1)),
-            self.refine_slope,
-        );
-        Ok(tanh(self.refout.forward(y)))
+        let refin = Tensor::cat(vec![x8, x], 1);
+        let refin = match core {
+            Some([_, c, _]) => c.forward(refin)?,
+            None => self.conv_refin.forward(refin),
+        };
+        let y = leaky_relu(refin, self.refine_slope);
+        Ok(tanh(match core {
+            Some([.., c]) => c.forward(y)?,
+            None => self.refout.forward(y),
+        }))
+    }
+
+    /// The inference form: every convolution packed for the CPU core, with the encoder's
+    /// BatchNorms folded in (their running statistics baked in: not for training). Outputs
+    /// equal [`Generator::forward`]'s to float rounding; off burn-flex it changes nothing.
+    /// [`super::GanDehazer`] uses it.
+    pub fn for_inference(self) -> Self {
+        let core = (|| {
+            let conv0 = PackedConv::from_conv2d(&self.conv0, Activation::Relu)?;
+            let refin = PackedConv::from_conv2d(&self.conv_refin, Activation::Identity)?;
+            let refout = PackedConv::from_conv2d(&self.refout, Activation::Identity)?;
+            pack_all([conv0, refin, refout].map(|c| Some(CoreConv::new(c))))
+        })();
+        Generator {
+            dense_block1: self.dense_block1.for_inference(),
+            trans_block1: self.trans_block1.for_inference(),
+            dense_block2: self.dense_block2.for_inference(),
+            trans_block2: self.trans_block2.for_inference(),
+            dense_block3: self.dense_block3.for_inference(),
+            trans_block3: self.trans_block3.for_inference(),
+            res31: self.res31.for_inference(),
+            res32: self.res32.for_inference(),
+            dense_block4: self.dense_block4.for_inference(),
+            trans_block4: self.trans_block4.for_inference(),
+            res41: self.res41.for_inference(),
+            res42: self.res42.for_inference(),
+            dense_block5: self.dense_block5.for_inference(),
+            trans_block5: self.trans_block5.for_inference(),
+            res51: self.res51.for_inference(),
+            res52: self.res52.for_inference(),
+            dense_block6: self.dense_block6.for_inference(),
+            trans_block6: self.trans_block6.for_inference(),
+            res61: self.res61.for_inference(),
+            res62: self.res62.for_inference(),
+            dense_block7: self.dense_block7.for_inference(),
+            trans_block7: self.trans_block7.for_inference(),
+            res71: self.res71.for_inference(),
+            res72: self.res72.for_inference(),
+            dense_block8: self.dense_block8.for_inference(),
+            trans_block8: self.trans_block8.for_inference(),
+            core,
+            ..self
+        }
     }
 
     /// Loads a generator state_dict saved as safetensors under its PyTorch names.

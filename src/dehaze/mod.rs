@@ -156,10 +156,10 @@ fn reflect_pad(data: &[f32], (w, h): (usize, usize), (nw, nh): (usize, usize)) -
 }
 
 impl GanDehazer {
-    /// Wraps a loaded generator.
+    /// Wraps a loaded generator, in its inference form ([`Generator::for_inference`]).
     pub fn new(generator: Generator, device: &Device) -> Self {
         GanDehazer {
-            generator,
+            generator: generator.for_inference(),
             device: device.clone(),
             mode: ResizeMode::default(),
             max_pixels: crate::limits::MAX_GAN_PIXELS,

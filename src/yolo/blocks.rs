@@ -1,6 +1,7 @@
 //! The building blocks of YOLOv5: `Conv` (conv + BN + SiLU), `Bottleneck`, `C3` and `SPPF`,
 //! with the field names of the ultralytics modules so weights load under their PyTorch names.
 
+use crate::conv::{Activation, PackedConv, conv2d, on_core};
 use crate::ops::silu_inference;
 use burn::config::Config;
 use burn::module::{Module, Param};
@@ -8,6 +9,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::{Device, Tensor};
+use std::sync::Arc;
 
 /// ultralytics' BatchNorm epsilon (PyTorch's default is 1e-5).
 pub const BN_EPS: f64 = 1e-3;
@@ -44,6 +46,7 @@ impl ConvConfig {
                 .with_epsilon(BN_EPS)
                 .init(device),
             fused: false,
+            core: None,
         }
     }
 }
@@ -57,11 +60,20 @@ pub struct Conv {
     pub bn: BatchNorm,
     /// The norm is folded into `conv` (see [`Conv::fuse`]): `bn` is skipped.
     pub fused: bool,
+    /// The fused convolution + SiLU packed for the CPU core ([`crate::conv`]), made by
+    /// [`Conv::fuse`] when the weights are on burn-flex.
+    #[module(skip)]
+    pub core: Option<Arc<PackedConv>>,
 }
 
 impl Conv {
     /// `silu(bn(conv(x)))`, or `silu(conv(x))` once fused.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
+            // The shapes were checked when the network was built (see `conv::chain`).
+            return conv2d(x, core)
+                .expect("a packed convolution fits the block it was packed from");
+        }
         let y = self.conv.forward(x);
         silu_inference(if self.fused { y } else { self.bn.forward(y) })
     }
@@ -85,6 +97,7 @@ impl Conv {
         self.conv.weight = Param::from_tensor(weight);
         self.conv.bias = Some(Param::from_tensor(bias));
         self.fused = true;
+        self.core = PackedConv::from_conv2d(&self.conv, Activation::Silu).map(Arc::new);
         self
     }
 }

@@ -3,8 +3,10 @@
 
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::conv::{Activation, CoreConv, Cores, PackedConv, chain, on_core, pack_all};
+use crate::ops::sigmoid_inference;
 
 use super::config::{STRIDES, Yolov5Config};
 
@@ -21,6 +23,9 @@ pub struct Detect {
     pub anchors: Param<Tensor<3>>,
     /// Classes predicted.
     pub num_classes: usize,
+    /// The prediction convs packed for the CPU core (see [`Detect::fuse`]).
+    #[module(skip)]
+    pub core: Cores<3>,
 }
 
 impl Detect {
@@ -43,11 +48,30 @@ impl Detect {
                 device,
             )),
             num_classes: cfg.num_classes,
+            core: None,
         }
+    }
+
+    /// Packs the prediction convs for the CPU core (a no-op off burn-flex).
+    pub fn fuse(mut self) -> Self {
+        let pack = |c: &Conv2d| PackedConv::from_conv2d(c, Activation::Identity).map(CoreConv::new);
+        self.core = match self.m.as_slice() {
+            [a, b, c] => pack_all([pack(a), pack(b), pack(c)]),
+            _ => None,
+        };
+        self
     }
 
     /// The raw prediction maps, `[B, 3 * (nc + 5), H / s, W / s]` per level.
     pub fn forward_raw(&self, features: [Tensor<4>; 3]) -> [Tensor<4>; 3] {
+        if let Some(cores) = self.core.as_deref().filter(|_| on_core(&features[0])) {
+            let [p3, p4, p5] = features;
+            return [
+                chain(std::slice::from_ref(&cores[0]), p3),
+                chain(std::slice::from_ref(&cores[1]), p4),
+                chain(std::slice::from_ref(&cores[2]), p5),
+            ];
+        }
         let [p3, p4, p5] = features;
         [
             self.m[0].forward(p3),
@@ -73,8 +97,11 @@ impl Detect {
         let na = NUM_ANCHORS;
         let device = x.device();
         let stride = STRIDES[level] as f32;
-        // [B, na, no, ny, nx] -> [B, na, ny, nx, no], as `view(...).permute(0, 1, 3, 4, 2)`.
-        let s = sigmoid(x.reshape([b, na, no, ny, nx]).permute([0, 1, 3, 4, 2]));
+        // [B, na, no, ny, nx] -> [B, na, ny, nx, no], as `view(...).permute(0, 1, 3, 4, 2)`
+        // (the sigmoid first, on the contiguous map).
+        let s = sigmoid_inference(x)
+            .reshape([b, na, no, ny, nx])
+            .permute([0, 1, 3, 4, 2]);
         let xy = s.clone().slice([0..b, 0..na, 0..ny, 0..nx, 0..2]);
         let wh = s.clone().slice([0..b, 0..na, 0..ny, 0..nx, 2..4]);
         let rest = s.slice([0..b, 0..na, 0..ny, 0..nx, 4..no]);

@@ -57,7 +57,7 @@ impl Yolov5 {
         Yolov5 {
             backbone: self.backbone.fuse(),
             neck: self.neck.fuse(),
-            head: self.head,
+            head: self.head.fuse(),
         }
     }
 

@@ -1,0 +1,248 @@
+//! GEMM micro-kernels: one `MR x NR` tile of the output, `C[MR][NR] (+)= A[k][MR]^T B[k][NR]`,
+//! A being a packed panel of weights (one output channel per lane of a broadcast) and B a
+//! packed panel of input pixels (one pixel per vector lane). Each instruction set has its own
+//! tile so that the accumulators fill the register file without spilling.
+
+use super::{Activation, Isa};
+
+/// Rows (output channels) and columns (pixels) of the tile an instruction set computes.
+pub const fn tile(isa: Isa) -> (usize, usize) {
+    match isa {
+        // 8 x 3 zmm = 24 accumulators, 3 loads and 8 embedded broadcasts per k.
+        Isa::Avx512 => (8, 48),
+        // 4 x 3 ymm = 12 accumulators + 3 loads + 1 broadcast: the 16 ymm registers.
+        Isa::Avx2 => (4, 24),
+        Isa::Portable => (4, 16),
+    }
+}
+
+/// Where a tile's accumulators start: from the bias (first block of the reduction) or from
+/// what an earlier block left in C.
+#[derive(Clone, Copy)]
+pub enum Start<'a> {
+    /// `C = bias + A^T B`; `bias` holds the tile's MR values.
+    Bias(&'a [f32]),
+    /// `C += A^T B`.
+    Accumulate,
+}
+
+/// Computes one tile. `a` holds `kc * MR` packed weights, `b` `kc * NR` packed pixels, `c`
+/// the tile's top-left output with rows `ldc` apart; all MR x NR outputs are written, after
+/// `act` (in registers on AVX-512; over the stored tile elsewhere).
+///
+/// # Safety
+/// `c` must be valid for reads and writes of `MR` rows of `NR` floats, `ldc` apart, `a` and
+/// `b` as long as stated, and `isa` must be supported by the running CPU.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn run(
+    isa: Isa,
+    kc: usize,
+    a: &[f32],
+    b: &[f32],
+    c: *mut f32,
+    ldc: usize,
+    start: Start,
+    act: Activation,
+) {
+    let (mr, nr) = tile(isa);
+    debug_assert!(a.len() >= kc * mr && b.len() >= kc * nr);
+    if let Start::Bias(bias) = start {
+        debug_assert!(bias.len() >= mr);
+    }
+    // SAFETY: the caller's contract, forwarded.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => return avx512(kc, a.as_ptr(), b.as_ptr(), c, ldc, start, act),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => avx2(kc, a.as_ptr(), b.as_ptr(), c, ldc, start),
+            _ => portable(kc, a, b, c, ldc, start),
+        }
+        if act != Activation::Identity {
+            for r in 0..mr {
+                act.apply(std::slice::from_raw_parts_mut(c.add(r * ldc), nr));
+            }
+        }
+    }
+}
+
+/// `exp(x)` on 16 lanes: the same reduction and polynomial as `ops::exp_poly`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn exp512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    const SHIFT: f32 = 12_582_912.0;
+    let x = _mm512_min_ps(
+        _mm512_max_ps(x, _mm512_set1_ps(-87.0)),
+        _mm512_set1_ps(88.0),
+    );
+    let shift = _mm512_set1_ps(SHIFT);
+    let t = _mm512_fmadd_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E), shift);
+    let n = _mm512_sub_ps(t, shift);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), r);
+    let mut p = _mm512_set1_ps(0.001_392_9);
+    for c in [0.008_333_5, 0.041_666_41, 0.166_666_67, 0.5, 1.0, 1.0] {
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+    }
+    let bits = _mm512_sub_epi32(
+        _mm512_castps_si512(t),
+        _mm512_set1_epi32(SHIFT.to_bits() as i32),
+    );
+    let scale = _mm512_slli_epi32::<23>(_mm512_add_epi32(bits, _mm512_set1_epi32(127)));
+    _mm512_mul_ps(p, _mm512_castsi512_ps(scale))
+}
+
+/// The fused activation on 16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn act512(act: Activation, x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    match act {
+        Activation::Identity => x,
+        Activation::Relu => _mm512_max_ps(x, _mm512_setzero_ps()),
+        Activation::Silu => {
+            let e = exp512(_mm512_sub_ps(_mm512_setzero_ps(), x));
+            _mm512_div_ps(x, _mm512_add_ps(_mm512_set1_ps(1.0), e))
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn avx512(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    start: Start,
+    act: Activation,
+) {
+    use std::arch::x86_64::*;
+    const MR: usize = 8;
+    const NV: usize = 3;
+    const L: usize = 16;
+    // SAFETY: bounds are the caller's contract (see `run`).
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        match start {
+            Start::Bias(bias) => {
+                for (r, row) in acc.iter_mut().enumerate() {
+                    *row = [_mm512_set1_ps(bias[r]); NV];
+                }
+            }
+            Start::Accumulate => {
+                for (r, row) in acc.iter_mut().enumerate() {
+                    for (v, x) in row.iter_mut().enumerate() {
+                        *x = _mm512_loadu_ps(c.add(r * ldc + v * L));
+                    }
+                }
+            }
+        }
+        let (mut a, mut b) = (a, b);
+        for _ in 0..kc {
+            let bv = [
+                _mm512_loadu_ps(b),
+                _mm512_loadu_ps(b.add(L)),
+                _mm512_loadu_ps(b.add(2 * L)),
+            ];
+            for (r, row) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*a.add(r));
+                for (x, bv) in row.iter_mut().zip(bv) {
+                    *x = _mm512_fmadd_ps(av, bv, *x);
+                }
+            }
+            a = a.add(MR);
+            b = b.add(NV * L);
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (v, x) in row.iter().enumerate() {
+                _mm512_storeu_ps(c.add(r * ldc + v * L), act512(act, *x));
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn avx2(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, start: Start) {
+    use std::arch::x86_64::*;
+    const MR: usize = 4;
+    const NV: usize = 3;
+    const L: usize = 8;
+    // SAFETY: bounds are the caller's contract (see `run`).
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); NV]; MR];
+        match start {
+            Start::Bias(bias) => {
+                for (r, row) in acc.iter_mut().enumerate() {
+                    *row = [_mm256_set1_ps(bias[r]); NV];
+                }
+            }
+            Start::Accumulate => {
+                for (r, row) in acc.iter_mut().enumerate() {
+                    for (v, x) in row.iter_mut().enumerate() {
+                        *x = _mm256_loadu_ps(c.add(r * ldc + v * L));
+                    }
+                }
+            }
+        }
+        let (mut a, mut b) = (a, b);
+        for _ in 0..kc {
+            let bv = [
+                _mm256_loadu_ps(b),
+                _mm256_loadu_ps(b.add(L)),
+                _mm256_loadu_ps(b.add(2 * L)),
+            ];
+            for (r, row) in acc.iter_mut().enumerate() {
+                let av = _mm256_broadcast_ss(&*a.add(r));
+                for (x, bv) in row.iter_mut().zip(bv) {
+                    *x = _mm256_fmadd_ps(av, bv, *x);
+                }
+            }
+            a = a.add(MR);
+            b = b.add(NV * L);
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (v, x) in row.iter().enumerate() {
+                _mm256_storeu_ps(c.add(r * ldc + v * L), *x);
+            }
+        }
+    }
+}
+
+/// Plain Rust, for any CPU: fixed-size arrays the compiler vectorises with whatever the
+/// baseline target offers.
+unsafe fn portable(kc: usize, a: &[f32], b: &[f32], c: *mut f32, ldc: usize, start: Start) {
+    const MR: usize = 4;
+    const NR: usize = 16;
+    let mut acc = [[0f32; NR]; MR];
+    for (r, row) in acc.iter_mut().enumerate() {
+        match start {
+            Start::Bias(bias) => *row = [bias[r]; NR],
+            Start::Accumulate => {
+                for (j, x) in row.iter_mut().enumerate() {
+                    // SAFETY: the tile lies inside C (see `run`).
+                    *x = unsafe { *c.add(r * ldc + j) };
+                }
+            }
+        }
+    }
+    for (ak, bk) in a[..kc * MR]
+        .chunks_exact(MR)
+        .zip(b[..kc * NR].chunks_exact(NR))
+    {
+        for (row, &av) in acc.iter_mut().zip(ak) {
+            for (x, &bv) in row.iter_mut().zip(bk) {
+                *x += av * bv;
+            }
+        }
+    }
+    for (r, row) in acc.iter().enumerate() {
+        for (j, &x) in row.iter().enumerate() {
+            // SAFETY: as above.
+            unsafe { *c.add(r * ldc + j) = x };
+        }
+    }
+}

@@ -1,0 +1,644 @@
+//! The CPU convolution core for inference: weights packed once at load time, input pixels
+//! packed per block straight from the image (no im2col matrix), an AVX-512 or AVX2 micro-kernel
+//! chosen at run time (plain Rust elsewhere), bias and activation fused into the tile that
+//! has just been computed, and the work split over threads by pixel blocks and channel groups.
+//!
+//! The models call it through [`conv2d`] on the CPU backend (burn-flex, f32), where it replaces
+//! burn's `conv2d` + bias + activation; on any other backend they keep burn's operations.
+
+mod kernel;
+mod pack;
+
+pub use pack::Geometry;
+use pack::{Prologue, pack_pixels, pack_weights};
+
+use crate::error::{Error, Result};
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
+use std::cell::RefCell;
+
+/// The instruction set a micro-kernel is written for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// x86-64 with AVX-512F: 8 x 48 tiles.
+    Avx512,
+    /// x86-64 with AVX2 and FMA: 4 x 24 tiles.
+    Avx2,
+    /// Any CPU: 4 x 16 tiles in plain Rust.
+    Portable,
+}
+
+impl Isa {
+    /// The best the running CPU supports.
+    pub fn detect() -> Isa {
+        [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .find(|isa| isa.supported())
+            .unwrap_or(Isa::Portable)
+    }
+
+    /// Whether the running CPU can execute this kernel.
+    pub fn supported(self) -> bool {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            Isa::Portable => true,
+            #[allow(unreachable_patterns)]
+            _ => false,
+        }
+    }
+}
+
+/// The activation fused after the bias.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    /// None.
+    Identity,
+    /// `max(0, x)`.
+    Relu,
+    /// `x * sigmoid(x)` (YOLOv5's).
+    Silu,
+}
+
+impl Activation {
+    /// Applies it over a slice, in place.
+    pub(crate) fn apply(self, row: &mut [f32]) {
+        match self {
+            Activation::Identity => {}
+            Activation::Relu => row.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Activation::Silu => crate::ops::silu_in_place(row),
+        }
+    }
+}
+
+/// Output pixels a thread packs and computes at a time, in panels of the tile width.
+const PANELS_PER_BLOCK: usize = 8;
+/// Bytes of one packed pixel panel for one block of the reduction: it stays in the L1 cache
+/// while every weight panel streams past it.
+const PANEL_BYTES: usize = 24 * 1024;
+
+/// A convolution ready for the CPU core: weights packed for one instruction set's kernel.
+#[derive(Clone)]
+pub struct PackedConv {
+    isa: Isa,
+    c_out: usize,
+    c_in: usize,
+    kernel: [usize; 2],
+    stride: usize,
+    pad: usize,
+    activation: Activation,
+    weights: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl std::fmt::Debug for PackedConv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PackedConv")
+            .field("isa", &self.isa)
+            .field("c_out", &self.c_out)
+            .field("c_in", &self.c_in)
+            .field("kernel", &self.kernel)
+            .field("stride", &self.stride)
+            .field("pad", &self.pad)
+            .field("activation", &self.activation)
+            .finish_non_exhaustive()
+    }
+}
+
+thread_local! {
+    /// Each thread's packed pixel panels, reused from call to call.
+    static PANELS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// A raw pointer to the output that tasks writing disjoint tiles share.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: every task writes its own rows x columns of the output, never another's.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// Through a method, so closures capture the whole (Sync) wrapper, not its raw field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+impl PackedConv {
+    /// Packs `weight` (`[c_out][c_in][kh][kw]`, PyTorch's layout, as `shape`) and `bias`
+    /// (`c_out` values, or none) for `isa`; `activation` follows the bias.
+    pub fn new(
+        weight: &[f32],
+        shape: [usize; 4],
+        bias: Option<&[f32]>,
+        stride: usize,
+        pad: usize,
+        activation: Activation,
+        isa: Isa,
+    ) -> Result<Self> {
+        let [c_out, c_in, kh, kw] = shape;
+        if shape.contains(&0) || stride == 0 || weight.len() != shape.iter().product::<usize>() {
+            return Err(Error::InvalidInput(format!(
+                "convolution weights of shape {shape:?} (stride {stride}) hold {} values",
+                weight.len()
+            )));
+        }
+        if let Some(b) = bias.filter(|b| b.len() != c_out) {
+            return Err(Error::InvalidInput(format!(
+                "a bias of {} values for {c_out} output channels",
+                b.len()
+            )));
+        }
+        if !isa.supported() {
+            return Err(Error::InvalidInput(format!(
+                "this CPU cannot run the {isa:?} kernel"
+            )));
+        }
+        let (mr, _) = kernel::tile(isa);
+        let k = c_in * kh * kw;
+        let mut padded_bias = vec![0f32; c_out.div_ceil(mr) * mr];
+        if let Some(b) = bias {
+            padded_bias[..c_out].copy_from_slice(b);
+        }
+        Ok(PackedConv {
+            isa,
+            c_out,
+            c_in,
+            kernel: [kh, kw],
+            stride,
+            pad,
+            activation,
+            weights: pack_weights(weight, c_out, k, mr),
+            bias: padded_bias,
+        })
+    }
+
+    /// The kernel the weights are packed for.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Output channels.
+    pub fn c_out(&self) -> usize {
+        self.c_out
+    }
+
+    /// The geometry over an `h x w` input, or an error when the kernel does not fit it.
+    pub fn geometry(&self, h: usize, w: usize) -> Result<Geometry> {
+        let [kh, kw] = self.kernel;
+        if h + 2 * self.pad < kh || w + 2 * self.pad < kw {
+            return Err(Error::InvalidInput(format!(
+                "a {kh}x{kw} convolution (padding {}) over a {h}x{w} input",
+                self.pad
+            )));
+        }
+        Ok(Geometry {
+            c_in: self.c_in,
+            h,
+            w,
+            kh,
+            kw,
+            stride: self.stride,
+            pad: self.pad,
+        })
+    }
+
+    /// Convolves one image `x` (`[c_in][h][w]`) into `out` (`[c_out][oh][ow]`).
+    pub fn forward_image(&self, x: &[f32], h: usize, w: usize, out: &mut [f32]) -> Result<()> {
+        self.forward_image_with(x, h, w, None, out)
+    }
+
+    /// [`Self::forward_image`] with a per-channel affine + ReLU applied to the input first.
+    pub(crate) fn forward_image_with(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        prologue: Option<Prologue>,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let g = self.checked(x, h, w, prologue, 1)?;
+        if out.len() != self.c_out * g.oh() * g.ow() {
+            return Err(Error::InvalidInput(format!(
+                "convolution into {}x{}x{}: got {} output values",
+                self.c_out,
+                g.oh(),
+                g.ow(),
+                out.len()
+            )));
+        }
+        // SAFETY: `out` holds the whole output (checked above), `x` the input (checked).
+        unsafe { self.compute(x, &g, prologue, out.as_mut_ptr()) };
+        Ok(())
+    }
+
+    /// The geometry over a batch of `n` images `x`, after checking the input's length and the
+    /// prologue's.
+    fn checked(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        prologue: Option<Prologue>,
+        n: usize,
+    ) -> Result<Geometry> {
+        let g = self.geometry(h, w)?;
+        if x.len() != n * self.c_in * h * w {
+            return Err(Error::InvalidInput(format!(
+                "a batch of {n} {}x{h}x{w} images holds {} values, got {}",
+                self.c_in,
+                n * self.c_in * h * w,
+                x.len()
+            )));
+        }
+        if let Some(p) = prologue
+            && (p.scale.len() != self.c_in || p.shift.len() != self.c_in)
+        {
+            return Err(Error::InvalidInput(
+                "an input affine needs one scale and shift per input channel".into(),
+            ));
+        }
+        Ok(g)
+    }
+
+    /// Convolves one checked image into `out`, writing every one of its `c_out * oh * ow`
+    /// values (it never reads one it has not written, so `out` may be uninitialised).
+    ///
+    /// # Safety
+    /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output.
+    unsafe fn compute(&self, x: &[f32], g: &Geometry, prologue: Option<Prologue>, out: *mut f32) {
+        let (oh, ow) = (g.oh(), g.ow());
+        let g = g.flattened();
+        let (mr, nr) = kernel::tile(self.isa);
+        let k = g.k();
+        let kc_max = (PANEL_BYTES / (4 * nr)).max(1);
+        let pixels = oh * ow;
+        // At least two tasks a thread: smaller pixel blocks first, then (as each group packs
+        // the pixels again) groups of output channels.
+        let want = 2 * rayon::current_num_threads();
+        let per_block = PANELS_PER_BLOCK
+            .min(pixels.div_ceil(nr).div_ceil(want))
+            .max(1);
+        let block = per_block * nr;
+        let blocks = pixels.div_ceil(block);
+        let co_panels = self.c_out.div_ceil(mr);
+        let groups = want.div_ceil(blocks).clamp(1, co_panels);
+        let per_group = co_panels.div_ceil(groups);
+        let out_ptr = OutPtr(out);
+        (0..blocks * groups).into_par_iter().for_each(|task| {
+            let (blk, grp) = (task / groups, task % groups);
+            let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+            let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
+            PANELS.with_borrow_mut(|buf| {
+                let n_panels = (p_end - p_start).div_ceil(nr);
+                buf.resize(kc_max * nr * n_panels, 0.0);
+                let mut k0 = 0;
+                while k0 < k {
+                    let kc = kc_max.min(k - k0);
+                    for (j, panel) in buf.chunks_exact_mut(kc_max * nr).take(n_panels).enumerate() {
+                        let p0 = p_start + j * nr;
+                        pack_pixels(
+                            x,
+                            &g,
+                            p0,
+                            nr.min(p_end - p0),
+                            k0,
+                            kc,
+                            nr,
+                            block,
+                            prologue,
+                            panel,
+                        );
+                    }
+                    let last = k0 + kc == k;
+                    for (j, panel) in buf.chunks_exact(kc_max * nr).take(n_panels).enumerate() {
+                        let p0 = p_start + j * nr;
+                        let cols = nr.min(p_end - p0);
+                        for i in i0..i1 {
+                            let a = &self.weights[i * k * mr + k0 * mr..][..kc * mr];
+                            let rows = mr.min(self.c_out - i * mr);
+                            let start = if k0 == 0 {
+                                kernel::Start::Bias(&self.bias[i * mr..][..mr])
+                            } else {
+                                kernel::Start::Accumulate
+                            };
+                            let act = if last {
+                                self.activation
+                            } else {
+                                Activation::Identity
+                            };
+                            // SAFETY: tile (i, p0) lies inside `out` when full; partial tiles
+                            // go through a local buffer. Tasks own disjoint tiles.
+                            unsafe {
+                                let c = out_ptr.get().add(i * mr * pixels + p0);
+                                let b = &panel[..kc * nr];
+                                self.tile(kc, a, b, c, pixels, rows, cols, start, act);
+                            }
+                        }
+                    }
+                    k0 += kc;
+                }
+            });
+        });
+    }
+
+    /// One tile of `rows x cols` outputs at `c` (rows `ldc` apart), through a local buffer
+    /// when it is smaller than the kernel's tile.
+    ///
+    /// # Safety
+    /// `c` must address `rows` rows of `cols` floats, `ldc` apart.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile(
+        &self,
+        kc: usize,
+        a: &[f32],
+        b: &[f32],
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        cols: usize,
+        start: kernel::Start,
+        act: Activation,
+    ) {
+        let (mr, nr) = kernel::tile(self.isa);
+        // SAFETY: the caller's contract; the ISA was checked at construction.
+        unsafe {
+            if rows == mr && cols == nr {
+                kernel::run(self.isa, kc, a, b, c, ldc, start, act);
+                return;
+            }
+            let mut local = [0f32; 8 * 48];
+            if let kernel::Start::Accumulate = start {
+                for r in 0..rows {
+                    std::ptr::copy_nonoverlapping(
+                        c.add(r * ldc),
+                        local.as_mut_ptr().add(r * nr),
+                        cols,
+                    );
+                }
+            }
+            kernel::run(self.isa, kc, a, b, local.as_mut_ptr(), nr, start, act);
+            for r in 0..rows {
+                std::ptr::copy_nonoverlapping(local.as_ptr().add(r * nr), c.add(r * ldc), cols);
+            }
+        }
+    }
+
+    /// Convolves a batch `[n][c_in][h][w]`, returning `[n][c_out][oh][ow]` and `(oh, ow)`.
+    pub fn forward(
+        &self,
+        x: &[f32],
+        n: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<(Vec<f32>, usize, usize)> {
+        self.forward_with(x, n, h, w, None)
+    }
+
+    fn forward_with(
+        &self,
+        x: &[f32],
+        n: usize,
+        h: usize,
+        w: usize,
+        prologue: Option<Prologue>,
+    ) -> Result<(Vec<f32>, usize, usize)> {
+        let g = self.checked(x, h, w, prologue, n)?;
+        let (oh, ow) = (g.oh(), g.ow());
+        let (in_len, out_len) = (self.c_in * h * w, self.c_out * oh * ow);
+        // Not zeroed: `compute` writes every value (zeroing was 3-5 % of a yolov5s forward).
+        let mut out = Vec::<f32>::with_capacity(n * out_len);
+        for i in 0..n {
+            // SAFETY: image i of the checked input, into its part of the capacity.
+            unsafe {
+                self.compute(
+                    &x[i * in_len..][..in_len],
+                    &g,
+                    prologue,
+                    out.as_mut_ptr().add(i * out_len),
+                )
+            };
+        }
+        // SAFETY: every image's output values were written above.
+        unsafe { out.set_len(n * out_len) };
+        Ok((out, oh, ow))
+    }
+}
+
+impl PackedConv {
+    /// The packed form of a burn `Conv2d` followed by `activation`, for the best kernel this CPU
+    /// runs; `None` where the core does not apply: weights not f32 on burn-flex, groups,
+    /// dilation, or unequal strides or paddings (those stay on burn's path).
+    pub fn from_conv2d(conv: &burn::nn::conv::Conv2d, activation: Activation) -> Option<Self> {
+        Self::from_conv2d_then(conv, None, activation)
+    }
+
+    /// [`Self::from_conv2d`] with a per-output-channel affine `(scale, shift)` between the
+    /// convolution and the activation folded into the weights and bias: an inference-mode
+    /// BatchNorm after the convolution.
+    pub fn from_conv2d_then(
+        conv: &burn::nn::conv::Conv2d,
+        affine: Option<(&[f32], &[f32])>,
+        activation: Activation,
+    ) -> Option<Self> {
+        use burn::nn::PaddingConfig2d;
+        let weight = conv.weight.val();
+        let pad = match conv.padding {
+            PaddingConfig2d::Valid => 0,
+            PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => t,
+            _ => return None,
+        };
+        let [sy, sx] = conv.stride;
+        if !on_core(&weight) || conv.groups != 1 || conv.dilation != [1, 1] || sy != sx {
+            return None;
+        }
+        let shape = weight.dims();
+        let weight = host_values(weight)?;
+        let bias = match &conv.bias {
+            Some(b) => Some(host_values(b.val())?),
+            None => None,
+        };
+        Self::new_then(&weight, shape, bias.as_deref(), affine, sy, pad, activation)
+    }
+
+    /// [`Self::new`] for the best kernel of this CPU, with an output affine folded in (see
+    /// [`Self::from_conv2d_then`]); `None` when the shapes do not agree.
+    pub fn new_then(
+        weight: &[f32],
+        shape: [usize; 4],
+        bias: Option<&[f32]>,
+        affine: Option<(&[f32], &[f32])>,
+        stride: usize,
+        pad: usize,
+        activation: Activation,
+    ) -> Option<Self> {
+        let c_out = shape[0];
+        let Some((scale, shift)) = affine else {
+            return Self::new(weight, shape, bias, stride, pad, activation, Isa::detect()).ok();
+        };
+        if scale.len() != c_out
+            || shift.len() != c_out
+            || !weight.len().is_multiple_of(c_out.max(1))
+        {
+            return None;
+        }
+        let k = weight.len() / c_out;
+        let mut w = weight.to_vec();
+        for (row, s) in w.chunks_exact_mut(k).zip(scale) {
+            row.iter_mut().for_each(|v| *v *= s);
+        }
+        let b: Vec<f32> = (0..c_out)
+            .map(|c| bias.map_or(0.0, |b| b[c]) * scale[c] + shift[c])
+            .collect();
+        Self::new(&w, shape, Some(&b), stride, pad, activation, Isa::detect()).ok()
+    }
+}
+
+/// The values of a tensor as f32 on the host.
+fn host_values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
+    t.into_data().try_into_vec::<f32>().ok()
+}
+
+/// The `(scale, shift)` of an inference-mode BatchNorm, `gamma / sqrt(var + eps)` and
+/// `beta - mean * scale`, on the host: to fold into a neighbouring convolution.
+pub fn batch_norm_affine(bn: &burn::nn::BatchNorm) -> Option<(Vec<f32>, Vec<f32>)> {
+    let scale = bn.gamma.val() / (bn.running_var.value() + bn.epsilon).sqrt();
+    let shift = bn.beta.val() - bn.running_mean.value() * scale.clone();
+    Some((host_values(scale)?, host_values(shift)?))
+}
+
+/// A packed convolution with an optional per-input-channel affine + ReLU in front: the unit
+/// the inference forms of the models are made of.
+#[derive(Clone, Debug)]
+pub struct CoreConv {
+    conv: PackedConv,
+    prologue: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl CoreConv {
+    /// The convolution alone.
+    pub fn new(conv: PackedConv) -> Self {
+        CoreConv {
+            conv,
+            prologue: None,
+        }
+    }
+
+    /// `max(0, scale * x + shift)` per input channel before the convolution (BatchNorm then
+    /// ReLU, or a plain ReLU with scale 1 and shift 0); `None` when the lengths are wrong.
+    pub fn after(self, scale: Vec<f32>, shift: Vec<f32>) -> Option<Self> {
+        (scale.len() == self.conv.c_in && shift.len() == self.conv.c_in).then_some(CoreConv {
+            prologue: Some((scale, shift)),
+            ..self
+        })
+    }
+
+    /// A ReLU on the input before the convolution.
+    pub fn after_relu(self) -> Option<Self> {
+        let c = self.conv.c_in;
+        self.after(vec![1.0; c], vec![0.0; c])
+    }
+
+    /// Input channels.
+    pub fn c_in(&self) -> usize {
+        self.conv.c_in
+    }
+
+    /// Output channels.
+    pub fn c_out(&self) -> usize {
+        self.conv.c_out
+    }
+
+    /// Convolves one image `[c_in][h][w]` into `out` (`[c_out][oh][ow]`), both on the host:
+    /// for blocks that keep their activations in one buffer.
+    pub fn forward_image(&self, x: &[f32], h: usize, w: usize, out: &mut [f32]) -> Result<()> {
+        let prologue = self
+            .prologue
+            .as_ref()
+            .map(|(scale, shift)| Prologue { scale, shift });
+        self.conv.forward_image_with(x, h, w, prologue, out)
+    }
+
+    /// Runs it on a tensor of the CPU backend (see [`on_core`]).
+    pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
+        let prologue = self
+            .prologue
+            .as_ref()
+            .map(|(scale, shift)| Prologue { scale, shift });
+        conv2d_with(x, &self.conv, prologue)
+    }
+}
+
+/// Runs packed convolutions one after the other, for a block's inference form. The block's
+/// shapes were checked when its model was built and its input at the model's entry, so a
+/// mismatch here is a bug in the block, as it would be in burn's own convolution.
+pub fn chain(convs: &[CoreConv], x: Tensor<4>) -> Tensor<4> {
+    convs.iter().fold(x, |x, c| {
+        c.forward(x)
+            .expect("a packed convolution fits the block it was packed from")
+    })
+}
+
+/// The packed forms of a block's convolutions, all or none (see [`pack_all`]).
+pub type Cores<const N: usize> = Option<std::sync::Arc<[CoreConv; N]>>;
+
+/// Every convolution of a block packed, or `None` if any cannot be.
+pub fn pack_all<const N: usize>(parts: [Option<CoreConv>; N]) -> Cores<N> {
+    if parts.iter().any(Option::is_none) {
+        return None;
+    }
+    Some(std::sync::Arc::new(
+        parts.map(|p| p.expect("checked above")),
+    ))
+}
+
+/// Whether a tensor can take the CPU core: f32 on burn-flex.
+pub fn on_core<const D: usize>(x: &Tensor<D>) -> bool {
+    x.device() == Device::flex() && x.dtype() == DType::F32
+}
+
+/// Calls `f` with the values of a contiguous f32 tensor of burn-flex, borrowed: a tensor
+/// whose buffer is shared (a residual branch keeps it) would otherwise be copied whole.
+pub(crate) fn with_host_values<R>(x: &Tensor<4>, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+    let t = x.clone().try_into_primitive::<burn_flex::Flex>().ok()?;
+    t.as_slice::<f32>().map(f)
+}
+
+/// Runs `conv` on a `[n, c_in, h, w]` tensor of the CPU backend (see [`on_core`]).
+pub fn conv2d(x: Tensor<4>, conv: &PackedConv) -> Result<Tensor<4>> {
+    conv2d_with(x, conv, None)
+}
+
+fn conv2d_with(x: Tensor<4>, conv: &PackedConv, prologue: Option<Prologue>) -> Result<Tensor<4>> {
+    let device = x.device();
+    let [n, c, h, w] = x.dims();
+    if c != conv.c_in {
+        return Err(Error::InvalidInput(format!(
+            "a convolution of {} input channels got {c}",
+            conv.c_in
+        )));
+    }
+    let run = |values: &[f32]| conv.forward_with(values, n, h, w, prologue);
+    let (out, oh, ow) = match with_host_values(&x, run) {
+        Some(result) => result?,
+        None => {
+            let data = x.into_data();
+            let values = data
+                .as_slice::<f32>()
+                .map_err(|e| Error::InvalidInput(format!("convolution input: {e:?}")))?;
+            run(values)?
+        }
+    };
+    Ok(Tensor::from_data(
+        TensorData::new(out, [n, conv.c_out, oh, ow]),
+        &device,
+    ))
+}
+
+#[cfg(test)]
+mod tests;

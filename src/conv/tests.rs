@@ -1,0 +1,231 @@
+//! The core against a direct convolution in f64, on every kernel this CPU runs, over the
+//! shapes that stress the packing: strides, padding, kernels wider than the image, channel
+//! counts that leave partial tiles, reductions longer than one block.
+
+use super::*;
+use crate::rng::Rng;
+
+/// `act(bias + conv(pre(x)))` computed the obvious way.
+#[allow(clippy::too_many_arguments)]
+fn direct(
+    x: &[f32],
+    [c_in, h, w]: [usize; 3],
+    weight: &[f32],
+    [c_out, kh, kw]: [usize; 3],
+    bias: &[f32],
+    stride: usize,
+    pad: usize,
+    act: Activation,
+    pre: Option<(&[f32], &[f32])>,
+) -> Vec<f32> {
+    let oh = (h + 2 * pad - kh) / stride + 1;
+    let ow = (w + 2 * pad - kw) / stride + 1;
+    let mut out = vec![0f32; c_out * oh * ow];
+    for co in 0..c_out {
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let mut acc = bias[co] as f64;
+                for ci in 0..c_in {
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let iy = (oy * stride + ky) as isize - pad as isize;
+                            let ix = (ox * stride + kx) as isize - pad as isize;
+                            if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                                continue;
+                            }
+                            let mut v = x[(ci * h + iy as usize) * w + ix as usize];
+                            if let Some((s, t)) = pre {
+                                v = (v * s[ci] + t[ci]).max(0.0);
+                            }
+                            acc += v as f64 * weight[((co * c_in + ci) * kh + ky) * kw + kx] as f64;
+                        }
+                    }
+                }
+                let y = acc as f32;
+                out[(co * oh + oy) * ow + ox] = match act {
+                    Activation::Identity => y,
+                    Activation::Relu => y.max(0.0),
+                    Activation::Silu => y / (1.0 + (-y).exp()),
+                };
+            }
+        }
+    }
+    out
+}
+
+fn isas() -> Vec<Isa> {
+    [Isa::Avx512, Isa::Avx2, Isa::Portable]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect()
+}
+
+fn random(rng: &mut Rng, n: usize, scale: f32) -> Vec<f32> {
+    (0..n)
+        .map(|_| rng.uniform(-1.0, 1.0) as f32 * scale)
+        .collect()
+}
+
+#[test]
+fn matches_a_direct_convolution_on_every_kernel() {
+    // (c_in, h, w, c_out, k, stride, pad)
+    let cases = [
+        (3, 20, 24, 32, 6, 2, 2),  // yolov5's stem
+        (16, 17, 13, 24, 3, 2, 1), // odd sizes, stride 2
+        (32, 9, 9, 40, 3, 1, 1),   // c_out not a multiple of 8 x whole tiles
+        (300, 6, 7, 19, 1, 1, 0),  // long reduction, 1x1, partial channel panel
+        (70, 5, 5, 8, 3, 1, 1),    // k = 630: several reduction blocks
+        (5, 3, 4, 3, 7, 2, 3),     // kernel wider than the image
+        (4, 1, 1, 5, 3, 1, 1),     // one pixel
+        (8, 12, 60, 16, 1, 2, 0),  // 1x1 with stride
+        (6, 11, 11, 10, 5, 3, 0),  // stride 3, no padding
+    ];
+    let mut rng = Rng::new(7);
+    for isa in isas() {
+        for &(c_in, h, w, c_out, k, stride, pad) in &cases {
+            for act in [Activation::Identity, Activation::Relu, Activation::Silu] {
+                let x = random(&mut rng, 2 * c_in * h * w, 2.0);
+                let wt = random(&mut rng, c_out * c_in * k * k, 0.5);
+                let b = random(&mut rng, c_out, 1.0);
+                let conv =
+                    PackedConv::new(&wt, [c_out, c_in, k, k], Some(&b), stride, pad, act, isa)
+                        .unwrap();
+                let (got, oh, ow) = conv.forward(&x, 2, h, w).unwrap();
+                for img in 0..2 {
+                    let want = direct(
+                        &x[img * c_in * h * w..][..c_in * h * w],
+                        [c_in, h, w],
+                        &wt,
+                        [c_out, k, k],
+                        &b,
+                        stride,
+                        pad,
+                        act,
+                        None,
+                    );
+                    let got = &got[img * c_out * oh * ow..][..c_out * oh * ow];
+                    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+                    for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            (g - e).abs() <= 2e-5 * scale,
+                            "{isa:?} {act:?} case {:?} at {i}: {g} vs {e}",
+                            (c_in, h, w, c_out, k, stride, pad)
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn an_input_prologue_is_batch_norm_then_relu_before_the_padding() {
+    let mut rng = Rng::new(3);
+    let (c_in, h, w, c_out) = (12, 9, 10, 20);
+    for (k, stride, pad) in [(3, 1, 1), (3, 2, 1), (1, 1, 0), (7, 2, 3)] {
+        let x = random(&mut rng, c_in * h * w, 2.0);
+        let wt = random(&mut rng, c_out * c_in * k * k, 0.5);
+        let b = vec![0f32; c_out];
+        let scale = random(&mut rng, c_in, 1.5);
+        let shift = random(&mut rng, c_in, 1.0);
+        let want = direct(
+            &x,
+            [c_in, h, w],
+            &wt,
+            [c_out, k, k],
+            &b,
+            stride,
+            pad,
+            Activation::Identity,
+            Some((&scale, &shift)),
+        );
+        for isa in isas() {
+            let conv = PackedConv::new(
+                &wt,
+                [c_out, c_in, k, k],
+                None,
+                stride,
+                pad,
+                Activation::Identity,
+                isa,
+            )
+            .unwrap();
+            let core = CoreConv::new(conv)
+                .after(scale.clone(), shift.clone())
+                .unwrap();
+            let xt = Tensor::<4>::from_data(
+                TensorData::new(x.clone(), [1, c_in, h, w]),
+                &Device::flex(),
+            );
+            let got = core
+                .forward(xt)
+                .unwrap()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            assert_eq!(got.len(), want.len());
+            for (g, e) in got.iter().zip(&want) {
+                assert!((g - e).abs() <= 1e-4, "{isa:?} k{k} s{stride}: {g} vs {e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_shapes_are_errors_not_panics() {
+    let isa = Isa::Portable;
+    let a = Activation::Identity;
+    assert!(PackedConv::new(&[0.0; 5], [1, 1, 2, 2], None, 1, 0, a, isa).is_err());
+    assert!(PackedConv::new(&[0.0; 4], [1, 1, 2, 2], Some(&[0.0; 2]), 1, 0, a, isa).is_err());
+    assert!(PackedConv::new(&[0.0; 4], [1, 1, 2, 2], None, 0, 0, a, isa).is_err());
+    let conv = PackedConv::new(&[0.0; 9], [1, 1, 3, 3], None, 1, 0, a, isa).unwrap();
+    assert!(
+        conv.forward(&[0.0; 4], 1, 2, 2).is_err(),
+        "kernel larger than input"
+    );
+    assert!(
+        conv.forward(&[0.0; 10], 1, 3, 3).is_err(),
+        "wrong input length"
+    );
+    let device = Device::flex();
+    let x = Tensor::<4>::zeros([1, 2, 4, 4], &device);
+    assert!(conv2d(x, &conv).is_err(), "wrong channel count");
+}
+
+#[test]
+fn the_tensor_entry_point_agrees_with_burn() {
+    let device = Device::flex();
+    let mut rng = Rng::new(11);
+    let (c_in, c_out) = (24, 36);
+    let wt = random(&mut rng, c_out * c_in * 9, 0.3);
+    let b = random(&mut rng, c_out, 0.3);
+    let x = random(&mut rng, c_in * 21 * 22, 1.0);
+    let conv = PackedConv::new(
+        &wt,
+        [c_out, c_in, 3, 3],
+        Some(&b),
+        2,
+        1,
+        Activation::Identity,
+        Isa::detect(),
+    )
+    .unwrap();
+    let xt = Tensor::<4>::from_data(TensorData::new(x, [1, c_in, 21, 22]), &device);
+    let wt = Tensor::<4>::from_data(TensorData::new(wt, [c_out, c_in, 3, 3]), &device);
+    let bt = Tensor::<1>::from_data(TensorData::new(b, [c_out]), &device);
+    let reference = burn::tensor::module::conv2d(
+        xt.clone(),
+        wt,
+        Some(bt),
+        burn::tensor::ops::ConvOptions::new([2, 2], [1, 1], [1, 1], 1),
+    );
+    let ours = conv2d(xt, &conv).unwrap();
+    assert_eq!(ours.dims(), reference.dims());
+    let diff = (ours - reference)
+        .abs()
+        .max()
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap()[0];
+    assert!(diff < 1e-4, "max abs diff {diff}");
+}
