@@ -55,7 +55,7 @@ pub unsafe fn run(
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => return avx512(kc, a.as_ptr(), b.as_ptr(), c, ldc, start, act),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => avx2(kc, a.as_ptr(), b.as_ptr(), c, ldc, start),
+            Isa::Avx2 => avx2(kc, a.as_ptr(), b.as_ptr(), c, ldc, start, act),
             _ => portable(kc, a, b, c, ldc, start),
         }
         if act != Activation::Identity {
@@ -108,108 +108,98 @@ fn act512(act: Activation, x: std::arch::x86_64::__m512) -> std::arch::x86_64::_
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn avx512(
-    kc: usize,
-    a: *const f32,
-    b: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    start: Start,
-    act: Activation,
-) {
-    use std::arch::x86_64::*;
-    const MR: usize = 8;
-    const NV: usize = 3;
-    const L: usize = 16;
-    // SAFETY: bounds are the caller's contract (see `run`).
-    unsafe {
-        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
-        match start {
-            Start::Bias(bias) => {
-                for (r, row) in acc.iter_mut().enumerate() {
-                    *row = [_mm512_set1_ps(bias[r]); NV];
+/// One micro-kernel per instruction set from one body: `MR` rows of 3 vectors of `L` lanes in
+/// registers, a broadcast of each weight against 3 loads of pixels per reduction step, the
+/// epilogue applied on the way out.
+macro_rules! vector_kernel {
+    ($(#[$attr:meta])* $name:ident, $mr:literal, $lanes:literal, $zero:ident, $set1:ident,
+     $load:ident, $store:ident, $fma:ident, $epilogue:ident) => {
+        $(#[$attr])*
+        unsafe fn $name(
+            kc: usize,
+            a: *const f32,
+            b: *const f32,
+            c: *mut f32,
+            ldc: usize,
+            start: Start,
+            act: Activation,
+        ) {
+            use std::arch::x86_64::*;
+            const MR: usize = $mr;
+            const NV: usize = 3;
+            const L: usize = $lanes;
+            // SAFETY: bounds are the caller's contract (see `run`).
+            unsafe {
+                let mut acc = [[$zero(); NV]; MR];
+                match start {
+                    Start::Bias(bias) => {
+                        for (r, row) in acc.iter_mut().enumerate() {
+                            *row = [$set1(bias[r]); NV];
+                        }
+                    }
+                    Start::Accumulate => {
+                        for (r, row) in acc.iter_mut().enumerate() {
+                            for (v, x) in row.iter_mut().enumerate() {
+                                *x = $load(c.add(r * ldc + v * L));
+                            }
+                        }
+                    }
                 }
-            }
-            Start::Accumulate => {
-                for (r, row) in acc.iter_mut().enumerate() {
-                    for (v, x) in row.iter_mut().enumerate() {
-                        *x = _mm512_loadu_ps(c.add(r * ldc + v * L));
+                let (mut a, mut b) = (a, b);
+                for _ in 0..kc {
+                    let bv = [$load(b), $load(b.add(L)), $load(b.add(2 * L))];
+                    for (r, row) in acc.iter_mut().enumerate() {
+                        let av = $set1(*a.add(r));
+                        for (x, bv) in row.iter_mut().zip(bv) {
+                            *x = $fma(av, bv, *x);
+                        }
+                    }
+                    a = a.add(MR);
+                    b = b.add(NV * L);
+                }
+                for (r, row) in acc.iter().enumerate() {
+                    for (v, x) in row.iter().enumerate() {
+                        $store(c.add(r * ldc + v * L), $epilogue(act, *x));
                     }
                 }
             }
         }
-        let (mut a, mut b) = (a, b);
-        for _ in 0..kc {
-            let bv = [
-                _mm512_loadu_ps(b),
-                _mm512_loadu_ps(b.add(L)),
-                _mm512_loadu_ps(b.add(2 * L)),
-            ];
-            for (r, row) in acc.iter_mut().enumerate() {
-                let av = _mm512_set1_ps(*a.add(r));
-                for (x, bv) in row.iter_mut().zip(bv) {
-                    *x = _mm512_fmadd_ps(av, bv, *x);
-                }
-            }
-            a = a.add(MR);
-            b = b.add(NV * L);
-        }
-        for (r, row) in acc.iter().enumerate() {
-            for (v, x) in row.iter().enumerate() {
-                _mm512_storeu_ps(c.add(r * ldc + v * L), act512(act, *x));
-            }
-        }
-    }
+    };
 }
 
+vector_kernel!(
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    avx512,
+    8,
+    16,
+    _mm512_setzero_ps,
+    _mm512_set1_ps,
+    _mm512_loadu_ps,
+    _mm512_storeu_ps,
+    _mm512_fmadd_ps,
+    act512
+);
+
+vector_kernel!(
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    avx2,
+    4,
+    8,
+    _mm256_setzero_ps,
+    _mm256_set1_ps,
+    _mm256_loadu_ps,
+    _mm256_storeu_ps,
+    _mm256_fmadd_ps,
+    no_act256
+);
+
+/// The AVX2 kernel leaves the activation to [`run`], over the stored tile.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn avx2(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, start: Start) {
-    use std::arch::x86_64::*;
-    const MR: usize = 4;
-    const NV: usize = 3;
-    const L: usize = 8;
-    // SAFETY: bounds are the caller's contract (see `run`).
-    unsafe {
-        let mut acc = [[_mm256_setzero_ps(); NV]; MR];
-        match start {
-            Start::Bias(bias) => {
-                for (r, row) in acc.iter_mut().enumerate() {
-                    *row = [_mm256_set1_ps(bias[r]); NV];
-                }
-            }
-            Start::Accumulate => {
-                for (r, row) in acc.iter_mut().enumerate() {
-                    for (v, x) in row.iter_mut().enumerate() {
-                        *x = _mm256_loadu_ps(c.add(r * ldc + v * L));
-                    }
-                }
-            }
-        }
-        let (mut a, mut b) = (a, b);
-        for _ in 0..kc {
-            let bv = [
-                _mm256_loadu_ps(b),
-                _mm256_loadu_ps(b.add(L)),
-                _mm256_loadu_ps(b.add(2 * L)),
-            ];
-            for (r, row) in acc.iter_mut().enumerate() {
-                let av = _mm256_broadcast_ss(&*a.add(r));
-                for (x, bv) in row.iter_mut().zip(bv) {
-                    *x = _mm256_fmadd_ps(av, bv, *x);
-                }
-            }
-            a = a.add(MR);
-            b = b.add(NV * L);
-        }
-        for (r, row) in acc.iter().enumerate() {
-            for (v, x) in row.iter().enumerate() {
-                _mm256_storeu_ps(c.add(r * ldc + v * L), *x);
-            }
-        }
-    }
+#[target_feature(enable = "avx2")]
+fn no_act256(_: Activation, x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    x
 }
 
 /// Plain Rust, for any CPU: fixed-size arrays the compiler vectorises with whatever the

@@ -276,14 +276,17 @@ impl PackedConv {
         let g = g.flattened();
         let (mr, nr) = kernel::tile(self.isa);
         let k = g.k();
-        let kc_max = (PANEL_BYTES / (4 * nr)).max(1);
+        // Reduction blocks as even as the L1 budget allows (288 = 3 x 96, not 128 + 128 + 32):
+        // a short last block would reload and store the output tile for little arithmetic.
+        let kc_budget = (PANEL_BYTES / (4 * nr)).max(1);
+        let kc_max = g.k().div_ceil(g.k().div_ceil(kc_budget));
         let pixels = oh * ow;
-        // At least two tasks a thread: smaller pixel blocks first, then (as each group packs
-        // the pixels again) groups of output channels.
+        // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
+        // tasks a thread on small maps, groups of output channels (each group packs its
+        // pixels again, but the weights, the larger stream there, are read once per block).
         let want = 2 * rayon::current_num_threads();
-        let per_block = PANELS_PER_BLOCK
-            .min(pixels.div_ceil(nr).div_ceil(want))
-            .max(1);
+        let panels = pixels.div_ceil(nr);
+        let per_block = panels.div_ceil(panels.div_ceil(PANELS_PER_BLOCK)).max(1);
         let block = per_block * nr;
         let blocks = pixels.div_ceil(block);
         let co_panels = self.c_out.div_ceil(mr);
