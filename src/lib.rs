@@ -9,7 +9,9 @@
 //! simulator of the MBZIRC scene to prove the whole chain ([`sim`]).
 //!
 //! Models are burn modules that load PyTorch weights saved as safetensors under their
-//! PyTorch names; the backend is picked at run time with [`device::select_device`].
+//! PyTorch names; the backend is picked at run time with [`device::select_device`]. On the CPU
+//! their inference forms ([`yolo::Yolov5::fuse`], [`dehaze::generator::Generator::for_inference`])
+//! run on the crate's own convolution core ([`conv`]: packed weights, AVX-512/AVX2 kernels).
 //!
 //! ```no_run
 //! use usv_vision::{device::select_device, imageio::load_rgb, yolo::Detector};
