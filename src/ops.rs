@@ -39,6 +39,64 @@ pub fn upsample2(x: Tensor<4>) -> Tensor<4> {
     )
 }
 
+/// `cat([x, p(x), p(p(x)), ...], 1)` with `p` a `kernel x kernel`, stride-1 max pool padded to
+/// keep the size (YOLOv5's SPPF), `times` pools; on the CPU backend only (`None` elsewhere):
+/// separable row and column maxima written straight into the concatenation, where burn-flex's
+/// pool compares one element at a time. NaN propagates, as in PyTorch.
+pub fn pooled_concat(x: &Tensor<4>, kernel: usize, times: usize) -> Option<Tensor<4>> {
+    use rayon::prelude::*;
+    let [n, c, h, w] = x.dims();
+    let hw = h * w;
+    if !crate::conv::on_core(x) || hw == 0 || kernel.is_multiple_of(2) {
+        return None;
+    }
+    let r = kernel / 2;
+    let slots = times + 1;
+    let mut out = vec![0f32; n * slots * c * hw];
+    crate::conv::with_host_values(x, |v| {
+        for (dst, src) in out
+            .chunks_exact_mut(slots * c * hw)
+            .zip(v.chunks_exact(c * hw))
+        {
+            dst[..c * hw].copy_from_slice(src);
+        }
+    })?;
+    let nan_max = |a: f32, b: f32| if a.is_nan() || a > b { a } else { b };
+    for image in out.chunks_exact_mut(slots * c * hw) {
+        for t in 1..slots {
+            let (done, rest) = image.split_at_mut(t * c * hw);
+            let src = &done[(t - 1) * c * hw..];
+            rest[..c * hw]
+                .par_chunks_mut(hw)
+                .zip(src.par_chunks(hw))
+                .for_each(|(dst, src)| {
+                    let mut rows = vec![f32::NEG_INFINITY; hw];
+                    for (row_out, row) in rows.chunks_exact_mut(w).zip(src.chunks_exact(w)) {
+                        for (x, o) in row_out.iter_mut().enumerate() {
+                            let window = &row[x.saturating_sub(r)..(x + r + 1).min(w)];
+                            *o = window.iter().fold(f32::NEG_INFINITY, |m, &v| nan_max(v, m));
+                        }
+                    }
+                    for y in 0..h {
+                        let (lo, hi) = (y.saturating_sub(r), (y + r + 1).min(h));
+                        let out_row = &mut dst[y * w..][..w];
+                        out_row.copy_from_slice(&rows[lo * w..][..w]);
+                        for yy in lo + 1..hi {
+                            for (o, &v) in out_row.iter_mut().zip(&rows[yy * w..][..w]) {
+                                *o = nan_max(v, *o);
+                            }
+                        }
+                    }
+                });
+        }
+    }
+    let device = x.device();
+    Some(Tensor::from_data(
+        TensorData::new(out, [n, slots * c, h, w]),
+        &device,
+    ))
+}
+
 /// Checks a model input is `[B, 3, H, W]` with H and W positive multiples of 32, the
 /// constraint of every model here that downsamples by 32.
 pub fn check_image_batch(x: &Tensor<4>, model: &str) -> Result<()> {
@@ -164,6 +222,28 @@ fn multiversion<F: Fn(&mut [f32]) + Copy>(values: &mut [f32], body: F) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pooled_concatenation_equals_burns_pools_and_cat() {
+        use burn::nn::PaddingConfig2d;
+        use burn::nn::pool::MaxPool2dConfig;
+        let device = burn::tensor::Device::flex();
+        let x = Tensor::<4>::random([2, 3, 9, 7], burn::tensor::Distribution::Default, &device);
+        let pool = MaxPool2dConfig::new([5, 5])
+            .with_strides([1, 1])
+            .with_padding(PaddingConfig2d::Explicit(2, 2, 2, 2))
+            .init();
+        let y1 = pool.forward(x.clone());
+        let y2 = pool.forward(y1.clone());
+        let y3 = pool.forward(y2.clone());
+        let burns = Tensor::cat(vec![x.clone(), y1, y2, y3], 1).into_data();
+        let ours = pooled_concat(&x, 5, 3).unwrap().into_data();
+        assert_eq!(ours.shape(), burns.shape());
+        assert_eq!(
+            ours.as_slice::<f32>().unwrap(),
+            burns.as_slice::<f32>().unwrap()
+        );
+    }
 
     #[test]
     fn upsampling_on_the_host_equals_burns_nearest() {

@@ -103,7 +103,12 @@ fn act512(act: Activation, x: std::arch::x86_64::__m512) -> std::arch::x86_64::_
         Activation::Relu => _mm512_max_ps(x, _mm512_setzero_ps()),
         Activation::Silu => {
             let e = exp512(_mm512_sub_ps(_mm512_setzero_ps(), x));
-            _mm512_div_ps(x, _mm512_add_ps(_mm512_set1_ps(1.0), e))
+            let d = _mm512_add_ps(_mm512_set1_ps(1.0), e);
+            // 1 / d by the 14-bit estimate and one Newton step (relative error about 1e-8):
+            // a division is several times the cost and would dominate the epilogue.
+            let r = _mm512_rcp14_ps(d);
+            let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)));
+            _mm512_mul_ps(x, r)
         }
     }
 }

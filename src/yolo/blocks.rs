@@ -277,6 +277,14 @@ impl Sppf {
     /// `cv2(cat(x, p(x), p(p(x)), p(p(p(x)))))` with `x = cv1(input)`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let x = self.cv1.forward(x);
+        let [k, kw] = self.pool.kernel_size;
+        // The pool is built (`SppfConfig`) stride 1 with `k / 2` padding: what the host path does.
+        if self.pool.stride == [1, 1]
+            && k == kw
+            && let Some(cat) = crate::ops::pooled_concat(&x, k, 3)
+        {
+            return self.cv2.forward(cat);
+        }
         let y1 = self.pool.forward(x.clone());
         let y2 = self.pool.forward(y1.clone());
         let y3 = self.pool.forward(y2.clone());
