@@ -279,7 +279,7 @@ impl PackedConv {
         // Reduction blocks as even as the L1 budget allows (288 = 3 x 96, not 128 + 128 + 32):
         // a short last block would reload and store the output tile for little arithmetic.
         let kc_budget = (PANEL_BYTES / (4 * nr)).max(1);
-        let kc_max = g.k().div_ceil(g.k().div_ceil(kc_budget));
+        let kc_max = k.div_ceil(k.div_ceil(kc_budget));
         let pixels = oh * ow;
         // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
         // tasks a thread on small maps, groups of output channels (each group packs its
@@ -314,6 +314,7 @@ impl PackedConv {
                             kc,
                             nr,
                             block,
+                            self.isa,
                             prologue,
                             panel,
                         );
@@ -507,11 +508,18 @@ fn host_values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
     t.into_data().try_into_vec::<f32>().ok()
 }
 
-/// The `(scale, shift)` of an inference-mode BatchNorm, `gamma / sqrt(var + eps)` and
-/// `beta - mean * scale`, on the host: to fold into a neighbouring convolution.
-pub fn batch_norm_affine(bn: &burn::nn::BatchNorm) -> Option<(Vec<f32>, Vec<f32>)> {
+/// The per-channel `(scale, shift)` an inference-mode BatchNorm applies, `gamma / sqrt(var +
+/// eps)` and `beta - mean * scale`, on its own device: what folding it into a neighbouring
+/// convolution multiplies and adds.
+pub fn batch_norm_scale_shift(bn: &burn::nn::BatchNorm) -> (Tensor<1>, Tensor<1>) {
     let scale = bn.gamma.val() / (bn.running_var.value() + bn.epsilon).sqrt();
     let shift = bn.beta.val() - bn.running_mean.value() * scale.clone();
+    (scale, shift)
+}
+
+/// [`batch_norm_scale_shift`] on the host, for the packed convolutions.
+pub fn batch_norm_affine(bn: &burn::nn::BatchNorm) -> Option<(Vec<f32>, Vec<f32>)> {
+    let (scale, shift) = batch_norm_scale_shift(bn);
     Some((host_values(scale)?, host_values(shift)?))
 }
 
@@ -557,23 +565,21 @@ impl CoreConv {
         self.conv.c_out
     }
 
+    fn prologue(&self) -> Option<Prologue<'_>> {
+        self.prologue
+            .as_ref()
+            .map(|(scale, shift)| Prologue { scale, shift })
+    }
+
     /// Convolves one image `[c_in][h][w]` into `out` (`[c_out][oh][ow]`), both on the host:
     /// for blocks that keep their activations in one buffer.
     pub fn forward_image(&self, x: &[f32], h: usize, w: usize, out: &mut [f32]) -> Result<()> {
-        let prologue = self
-            .prologue
-            .as_ref()
-            .map(|(scale, shift)| Prologue { scale, shift });
-        self.conv.forward_image_with(x, h, w, prologue, out)
+        self.conv.forward_image_with(x, h, w, self.prologue(), out)
     }
 
     /// Runs it on a tensor of the CPU backend (see [`on_core`]).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
-        let prologue = self
-            .prologue
-            .as_ref()
-            .map(|(scale, shift)| Prologue { scale, shift });
-        conv2d_with(x, &self.conv, prologue)
+        conv2d_with(x, &self.conv, self.prologue())
     }
 }
 

@@ -111,7 +111,8 @@ fn panel_runs(g: &Geometry, p0: usize, np: usize) -> ([Run; 64], usize) {
 
 /// Packs output pixels `p0 .. p0 + np` (row-major over the output) for reduction indices
 /// `k0 .. k0 + kc` into `dst` as `[kc][nr]`, lanes past `np` zero. `x` is one image,
-/// `[c_in][h][w]`; the input of the pixels `ahead_pixels` on is prefetched.
+/// `[c_in][h][w]`; the input of the pixels `ahead_pixels` on is prefetched. Convolutions
+/// packed for AVX-512 (checked when they were made) pack with it at strides 1 and 2.
 #[allow(clippy::too_many_arguments)]
 pub fn pack_pixels(
     x: &[f32],
@@ -122,6 +123,7 @@ pub fn pack_pixels(
     kc: usize,
     nr: usize,
     ahead_pixels: usize,
+    isa: super::Isa,
     prologue: Option<Prologue>,
     dst: &mut [f32],
 ) {
@@ -129,9 +131,10 @@ pub fn pack_pixels(
     assert!(nr <= 64 && x.len() >= g.c_in * g.h * g.w && (k0 + kc) <= g.k());
     let (runs, n_runs) = panel_runs(g, p0, np);
     #[cfg(target_arch = "x86_64")]
-    if nr.is_multiple_of(16) && (g.stride == 1 || g.stride == 2) && super::Isa::Avx512.supported() {
-        // SAFETY: the CPU has AVX-512F (checked); `x` holds the whole image and `dst` kc rows
-        // of nr (asserted above); the masked loads touch only in-bounds input elements.
+    if isa == super::Isa::Avx512 && nr.is_multiple_of(16) && (g.stride == 1 || g.stride == 2) {
+        // SAFETY: the CPU has AVX-512F (a `PackedConv` for it is only made when it does);
+        // `x` holds the whole image and `dst` kc rows of nr (asserted above); the masked
+        // loads touch only in-bounds input elements.
         let ahead = (ahead_pixels * g.stride * g.stride) as isize;
         unsafe { pack_avx512(x, g, &runs[..n_runs], np, k0, kc, nr, ahead, prologue, dst) };
         return;

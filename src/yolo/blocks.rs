@@ -1,7 +1,7 @@
 //! The building blocks of YOLOv5: `Conv` (conv + BN + SiLU), `Bottleneck`, `C3` and `SPPF`,
 //! with the field names of the ultralytics modules so weights load under their PyTorch names.
 
-use crate::conv::{Activation, PackedConv, conv2d, on_core};
+use crate::conv::{Activation, PackedConv, batch_norm_scale_shift, conv2d, on_core};
 use crate::ops::silu_inference;
 use burn::config::Config;
 use burn::module::{Module, Param};
@@ -86,11 +86,9 @@ impl Conv {
         if self.fused {
             return self;
         }
-        let bn = &self.bn;
-        let scale = bn.gamma.val() / (bn.running_var.value() + bn.epsilon).sqrt();
+        let (scale, mut bias) = batch_norm_scale_shift(&self.bn);
         let c = scale.dims()[0];
-        let weight = self.conv.weight.val() * scale.clone().reshape([c, 1, 1, 1]);
-        let mut bias = bn.beta.val() - bn.running_mean.value() * scale;
+        let weight = self.conv.weight.val() * scale.reshape([c, 1, 1, 1]);
         if let Some(b) = &self.conv.bias {
             bias = bias + b.val();
         }
