@@ -27,6 +27,10 @@ const LAYERS: &[(&str, usize, usize, usize, usize, usize, usize)] = &[
     ("generator.dense1 k3", 128, 32, 3, 1, 96, 128),
     ("generator.dense3 k3", 128, 32, 3, 1, 24, 32),
     ("generator.decoder k3", 384, 256, 3, 1, 48, 64),
+    ("generator.res5 k3", 259, 259, 3, 1, 48, 64),
+    ("generator.res4 k3", 387, 387, 3, 1, 24, 32),
+    ("generator.res3 k3", 512, 512, 3, 1, 12, 16),
+    ("yolov5s@320.stage4 k3", 256, 256, 3, 1, 10, 10),
 ];
 
 /// Ten samples in about four seconds; throughput in FLOP (multiply-adds times two) of the
@@ -63,16 +67,24 @@ fn bench_conv(c: &mut Criterion) {
     }
 }
 
-/// The same layers on the crate's core: packed weights, fused bias (+ SiLU, as in YOLOv5).
+/// The same layers on the crate's core: packed weights, fused bias (+ SiLU, as in YOLOv5);
+/// `conv/core-*` the direct convolution, `conv/winograd-*` Winograd's F(4x4, 3x3) on the 3x3
+/// stride-1 layers (its throughput counts the direct convolution's FLOP, as the whole-model
+/// figures do).
 fn bench_core(c: &mut Criterion) {
-    use usv_vision::conv::{Activation, Isa, PackedConv};
+    use usv_vision::conv::{Activation, Isa, PackedConv, Winograd};
     let mut rng = usv_vision::rng::Rng::new(1);
-    for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
-        if !isa.supported() {
-            continue;
-        }
-        let mut group = c.benchmark_group(format!("conv/core-{isa:?}").to_lowercase());
+    let algorithms = [Isa::Avx512, Isa::Avx2, Isa::Portable]
+        .into_iter()
+        .filter(|isa| isa.supported())
+        .flat_map(|isa| [(isa, false), (isa, true)]);
+    for (isa, winograd) in algorithms {
+        let algorithm = if winograd { "winograd" } else { "core" };
+        let mut group = c.benchmark_group(format!("conv/{algorithm}-{isa:?}").to_lowercase());
         for &(label, ci, co, k, s, h, w) in LAYERS {
+            if winograd && (k, s) != (3, 1) {
+                continue;
+            }
             configure(&mut group, (ci, co, k, s, h, w));
             let weight: Vec<f32> = (0..co * ci * k * k)
                 .map(|_| rng.uniform(-0.1, 0.1) as f32)
@@ -88,6 +100,11 @@ fn bench_core(c: &mut Criterion) {
                 isa,
             )
             .expect("a valid layer");
+            let conv = if winograd {
+                conv.with_winograd(Winograd::Only)
+            } else {
+                conv
+            };
             group.bench_function(BenchmarkId::from_parameter(label), |b| {
                 b.iter_batched(
                     || {

@@ -96,7 +96,7 @@ fn exp512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
 /// The fused activation on 16 lanes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn act512(act: Activation, x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+pub(super) fn act512(act: Activation, x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
     match act {
         Activation::Identity => x,

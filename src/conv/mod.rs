@@ -8,6 +8,7 @@
 
 mod kernel;
 mod pack;
+mod winograd;
 
 pub use pack::Geometry;
 use pack::{Prologue, pack_pixels, pack_weights};
@@ -76,6 +77,19 @@ impl Activation {
     }
 }
 
+/// Which forms of a 3x3, stride-1, padding-1 convolution are kept ([`PackedConv::with_winograd`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Winograd {
+    /// The direct convolution only: the least memory.
+    Off,
+    /// Both: each call takes the faster one for its map (Winograd from 16 tiles of 4x4 up,
+    /// on AVX-512). The weights take 5x the memory of the direct form alone.
+    Both,
+    /// Winograd's F(4x4, 3x3) only, whatever the map: 4x the direct weights' memory, for
+    /// layers that always run on maps large enough.
+    Only,
+}
+
 /// Output pixels a thread packs and computes at a time, in panels of the tile width.
 const PANELS_PER_BLOCK: usize = 8;
 /// Bytes of one packed pixel panel for one block of the reduction: it stays in the L1 cache
@@ -92,7 +106,12 @@ pub struct PackedConv {
     stride: usize,
     pad: usize,
     activation: Activation,
+    /// Packed for the direct convolution (`[panel][k][mr]`); empty when only the Winograd
+    /// form is kept.
     weights: Vec<f32>,
+    /// Winograd F(4x4, 3x3) weights (`[panel][point][c_in][mr]`), for 3x3 stride-1 padding-1
+    /// convolutions that were given them ([`PackedConv::with_winograd`]).
+    winograd: Option<Vec<f32>>,
     bias: Vec<f32>,
 }
 
@@ -106,13 +125,24 @@ impl std::fmt::Debug for PackedConv {
             .field("stride", &self.stride)
             .field("pad", &self.pad)
             .field("activation", &self.activation)
+            .field("winograd", &self.winograd.is_some())
+            .field("direct", &!self.weights.is_empty())
             .finish_non_exhaustive()
     }
 }
 
+/// Input channels of one block of a Winograd reduction: the block's transformed input, 36
+/// points x 128 channels x one panel of tiles (884 KiB with 48 tiles), stays in the L2 cache.
+const WINOGRAD_KC: usize = 128;
+/// Output channels, in panels, of one Winograd task: its transformed outputs (as large as the
+/// input block with 8-channel panels) share the L2 cache with that block.
+const WINOGRAD_GROUP_PANELS: usize = 16;
+
 thread_local! {
     /// Each thread's packed pixel panels, reused from call to call.
     static PANELS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// Each thread's Winograd buffers (transformed input, transformed output).
+    static WINOGRAD: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
 /// A raw pointer to the output that tasks writing disjoint tiles share.
@@ -174,8 +204,61 @@ impl PackedConv {
             pad,
             activation,
             weights: pack_weights(weight, c_out, k, mr),
+            winograd: None,
             bias: padded_bias,
         })
+    }
+
+    /// Whether Winograd's F(4x4, 3x3) applies: a 3x3 kernel, stride 1, padding 1.
+    pub fn winograd_applies(&self) -> bool {
+        self.kernel == [3, 3] && self.stride == 1 && self.pad == 1
+    }
+
+    /// Adds the Winograd F(4x4, 3x3) form where it applies (unchanged elsewhere, and with
+    /// [`Winograd::Off`]).
+    pub fn with_winograd(mut self, form: Winograd) -> Self {
+        if form == Winograd::Off || !self.winograd_applies() {
+            return self;
+        }
+        let Some(weight) = self.direct_weights() else {
+            return self;
+        };
+        let (mr, _) = kernel::tile(self.isa);
+        self.winograd = Some(winograd::transform_weights(
+            &weight, self.c_out, self.c_in, mr,
+        ));
+        if form == Winograd::Only {
+            self.weights = Vec::new();
+        }
+        self
+    }
+
+    /// The weights in PyTorch's layout (`[c_out][c_in][kh][kw]`, any folded affine included),
+    /// exactly as packed, from the direct form; `None` when only the Winograd form is kept.
+    pub fn direct_weights(&self) -> Option<Vec<f32>> {
+        if self.weights.is_empty() {
+            return None;
+        }
+        let (mr, _) = kernel::tile(self.isa);
+        let k = self.c_in * self.kernel[0] * self.kernel[1];
+        // The packing is a permutation: undone exactly.
+        let mut weight = vec![0f32; self.c_out * k];
+        for (co, row) in weight.chunks_exact_mut(k).enumerate() {
+            let panel = &self.weights[(co / mr) * k * mr..][..k * mr];
+            for (kk, v) in row.iter_mut().enumerate() {
+                *v = panel[kk * mr + co % mr];
+            }
+        }
+        Some(weight)
+    }
+
+    /// Whether a call over an `h x w` map takes the Winograd form.
+    fn takes_winograd(&self, h: usize, w: usize) -> bool {
+        let (th, tw) = winograd::tiles(h, w);
+        // Measured (BENCHMARKS.md): 1.8x the direct convolution's speed at 25 tiles, even at
+        // 12, slower at 9 (a panel of tiles mostly empty).
+        self.winograd.is_some()
+            && (self.weights.is_empty() || th * tw >= kernel::tile(self.isa).1 / 3)
     }
 
     /// The kernel the weights are packed for.
@@ -272,6 +355,15 @@ impl PackedConv {
     /// # Safety
     /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output.
     unsafe fn compute(&self, x: &[f32], g: &Geometry, prologue: Option<Prologue>, out: *mut f32) {
+        if let Some(u) = self
+            .winograd
+            .as_deref()
+            .filter(|_| self.takes_winograd(g.h, g.w))
+        {
+            // SAFETY: the caller's contract, forwarded.
+            unsafe { self.compute_winograd(x, g, prologue, out, u) };
+            return;
+        }
         let (oh, ow) = (g.oh(), g.ow());
         let g = g.flattened();
         let (mr, nr) = kernel::tile(self.isa);
@@ -347,6 +439,116 @@ impl PackedConv {
                     }
                     k0 += kc;
                 }
+            });
+        });
+    }
+
+    /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u`: tasks of
+    /// one panel of tiles x a group of output channels; per block of input channels, the
+    /// block's tiles are transformed, then the 36 point GEMMs accumulate into the group's
+    /// transformed outputs, which the last step transforms into the image with bias and
+    /// activation.
+    ///
+    /// # Safety
+    /// As for [`Self::compute`].
+    unsafe fn compute_winograd(
+        &self,
+        x: &[f32],
+        g: &Geometry,
+        prologue: Option<Prologue>,
+        out: *mut f32,
+        u: &[f32],
+    ) {
+        use winograd::POINTS;
+        const ZERO: [f32; 8] = [0.0; 8];
+        let (h, w) = (g.h, g.w);
+        let (mr, nr) = kernel::tile(self.isa);
+        let (th, tw) = winograd::tiles(h, w);
+        let n_tiles = th * tw;
+        let c_in = self.c_in;
+        let kc_max = c_in.div_ceil(c_in.div_ceil(WINOGRAD_KC));
+        let panels = n_tiles.div_ceil(nr);
+        let co_panels = self.c_out.div_ceil(mr);
+        let want = 2 * rayon::current_num_threads();
+        let groups = want
+            .div_ceil(panels)
+            .max(co_panels.div_ceil(WINOGRAD_GROUP_PANELS))
+            .clamp(1, co_panels);
+        let per_group = co_panels.div_ceil(groups);
+        let groups = co_panels.div_ceil(per_group);
+        let out_ptr = OutPtr(out);
+        (0..panels * groups).into_par_iter().for_each(|task| {
+            let (pn, grp) = (task / groups, task % groups);
+            let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+            let t0 = pn * nr;
+            let mut runs = [winograd::Run::default(); 64];
+            let mut n_runs = 0;
+            for run in winograd::runs(tw, t0, nr.min(n_tiles - t0)) {
+                runs[n_runs] = run;
+                n_runs += 1;
+            }
+            let runs = &runs[..n_runs];
+            let m_rows = (i1 - i0) * mr;
+            WINOGRAD.with_borrow_mut(|(v, m)| {
+                // Lanes of no tile (a last, partial panel) hold whatever an earlier call left:
+                // finite, lane-independent in the GEMMs, and never transformed back.
+                v.resize(v.len().max(POINTS * kc_max * nr), 0.0);
+                m.resize(m.len().max(POINTS * m_rows * nr + 16), 0.0);
+                let mut k0 = 0;
+                while k0 < c_in {
+                    let kc = kc_max.min(c_in - k0);
+                    winograd::transform_input(
+                        x,
+                        (h, w),
+                        runs,
+                        (k0, kc, kc_max),
+                        nr,
+                        self.isa,
+                        prologue,
+                        v,
+                    );
+                    let start = if k0 == 0 {
+                        kernel::Start::Bias(&ZERO[..mr])
+                    } else {
+                        kernel::Start::Accumulate
+                    };
+                    for point in 0..POINTS {
+                        let b = &v[point * kc_max * nr..][..kc * nr];
+                        for i in i0..i1 {
+                            let a = &u[((i * POINTS + point) * c_in + k0) * mr..][..kc * mr];
+                            let at = (point * m_rows + (i - i0) * mr) * nr;
+                            // SAFETY: the tile lies inside `m` (sized above); the ISA was
+                            // checked when the weights were packed.
+                            unsafe {
+                                let c = m.as_mut_ptr().add(at);
+                                kernel::run(self.isa, kc, a, b, c, nr, start, Activation::Identity);
+                            }
+                        }
+                    }
+                    k0 += kc;
+                }
+                let co0 = i0 * mr;
+                let rows = (i1 * mr).min(self.c_out) - co0;
+                let image = winograd::OutImage {
+                    ptr: out_ptr.get(),
+                    h,
+                    w,
+                };
+                // SAFETY: `out` holds the whole output (the caller's contract); this task owns
+                // its tiles of channels co0 .. co0 + rows.
+                unsafe {
+                    winograd::transform_output(
+                        m,
+                        m_rows,
+                        nr,
+                        runs,
+                        (co0, rows),
+                        &self.bias[co0..],
+                        self.activation,
+                        self.isa,
+                        image,
+                    )
+                };
             });
         });
     }
@@ -604,6 +806,50 @@ pub fn pack_all<const N: usize>(parts: [Option<CoreConv>; N]) -> Cores<N> {
     Some(std::sync::Arc::new(
         parts.map(|p| p.expect("checked above")),
     ))
+}
+
+/// Makes `conv`'s weight a lazy parameter rebuilt from the packed copy `cores[index]` when it is
+/// read (by a forward off the CPU core, or a record): an inference form then holds its weights
+/// once, not twice. Left as it is where the packed copy cannot give the weight back exactly
+/// (the Winograd-only form), or does not hold the same shape. Only for convolutions packed
+/// without a folded affine: the rebuilt weight is the packed one.
+pub fn share_weight<const N: usize>(
+    conv: &mut burn::nn::conv::Conv2d,
+    cores: &Cores<N>,
+    index: usize,
+) {
+    let Some(cores) = cores.as_ref() else {
+        return;
+    };
+    let packed = &cores[index].conv;
+    let dims = conv.weight.lazy_shape().dims::<4>();
+    let packed_dims = [
+        packed.c_out,
+        packed.c_in,
+        packed.kernel[0],
+        packed.kernel[1],
+    ];
+    if packed.weights.is_empty() || dims != packed_dims {
+        return;
+    }
+    let cores = std::sync::Arc::clone(cores);
+    let rebuild = move |device: &Device, require_grad: bool| {
+        let weight = cores[index]
+            .conv
+            .direct_weights()
+            .expect("the direct form is kept (checked when shared)");
+        let t = Tensor::<4>::from_data(TensorData::new(weight, dims), device);
+        if require_grad { t.require_grad() } else { t }
+    };
+    let device = conv.weight.lazy_device();
+    let require_grad = conv.weight.is_require_grad();
+    conv.weight = burn::module::Param::uninitialized(
+        conv.weight.id,
+        rebuild,
+        device,
+        require_grad,
+        dims.into(),
+    );
 }
 
 /// Whether a tensor can take the CPU core: f32 on burn-flex.

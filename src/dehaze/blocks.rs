@@ -8,7 +8,9 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
 
-use crate::conv::{Activation, CoreConv, Cores, PackedConv, chain, on_core, pack_all};
+use crate::conv::{
+    Activation, CoreConv, Cores, PackedConv, Winograd, chain, on_core, pack_all, share_weight,
+};
 use crate::ops::upsample2;
 
 fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -19,16 +21,27 @@ fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
 }
 
 /// `conv2(relu(conv1(x)))`, with a ReLU on `x` first when `relu_input`, packed for the CPU
-/// core (the decoder's two-convolution blocks).
-fn relu_pair(conv1: &Conv2d, conv2: &Conv2d, relu_input: bool) -> Cores<2> {
-    let first = CoreConv::new(PackedConv::from_conv2d(conv1, Activation::Relu)?);
+/// core (the decoder's two-convolution blocks), its 3x3 convolutions in the `winograd` forms;
+/// the burn weights then come from the packed copies when read (see [`share_weight`]).
+fn relu_pair(
+    conv1: &mut Conv2d,
+    conv2: &mut Conv2d,
+    relu_input: bool,
+    winograd: Winograd,
+) -> Cores<2> {
+    let pack = |conv: &Conv2d, act| {
+        PackedConv::from_conv2d(conv, act).map(|c| CoreConv::new(c.with_winograd(winograd)))
+    };
+    let first = pack(conv1, Activation::Relu)?;
     let first = if relu_input {
         first.after_relu()?
     } else {
         first
     };
-    let second = CoreConv::new(PackedConv::from_conv2d(conv2, Activation::Identity)?);
-    pack_all([Some(first), Some(second)])
+    let cores = pack_all([Some(first), pack(conv2, Activation::Identity)]);
+    share_weight(conv1, &cores, 0);
+    share_weight(conv2, &cores, 1);
+    cores
 }
 
 /// `BottleneckBlock(in, out)`: outputs `cat(x, conv2(relu(conv1(relu(x)))))`, in + out channels.
@@ -55,9 +68,10 @@ impl BottleneckBlock {
         }
     }
 
-    /// Packs the block for the CPU core (a no-op off burn-flex).
-    pub fn for_inference(mut self) -> Self {
-        self.core = relu_pair(&self.conv1, &self.conv2, true);
+    /// Packs the block for the CPU core, its 3x3 convolution in the `winograd` forms (a no-op
+    /// off burn-flex).
+    pub fn for_inference(mut self, winograd: Winograd) -> Self {
+        self.core = relu_pair(&mut self.conv1, &mut self.conv2, true, winograd);
         self
     }
 
@@ -165,9 +179,10 @@ impl BasicResBlock {
         }
     }
 
-    /// Packs the block for the CPU core (a no-op off burn-flex).
-    pub fn for_inference(mut self) -> Self {
-        self.core = relu_pair(&self.conv1, &self.conv2, false);
+    /// Packs the block for the CPU core, both convolutions in the `winograd` forms (a no-op
+    /// off burn-flex).
+    pub fn for_inference(mut self, winograd: Winograd) -> Self {
+        self.core = relu_pair(&mut self.conv1, &mut self.conv2, false, winograd);
         self
     }
 

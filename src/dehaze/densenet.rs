@@ -10,7 +10,8 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use crate::conv::{
-    Activation, CoreConv, Cores, PackedConv, batch_norm_affine, chain, on_core, pack_all,
+    Activation, CoreConv, Cores, PackedConv, Winograd, batch_norm_affine, chain, on_core, pack_all,
+    share_weight,
 };
 
 /// DenseNet-121's growth rate: channels each dense layer adds.
@@ -53,8 +54,9 @@ impl DenseLayer {
     }
 
     /// Packs the layer for the CPU core with both norms folded (inference only: the norms'
-    /// running statistics are baked in). A no-op off burn-flex.
-    pub fn for_inference(mut self) -> Self {
+    /// running statistics are baked in), the 3x3 convolution in the `winograd` forms. A no-op
+    /// off burn-flex.
+    pub fn for_inference(mut self, winograd: Winograd) -> Self {
         self.core = (|| {
             let (s1, t1) = batch_norm_affine(&self.norm1)?;
             let (s2, t2) = batch_norm_affine(&self.norm2)?;
@@ -63,9 +65,11 @@ impl DenseLayer {
             let conv2 = PackedConv::from_conv2d(&self.conv2, Activation::Identity)?;
             pack_all([
                 CoreConv::new(conv1).after(s1, t1),
-                Some(CoreConv::new(conv2)),
+                Some(CoreConv::new(conv2.with_winograd(winograd))),
             ])
         })();
+        // conv1 is packed with norm2 folded in: only conv2's weight is the packed one.
+        share_weight(&mut self.conv2, &self.core, 1);
         self
     }
 
@@ -114,12 +118,12 @@ pub struct DenseBlock {
 
 impl DenseBlock {
     /// Every layer in its inference form (see [`DenseLayer::for_inference`]).
-    pub fn for_inference(self) -> Self {
+    pub fn for_inference(self, winograd: Winograd) -> Self {
         DenseBlock {
             layers: self
                 .layers
                 .into_iter()
-                .map(DenseLayer::for_inference)
+                .map(|l| l.for_inference(winograd))
                 .collect(),
         }
     }
@@ -211,6 +215,7 @@ impl DenseTransition {
             let conv = PackedConv::from_conv2d(&self.conv, Activation::Identity)?;
             pack_all([CoreConv::new(conv).after(s, t)])
         })();
+        share_weight(&mut self.conv, &self.core, 0);
         self
     }
 

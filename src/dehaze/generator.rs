@@ -14,7 +14,9 @@ use burn::tensor::{Device, Tensor};
 use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
 use super::check_dehaze_family;
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
-use crate::conv::{Activation, CoreConv, Cores, PackedConv, on_core, pack_all};
+use crate::conv::{
+    Activation, CoreConv, Cores, PackedConv, Winograd, on_core, pack_all, share_weight,
+};
 use crate::error::Result;
 use crate::ops::check_image_batch;
 use crate::weights::{TorchNames, WeightsFile};
@@ -235,39 +237,57 @@ impl Generator {
     /// BatchNorms folded in (their running statistics baked in: not for training). Outputs
     /// equal [`Generator::forward`]'s to float rounding; off burn-flex it changes nothing.
     /// [`super::GanDehazer`] uses it.
-    pub fn for_inference(self) -> Self {
+    ///
+    /// The 3x3 convolutions at 1/8 of the input's resolution and finer, and the encoder's
+    /// (whose weights are small), run Winograd's F(4x4, 3x3) only: 4x fewer multiply-adds on
+    /// 59 % of the network's arithmetic, for 4x those weights' memory (79 MB). The wide decoder
+    /// layers at 1/16 and 1/32 (res3x, res4x, dense_block4/5: 80 % of the 3x3 weights, 22 % of
+    /// the arithmetic) stay direct: Winograd's weights would cost 235 MB more there. Where the
+    /// packed copy holds a convolution's weights exactly, its burn weight is rebuilt from it
+    /// when read, so the form holds those weights once.
+    pub fn for_inference(mut self) -> Self {
         let core = (|| {
             let conv0 = PackedConv::from_conv2d(&self.conv0, Activation::Relu)?;
-            let refin = PackedConv::from_conv2d(&self.conv_refin, Activation::Identity)?;
-            let refout = PackedConv::from_conv2d(&self.refout, Activation::Identity)?;
+            let pack = |conv: &Conv2d| {
+                PackedConv::from_conv2d(conv, Activation::Identity)
+                    .map(|c| c.with_winograd(Winograd::Only))
+            };
+            let (refin, refout) = (pack(&self.conv_refin)?, pack(&self.refout)?);
             pack_all([conv0, refin, refout].map(|c| Some(CoreConv::new(c))))
         })();
+        for (i, conv) in [&mut self.conv0, &mut self.conv_refin, &mut self.refout]
+            .into_iter()
+            .enumerate()
+        {
+            share_weight(conv, &core, i);
+        }
+        let (near, far) = (Winograd::Only, Winograd::Off);
         Generator {
-            dense_block1: self.dense_block1.for_inference(),
+            dense_block1: self.dense_block1.for_inference(near),
             trans_block1: self.trans_block1.for_inference(),
-            dense_block2: self.dense_block2.for_inference(),
+            dense_block2: self.dense_block2.for_inference(near),
             trans_block2: self.trans_block2.for_inference(),
-            dense_block3: self.dense_block3.for_inference(),
+            dense_block3: self.dense_block3.for_inference(near),
             trans_block3: self.trans_block3.for_inference(),
-            res31: self.res31.for_inference(),
-            res32: self.res32.for_inference(),
-            dense_block4: self.dense_block4.for_inference(),
+            res31: self.res31.for_inference(far),
+            res32: self.res32.for_inference(far),
+            dense_block4: self.dense_block4.for_inference(far),
             trans_block4: self.trans_block4.for_inference(),
-            res41: self.res41.for_inference(),
-            res42: self.res42.for_inference(),
-            dense_block5: self.dense_block5.for_inference(),
+            res41: self.res41.for_inference(far),
+            res42: self.res42.for_inference(far),
+            dense_block5: self.dense_block5.for_inference(far),
             trans_block5: self.trans_block5.for_inference(),
-            res51: self.res51.for_inference(),
-            res52: self.res52.for_inference(),
-            dense_block6: self.dense_block6.for_inference(),
+            res51: self.res51.for_inference(near),
+            res52: self.res52.for_inference(near),
+            dense_block6: self.dense_block6.for_inference(near),
             trans_block6: self.trans_block6.for_inference(),
-            res61: self.res61.for_inference(),
-            res62: self.res62.for_inference(),
-            dense_block7: self.dense_block7.for_inference(),
+            res61: self.res61.for_inference(near),
+            res62: self.res62.for_inference(near),
+            dense_block7: self.dense_block7.for_inference(near),
             trans_block7: self.trans_block7.for_inference(),
-            res71: self.res71.for_inference(),
-            res72: self.res72.for_inference(),
-            dense_block8: self.dense_block8.for_inference(),
+            res71: self.res71.for_inference(near),
+            res72: self.res72.for_inference(near),
+            dense_block8: self.dense_block8.for_inference(near),
             trans_block8: self.trans_block8.for_inference(),
             core,
             ..self

@@ -1,7 +1,7 @@
 //! The building blocks of YOLOv5: `Conv` (conv + BN + SiLU), `Bottleneck`, `C3` and `SPPF`,
 //! with the field names of the ultralytics modules so weights load under their PyTorch names.
 
-use crate::conv::{Activation, PackedConv, batch_norm_scale_shift, conv2d, on_core};
+use crate::conv::{Activation, PackedConv, Winograd, batch_norm_scale_shift, conv2d, on_core};
 use crate::ops::silu_inference;
 use burn::config::Config;
 use burn::module::{Module, Param};
@@ -95,7 +95,10 @@ impl Conv {
         self.conv.weight = Param::from_tensor(weight);
         self.conv.bias = Some(Param::from_tensor(bias));
         self.fused = true;
-        self.core = PackedConv::from_conv2d(&self.conv, Activation::Silu).map(Arc::new);
+        // Both forms of the 3x3 stride-1 layers: yolov5s's maps range from 160x160 down to 10x10
+        // (at 320) and Winograd only pays from about 16x16 up; the weights are small.
+        self.core = PackedConv::from_conv2d(&self.conv, Activation::Silu)
+            .map(|c| Arc::new(c.with_winograd(Winograd::Both)));
         self
     }
 }
