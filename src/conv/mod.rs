@@ -2,6 +2,8 @@
 //! packed per block straight from the image (no im2col matrix), an AVX-512 or AVX2 micro-kernel
 //! chosen at run time (plain Rust elsewhere), bias and activation fused into the tile that
 //! has just been computed, and the work split over threads by pixel blocks and channel groups.
+//! 3x3 stride-1 layers can also run Winograd's F(4x4, 3x3) (`winograd`, [`Winograd`]) on the
+//! same micro-kernels: 4x fewer multiply-adds, 1.7-3x faster on maps of 16 tiles and more.
 //!
 //! The models call it through [`conv2d`] on the CPU backend (burn-flex, f32), where it replaces
 //! burn's `conv2d` + bias + activation; on any other backend they keep burn's operations.

@@ -193,7 +193,7 @@ pub fn pack_pixels(
 /// Lanes `lo .. hi` of a 16-lane mask (clamped to `0 ..= 16`).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn lanes(lo: isize, hi: isize) -> u16 {
+pub(super) fn lanes(lo: isize, hi: isize) -> u16 {
     let (lo, hi) = (lo.clamp(0, 16) as u32, hi.clamp(0, 16) as u32);
     if hi <= lo {
         0

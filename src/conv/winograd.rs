@@ -280,6 +280,7 @@ mod avx512 {
     //! pixel columns and tile lanes are two rounds of two-source permutes.
 
     use super::super::kernel::act512;
+    use super::super::pack::lanes;
     use super::{ALPHA, Activation, Lanes, OutImage, POINTS, Prologue, Run, TILE, at, bt};
     use std::arch::x86_64::*;
 
@@ -301,17 +302,6 @@ mod avx512 {
         fn scale(self, s: f32) -> Self {
             // SAFETY: as above.
             V(unsafe { _mm512_mul_ps(self.0, _mm512_set1_ps(s)) })
-        }
-    }
-
-    /// Lanes `lo .. hi` of a 16-lane mask (clamped to `0 ..= 16`).
-    #[inline(always)]
-    fn lanes(lo: isize, hi: isize) -> u16 {
-        let (lo, hi) = (lo.clamp(0, 16) as u32, hi.clamp(0, 16) as u32);
-        if hi <= lo {
-            0
-        } else {
-            ((((1u32 << hi) - 1) >> lo) << lo) as u16
         }
     }
 
