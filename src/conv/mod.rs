@@ -810,20 +810,39 @@ pub fn pack_all<const N: usize>(parts: [Option<CoreConv>; N]) -> Cores<N> {
     ))
 }
 
-/// Makes `conv`'s weight a lazy parameter rebuilt from the packed copy `cores[index]` when it is
-/// read (by a forward off the CPU core, or a record): an inference form then holds its weights
-/// once, not twice. Left as it is where the packed copy cannot give the weight back exactly
-/// (the Winograd-only form), or does not hold the same shape. Only for convolutions packed
-/// without a folded affine: the rebuilt weight is the packed one.
-pub fn share_weight<const N: usize>(
+/// What holds packed convolutions a burn weight can be rebuilt from ([`share_weight`]): one
+/// [`PackedConv`], or a block's [`CoreConv`]s by position.
+pub trait PackedSource: Send + Sync + 'static {
+    /// The packed convolution at `index`.
+    fn packed(&self, index: usize) -> &PackedConv;
+}
+
+impl PackedSource for PackedConv {
+    fn packed(&self, _index: usize) -> &PackedConv {
+        self
+    }
+}
+
+impl<const N: usize> PackedSource for [CoreConv; N] {
+    fn packed(&self, index: usize) -> &PackedConv {
+        &self[index].conv
+    }
+}
+
+/// Makes `conv`'s weight a lazy parameter rebuilt from the packed copy `owner.packed(index)`
+/// when it is read (by a forward off the CPU core, or a record): an inference form then holds
+/// its weights once, not twice. Left as it is without a packed copy, where the copy cannot give
+/// the weight back exactly (the Winograd-only form), or does not hold the same shape. Only for
+/// convolutions whose weight is what was packed (no affine folded in at packing).
+pub fn share_weight<S: PackedSource>(
     conv: &mut burn::nn::conv::Conv2d,
-    cores: &Cores<N>,
+    owner: Option<&std::sync::Arc<S>>,
     index: usize,
 ) {
-    let Some(cores) = cores.as_ref() else {
+    let Some(owner) = owner else {
         return;
     };
-    let packed = &cores[index].conv;
+    let packed = owner.packed(index);
     let dims = conv.weight.lazy_shape().dims::<4>();
     let packed_dims = [
         packed.c_out,
@@ -834,10 +853,10 @@ pub fn share_weight<const N: usize>(
     if packed.weights.is_empty() || dims != packed_dims {
         return;
     }
-    let cores = std::sync::Arc::clone(cores);
+    let owner = std::sync::Arc::clone(owner);
     let rebuild = move |device: &Device, require_grad: bool| {
-        let weight = cores[index]
-            .conv
+        let weight = owner
+            .packed(index)
             .direct_weights()
             .expect("the direct form is kept (checked when shared)");
         let t = Tensor::<4>::from_data(TensorData::new(weight, dims), device);

@@ -330,7 +330,7 @@ fn a_shared_weight_is_rebuilt_exactly_from_the_packed_copy() {
             .unwrap()
             .with_winograd(winograd);
         let cores = pack_all([Some(CoreConv::new(packed))]);
-        share_weight(&mut conv, &cores, 0);
+        share_weight(&mut conv, cores.as_ref(), 0);
         assert_eq!(!conv.weight.is_initialized(), shared, "{winograd:?}");
         assert_eq!(conv.weight.lazy_shape().dims::<4>(), [11, 5, 3, 3]);
         let rebuilt = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();

@@ -39,8 +39,8 @@ fn relu_pair(
         first
     };
     let cores = pack_all([Some(first), pack(conv2, Activation::Identity)]);
-    share_weight(conv1, &cores, 0);
-    share_weight(conv2, &cores, 1);
+    share_weight(conv1, cores.as_ref(), 0);
+    share_weight(conv2, cores.as_ref(), 1);
     cores
 }
 

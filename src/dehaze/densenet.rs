@@ -69,7 +69,7 @@ impl DenseLayer {
             ])
         })();
         // conv1 is packed with norm2 folded in: only conv2's weight is the packed one.
-        share_weight(&mut self.conv2, &self.core, 1);
+        share_weight(&mut self.conv2, self.core.as_ref(), 1);
         self
     }
 
@@ -215,7 +215,7 @@ impl DenseTransition {
             let conv = PackedConv::from_conv2d(&self.conv, Activation::Identity)?;
             pack_all([CoreConv::new(conv).after(s, t)])
         })();
-        share_weight(&mut self.conv, &self.core, 0);
+        share_weight(&mut self.conv, self.core.as_ref(), 0);
         self
     }
 

@@ -259,7 +259,7 @@ impl Generator {
             .into_iter()
             .enumerate()
         {
-            share_weight(conv, &core, i);
+            share_weight(conv, core.as_ref(), i);
         }
         let (near, far) = (Winograd::Only, Winograd::Off);
         Generator {

@@ -1,7 +1,9 @@
 //! The building blocks of YOLOv5: `Conv` (conv + BN + SiLU), `Bottleneck`, `C3` and `SPPF`,
 //! with the field names of the ultralytics modules so weights load under their PyTorch names.
 
-use crate::conv::{Activation, PackedConv, Winograd, batch_norm_scale_shift, conv2d, on_core};
+use crate::conv::{
+    Activation, PackedConv, Winograd, batch_norm_scale_shift, conv2d, on_core, share_weight,
+};
 use crate::ops::silu_inference;
 use burn::config::Config;
 use burn::module::{Module, Param};
@@ -99,6 +101,8 @@ impl Conv {
         // (at 320) and Winograd only pays from about 16x16 up; the weights are small.
         self.core = PackedConv::from_conv2d(&self.conv, Activation::Silu)
             .map(|c| Arc::new(c.with_winograd(Winograd::Both)));
+        // The fused weight is the packed one: held once.
+        share_weight(&mut self.conv, self.core.as_ref(), 0);
         self
     }
 }

@@ -5,7 +5,9 @@ use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::conv::{Activation, CoreConv, Cores, PackedConv, chain, on_core, pack_all};
+use crate::conv::{
+    Activation, CoreConv, Cores, PackedConv, chain, on_core, pack_all, share_weight,
+};
 use crate::ops::sigmoid_inference;
 
 use super::config::{STRIDES, Yolov5Config};
@@ -59,6 +61,9 @@ impl Detect {
             [a, b, c] => pack_all([pack(a), pack(b), pack(c)]),
             _ => None,
         };
+        for (i, m) in self.m.iter_mut().enumerate() {
+            share_weight(m, self.core.as_ref(), i);
+        }
         self
     }
 
