@@ -53,6 +53,20 @@ fn direct(
     out
 }
 
+/// Every value of `got` within 2e-5 of `want`'s, relative to the larger of 1 and `want`'s
+/// largest magnitude (the core and the f64 reference differ only by f32 rounding).
+fn assert_close(got: &[f32], want: &[f32], what: impl Fn() -> String) {
+    assert_eq!(got.len(), want.len(), "{}", what());
+    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+    for (i, (g, e)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - e).abs() <= 2e-5 * scale,
+            "{} at {i}: {g} vs {e}",
+            what()
+        );
+    }
+}
+
 fn isas() -> Vec<Isa> {
     [Isa::Avx512, Isa::Avx2, Isa::Portable]
         .into_iter()
@@ -104,14 +118,8 @@ fn matches_a_direct_convolution_on_every_kernel() {
                         None,
                     );
                     let got = &got[img * c_out * oh * ow..][..c_out * oh * ow];
-                    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
-                    for (i, (g, e)) in got.iter().zip(&want).enumerate() {
-                        assert!(
-                            (g - e).abs() <= 2e-5 * scale,
-                            "{isa:?} {act:?} case {:?} at {i}: {g} vs {e}",
-                            (c_in, h, w, c_out, k, stride, pad)
-                        );
-                    }
+                    let case = (c_in, h, w, c_out, k, stride, pad);
+                    assert_close(got, &want, || format!("{isa:?} {act:?} case {case:?}"));
                 }
             }
         }
@@ -280,14 +288,8 @@ fn winograd_matches_a_direct_convolution_on_every_kernel() {
                         with_pre.then_some((&pre.0[..], &pre.1[..])),
                     );
                     let got = &got[img * c_out * h * w..][..c_out * h * w];
-                    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
-                    for (i, (g, e)) in got.iter().zip(&want).enumerate() {
-                        assert!(
-                            (g - e).abs() <= 2e-5 * scale,
-                            "{isa:?} {act:?} case {:?} at {i}: {g} vs {e}",
-                            (c_in, h, w, c_out)
-                        );
-                    }
+                    let case = (c_in, h, w, c_out);
+                    assert_close(got, &want, || format!("{isa:?} {act:?} case {case:?}"));
                 }
             }
         }
