@@ -1,5 +1,7 @@
 //! Small tensor operations several models share.
 
+use burn::nn::PaddingConfig2d;
+use burn::nn::pool::{AvgPool2d, MaxPool2d};
 use burn::tensor::{Tensor, TensorData};
 
 use crate::error::{Error, Result};
@@ -97,6 +99,182 @@ pub fn pooled_concat(x: &Tensor<4>, kernel: usize, times: usize) -> Option<Tenso
     ))
 }
 
+/// A pool's window over `[h, w]`: kernel, stride and (symmetric) padding per axis.
+#[derive(Clone, Copy, Debug)]
+struct Window {
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    pad: [usize; 2],
+}
+
+impl Window {
+    /// From a burn pool's settings, where the host path implements them: dilation 1, floor
+    /// mode, padding none or the same on both sides of each axis.
+    fn of(kernel: [usize; 2], stride: [usize; 2], padding: &PaddingConfig2d) -> Option<Self> {
+        let pad = match *padding {
+            PaddingConfig2d::Valid => [0, 0],
+            PaddingConfig2d::Explicit(top, left, bottom, right)
+                if top == bottom && left == right =>
+            {
+                [top, left]
+            }
+            _ => return None,
+        };
+        (!kernel.contains(&0) && !stride.contains(&0)).then_some(Window {
+            kernel,
+            stride,
+            pad,
+        })
+    }
+
+    /// The output's size over an `h x w` input; `None` where the window does not fit.
+    fn output(&self, h: usize, w: usize) -> Option<[usize; 2]> {
+        let size = |axis: usize, n: usize| {
+            (n + 2 * self.pad[axis])
+                .checked_sub(self.kernel[axis])
+                .map(|room| room / self.stride[axis] + 1)
+        };
+        Some([size(0, h)?, size(1, w)?])
+    }
+
+    /// The input indices `[lo, hi)` of output index `o`'s window on `axis`, clipped to `n`.
+    fn span(&self, axis: usize, o: usize, n: usize) -> (usize, usize) {
+        let start = o * self.stride[axis];
+        let lo = start.saturating_sub(self.pad[axis]).min(n);
+        let hi = (start + self.kernel[axis])
+            .saturating_sub(self.pad[axis])
+            .min(n);
+        (lo, hi)
+    }
+}
+
+/// How a pool combines its window.
+#[derive(Clone, Copy, Debug)]
+enum Reduce {
+    /// The maximum (padding never wins; NaN propagates, as in PyTorch).
+    Max,
+    /// The mean, over the whole window (padding counted as zero) or, without
+    /// `count_include_pad`, over its part inside the input.
+    Mean { count_include_pad: bool },
+}
+
+/// Pools every plane of a `[n, c, h, w]` tensor of the CPU backend on its host buffer: each
+/// output row combines its window's input rows into one row, then that row's windows. Where
+/// `affine` is given, `max(0, scale * x + shift)` per channel is applied to the input first
+/// (a BatchNorm and ReLU before the pool; a NaN there becomes 0, as in the convolution core's
+/// prologue). `None` off the CPU backend or where the window does
+/// not fit the input. burn-flex's pools visit one element of a window at a time: this was 5 ms of
+/// the generator's max pool alone at 512x384, against well under 1 here.
+fn pool_host(
+    x: &Tensor<4>,
+    win: Window,
+    reduce: Reduce,
+    affine: Option<(&[f32], &[f32])>,
+) -> Option<Tensor<4>> {
+    use rayon::prelude::*;
+    let [n, c, h, w] = x.dims();
+    let [oh, ow] = win.output(h, w)?;
+    if !crate::conv::on_core(x)
+        || h * w == 0
+        || affine.is_some_and(|(s, t)| s.len() != c || t.len() != c)
+    {
+        return None;
+    }
+    let nan_max = |a: f32, b: f32| if a.is_nan() || a > b { a } else { b };
+    let mut out = vec![0f32; n * c * oh * ow];
+    crate::conv::with_host_values(x, |v| {
+        out.par_chunks_mut(ow)
+            .enumerate()
+            .with_min_len(8)
+            .for_each_init(
+                || vec![0f32; w],
+                |acc, (row, dst)| {
+                    let (plane, oy) = (row / oh, row % oh);
+                    let src = &v[plane * h * w..][..h * w];
+                    let act = affine.map(|(s, t)| (s[plane % c], t[plane % c]));
+                    let load = |value: f32| act.map_or(value, |(s, t)| (value * s + t).max(0.0));
+                    let (y0, y1) = win.span(0, oy, h);
+                    let first = &src[y0 * w..][..w];
+                    for (a, &value) in acc.iter_mut().zip(first) {
+                        *a = load(value);
+                    }
+                    for y in y0 + 1..y1 {
+                        let line = &src[y * w..][..w];
+                        match reduce {
+                            Reduce::Max => acc
+                                .iter_mut()
+                                .zip(line)
+                                .for_each(|(a, &value)| *a = nan_max(load(value), *a)),
+                            Reduce::Mean { .. } => acc
+                                .iter_mut()
+                                .zip(line)
+                                .for_each(|(a, &value)| *a += load(value)),
+                        }
+                    }
+                    for (ox, o) in dst.iter_mut().enumerate() {
+                        let (x0, x1) = win.span(1, ox, w);
+                        let cells = &acc[x0..x1];
+                        *o = match reduce {
+                            Reduce::Max => {
+                                cells.iter().fold(f32::NEG_INFINITY, |m, &a| nan_max(a, m))
+                            }
+                            Reduce::Mean { count_include_pad } => {
+                                let count = if count_include_pad {
+                                    win.kernel[0] * win.kernel[1]
+                                } else {
+                                    (y1 - y0) * (x1 - x0)
+                                };
+                                cells.iter().sum::<f32>() / count.max(1) as f32
+                            }
+                        };
+                    }
+                },
+            );
+    })?;
+    let device = x.device();
+    Some(Tensor::from_data(
+        TensorData::new(out, [n, c, oh, ow]),
+        &device,
+    ))
+}
+
+/// `pool.forward(x)`, on the CPU backend's host buffer where the pool's settings allow (see
+/// [`pool_host`]: dilation 1, floor mode, symmetric padding).
+pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
+    Window::of(pool.kernel_size, pool.stride, &pool.padding)
+        .filter(|_| pool.dilation == [1, 1] && !pool.ceil_mode)
+        .and_then(|win| pool_host(&x, win, Reduce::Max, None))
+        .unwrap_or_else(|| pool.forward(x))
+}
+
+/// `pool.forward(x)`, on the CPU backend's host buffer where the pool's settings allow (see
+/// [`pool_host`]: floor mode, symmetric padding).
+pub fn avg_pool(pool: &AvgPool2d, x: Tensor<4>) -> Tensor<4> {
+    let reduce = Reduce::Mean {
+        count_include_pad: pool.count_include_pad,
+    };
+    Window::of(pool.kernel_size, pool.stride, &pool.padding)
+        .filter(|_| !pool.ceil_mode)
+        .and_then(|win| pool_host(&x, win, reduce, None))
+        .unwrap_or_else(|| pool.forward(x))
+}
+
+/// `pool.forward(relu(scale * x + shift))` per channel on the CPU backend's host buffer (a
+/// BatchNorm and ReLU, then the pool, in one pass), `pool.forward(x)` without `affine`; `None`
+/// off it or for settings [`avg_pool`] would hand to burn.
+pub fn avg_pool_after(
+    pool: &AvgPool2d,
+    x: &Tensor<4>,
+    affine: Option<(&[f32], &[f32])>,
+) -> Option<Tensor<4>> {
+    let reduce = Reduce::Mean {
+        count_include_pad: pool.count_include_pad,
+    };
+    let win =
+        Window::of(pool.kernel_size, pool.stride, &pool.padding).filter(|_| !pool.ceil_mode)?;
+    pool_host(x, win, reduce, affine)
+}
+
 /// Checks a model input is `[B, 3, H, W]` with H and W positive multiples of 32, the
 /// constraint of every model here that downsamples by 32.
 pub fn check_image_batch(x: &Tensor<4>, model: &str) -> Result<()> {
@@ -147,12 +325,74 @@ pub fn sigmoid_inference<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     map_in_place(x, sigmoid_in_place, burn::tensor::activation::sigmoid)
 }
 
+/// `tanh` for inference, as [`silu_inference`] does SiLU: `1 - 2 / (1 + exp(2x))` in place
+/// with the vectorised exponential on the CPU backend (absolute error about 3e-7), burn's
+/// `tanh` elsewhere.
+pub fn tanh_inference<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    map_in_place(x, tanh_in_place, burn::tensor::activation::tanh)
+}
+
+/// `tanh` over a slice, in place (see [`tanh_inference`]).
+pub fn tanh_in_place(values: &mut [f32]) {
+    #[inline(always)]
+    fn tanh(values: &mut [f32]) {
+        for x in values {
+            *x = 1.0 - 2.0 / (1.0 + exp_poly(2.0 * *x));
+        }
+    }
+    multiversion(values, tanh)
+}
+
+/// LeakyReLU for inference: in place on the CPU backend's host buffer, burn's `leaky_relu`
+/// elsewhere (burn-flex's makes a mask, a product and a selection: three passes).
+pub fn leaky_relu_inference<const D: usize>(x: Tensor<D>, slope: f64) -> Tensor<D> {
+    let slope32 = slope as f32;
+    map_in_place(
+        x,
+        move |values: &mut [f32]| {
+            values
+                .iter_mut()
+                .for_each(|v| *v = if *v >= 0.0 { *v } else { *v * slope32 })
+        },
+        move |x| burn::tensor::activation::leaky_relu(x, slope),
+    )
+}
+
+/// `relu(x + y)` for inference (a residual block's end): in place in `y`'s buffer on the CPU
+/// backend, with burn's operations elsewhere or where `y` is shared.
+pub fn add_relu_inference<const D: usize>(x: &Tensor<D>, y: Tensor<D>) -> Tensor<D> {
+    use rayon::prelude::*;
+    if x.dims() != y.dims() || !crate::conv::on_core(&y) || !crate::conv::on_core(x) {
+        return burn::tensor::activation::relu(x.clone() + y);
+    }
+    let (device, shape) = (y.device(), y.shape());
+    let mut sum = y
+        .into_data()
+        .try_into_vec::<f32>()
+        .expect("an f32 tensor reads back as f32");
+    let added = crate::conv::with_host_values(x, |xs| {
+        sum.par_chunks_mut(16 * 1024)
+            .zip(xs.par_chunks(16 * 1024))
+            .for_each(|(s, xs)| {
+                s.iter_mut()
+                    .zip(xs)
+                    .for_each(|(s, &x)| *s = (*s + x).max(0.0))
+            })
+    });
+    let out = Tensor::from_data(TensorData::new(sum, shape), &device);
+    match added {
+        Some(()) => out,
+        // `x` not contiguous: burn's operations.
+        None => burn::tensor::activation::relu(x.clone() + out),
+    }
+}
+
 /// `f` over the host buffer of an f32 burn-flex tensor, split over threads; `fallback`
 /// (burn's op) elsewhere.
 fn map_in_place<const D: usize>(
     x: Tensor<D>,
-    f: fn(&mut [f32]),
-    fallback: fn(Tensor<D>) -> Tensor<D>,
+    f: impl Fn(&mut [f32]) + Sync + Send,
+    fallback: impl FnOnce(Tensor<D>) -> Tensor<D>,
 ) -> Tensor<D> {
     use rayon::prelude::*;
     let device = x.device();
@@ -164,7 +404,7 @@ fn map_in_place<const D: usize>(
         .into_data()
         .try_into_vec::<f32>()
         .expect("an f32 tensor reads back as f32");
-    v.par_chunks_mut(16 * 1024).for_each(f);
+    v.par_chunks_mut(16 * 1024).for_each(&f);
     Tensor::from_data(burn::tensor::TensorData::new(v, shape), &device)
 }
 
@@ -246,6 +486,93 @@ mod tests {
     }
 
     #[test]
+    fn host_pools_equal_burns() {
+        use burn::nn::pool::{AvgPool2dConfig, MaxPool2dConfig};
+        use burn::tensor::{Distribution, activation::relu};
+        let device = burn::tensor::Device::flex();
+        let mut x =
+            Tensor::<4>::random([2, 3, 11, 9], burn::tensor::Distribution::Default, &device)
+                .into_data()
+                .try_into_vec::<f32>()
+                .unwrap();
+        x[5] = f32::NAN;
+        let x = Tensor::<4>::from_data(TensorData::new(x, [2, 3, 11, 9]), &device);
+        let close = |ours: Tensor<4>, burns: Tensor<4>, what: &str| {
+            assert_eq!(ours.dims(), burns.dims(), "{what}");
+            let (a, b) = (
+                ours.into_data().try_into_vec::<f32>().unwrap(),
+                burns.into_data().try_into_vec::<f32>().unwrap(),
+            );
+            for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+                assert!(
+                    (a.is_nan() && b.is_nan()) || (a - b).abs() <= 1e-6,
+                    "{what}: value {i}: {a} vs {b}"
+                );
+            }
+        };
+        for (k, s, p) in [(3, 2, 1), (2, 2, 0), (3, 1, 1), (4, 3, 2)] {
+            let padding = PaddingConfig2d::Explicit(p, p, p, p);
+            let pool = MaxPool2dConfig::new([k, k])
+                .with_strides([s, s])
+                .with_padding(padding.clone())
+                .init();
+            close(
+                max_pool(&pool, x.clone()),
+                pool.forward(x.clone()),
+                &format!("max {k} {s} {p}"),
+            );
+            for include in [true, false] {
+                let pool = AvgPool2dConfig::new([k, k])
+                    .with_strides([s, s])
+                    .with_padding(padding.clone())
+                    .with_count_include_pad(include)
+                    .init();
+                close(
+                    avg_pool(&pool, x.clone()),
+                    pool.forward(x.clone()),
+                    &format!("avg {k} {s} {p} {include}"),
+                );
+            }
+        }
+        // The pool after a per-channel affine and ReLU.
+        let pool = AvgPool2dConfig::new([2, 2]).init();
+        let (scale, shift) = ([0.5f32, -2.0, 1.5], [0.1f32, 0.3, -0.2]);
+        let affine = Tensor::<1>::from_floats(scale.as_slice(), &device).reshape([1, 3, 1, 1]);
+        let offset = Tensor::<1>::from_floats(shift.as_slice(), &device).reshape([1, 3, 1, 1]);
+        let finite = Tensor::<4>::random([2, 3, 11, 9], Distribution::Default, &device);
+        let expected = pool.forward(relu(finite.clone() * affine + offset));
+        let ours = avg_pool_after(&pool, &finite, Some((&scale, &shift))).unwrap();
+        close(ours, expected, "avg after affine");
+        // Off the host path's settings, burn's pool itself.
+        let dilated = MaxPool2dConfig::new([3, 3]).with_dilation([2, 2]).init();
+        close(
+            max_pool(&dilated, x.clone()),
+            dilated.forward(x.clone()),
+            "dilated",
+        );
+    }
+
+    #[test]
+    fn the_residual_end_equals_burns() {
+        use burn::tensor::Distribution;
+        let device = burn::tensor::Device::flex();
+        let x = Tensor::<4>::random([2, 3, 5, 7], Distribution::Normal(0.0, 1.0), &device);
+        let y = Tensor::<4>::random([2, 3, 5, 7], Distribution::Normal(0.0, 1.0), &device);
+        let burns = burn::tensor::activation::relu(x.clone() + y.clone()).into_data();
+        // `y` shared (its clone alive) and not: the same values either way.
+        let shared = add_relu_inference(&x, y.clone()).into_data();
+        let ours = add_relu_inference(&x, y).into_data();
+        assert_eq!(
+            ours.as_slice::<f32>().unwrap(),
+            burns.as_slice::<f32>().unwrap()
+        );
+        assert_eq!(
+            shared.as_slice::<f32>().unwrap(),
+            burns.as_slice::<f32>().unwrap()
+        );
+    }
+
+    #[test]
     fn upsampling_on_the_host_equals_burns_nearest() {
         let device = burn::tensor::Device::flex();
         let x = Tensor::<4>::random([2, 3, 5, 7], burn::tensor::Distribution::Default, &device);
@@ -294,6 +621,26 @@ mod tests {
                 "silu({x}): {a} vs {b}"
             );
         }
+        let fast = tanh_inference(t.clone())
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        let reference = burn::tensor::activation::tanh(t.clone())
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        for ((x, a), b) in xs.iter().zip(&fast).zip(&reference) {
+            assert!((a - b).abs() <= 1e-6, "tanh({x}): {a} vs {b}");
+        }
+        let fast = leaky_relu_inference(t.clone(), 0.2)
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        let reference = burn::tensor::activation::leaky_relu(t.clone(), 0.2)
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        assert_eq!(fast, reference, "leaky relu");
         let fast = sigmoid_inference(t.clone())
             .into_data()
             .try_into_vec::<f32>()

@@ -26,7 +26,8 @@ pub enum Start<'a> {
     Accumulate,
 }
 
-/// Computes one tile. `a` holds `kc * MR` packed weights, `b` `kc * NR` packed pixels, `c`
+/// Computes one tile. `a` holds `kc * MR` packed weights, `b` `kc` rows of `NR` pixels,
+/// `ldb` apart (`NR` when packed; a 1x1 convolution's input plane size when read in place), `c`
 /// the tile's top-left output with rows `ldc` apart; all MR x NR outputs are written, after
 /// `act` (in registers on AVX-512; over the stored tile elsewhere).
 ///
@@ -38,14 +39,14 @@ pub unsafe fn run(
     isa: Isa,
     kc: usize,
     a: &[f32],
-    b: &[f32],
+    (b, ldb): (&[f32], usize),
     c: *mut f32,
     ldc: usize,
     start: Start,
     act: Activation,
 ) {
     let (mr, nr) = tile(isa);
-    debug_assert!(a.len() >= kc * mr && b.len() >= kc * nr);
+    assert!(a.len() >= kc * mr && ldb >= nr && (kc == 0 || b.len() >= (kc - 1) * ldb + nr));
     if let Start::Bias(bias) = start {
         debug_assert!(bias.len() >= mr);
     }
@@ -53,10 +54,10 @@ pub unsafe fn run(
     unsafe {
         match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => return avx512(kc, a.as_ptr(), b.as_ptr(), c, ldc, start, act),
+            Isa::Avx512 => return avx512(kc, a.as_ptr(), b.as_ptr(), ldb, c, ldc, start, act),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => avx2(kc, a.as_ptr(), b.as_ptr(), c, ldc, start, act),
-            _ => portable(kc, a, b, c, ldc, start),
+            Isa::Avx2 => avx2(kc, a.as_ptr(), b.as_ptr(), ldb, c, ldc, start, act),
+            _ => portable(kc, a, (b, ldb), c, ldc, start),
         }
         if act != Activation::Identity {
             for r in 0..mr {
@@ -120,10 +121,12 @@ macro_rules! vector_kernel {
     ($(#[$attr:meta])* $name:ident, $mr:literal, $lanes:literal, $zero:ident, $set1:ident,
      $load:ident, $store:ident, $fma:ident, $epilogue:ident) => {
         $(#[$attr])*
+        #[allow(clippy::too_many_arguments)]
         unsafe fn $name(
             kc: usize,
             a: *const f32,
             b: *const f32,
+            ldb: usize,
             c: *mut f32,
             ldc: usize,
             start: Start,
@@ -160,7 +163,7 @@ macro_rules! vector_kernel {
                         }
                     }
                     a = a.add(MR);
-                    b = b.add(NV * L);
+                    b = b.add(ldb);
                 }
                 for (r, row) in acc.iter().enumerate() {
                     for (v, x) in row.iter().enumerate() {
@@ -209,7 +212,14 @@ fn no_act256(_: Activation, x: std::arch::x86_64::__m256) -> std::arch::x86_64::
 
 /// Plain Rust, for any CPU: fixed-size arrays the compiler vectorises with whatever the
 /// baseline target offers.
-unsafe fn portable(kc: usize, a: &[f32], b: &[f32], c: *mut f32, ldc: usize, start: Start) {
+unsafe fn portable(
+    kc: usize,
+    a: &[f32],
+    (b, ldb): (&[f32], usize),
+    c: *mut f32,
+    ldc: usize,
+    start: Start,
+) {
     const MR: usize = 4;
     const NR: usize = 16;
     let mut acc = [[0f32; NR]; MR];
@@ -224,10 +234,8 @@ unsafe fn portable(kc: usize, a: &[f32], b: &[f32], c: *mut f32, ldc: usize, sta
             }
         }
     }
-    for (ak, bk) in a[..kc * MR]
-        .chunks_exact(MR)
-        .zip(b[..kc * NR].chunks_exact(NR))
-    {
+    for (kk, ak) in a[..kc * MR].chunks_exact(MR).enumerate() {
+        let bk = &b[kk * ldb..][..NR];
         for (row, &av) in acc.iter_mut().zip(ak) {
             for (x, &bv) in row.iter_mut().zip(bk) {
                 *x += av * bv;

@@ -3,7 +3,9 @@
 //! chosen at run time (plain Rust elsewhere), bias and activation fused into the tile that
 //! has just been computed, and the work split over threads by pixel blocks and channel groups.
 //! 3x3 stride-1 layers can also run Winograd's F(4x4, 3x3) (`winograd`, [`Winograd`]) on the
-//! same micro-kernels: 4x fewer multiply-adds, 1.7-3x faster on maps of 16 tiles and more.
+//! same micro-kernels: 4x fewer multiply-adds, 1.7-3x faster on maps of 16 tiles and more,
+//! with its weights transformed at load time or, to hold no more memory, at each call.
+//! 1x1 stride-1 layers with few output channels read their input in place, unpacked.
 //!
 //! The models call it through [`conv2d`] on the CPU backend (burn-flex, f32), where it replaces
 //! burn's `conv2d` + bias + activation; on any other backend they keep burn's operations.
@@ -16,6 +18,8 @@ pub use pack::Geometry;
 use pack::{Prologue, pack_pixels, pack_weights};
 
 use crate::error::{Error, Result};
+use burn::nn::PaddingConfig2d;
+use burn::nn::pool::AvgPool2d;
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 use std::cell::RefCell;
@@ -90,8 +94,16 @@ pub enum Winograd {
     /// Winograd's F(4x4, 3x3) only, whatever the map: 4x the direct weights' memory, for
     /// layers that always run on maps large enough.
     Only,
+    /// The direct weights only, transformed for Winograd at each use (Winograd from 16 tiles
+    /// up, as [`Winograd::Both`]): its arithmetic at no memory cost, for wide layers on small
+    /// maps, whose weights each call reads about once anyway (the transform adds some 10 % to
+    /// a call with one panel of tiles, that much again per further panel).
+    Lazy,
 }
 
+/// The most weight panels per pixel panel for which a 1x1 convolution reads its input in
+/// place instead of packing it (see [`PackedConv::compute`]).
+const IN_PLACE_PANELS: usize = 4;
 /// Output pixels a thread packs and computes at a time, in panels of the tile width.
 const PANELS_PER_BLOCK: usize = 8;
 /// Bytes of one packed pixel panel for one block of the reduction: it stays in the L1 cache
@@ -114,6 +126,8 @@ pub struct PackedConv {
     /// Winograd F(4x4, 3x3) weights (`[panel][point][c_in][mr]`), for 3x3 stride-1 padding-1
     /// convolutions that were given them ([`PackedConv::with_winograd`]).
     winograd: Option<Vec<f32>>,
+    /// The Winograd forms kept ([`Winograd::Off`] where it does not apply).
+    form: Winograd,
     bias: Vec<f32>,
 }
 
@@ -127,7 +141,7 @@ impl std::fmt::Debug for PackedConv {
             .field("stride", &self.stride)
             .field("pad", &self.pad)
             .field("activation", &self.activation)
-            .field("winograd", &self.winograd.is_some())
+            .field("winograd", &self.form)
             .field("direct", &!self.weights.is_empty())
             .finish_non_exhaustive()
     }
@@ -143,8 +157,9 @@ const WINOGRAD_GROUP_PANELS: usize = 16;
 thread_local! {
     /// Each thread's packed pixel panels, reused from call to call.
     static PANELS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-    /// Each thread's Winograd buffers (transformed input, transformed output).
-    static WINOGRAD: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+    /// Each thread's Winograd buffers (transformed input, transformed output, one panel of
+    /// weights transformed at use).
+    static WINOGRAD: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
 }
 
 /// A raw pointer to the output that tasks writing disjoint tiles share.
@@ -207,6 +222,7 @@ impl PackedConv {
             activation,
             weights: pack_weights(weight, c_out, k, mr),
             winograd: None,
+            form: Winograd::Off,
             bias: padded_bias,
         })
     }
@@ -219,7 +235,12 @@ impl PackedConv {
     /// Adds the Winograd F(4x4, 3x3) form where it applies (unchanged elsewhere, and with
     /// [`Winograd::Off`]).
     pub fn with_winograd(mut self, form: Winograd) -> Self {
-        if form == Winograd::Off || !self.winograd_applies() {
+        if form == Winograd::Off || !self.winograd_applies() || self.weights.is_empty() {
+            return self;
+        }
+        self.form = form;
+        if form == Winograd::Lazy {
+            self.winograd = None;
             return self;
         }
         let Some(weight) = self.direct_weights() else {
@@ -259,8 +280,11 @@ impl PackedConv {
         let (th, tw) = winograd::tiles(h, w);
         // Measured (BENCHMARKS.md): 1.8x the direct convolution's speed at 25 tiles, even at
         // 12, slower at 9 (a panel of tiles mostly empty).
-        self.winograd.is_some()
-            && (self.weights.is_empty() || th * tw >= kernel::tile(self.isa).1 / 3)
+        match self.form {
+            Winograd::Off => false,
+            Winograd::Only => true,
+            Winograd::Both | Winograd::Lazy => th * tw >= kernel::tile(self.isa).1 / 3,
+        }
     }
 
     /// The kernel the weights are packed for.
@@ -357,13 +381,9 @@ impl PackedConv {
     /// # Safety
     /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output.
     unsafe fn compute(&self, x: &[f32], g: &Geometry, prologue: Option<Prologue>, out: *mut f32) {
-        if let Some(u) = self
-            .winograd
-            .as_deref()
-            .filter(|_| self.takes_winograd(g.h, g.w))
-        {
+        if self.takes_winograd(g.h, g.w) {
             // SAFETY: the caller's contract, forwarded.
-            unsafe { self.compute_winograd(x, g, prologue, out, u) };
+            unsafe { self.compute_winograd(x, g, prologue, out, self.winograd.as_deref()) };
             return;
         }
         let (oh, ow) = (g.oh(), g.ow());
@@ -386,6 +406,16 @@ impl PackedConv {
         let co_panels = self.c_out.div_ceil(mr);
         let groups = want.div_ceil(blocks).clamp(1, co_panels);
         let per_group = co_panels.div_ceil(groups);
+        // A 1x1, stride-1 convolution's pixel panels are rows of its input already: the
+        // kernel can read full ones in place (a prologue still needs the packing pass). Those
+        // rows lie a plane apart, often a multiple of 4 KiB, so they share a few L1 sets: that
+        // pays only for a few weight panels per pixel panel (measured: 64 -> 32 channels 1.5x
+        // faster, 160 -> 128 1.3x slower).
+        let in_place = g.kh * g.kw == 1
+            && g.stride == 1
+            && g.pad == 0
+            && prologue.is_none()
+            && per_group <= IN_PLACE_PANELS;
         let out_ptr = OutPtr(out);
         (0..blocks * groups).into_par_iter().for_each(|task| {
             let (blk, grp) = (task / groups, task % groups);
@@ -399,6 +429,9 @@ impl PackedConv {
                     let kc = kc_max.min(k - k0);
                     for (j, panel) in buf.chunks_exact_mut(kc_max * nr).take(n_panels).enumerate() {
                         let p0 = p_start + j * nr;
+                        if in_place && p_end - p0 >= nr {
+                            continue;
+                        }
                         pack_pixels(
                             x,
                             &g,
@@ -417,6 +450,11 @@ impl PackedConv {
                     for (j, panel) in buf.chunks_exact(kc_max * nr).take(n_panels).enumerate() {
                         let p0 = p_start + j * nr;
                         let cols = nr.min(p_end - p0);
+                        let b = if in_place && cols == nr {
+                            (&x[k0 * pixels + p0..], pixels)
+                        } else {
+                            (&panel[..kc * nr], nr)
+                        };
                         for i in i0..i1 {
                             let a = &self.weights[i * k * mr + k0 * mr..][..kc * mr];
                             let rows = mr.min(self.c_out - i * mr);
@@ -434,7 +472,6 @@ impl PackedConv {
                             // go through a local buffer. Tasks own disjoint tiles.
                             unsafe {
                                 let c = out_ptr.get().add(i * mr * pixels + p0);
-                                let b = &panel[..kc * nr];
                                 self.tile(kc, a, b, c, pixels, rows, cols, start, act);
                             }
                         }
@@ -445,11 +482,11 @@ impl PackedConv {
         });
     }
 
-    /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u`: tasks of
-    /// one panel of tiles x a group of output channels; per block of input channels, the
-    /// block's tiles are transformed, then the 36 point GEMMs accumulate into the group's
-    /// transformed outputs, which the last step transforms into the image with bias and
-    /// activation.
+    /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u` (`None`:
+    /// transformed here from the direct ones, a panel at a time): tasks of one panel of tiles x
+    /// a group of output channels; per block of input channels, the block's tiles are
+    /// transformed, then the 36 point GEMMs accumulate into the group's transformed outputs,
+    /// which the last step transforms into the image with bias and activation.
     ///
     /// # Safety
     /// As for [`Self::compute`].
@@ -459,7 +496,7 @@ impl PackedConv {
         g: &Geometry,
         prologue: Option<Prologue>,
         out: *mut f32,
-        u: &[f32],
+        u: Option<&[f32]>,
     ) {
         use winograd::POINTS;
         const ZERO: [f32; 8] = [0.0; 8];
@@ -491,7 +528,7 @@ impl PackedConv {
             }
             let runs = &runs[..n_runs];
             let m_rows = (i1 - i0) * mr;
-            WINOGRAD.with_borrow_mut(|(v, m)| {
+            WINOGRAD.with_borrow_mut(|[v, m, panel_u]| {
                 // Lanes of no tile (a last, partial panel) hold whatever an earlier call left:
                 // finite, lane-independent in the GEMMs, and never transformed back.
                 v.resize(v.len().max(POINTS * kc_max * nr), 0.0);
@@ -514,16 +551,50 @@ impl PackedConv {
                     } else {
                         kernel::Start::Accumulate
                     };
-                    for point in 0..POINTS {
+                    let mut gemm = |point: usize, i: usize, a: &[f32]| {
                         let b = &v[point * kc_max * nr..][..kc * nr];
-                        for i in i0..i1 {
-                            let a = &u[((i * POINTS + point) * c_in + k0) * mr..][..kc * mr];
-                            let at = (point * m_rows + (i - i0) * mr) * nr;
-                            // SAFETY: the tile lies inside `m` (sized above); the ISA was
-                            // checked when the weights were packed.
-                            unsafe {
-                                let c = m.as_mut_ptr().add(at);
-                                kernel::run(self.isa, kc, a, b, c, nr, start, Activation::Identity);
+                        let at = (point * m_rows + (i - i0) * mr) * nr;
+                        // SAFETY: the tile lies inside `m` (sized above); the ISA was checked
+                        // when the weights were packed.
+                        unsafe {
+                            let c = m.as_mut_ptr().add(at);
+                            kernel::run(
+                                self.isa,
+                                kc,
+                                a,
+                                (b, nr),
+                                c,
+                                nr,
+                                start,
+                                Activation::Identity,
+                            );
+                        }
+                    };
+                    match u {
+                        // Each point's block of inputs stays in L1 while the weights stream.
+                        Some(u) => {
+                            for point in 0..POINTS {
+                                for i in i0..i1 {
+                                    let a = &u[((i * POINTS + point) * c_in + k0) * mr..];
+                                    gemm(point, i, &a[..kc * mr]);
+                                }
+                            }
+                        }
+                        // A panel's weights, transformed, stay in L2 for its 36 GEMMs.
+                        None => {
+                            let k = 9 * c_in;
+                            panel_u.resize(POINTS * kc_max * mr, 0.0);
+                            for i in i0..i1 {
+                                winograd::transform_weight_panel(
+                                    &self.weights[i * k * mr..][..k * mr],
+                                    mr,
+                                    (k0, kc),
+                                    self.isa,
+                                    panel_u,
+                                );
+                                for point in 0..POINTS {
+                                    gemm(point, i, &panel_u[point * kc * mr..][..kc * mr]);
+                                }
                             }
                         }
                     }
@@ -565,7 +636,7 @@ impl PackedConv {
         &self,
         kc: usize,
         a: &[f32],
-        b: &[f32],
+        b: (&[f32], usize),
         c: *mut f32,
         ldc: usize,
         rows: usize,
@@ -785,6 +856,36 @@ impl CoreConv {
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         conv2d_with(x, &self.conv, self.prologue())
     }
+
+    /// `pool.forward(self.forward(x))` with the pool moved in front of the convolution, where
+    /// that changes nothing but rounding: a 1x1, stride-1 convolution without activation is a
+    /// linear map per pixel (plus its bias), which an unpadded average pool commutes with. A 2x2
+    /// pool then leaves the convolution a quarter of its arithmetic. `None` where this does not
+    /// hold or `x` is not on the CPU backend.
+    pub fn forward_pooled_first(
+        &self,
+        pool: &AvgPool2d,
+        x: &Tensor<4>,
+    ) -> Option<Result<Tensor<4>>> {
+        let c = &self.conv;
+        let commutes = c.kernel == [1, 1]
+            && c.stride == 1
+            && c.pad == 0
+            && c.activation == Activation::Identity
+            && matches!(
+                pool.padding,
+                PaddingConfig2d::Valid | PaddingConfig2d::Explicit(0, 0, 0, 0)
+            );
+        if !commutes || x.dims()[1] != c.c_in {
+            return None;
+        }
+        let affine = self
+            .prologue
+            .as_ref()
+            .map(|(s, t)| (s.as_slice(), t.as_slice()));
+        let pooled = crate::ops::avg_pool_after(pool, x, affine)?;
+        Some(conv2d_with(pooled, c, None))
+    }
 }
 
 /// Runs packed convolutions one after the other, for a block's inference form. The block's
@@ -880,7 +981,10 @@ pub fn on_core<const D: usize>(x: &Tensor<D>) -> bool {
 
 /// Calls `f` with the values of a contiguous f32 tensor of burn-flex, borrowed: a tensor
 /// whose buffer is shared (a residual branch keeps it) would otherwise be copied whole.
-pub(crate) fn with_host_values<R>(x: &Tensor<4>, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+pub(crate) fn with_host_values<const D: usize, R>(
+    x: &Tensor<D>,
+    f: impl FnOnce(&[f32]) -> R,
+) -> Option<R> {
     let t = x.clone().try_into_primitive::<burn_flex::Flex>().ok()?;
     t.as_slice::<f32>().map(f)
 }

@@ -92,6 +92,8 @@ fn matches_a_direct_convolution_on_every_kernel() {
         (5, 3, 4, 3, 7, 2, 3),     // kernel wider than the image
         (4, 1, 1, 5, 3, 1, 1),     // one pixel
         (8, 12, 60, 16, 1, 2, 0),  // 1x1 with stride
+        (200, 8, 13, 20, 1, 1, 0), // 1x1 read in place: full panels, two reduction blocks
+        (40, 7, 16, 200, 1, 1, 0), // 1x1 with too many weight panels to read in place
         (6, 11, 11, 10, 5, 3, 0),  // stride 3, no padding
     ];
     let mut rng = Rng::new(7);
@@ -254,15 +256,23 @@ fn winograd_matches_a_direct_convolution_on_every_kernel() {
     let mut rng = Rng::new(17);
     for isa in isas() {
         for &(c_in, h, w, c_out) in &cases {
-            for act in [Activation::Identity, Activation::Relu, Activation::Silu] {
+            let forms = [Activation::Identity, Activation::Relu, Activation::Silu]
+                .into_iter()
+                .flat_map(|act| [(act, Winograd::Only), (act, Winograd::Lazy)]);
+            for (act, form) in forms {
                 let x = random(&mut rng, 2 * c_in * h * w, 2.0);
                 let wt = random(&mut rng, c_out * c_in * 9, 0.5);
                 let b = random(&mut rng, c_out, 1.0);
                 let pre = (random(&mut rng, c_in, 1.5), random(&mut rng, c_in, 1.0));
                 let conv = PackedConv::new(&wt, [c_out, c_in, 3, 3], Some(&b), 1, 1, act, isa)
                     .unwrap()
-                    .with_winograd(Winograd::Only);
-                assert!(conv.winograd.is_some() && conv.weights.is_empty());
+                    .with_winograd(form);
+                // The lazy form transforms the direct weights at each use.
+                let lazy = form == Winograd::Lazy;
+                assert!(conv.winograd.is_some() != lazy && conv.weights.is_empty() != lazy);
+                if lazy && !conv.takes_winograd(h, w) {
+                    continue;
+                }
                 let with_pre = act == Activation::Relu;
                 let core = CoreConv::new(conv.clone());
                 let core = if with_pre {
@@ -289,7 +299,9 @@ fn winograd_matches_a_direct_convolution_on_every_kernel() {
                     );
                     let got = &got[img * c_out * h * w..][..c_out * h * w];
                     let case = (c_in, h, w, c_out);
-                    assert_close(got, &want, || format!("{isa:?} {act:?} case {case:?}"));
+                    assert_close(got, &want, || {
+                        format!("{isa:?} {act:?} {form:?} case {case:?}")
+                    });
                 }
             }
         }
@@ -323,6 +335,7 @@ fn a_shared_weight_is_rebuilt_exactly_from_the_packed_copy() {
         (Winograd::Off, true),
         (Winograd::Both, true),
         (Winograd::Only, false),
+        (Winograd::Lazy, true),
     ] {
         let mut conv = Conv2dConfig::new([5, 11], [3, 3])
             .with_padding(burn::nn::PaddingConfig2d::Explicit(1, 1, 1, 1))
@@ -359,5 +372,62 @@ fn both_forms_take_winograd_on_large_maps_only() {
     assert!(both.takes_winograd(40, 40), "100 tiles: Winograd");
     let only = conv.clone().with_winograd(Winograd::Only);
     assert!(only.takes_winograd(1, 1) && only.direct_weights().is_none());
+    let lazy = conv.clone().with_winograd(Winograd::Lazy);
+    assert!(!lazy.takes_winograd(8, 8) && lazy.takes_winograd(40, 40));
+    assert!(lazy.winograd.is_none() && lazy.direct_weights().as_deref() == Some(&w[..]));
     assert!(!conv.with_winograd(Winograd::Off).takes_winograd(40, 40));
+}
+
+#[test]
+fn pooling_first_equals_pooling_the_output() {
+    use burn::nn::pool::AvgPool2dConfig;
+    let device = Device::flex();
+    let mut rng = Rng::new(23);
+    let (c_in, c_out, h, w) = (10, 13, 12, 18);
+    let wt = random(&mut rng, c_out * c_in, 0.5);
+    let b = random(&mut rng, c_out, 0.5);
+    let (scale, shift) = (random(&mut rng, c_in, 1.5), random(&mut rng, c_in, 1.0));
+    let x = random(&mut rng, 2 * c_in * h * w, 2.0);
+    let x = Tensor::<4>::from_data(TensorData::new(x, [2, c_in, h, w]), &device);
+    let pool = AvgPool2dConfig::new([2, 2]).init();
+    for act in [Activation::Identity, Activation::Relu] {
+        let conv = PackedConv::new(&wt, [c_out, c_in, 1, 1], Some(&b), 1, 0, act, Isa::detect());
+        let core = CoreConv::new(conv.unwrap())
+            .after(scale.clone(), shift.clone())
+            .unwrap();
+        let first = core.forward_pooled_first(&pool, &x);
+        if act != Activation::Identity {
+            assert!(
+                first.is_none(),
+                "a ReLU after the convolution does not commute"
+            );
+            continue;
+        }
+        let first = first.unwrap().unwrap();
+        let after = pool.forward(core.forward(x.clone()).unwrap());
+        assert_eq!(first.dims(), [2, c_out, h / 2, w / 2]);
+        let diff = (first - after)
+            .abs()
+            .max()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()[0];
+        assert!(diff < 1e-5, "max abs diff {diff}");
+    }
+    // A 3x3 convolution does not commute with the pool.
+    let wt = random(&mut rng, c_out * c_in * 9, 0.5);
+    let conv = PackedConv::new(
+        &wt,
+        [c_out, c_in, 3, 3],
+        None,
+        1,
+        1,
+        Activation::Identity,
+        Isa::detect(),
+    );
+    assert!(
+        CoreConv::new(conv.unwrap())
+            .forward_pooled_first(&pool, &x)
+            .is_none()
+    );
 }

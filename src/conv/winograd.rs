@@ -59,6 +59,84 @@ pub fn transform_weights(weight: &[f32], c_out: usize, c_in: usize, mr: usize) -
     u
 }
 
+/// `G` applied to three values (a column, then a row, of a kernel), in f32: the transform of
+/// [`transform_weight_panel`].
+#[inline(always)]
+fn g3<T: Lanes>(d: [T; 3]) -> [T; ALPHA] {
+    let s = d[0].add(d[2]);
+    let t = d[0].scale(1.0 / 24.0).add(d[2].scale(1.0 / 6.0));
+    let u = d[1].scale(1.0 / 12.0);
+    [
+        d[0].scale(0.25),
+        s.add(d[1]).scale(-1.0 / 6.0),
+        s.sub(d[1]).scale(-1.0 / 6.0),
+        t.add(u),
+        t.sub(u),
+        d[2],
+    ]
+}
+
+/// `G g G^T` for input channels `k0 .. k0 + kc` of one panel of direct weights (`[c_in][3][3]
+/// [mr]`, as the direct convolution packs them) into `out` as `[point][kc][mr]`: the operands
+/// of the point GEMMs, made at use ([`super::Winograd::Lazy`]). In f32, so within a few units
+/// of rounding of [`transform_weights`].
+pub fn transform_weight_panel(
+    panel: &[f32],
+    mr: usize,
+    (k0, kc): (usize, usize),
+    isa: Isa,
+    out: &mut [f32],
+) {
+    assert!(panel.len() >= (k0 + kc) * 9 * mr && out.len() >= POINTS * kc * mr);
+    match mr {
+        8 => {
+            #[cfg(target_arch = "x86_64")]
+            if isa == Isa::Avx512 {
+                /// The generic body, compiled for AVX-512 (two lanes of 8 in one register).
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                unsafe fn wide(panel: &[f32], k0: usize, kc: usize, out: &mut [f32]) {
+                    weight_panel::<8>(panel, k0, kc, out)
+                }
+                // SAFETY: AVX-512F is present (checked when the convolution was packed).
+                unsafe { wide(panel, k0, kc, out) };
+                return;
+            }
+            weight_panel::<8>(panel, k0, kc, out)
+        }
+        4 => {
+            #[cfg(target_arch = "x86_64")]
+            if isa == Isa::Avx2 {
+                /// The generic body, compiled for AVX2.
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn wide(panel: &[f32], k0: usize, kc: usize, out: &mut [f32]) {
+                    weight_panel::<4>(panel, k0, kc, out)
+                }
+                // SAFETY: AVX2 and FMA are present (checked when the convolution was packed).
+                unsafe { wide(panel, k0, kc, out) };
+                return;
+            }
+            weight_panel::<4>(panel, k0, kc, out)
+        }
+        _ => unreachable!("the micro-kernels are 4 or 8 rows tall"),
+    }
+}
+
+#[inline(always)]
+fn weight_panel<const MR: usize>(panel: &[f32], k0: usize, kc: usize, out: &mut [f32]) {
+    for kk in 0..kc {
+        let taps = &panel[(k0 + kk) * 9 * MR..][..9 * MR];
+        let tap = |t: usize| -> [f32; MR] { std::array::from_fn(|r| taps[t * MR + r]) };
+        let cols: [[[f32; MR]; ALPHA]; 3] =
+            std::array::from_fn(|x| g3([tap(x), tap(3 + x), tap(6 + x)]));
+        for i in 0..ALPHA {
+            let row = g3([cols[0][i], cols[1][i], cols[2][i]]);
+            for (j, v) in row.iter().enumerate() {
+                out[((i * ALPHA + j) * kc + kk) * MR..][..MR].copy_from_slice(v);
+            }
+        }
+    }
+}
+
 /// Tiles over an `h x w` output: `(rows, columns)`.
 pub fn tiles(h: usize, w: usize) -> (usize, usize) {
     (h.div_ceil(TILE), w.div_ceil(TILE))
@@ -141,6 +219,21 @@ impl Lanes for f32 {
     #[inline(always)]
     fn scale(self, s: f32) -> Self {
         self * s
+    }
+}
+
+impl<const N: usize> Lanes for [f32; N] {
+    #[inline(always)]
+    fn add(self, o: Self) -> Self {
+        std::array::from_fn(|i| self[i] + o[i])
+    }
+    #[inline(always)]
+    fn sub(self, o: Self) -> Self {
+        std::array::from_fn(|i| self[i] - o[i])
+    }
+    #[inline(always)]
+    fn scale(self, s: f32) -> Self {
+        self.map(|v| v * s)
     }
 }
 

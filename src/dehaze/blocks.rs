@@ -11,7 +11,7 @@ use burn::tensor::{Device, Tensor};
 use crate::conv::{
     Activation, CoreConv, Cores, PackedConv, Winograd, chain, on_core, pack_all, share_weight,
 };
-use crate::ops::upsample2;
+use crate::ops::{add_relu_inference, upsample2};
 
 fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([c_in, c_out], [3, 3])
@@ -189,7 +189,7 @@ impl BasicResBlock {
     /// See the type.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
-            return relu(x.clone() + chain(core, x));
+            return add_relu_inference(&x, chain(core, x.clone()));
         }
         relu(x.clone() + self.conv2.forward(relu(self.conv1.forward(x))))
     }

@@ -13,6 +13,7 @@ use crate::conv::{
     Activation, CoreConv, Cores, PackedConv, Winograd, batch_norm_affine, chain, on_core, pack_all,
     share_weight,
 };
+use crate::ops::avg_pool;
 
 /// DenseNet-121's growth rate: channels each dense layer adds.
 pub const GROWTH: usize = 32;
@@ -219,10 +220,16 @@ impl DenseTransition {
         self
     }
 
-    /// `pool(conv(relu(norm(x))))`.
+    /// `pool(conv(relu(norm(x))))`; on the CPU core `conv(pool(relu(norm(x))))`, the same to
+    /// rounding at a quarter of the convolution's arithmetic.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
-            return self.pool.forward(chain(core, x));
+        if let Some([core]) = self.core.as_deref().filter(|_| on_core(&x)) {
+            return match core.forward_pooled_first(&self.pool, &x) {
+                Some(y) => {
+                    y.expect("the packed convolution fits the transition it was packed from")
+                }
+                None => avg_pool(&self.pool, chain(std::slice::from_ref(core), x)),
+            };
         }
         self.pool
             .forward(self.conv.forward(relu(self.norm.forward(x))))

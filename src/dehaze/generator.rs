@@ -18,7 +18,7 @@ use crate::conv::{
     Activation, CoreConv, Cores, PackedConv, Winograd, on_core, pack_all, share_weight,
 };
 use crate::error::Result;
-use crate::ops::check_image_batch;
+use crate::ops::{avg_pool, check_image_batch, leaky_relu_inference, max_pool, tanh_inference};
 use crate::weights::{TorchNames, WeightsFile};
 
 /// Model family tag in a generator file's metadata.
@@ -193,7 +193,7 @@ impl Generator {
             Some([c0, ..]) => c0.forward(x.clone())?,
             None => relu(self.conv0.forward(x.clone())),
         };
-        let x0 = self.pool0.forward(x0);
+        let x0 = max_pool(&self.pool0, x0);
         let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
         let x2 = self
             .trans_block2
@@ -202,7 +202,7 @@ impl Generator {
             .trans_block3
             .forward(self.dense_block3.forward(x2.clone()));
         let x3 = self.res32.forward(self.res31.forward(x3));
-        let [p2, p4, p8, p16] = self.input_pools.each_ref().map(|p| p.forward(x.clone()));
+        let [p2, p4, p8, p16] = self.input_pools.each_ref().map(|p| avg_pool(p, x.clone()));
 
         let x4 = self.trans_block4.forward(self.dense_block4.forward(x3));
         let x42 = self
@@ -226,11 +226,12 @@ impl Generator {
             Some([_, c, _]) => c.forward(refin)?,
             None => self.conv_refin.forward(refin),
         };
-        let y = leaky_relu(refin, self.refine_slope);
-        Ok(tanh(match core {
-            Some([.., c]) => c.forward(y)?,
-            None => self.refout.forward(y),
-        }))
+        Ok(match core {
+            Some([.., c]) => {
+                tanh_inference(c.forward(leaky_relu_inference(refin, self.refine_slope))?)
+            }
+            None => tanh(self.refout.forward(leaky_relu(refin, self.refine_slope))),
+        })
     }
 
     /// The inference form: every convolution packed for the CPU core, with the encoder's
@@ -242,9 +243,11 @@ impl Generator {
     /// (whose weights are small), run Winograd's F(4x4, 3x3) only: 4x fewer multiply-adds on
     /// 59 % of the network's arithmetic, for 4x those weights' memory (79 MB). The wide decoder
     /// layers at 1/16 and 1/32 (res3x, res4x, dense_block4/5: 80 % of the 3x3 weights, 22 % of
-    /// the arithmetic) stay direct: Winograd's weights would cost 235 MB more there. Where the
-    /// packed copy holds a convolution's weights exactly, its burn weight is rebuilt from it
-    /// when read, so the form holds those weights once.
+    /// the arithmetic) keep their direct weights only, transformed for Winograd at each call
+    /// on maps of 16 tiles and more ([`Winograd::Lazy`]): at 512x384 those maps are one panel
+    /// of tiles, which reads each weight once anyway, and transformed weights held there would
+    /// cost 235 MB. Where the packed copy holds a convolution's weights exactly, its burn
+    /// weight is rebuilt from it when read, so the form holds those weights once.
     pub fn for_inference(mut self) -> Self {
         let core = (|| {
             let conv0 = PackedConv::from_conv2d(&self.conv0, Activation::Relu)?;
@@ -261,7 +264,7 @@ impl Generator {
         {
             share_weight(conv, core.as_ref(), i);
         }
-        let (near, far) = (Winograd::Only, Winograd::Off);
+        let (near, far) = (Winograd::Only, Winograd::Lazy);
         Generator {
             dense_block1: self.dense_block1.for_inference(near),
             trans_block1: self.trans_block1.for_inference(),
