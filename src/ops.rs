@@ -340,7 +340,7 @@ pub fn tanh_in_place(values: &mut [f32]) {
             *x = 1.0 - 2.0 / (1.0 + exp_poly(2.0 * *x));
         }
     }
-    multiversion(values, tanh)
+    multiversion(|| tanh(values))
 }
 
 /// LeakyReLU for inference: in place on the CPU backend's host buffer, burn's `leaky_relu`
@@ -416,7 +416,7 @@ pub fn silu_in_place(values: &mut [f32]) {
             *x /= 1.0 + exp_poly(-*x);
         }
     }
-    multiversion(values, silu)
+    multiversion(|| silu(values))
 }
 
 /// The logistic sigmoid over a slice, in place (see [`sigmoid_inference`]).
@@ -427,36 +427,36 @@ pub fn sigmoid_in_place(values: &mut [f32]) {
             *x = 1.0 / (1.0 + exp_poly(-*x));
         }
     }
-    multiversion(values, sigmoid)
+    multiversion(|| sigmoid(values))
 }
 
-/// Runs an element-wise loop compiled for AVX-512 or AVX2 where the CPU has them: the crate
-/// itself targets baseline x86-64, whose SSE2 code runs it at a quarter of the width.
-/// `body` is a generic (a function item, inlined), not a pointer, so each copy compiles it
-/// for its own instruction set.
+/// Runs `body` compiled for AVX-512 or AVX2 where the CPU has them: the crate itself targets
+/// baseline x86-64, whose SSE2 code runs a loop at a quarter of the width. `body` is a closure
+/// (inlined, with the generic code it calls), not a pointer, so each copy compiles it for its
+/// own instruction set.
 #[inline(always)]
-fn multiversion<F: Fn(&mut [f32]) + Copy>(values: &mut [f32], body: F) {
+pub(crate) fn multiversion<R>(body: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
-        #[target_feature(enable = "avx512f")]
-        fn avx512<F: Fn(&mut [f32])>(values: &mut [f32], body: F) {
-            body(values)
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn avx512<R>(body: impl FnOnce() -> R) -> R {
+            body()
         }
         #[target_feature(enable = "avx2,fma")]
-        fn avx2<F: Fn(&mut [f32])>(values: &mut [f32], body: F) {
-            body(values)
+        fn avx2<R>(body: impl FnOnce() -> R) -> R {
+            body()
         }
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has the feature, just checked.
-            return unsafe { avx512(values, body) };
+            return unsafe { avx512(body) };
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: as above.
-            return unsafe { avx2(values, body) };
+            return unsafe { avx2(body) };
         }
     }
-    body(values)
+    body()
 }
 
 #[cfg(test)]
@@ -590,7 +590,7 @@ mod tests {
     }
 
     #[test]
-    fn polynomial_exp_and_silu_match_the_library_ones() {
+    fn polynomial_exp_and_the_activations_match_the_library_ones() {
         let mut worst = 0f32;
         for i in -20000..=20000 {
             let x = i as f32 / 500.0;
@@ -607,50 +607,30 @@ mod tests {
         let device = burn::tensor::Device::flex();
         let xs: Vec<f32> = (-400..400).map(|i| i as f32 / 20.0).collect();
         let t = Tensor::<1>::from_floats(xs.as_slice(), &device);
-        let fast = silu_inference(t.clone())
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        let reference = burn::tensor::activation::silu(t.clone())
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        for ((x, a), b) in xs.iter().zip(&fast).zip(&reference) {
-            assert!(
-                (a - b).abs() <= 1e-6 * (1.0 + b.abs()),
-                "silu({x}): {a} vs {b}"
-            );
-        }
-        let fast = tanh_inference(t.clone())
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        let reference = burn::tensor::activation::tanh(t.clone())
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        for ((x, a), b) in xs.iter().zip(&fast).zip(&reference) {
-            assert!((a - b).abs() <= 1e-6, "tanh({x}): {a} vs {b}");
-        }
-        let fast = leaky_relu_inference(t.clone(), 0.2)
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        let reference = burn::tensor::activation::leaky_relu(t.clone(), 0.2)
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        assert_eq!(fast, reference, "leaky relu");
-        let fast = sigmoid_inference(t.clone())
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        let reference = burn::tensor::activation::sigmoid(t)
-            .into_data()
-            .try_into_vec::<f32>()
-            .unwrap();
-        for ((x, a), b) in xs.iter().zip(&fast).zip(&reference) {
-            assert!((a - b).abs() <= 1e-6, "sigmoid({x}): {a} vs {b}");
+        let values = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().unwrap();
+        type Op = fn(Tensor<1>) -> Tensor<1>;
+        use burn::tensor::activation as act;
+        // (name, ours, burn's, absolute and relative tolerance)
+        let pairs: [(&str, Op, Op, f32, f32); 4] = [
+            ("silu", silu_inference, act::silu, 1e-6, 1e-6),
+            ("sigmoid", sigmoid_inference, act::sigmoid, 1e-6, 0.0),
+            ("tanh", tanh_inference, act::tanh, 1e-6, 0.0),
+            (
+                "leaky relu",
+                |t| leaky_relu_inference(t, 0.2),
+                |t| act::leaky_relu(t, 0.2),
+                0.0,
+                0.0,
+            ),
+        ];
+        for (name, ours, burns, abs, rel) in pairs {
+            let (fast, reference) = (values(ours(t.clone())), values(burns(t.clone())));
+            for ((x, a), b) in xs.iter().zip(&fast).zip(&reference) {
+                assert!(
+                    (a - b).abs() <= abs + rel * b.abs(),
+                    "{name}({x}): {a} vs {b}"
+                );
+            }
         }
     }
 }

@@ -589,7 +589,6 @@ impl PackedConv {
                                     &self.weights[i * k * mr..][..k * mr],
                                     mr,
                                     (k0, kc),
-                                    self.isa,
                                     panel_u,
                                 );
                                 for point in 0..POINTS {

@@ -80,45 +80,14 @@ fn g3<T: Lanes>(d: [T; 3]) -> [T; ALPHA] {
 /// [mr]`, as the direct convolution packs them) into `out` as `[point][kc][mr]`: the operands
 /// of the point GEMMs, made at use ([`super::Winograd::Lazy`]). In f32, so within a few units
 /// of rounding of [`transform_weights`].
-pub fn transform_weight_panel(
-    panel: &[f32],
-    mr: usize,
-    (k0, kc): (usize, usize),
-    isa: Isa,
-    out: &mut [f32],
-) {
+pub fn transform_weight_panel(panel: &[f32], mr: usize, (k0, kc): (usize, usize), out: &mut [f32]) {
     assert!(panel.len() >= (k0 + kc) * 9 * mr && out.len() >= POINTS * kc * mr);
-    match mr {
-        8 => {
-            #[cfg(target_arch = "x86_64")]
-            if isa == Isa::Avx512 {
-                /// The generic body, compiled for AVX-512 (two lanes of 8 in one register).
-                #[target_feature(enable = "avx512f,avx2,fma")]
-                unsafe fn wide(panel: &[f32], k0: usize, kc: usize, out: &mut [f32]) {
-                    weight_panel::<8>(panel, k0, kc, out)
-                }
-                // SAFETY: AVX-512F is present (checked when the convolution was packed).
-                unsafe { wide(panel, k0, kc, out) };
-                return;
-            }
-            weight_panel::<8>(panel, k0, kc, out)
-        }
-        4 => {
-            #[cfg(target_arch = "x86_64")]
-            if isa == Isa::Avx2 {
-                /// The generic body, compiled for AVX2.
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn wide(panel: &[f32], k0: usize, kc: usize, out: &mut [f32]) {
-                    weight_panel::<4>(panel, k0, kc, out)
-                }
-                // SAFETY: AVX2 and FMA are present (checked when the convolution was packed).
-                unsafe { wide(panel, k0, kc, out) };
-                return;
-            }
-            weight_panel::<4>(panel, k0, kc, out)
-        }
+    // Compiled for the widest vectors the CPU has (8 or 4 lanes of a channel's taps at once).
+    crate::ops::multiversion(|| match mr {
+        8 => weight_panel::<8>(panel, k0, kc, out),
+        4 => weight_panel::<4>(panel, k0, kc, out),
         _ => unreachable!("the micro-kernels are 4 or 8 rows tall"),
-    }
+    })
 }
 
 #[inline(always)]
