@@ -84,6 +84,19 @@ impl FromStr for Backend {
     }
 }
 
+/// Whether `device` is one of the CPU backends' (burn-flex, burn-ndarray).
+pub fn is_cpu(device: &Device) -> bool {
+    if *device == Device::flex() {
+        return true;
+    }
+    #[cfg(feature = "ndarray")]
+    #[allow(deprecated)]
+    if *device == Device::ndarray() {
+        return true;
+    }
+    false
+}
+
 /// Parses a device name and opens it: what `--device NAME` does in every example.
 pub fn select_device(name: &str) -> Result<Device> {
     name.parse::<Backend>()?.device()

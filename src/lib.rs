@@ -39,6 +39,7 @@ pub mod metrics;
 pub mod ops;
 pub mod pipeline;
 pub mod plot;
+pub mod precision;
 pub mod progress;
 pub mod resize;
 pub mod rng;

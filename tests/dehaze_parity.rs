@@ -157,3 +157,39 @@ fn dehaze_cli_reproduces_the_pytorch_image() {
     let compare = load_rgb(dir.join("horses.compare.png")).unwrap();
     assert_eq!(compare.dimensions(), (2 * got.width(), got.height()));
 }
+
+/// The shipped fog generator in f16 on wgpu (lavapipe in CI) against the same in f32 on the
+/// CPU (itself checked against PyTorch above): within half of an 8-bit level (the output is
+/// [-1, 1], a level 2/255). Random weights would not do: their untrained activations are far
+/// wider than trained ones, and f16's relative error grows with them.
+#[test]
+fn the_generator_in_f16_on_wgpu_stays_within_half_a_level() {
+    use usv_vision::dehaze::GanDehazer;
+    use usv_vision::precision::Precision;
+    let Some((_, device)) = backends()
+        .into_iter()
+        .find(|(b, _)| *b == usv_vision::device::Backend::Wgpu)
+    else {
+        eprintln!("skipping f16: no wgpu adapter");
+        return;
+    };
+    let weights = root().join("weights/dehaze-fog.safetensors");
+    let cpu = select_device("cpu").unwrap();
+    let frame: Vec<f32> = unit_pattern(3, 64, 96, &cpu)
+        .permute([0, 2, 3, 1])
+        .try_into_vec_as::<f32>()
+        .unwrap();
+    let reference = GanDehazer::load(&weights, &cpu)
+        .unwrap()
+        .dehaze_unit(&frame, (96, 64))
+        .unwrap();
+    let half = GanDehazer::load(&weights, &device)
+        .unwrap()
+        .with_precision(Precision::F16)
+        .unwrap();
+    assert_eq!(half.precision(), Precision::F16);
+    let got = half.dehaze_unit(&frame, (96, 64)).unwrap();
+    let diff = max_abs_diff(&got, &reference);
+    eprintln!("generator in f16 on wgpu: max abs diff {diff:.3e} from f32");
+    assert!(diff <= 1.0 / 255.0, "max abs diff {diff}");
+}

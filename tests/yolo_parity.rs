@@ -155,3 +155,80 @@ fn every_backend_gives_the_same_detections() {
         }
     }
 }
+
+/// f16 on wgpu (lavapipe in CI): yolov5s's decoded head against PyTorch's f32 output, and the
+/// detector's detections against the CPU's, within what half precision keeps; refused on the
+/// CPU backends.
+#[test]
+fn f16_on_wgpu_stays_within_half_precision_of_pytorch() {
+    use usv_vision::precision::{Precision, cast};
+    let cpu = usv_vision::device::select_device("cpu").unwrap();
+    let err = Detector::load(yolov5s_weights(), &cpu)
+        .unwrap()
+        .with_precision(Precision::F16)
+        .unwrap_err();
+    assert!(err.to_string().contains("wgpu only"), "{err}");
+    let Some((_, device)) = backends()
+        .into_iter()
+        .find(|(b, _)| *b == usv_vision::device::Backend::Wgpu)
+    else {
+        eprintln!("skipping f16: no wgpu adapter");
+        return;
+    };
+    // The decoded head on the golden input: boxes (pixels) and scores ([0, 1]).
+    let meta: RawMeta =
+        serde_json::from_str(&std::fs::read_to_string(fixture("yolo/raw_s.json")).unwrap())
+            .unwrap();
+    let want = read_f32_file(&fixture("yolo/raw_s.bin"));
+    let model = cast(
+        Yolov5::load(yolov5s_weights(), &device)
+            .unwrap()
+            .model
+            .fuse(),
+        Precision::F16,
+        &device,
+    )
+    .unwrap();
+    let [_, c, h, w] = meta.input;
+    let x = Precision::F16.apply(pattern_input(c, h, w, &device));
+    let got = model.forward(x).unwrap().try_into_vec_as::<f32>().unwrap();
+    let no = meta.shape[2];
+    let (mut boxes, mut scores) = (0f32, 0f32);
+    for (a, b) in got.chunks_exact(no).zip(want.chunks_exact(no)) {
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            let d = (x - y).abs();
+            if i < 4 {
+                boxes = boxes.max(d);
+            } else {
+                scores = scores.max(d);
+            }
+        }
+    }
+    eprintln!("yolov5s f16 on wgpu: boxes max abs diff {boxes:.3e} px, scores {scores:.3e}");
+    // Measured on lavapipe: 1.5 px (1 % of the boxes' range, 160 px) and 0.025 (f16 keeps 11
+    // significant bits, and the head's sums run over up to 4608 products); twice that is the
+    // bound.
+    let range = meta.max - meta.min;
+    assert!(boxes <= 2e-2 * range, "boxes differ by {boxes} px");
+    assert!(scores <= 5e-2, "scores differ by {scores}");
+    // The detector end to end, against the CPU's f32 detections.
+    let image = load_rgb(fixture("yolo/images/giraffe.png")).unwrap();
+    let reference = Detector::load(yolov5s_weights(), &cpu)
+        .unwrap()
+        .detect(&image)
+        .unwrap();
+    let half = Detector::load(yolov5s_weights(), &device)
+        .unwrap()
+        .with_precision(Precision::F16)
+        .unwrap();
+    assert_eq!(half.precision(), Precision::F16);
+    let dets = half.detect(&image).unwrap();
+    assert_eq!(dets.len(), reference.len(), "{dets:?} vs {reference:?}");
+    for (a, b) in dets.iter().zip(&reference) {
+        assert_eq!(a.class_id, b.class_id);
+        assert!(
+            iou(&a.bbox, &b.bbox) > 0.95 && (a.confidence - b.confidence).abs() < 5e-2,
+            "{a:?} vs {b:?}"
+        );
+    }
+}

@@ -38,3 +38,4 @@ peak "$bin" --model yolov5n --size 640x640 --device ndarray --runs "$runs"
 peak "$bin" --model discriminator --size 256x256 --device ndarray --runs "$runs"
 peak "$bin" --model generator --size 512x384 --device ndarray --runs 3
 peak "$bin" --model yolov5s --size 320x320 --device wgpu --runs 3
+peak "$bin" --model yolov5s --size 320x320 --device wgpu --runs 3 --precision f16

@@ -24,7 +24,8 @@ for line in open(sys.argv[1]):
         ort[(model, size)].append((float(kv["median_ms"]), float(kv["process_peak_mib"]), 10))
     else:
         unfused = kv.get("fused", "true") == "false" and kv["model"] != "discriminator"
-        backend = kv["device"] + (" (checkpoint form, burn ops)" if unfused else "")
+        backend = kv["device"] + (" f16" if kv.get("precision") == "f16" else "")
+        backend += " (checkpoint form, burn ops)" if unfused else ""
         ours[(kv["model"], kv["size"], backend)].append(
             (float(kv["median_ms"]), float(kv["gflops"]), float(kv["gflop"]), float(kv["process_peak_mib"]), int(kv["runs"])))
 

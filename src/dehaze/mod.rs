@@ -17,6 +17,7 @@ pub use discriminator::{Discriminator, DiscriminatorConfig, DiscriminatorHead};
 pub use generator::{Generator, GeneratorConfig};
 
 use crate::error::{Error, Result};
+use crate::precision::{self, Precision};
 use crate::resize::resize_bicubic_f32;
 use crate::weights::{META_MODEL, WeightsFile};
 
@@ -59,6 +60,7 @@ impl std::str::FromStr for ResizeMode {
 pub struct GanDehazer {
     generator: Generator,
     device: Device,
+    precision: Precision,
     /// Frame-size handling.
     pub mode: ResizeMode,
     /// Largest frame accepted, pixels ([`crate::limits::MAX_GAN_PIXELS`] by default).
@@ -161,6 +163,7 @@ impl GanDehazer {
         GanDehazer {
             generator: generator.for_inference(),
             device: device.clone(),
+            precision: Precision::F32,
             mode: ResizeMode::default(),
             max_pixels: crate::limits::MAX_GAN_PIXELS,
         }
@@ -169,6 +172,19 @@ impl GanDehazer {
     /// Loads generator weights.
     pub fn load(weights: impl AsRef<Path>, device: &Device) -> Result<Self> {
         Ok(Self::new(Generator::load(weights, device)?, device))
+    }
+
+    /// The generator in `precision` (f16 on wgpu only: an error on the CPU backends); frames
+    /// are converted to it and the results read back as f32.
+    pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
+        self.generator = precision::cast(self.generator, precision, &self.device)?;
+        self.precision = precision;
+        Ok(self)
+    }
+
+    /// The float type the generator computes in.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// Dehazes an interleaved RGB frame in [-1, 1]; returns the same layout and size.
@@ -185,12 +201,14 @@ impl GanDehazer {
                 data.len()
             )));
         }
-        let run = |data: &[f32], size: (usize, usize)| {
-            tensor_to_hwc(
-                self.generator
-                    .forward(hwc_to_tensor(data, size, &self.device))?,
-            )
-        };
+        let run =
+            |data: &[f32], size: (usize, usize)| {
+                tensor_to_hwc(self.generator.forward(self.precision.apply(hwc_to_tensor(
+                    data,
+                    size,
+                    &self.device,
+                )))?)
+            };
         match self.mode {
             ResizeMode::Reference => {
                 let inner = (w / 32 * 32, h / 32 * 32);

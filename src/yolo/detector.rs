@@ -12,6 +12,7 @@ use super::nms::{NmsConfig, non_max_suppression};
 use super::weights::LoadedYolov5;
 use crate::error::{Error, Result};
 use crate::limits::check_pixels;
+use crate::precision::{self, Precision};
 
 /// One detected object, in original-image pixels.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -55,6 +56,7 @@ pub struct Detector {
     model: Yolov5,
     names: Vec<String>,
     device: Device,
+    precision: Precision,
     /// Settings used by [`Detector::detect`].
     pub config: DetectorConfig,
 }
@@ -71,8 +73,22 @@ impl Detector {
             model: loaded.model.fuse(),
             names: loaded.names,
             device: device.clone(),
+            precision: Precision::F32,
             config: DetectorConfig::default(),
         }
+    }
+
+    /// The network in `precision` (f16 on wgpu only: an error on the CPU backends); frames are
+    /// converted to it and the predictions read back as f32.
+    pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
+        self.model = precision::cast(self.model, precision, &self.device)?;
+        self.precision = precision;
+        Ok(self)
+    }
+
+    /// The float type the network computes in.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The network, in its inference form (BatchNorm folded: [`Yolov5::fuse`]).
@@ -98,7 +114,7 @@ impl Detector {
         check_pixels("letterbox target", w as u64, h as u64, limit)?;
         let (boxed, info) = self.config.letterbox.apply(image)?;
         // The network refuses sides that are not multiples of 32 (a fixed size that is not).
-        let x = image_to_tensor(&boxed, &self.device);
+        let x = self.precision.apply(image_to_tensor(&boxed, &self.device));
         let rows = self
             .model
             .forward(x)?

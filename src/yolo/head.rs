@@ -100,7 +100,7 @@ impl Detect {
         let [b, _, ny, nx] = x.dims();
         let no = self.num_classes + 5;
         let na = NUM_ANCHORS;
-        let device = x.device();
+        let (device, dtype) = (x.device(), x.dtype());
         let stride = STRIDES[level] as f32;
         // [B, na, no, ny, nx] -> [B, na, ny, nx, no], as `view(...).permute(0, 1, 3, 4, 2)`
         // (the sigmoid first, on the contiguous map).
@@ -115,7 +115,13 @@ impl Detect {
         let grid: Vec<f32> = (0..ny)
             .flat_map(|y| (0..nx).flat_map(move |x| [x as f32 - 0.5, y as f32 - 0.5]))
             .collect();
+        // In the map's float type (f16 on wgpu, see `crate::precision`).
         let grid = Tensor::<5>::from_data(TensorData::new(grid, [1, 1, ny, nx, 2]), &device);
+        let grid = if grid.dtype() == dtype {
+            grid
+        } else {
+            grid.cast(dtype)
+        };
         let anchor_grid = self
             .anchors
             .val()

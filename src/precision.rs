@@ -1,0 +1,123 @@
+//! The float type a model computes in: f32 everywhere, or f16 on wgpu, where it halves the
+//! weights' and activations' memory and, on GPUs with fast half-precision arithmetic, the
+//! time. The CPU backends stay f32: this crate's convolution core computes in f32 and
+//! burn-ndarray has no f16.
+
+use std::fmt;
+use std::str::FromStr;
+
+use burn::module::{Module, ModuleMapper, Param};
+use burn::tensor::{DType, Device, Tensor};
+
+use crate::error::{Error, Result};
+
+/// A model's float type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Precision {
+    /// 32-bit floats, on every backend.
+    #[default]
+    F32,
+    /// 16-bit floats, on wgpu only ([`Precision::check`]).
+    F16,
+}
+
+impl Precision {
+    /// The tensors' dtype.
+    pub fn dtype(self) -> DType {
+        match self {
+            Precision::F32 => DType::F32,
+            Precision::F16 => DType::F16,
+        }
+    }
+
+    /// The name used on command lines.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+        }
+    }
+
+    /// Whether `device` computes in this precision: f16 is refused on the CPU backends.
+    pub fn check(self, device: &Device) -> Result<()> {
+        if self == Precision::F16 && crate::device::is_cpu(device) {
+            return Err(Error::Device {
+                name: format!("{device:?}"),
+                reason: "f16 runs on wgpu only: the CPU convolution core computes in f32 and \
+                         burn-ndarray has no f16"
+                    .into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// `x` in this precision (a no-op when it is already).
+    pub fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
+        if x.dtype() == self.dtype() {
+            x
+        } else {
+            x.cast(self.dtype())
+        }
+    }
+}
+
+impl fmt::Display for Precision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Precision {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "f32" | "float32" => Ok(Precision::F32),
+            "f16" | "float16" | "half" => Ok(Precision::F16),
+            _ => Err(Error::InvalidInput(format!(
+                "unknown precision `{s}`; expected f32 or f16"
+            ))),
+        }
+    }
+}
+
+/// Casts every float tensor a module holds (weights, biases, BatchNorm statistics).
+struct Cast(DType);
+
+impl ModuleMapper for Cast {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let dtype = self.0;
+        param.map(|t| if t.dtype() == dtype { t } else { t.cast(dtype) })
+    }
+}
+
+/// `module` with every float tensor it holds in `precision`, after checking its device takes
+/// it: the model then expects inputs in that precision ([`Precision::apply`]).
+pub fn cast<M: Module>(module: M, precision: Precision, device: &Device) -> Result<M> {
+    precision.check(device)?;
+    Ok(module.map(&mut Cast(precision.dtype())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_parse_and_f16_is_refused_on_the_cpu() {
+        assert_eq!("F16".parse::<Precision>().unwrap(), Precision::F16);
+        for p in [Precision::F32, Precision::F16] {
+            assert_eq!(p.name().parse::<Precision>().unwrap(), p);
+        }
+        assert!(
+            "bf16"
+                .parse::<Precision>()
+                .unwrap_err()
+                .to_string()
+                .contains("f32 or f16")
+        );
+        let cpu = Device::flex();
+        assert!(Precision::F32.check(&cpu).is_ok());
+        let err = Precision::F16.check(&cpu).unwrap_err().to_string();
+        assert!(err.contains("wgpu only"), "{err}");
+    }
+}
