@@ -87,6 +87,12 @@ struct Cast(DType);
 impl ModuleMapper for Cast {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let dtype = self.0;
+        // A parameter not yet built (burn's lazy init, or a weight the CPU core rebuilds from
+        // its packed copy when read: `conv::share_weight`) is built f32: left lazy for f32, so
+        // that the inference forms keep holding those weights once.
+        if dtype == DType::F32 && !param.is_initialized() {
+            return param;
+        }
         param.map(|t| if t.dtype() == dtype { t } else { t.cast(dtype) })
     }
 }
@@ -119,5 +125,20 @@ mod tests {
         assert!(Precision::F32.check(&cpu).is_ok());
         let err = Precision::F16.check(&cpu).unwrap_err().to_string();
         assert!(err.contains("wgpu only"), "{err}");
+    }
+
+    #[test]
+    fn f32_keeps_shared_weights_lazy() {
+        let device = Device::flex();
+        let g = crate::dehaze::GeneratorConfig::new()
+            .init(&device)
+            .for_inference();
+        let lazy = |g: &crate::dehaze::Generator| !g.res41.conv1.weight.is_initialized();
+        assert!(
+            lazy(&g),
+            "the inference form shares this weight with its packed copy"
+        );
+        let g = cast(g, Precision::F32, &device).unwrap();
+        assert!(lazy(&g), "a cast to f32 rebuilt it");
     }
 }
