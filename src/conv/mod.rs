@@ -95,9 +95,10 @@ pub enum Winograd {
     /// layers that always run on maps large enough.
     Only,
     /// The direct weights only, transformed for Winograd at each use (Winograd from 16 tiles
-    /// up, as [`Winograd::Both`]): its arithmetic at no memory cost, for wide layers on small
-    /// maps, whose weights each call reads about once anyway (the transform adds some 10 % to
-    /// a call with one panel of tiles, that much again per further panel).
+    /// up, as [`Winograd::Both`]): most of its gain at no memory cost, for wide layers on
+    /// small maps, whose weights each call reads about once anyway (measured: a quarter slower
+    /// than the cached form on one panel of tiles, still 2.1x the direct convolution; half
+    /// slower on four).
     Lazy,
 }
 
