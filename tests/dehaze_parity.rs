@@ -166,11 +166,7 @@ fn dehaze_cli_reproduces_the_pytorch_image() {
 fn the_generator_in_f16_on_wgpu_stays_within_half_a_level() {
     use usv_vision::dehaze::GanDehazer;
     use usv_vision::precision::Precision;
-    let Some((_, device)) = backends()
-        .into_iter()
-        .find(|(b, _)| *b == usv_vision::device::Backend::Wgpu)
-    else {
-        eprintln!("skipping f16: no wgpu adapter");
+    let Some(device) = wgpu_device("f16") else {
         return;
     };
     let weights = root().join("weights/dehaze-fog.safetensors");

@@ -168,11 +168,7 @@ fn f16_on_wgpu_stays_within_half_precision_of_pytorch() {
         .with_precision(Precision::F16)
         .unwrap_err();
     assert!(err.to_string().contains("wgpu only"), "{err}");
-    let Some((_, device)) = backends()
-        .into_iter()
-        .find(|(b, _)| *b == usv_vision::device::Backend::Wgpu)
-    else {
-        eprintln!("skipping f16: no wgpu adapter");
+    let Some(device) = wgpu_device("f16") else {
         return;
     };
     // The decoded head on the golden input: boxes (pixels) and scores ([0, 1]).

@@ -85,6 +85,17 @@ pub fn backends() -> Vec<(Backend, Device)> {
     out
 }
 
+/// The wgpu device of [`backends`], or `None` (with a note) where it is skipped.
+pub fn wgpu_device(what: &str) -> Option<Device> {
+    let found = backends()
+        .into_iter()
+        .find_map(|(b, d)| (b == Backend::Wgpu).then_some(d));
+    if found.is_none() {
+        eprintln!("skipping {what}: no wgpu adapter");
+    }
+    found
+}
+
 /// Max abs difference between two equally long slices.
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "lengths differ");
