@@ -43,7 +43,7 @@ pub fn upsample2(x: Tensor<4>) -> Tensor<4> {
 
 /// `cat([x, p(x), p(p(x)), ...], 1)` with `p` a `kernel x kernel`, stride-1 max pool padded to
 /// keep the size (YOLOv5's SPPF), `times` pools; on the CPU backend only (`None` elsewhere):
-/// separable row and column maxima written straight into the concatenation, where burn-flex's
+/// [`pool_row`]'s separable maxima written straight into the concatenation, where burn-flex's
 /// pool compares one element at a time. NaN propagates, as in PyTorch.
 pub fn pooled_concat(x: &Tensor<4>, kernel: usize, times: usize) -> Option<Tensor<4>> {
     use rayon::prelude::*;
@@ -63,7 +63,11 @@ pub fn pooled_concat(x: &Tensor<4>, kernel: usize, times: usize) -> Option<Tenso
             dst[..c * hw].copy_from_slice(src);
         }
     })?;
-    let nan_max = |a: f32, b: f32| if a.is_nan() || a > b { a } else { b };
+    let win = Window {
+        kernel: [kernel; 2],
+        stride: [1, 1],
+        pad: [r; 2],
+    };
     for image in out.chunks_exact_mut(slots * c * hw) {
         for t in 1..slots {
             let (done, rest) = image.split_at_mut(t * c * hw);
@@ -72,22 +76,9 @@ pub fn pooled_concat(x: &Tensor<4>, kernel: usize, times: usize) -> Option<Tenso
                 .par_chunks_mut(hw)
                 .zip(src.par_chunks(hw))
                 .for_each(|(dst, src)| {
-                    let mut rows = vec![f32::NEG_INFINITY; hw];
-                    for (row_out, row) in rows.chunks_exact_mut(w).zip(src.chunks_exact(w)) {
-                        for (x, o) in row_out.iter_mut().enumerate() {
-                            let window = &row[x.saturating_sub(r)..(x + r + 1).min(w)];
-                            *o = window.iter().fold(f32::NEG_INFINITY, |m, &v| nan_max(v, m));
-                        }
-                    }
-                    for y in 0..h {
-                        let (lo, hi) = (y.saturating_sub(r), (y + r + 1).min(h));
-                        let out_row = &mut dst[y * w..][..w];
-                        out_row.copy_from_slice(&rows[lo * w..][..w]);
-                        for yy in lo + 1..hi {
-                            for (o, &v) in out_row.iter_mut().zip(&rows[yy * w..][..w]) {
-                                *o = nan_max(v, *o);
-                            }
-                        }
+                    let mut acc = vec![0f32; w];
+                    for (oy, row) in dst.chunks_exact_mut(w).enumerate() {
+                        pool_row(src, (h, w), win, Reduce::Max, None, oy, &mut acc, row);
                     }
                 });
         }
@@ -158,6 +149,56 @@ enum Reduce {
     Mean { count_include_pad: bool },
 }
 
+/// Output row `oy` of one `h x w` plane `src` into `dst`: the window's input rows combined into
+/// `acc` (a scratch row of `w`), then each output's columns of it. `act` is a `max(0, s x + t)`
+/// applied to the input first. The maximum propagates NaN, as PyTorch's does.
+#[allow(clippy::too_many_arguments)]
+fn pool_row(
+    src: &[f32],
+    (h, w): (usize, usize),
+    win: Window,
+    reduce: Reduce,
+    act: Option<(f32, f32)>,
+    oy: usize,
+    acc: &mut [f32],
+    dst: &mut [f32],
+) {
+    let nan_max = |a: f32, b: f32| if a.is_nan() || a > b { a } else { b };
+    let load = |value: f32| act.map_or(value, |(s, t)| (value * s + t).max(0.0));
+    let (y0, y1) = win.span(0, oy, h);
+    for (a, &value) in acc.iter_mut().zip(&src[y0 * w..][..w]) {
+        *a = load(value);
+    }
+    for y in y0 + 1..y1 {
+        let line = &src[y * w..][..w];
+        match reduce {
+            Reduce::Max => acc
+                .iter_mut()
+                .zip(line)
+                .for_each(|(a, &value)| *a = nan_max(load(value), *a)),
+            Reduce::Mean { .. } => acc
+                .iter_mut()
+                .zip(line)
+                .for_each(|(a, &value)| *a += load(value)),
+        }
+    }
+    for (ox, o) in dst.iter_mut().enumerate() {
+        let (x0, x1) = win.span(1, ox, w);
+        let cells = &acc[x0..x1];
+        *o = match reduce {
+            Reduce::Max => cells.iter().fold(f32::NEG_INFINITY, |m, &a| nan_max(a, m)),
+            Reduce::Mean { count_include_pad } => {
+                let count = if count_include_pad {
+                    win.kernel[0] * win.kernel[1]
+                } else {
+                    (y1 - y0) * (x1 - x0)
+                };
+                cells.iter().sum::<f32>() / count.max(1) as f32
+            }
+        };
+    }
+}
+
 /// Pools every plane of a `[n, c, h, w]` tensor of the CPU backend on its host buffer: each
 /// output row combines its window's input rows into one row, then that row's windows. Where
 /// `affine` is given, `max(0, scale * x + shift)` per channel is applied to the input first
@@ -180,7 +221,6 @@ fn pool_host(
     {
         return None;
     }
-    let nan_max = |a: f32, b: f32| if a.is_nan() || a > b { a } else { b };
     let mut out = vec![0f32; n * c * oh * ow];
     crate::conv::with_host_values(x, |v| {
         out.par_chunks_mut(ow)
@@ -192,42 +232,7 @@ fn pool_host(
                     let (plane, oy) = (row / oh, row % oh);
                     let src = &v[plane * h * w..][..h * w];
                     let act = affine.map(|(s, t)| (s[plane % c], t[plane % c]));
-                    let load = |value: f32| act.map_or(value, |(s, t)| (value * s + t).max(0.0));
-                    let (y0, y1) = win.span(0, oy, h);
-                    let first = &src[y0 * w..][..w];
-                    for (a, &value) in acc.iter_mut().zip(first) {
-                        *a = load(value);
-                    }
-                    for y in y0 + 1..y1 {
-                        let line = &src[y * w..][..w];
-                        match reduce {
-                            Reduce::Max => acc
-                                .iter_mut()
-                                .zip(line)
-                                .for_each(|(a, &value)| *a = nan_max(load(value), *a)),
-                            Reduce::Mean { .. } => acc
-                                .iter_mut()
-                                .zip(line)
-                                .for_each(|(a, &value)| *a += load(value)),
-                        }
-                    }
-                    for (ox, o) in dst.iter_mut().enumerate() {
-                        let (x0, x1) = win.span(1, ox, w);
-                        let cells = &acc[x0..x1];
-                        *o = match reduce {
-                            Reduce::Max => {
-                                cells.iter().fold(f32::NEG_INFINITY, |m, &a| nan_max(a, m))
-                            }
-                            Reduce::Mean { count_include_pad } => {
-                                let count = if count_include_pad {
-                                    win.kernel[0] * win.kernel[1]
-                                } else {
-                                    (y1 - y0) * (x1 - x0)
-                                };
-                                cells.iter().sum::<f32>() / count.max(1) as f32
-                            }
-                        };
-                    }
+                    pool_row(src, (h, w), win, reduce, act, oy, acc, dst);
                 },
             );
     })?;
@@ -250,13 +255,7 @@ pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
 /// `pool.forward(x)`, on the CPU backend's host buffer where the pool's settings allow (see
 /// [`pool_host`]: floor mode, symmetric padding).
 pub fn avg_pool(pool: &AvgPool2d, x: Tensor<4>) -> Tensor<4> {
-    let reduce = Reduce::Mean {
-        count_include_pad: pool.count_include_pad,
-    };
-    Window::of(pool.kernel_size, pool.stride, &pool.padding)
-        .filter(|_| !pool.ceil_mode)
-        .and_then(|win| pool_host(&x, win, reduce, None))
-        .unwrap_or_else(|| pool.forward(x))
+    avg_pool_after(pool, &x, None).unwrap_or_else(|| pool.forward(x))
 }
 
 /// `pool.forward(relu(scale * x + shift))` per channel on the CPU backend's host buffer (a
@@ -395,10 +394,10 @@ fn map_in_place<const D: usize>(
     fallback: impl FnOnce(Tensor<D>) -> Tensor<D>,
 ) -> Tensor<D> {
     use rayon::prelude::*;
-    let device = x.device();
-    if device != burn::tensor::Device::flex() || x.dtype() != burn::tensor::DType::F32 {
+    if !crate::conv::on_core(&x) {
         return fallback(x);
     }
+    let device = x.device();
     let shape = x.shape();
     let mut v = x
         .into_data()
@@ -463,6 +462,16 @@ pub(crate) fn multiversion<R>(body: impl FnOnce() -> R) -> R {
 mod tests {
     use super::*;
 
+    /// Asserts two tensors hold the same shape and exactly the same values.
+    fn assert_same(ours: Tensor<4>, burns: Tensor<4>) {
+        let (ours, burns) = (ours.into_data(), burns.into_data());
+        assert_eq!(ours.shape(), burns.shape());
+        assert_eq!(
+            ours.as_slice::<f32>().unwrap(),
+            burns.as_slice::<f32>().unwrap()
+        );
+    }
+
     #[test]
     fn pooled_concatenation_equals_burns_pools_and_cat() {
         use burn::nn::PaddingConfig2d;
@@ -476,13 +485,8 @@ mod tests {
         let y1 = pool.forward(x.clone());
         let y2 = pool.forward(y1.clone());
         let y3 = pool.forward(y2.clone());
-        let burns = Tensor::cat(vec![x.clone(), y1, y2, y3], 1).into_data();
-        let ours = pooled_concat(&x, 5, 3).unwrap().into_data();
-        assert_eq!(ours.shape(), burns.shape());
-        assert_eq!(
-            ours.as_slice::<f32>().unwrap(),
-            burns.as_slice::<f32>().unwrap()
-        );
+        let burns = Tensor::cat(vec![x.clone(), y1, y2, y3], 1);
+        assert_same(pooled_concat(&x, 5, 3).unwrap(), burns);
     }
 
     #[test]
@@ -558,35 +562,21 @@ mod tests {
         let device = burn::tensor::Device::flex();
         let x = Tensor::<4>::random([2, 3, 5, 7], Distribution::Normal(0.0, 1.0), &device);
         let y = Tensor::<4>::random([2, 3, 5, 7], Distribution::Normal(0.0, 1.0), &device);
-        let burns = burn::tensor::activation::relu(x.clone() + y.clone()).into_data();
+        let burns = burn::tensor::activation::relu(x.clone() + y.clone());
         // `y` shared (its clone alive) and not: the same values either way.
-        let shared = add_relu_inference(&x, y.clone()).into_data();
-        let ours = add_relu_inference(&x, y).into_data();
-        assert_eq!(
-            ours.as_slice::<f32>().unwrap(),
-            burns.as_slice::<f32>().unwrap()
-        );
-        assert_eq!(
-            shared.as_slice::<f32>().unwrap(),
-            burns.as_slice::<f32>().unwrap()
-        );
+        assert_same(add_relu_inference(&x, y.clone()), burns.clone());
+        assert_same(add_relu_inference(&x, y), burns);
     }
 
     #[test]
     fn upsampling_on_the_host_equals_burns_nearest() {
         let device = burn::tensor::Device::flex();
         let x = Tensor::<4>::random([2, 3, 5, 7], burn::tensor::Distribution::Default, &device);
-        let ours = upsample2(x.clone()).into_data();
         let burns = interpolate(
-            x,
+            x.clone(),
             InterpolateOptions::new(InterpolateMode::Nearest).with_output_size([10, 14]),
-        )
-        .into_data();
-        assert_eq!(ours.shape(), burns.shape());
-        assert_eq!(
-            ours.as_slice::<f32>().unwrap(),
-            burns.as_slice::<f32>().unwrap()
         );
+        assert_same(upsample2(x), burns);
     }
 
     #[test]

@@ -67,6 +67,11 @@ fn assert_close(got: &[f32], want: &[f32], what: impl Fn() -> String) {
     }
 }
 
+/// The largest absolute difference between two tensors of the same shape.
+fn max_abs_diff(a: Tensor<4>, b: Tensor<4>) -> f32 {
+    (a - b).abs().max().into_data().try_to_vec::<f32>().unwrap()[0]
+}
+
 fn isas() -> Vec<Isa> {
     [Isa::Avx512, Isa::Avx2, Isa::Portable]
         .into_iter()
@@ -231,12 +236,7 @@ fn the_tensor_entry_point_agrees_with_burn() {
     );
     let ours = conv2d(xt, &conv).unwrap();
     assert_eq!(ours.dims(), reference.dims());
-    let diff = (ours - reference)
-        .abs()
-        .max()
-        .into_data()
-        .try_to_vec::<f32>()
-        .unwrap()[0];
+    let diff = max_abs_diff(ours, reference);
     assert!(diff < 1e-4, "max abs diff {diff}");
 }
 
@@ -406,12 +406,7 @@ fn pooling_first_equals_pooling_the_output() {
         let first = first.unwrap().unwrap();
         let after = pool.forward(core.forward(x.clone()).unwrap());
         assert_eq!(first.dims(), [2, c_out, h / 2, w / 2]);
-        let diff = (first - after)
-            .abs()
-            .max()
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap()[0];
+        let diff = max_abs_diff(first, after);
         assert!(diff < 1e-5, "max abs diff {diff}");
     }
     // A 3x3 convolution does not commute with the pool.
