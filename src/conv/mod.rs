@@ -276,6 +276,46 @@ impl PackedConv {
         Some(weight)
     }
 
+    /// The convolutions `parts` as one, their output channels one after the other: the same
+    /// input, kernel, stride, padding, activation and kernel ISA, each with its direct weights.
+    /// Convolutions that read the same input then read (and pack) it once. `None` when the
+    /// parts do not agree.
+    pub fn stacked(parts: &[&PackedConv]) -> Option<PackedConv> {
+        let first = parts.first()?;
+        let same = |p: &&PackedConv| {
+            (p.isa, p.c_in, p.kernel, p.stride, p.pad, p.activation)
+                == (
+                    first.isa,
+                    first.c_in,
+                    first.kernel,
+                    first.stride,
+                    first.pad,
+                    first.activation,
+                )
+        };
+        if !parts.iter().all(same) {
+            return None;
+        }
+        let mut weight = Vec::new();
+        let mut bias = Vec::new();
+        for p in parts {
+            weight.extend(p.direct_weights()?);
+            bias.extend_from_slice(&p.bias[..p.c_out]);
+        }
+        let [kh, kw] = first.kernel;
+        let shape = [bias.len(), first.c_in, kh, kw];
+        Self::new(
+            &weight,
+            shape,
+            Some(&bias),
+            first.stride,
+            first.pad,
+            first.activation,
+            first.isa,
+        )
+        .ok()
+    }
+
     /// Whether a call over an `h x w` map takes the Winograd form.
     fn takes_winograd(&self, h: usize, w: usize) -> bool {
         let (th, tw) = winograd::tiles(h, w);
@@ -940,26 +980,36 @@ pub fn share_weight<S: PackedSource>(
     owner: Option<&std::sync::Arc<S>>,
     index: usize,
 ) {
+    share_weight_rows(conv, owner, index, 0);
+}
+
+/// [`share_weight`] from the output channels `first..` of the packed copy: for a convolution
+/// packed together with others ([`PackedConv::stacked`]).
+pub fn share_weight_rows<S: PackedSource>(
+    conv: &mut burn::nn::conv::Conv2d,
+    owner: Option<&std::sync::Arc<S>>,
+    index: usize,
+    first: usize,
+) {
     let Some(owner) = owner else {
         return;
     };
     let packed = owner.packed(index);
     let dims = conv.weight.lazy_shape().dims::<4>();
-    let packed_dims = [
-        packed.c_out,
-        packed.c_in,
-        packed.kernel[0],
-        packed.kernel[1],
-    ];
-    if packed.weights.is_empty() || dims != packed_dims {
+    let fits = dims[1..] == [packed.c_in, packed.kernel[0], packed.kernel[1]]
+        && first + dims[0] <= packed.c_out;
+    if packed.weights.is_empty() || !fits {
         return;
     }
     let owner = std::sync::Arc::clone(owner);
     let rebuild = move |device: &Device, require_grad: bool| {
-        let weight = owner
+        let mut weight = owner
             .packed(index)
             .direct_weights()
             .expect("the direct form is kept (checked when shared)");
+        let k = dims[1] * dims[2] * dims[3];
+        weight.truncate((first + dims[0]) * k);
+        weight.drain(..first * k);
         let t = Tensor::<4>::from_data(TensorData::new(weight, dims), device);
         if require_grad { t.require_grad() } else { t }
     };

@@ -354,6 +354,70 @@ fn a_shared_weight_is_rebuilt_exactly_from_the_packed_copy() {
 }
 
 #[test]
+fn stacked_convolutions_are_their_outputs_one_after_the_other() {
+    let mut rng = Rng::new(11);
+    let (c_in, h, w) = (7, 9, 10);
+    let x = random(&mut rng, 2 * c_in * h * w, 1.0);
+    for isa in isas() {
+        // 5 and 13 output channels: the first part's last weight panel is partial.
+        let parts: Vec<PackedConv> = [5, 13]
+            .iter()
+            .map(|&c_out| {
+                let wt = random(&mut rng, c_out * c_in * 9, 0.5);
+                let b = random(&mut rng, c_out, 1.0);
+                PackedConv::new(
+                    &wt,
+                    [c_out, c_in, 3, 3],
+                    Some(&b),
+                    2,
+                    1,
+                    Activation::Silu,
+                    isa,
+                )
+                .unwrap()
+            })
+            .collect();
+        let stacked = PackedConv::stacked(&[&parts[0], &parts[1]]).unwrap();
+        assert_eq!(stacked.c_out(), 18);
+        let (got, oh, ow) = stacked.forward(&x, 2, h, w).unwrap();
+        let (a, _, _) = parts[0].forward(&x, 2, h, w).unwrap();
+        let (b, _, _) = parts[1].forward(&x, 2, h, w).unwrap();
+        let plane = oh * ow;
+        let want: Vec<f32> = (0..2)
+            .flat_map(|i| {
+                let a = &a[i * 5 * plane..][..5 * plane];
+                let b = &b[i * 13 * plane..][..13 * plane];
+                a.iter().chain(b).copied()
+            })
+            .collect();
+        // The same arithmetic in the same order: equal, not close.
+        assert_eq!(got, want, "{isa:?}");
+        // The rows of the stack give each part's weights back.
+        let mut conv = burn::nn::conv::Conv2dConfig::new([c_in, 13], [3, 3]).init(&Device::flex());
+        share_weight_rows(&mut conv, Some(&std::sync::Arc::new(stacked)), 0, 5);
+        assert!(!conv.weight.is_initialized());
+        let rebuilt = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(Some(rebuilt), parts[1].direct_weights(), "{isa:?}");
+    }
+    // Parts that do not read the same way are refused.
+    let one = |k: usize, stride: usize| {
+        PackedConv::new(
+            &vec![0.5; 4 * 3 * k * k],
+            [4, 3, k, k],
+            None,
+            stride,
+            k / 2,
+            Activation::Silu,
+            Isa::Portable,
+        )
+        .unwrap()
+    };
+    assert!(PackedConv::stacked(&[&one(3, 1), &one(1, 1)]).is_none());
+    assert!(PackedConv::stacked(&[&one(3, 1), &one(3, 2)]).is_none());
+    assert!(PackedConv::stacked(&[]).is_none());
+}
+
+#[test]
 fn both_forms_take_winograd_on_large_maps_only() {
     let w = vec![0.25f32; 4 * 3 * 9];
     let conv = PackedConv::new(

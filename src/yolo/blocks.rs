@@ -3,6 +3,7 @@
 
 use crate::conv::{
     Activation, PackedConv, Winograd, batch_norm_scale_shift, conv2d, on_core, share_weight,
+    share_weight_rows,
 };
 use crate::ops::silu_inference;
 use burn::config::Config;
@@ -187,6 +188,7 @@ impl C3Config {
             cv1: ConvConfig::new(self.c_in, hidden).init(device),
             cv2: ConvConfig::new(self.c_in, hidden).init(device),
             cv3: ConvConfig::new(2 * hidden, self.c_out).init(device),
+            pair: None,
             m: (0..self.repeats)
                 .map(|_| {
                     BottleneckConfig::new(hidden, hidden)
@@ -209,24 +211,88 @@ pub struct C3 {
     pub cv3: Conv,
     /// The bottlenecks.
     pub m: Vec<Bottleneck>,
+    /// `cv1` and `cv2` packed as one convolution for the CPU core (their output channels in
+    /// that order: what `cv3` reads), made by [`C3::fuse`].
+    #[module(skip)]
+    pub pair: Option<Arc<PackedConv>>,
 }
 
 impl C3 {
     /// Folds every norm of the block.
     pub fn fuse(self) -> Self {
+        let (mut cv1, mut cv2) = (self.cv1.fuse(), self.cv2.fuse());
+        let pair = match (cv1.core.as_deref(), cv2.core.as_deref()) {
+            (Some(a), Some(b)) if a.c_out() == b.c_out() => {
+                PackedConv::stacked(&[a, b]).map(Arc::new)
+            }
+            _ => None,
+        };
+        if let Some(p) = &pair {
+            // The pair serves the core: cv1's and cv2's own packed copies go, and their burn
+            // weights are rebuilt from the pair's rows when read.
+            let hidden = p.c_out() / 2;
+            share_weight_rows(&mut cv1.conv, Some(p), 0, 0);
+            share_weight_rows(&mut cv2.conv, Some(p), 0, hidden);
+            (cv1.core, cv2.core) = (None, None);
+        }
         C3 {
-            cv1: self.cv1.fuse(),
-            cv2: self.cv2.fuse(),
+            cv1,
+            cv2,
             cv3: self.cv3.fuse(),
             m: self.m.into_iter().map(Bottleneck::fuse).collect(),
+            pair,
         }
     }
 
     /// `cv3(cat(m(cv1(x)), cv2(x)))`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if on_core(&x)
+            && let Some(y) = self.forward_in_place(&x)
+        {
+            return y;
+        }
         let bypass = self.cv2.forward(x.clone());
         let main = self.m.iter().fold(self.cv1.forward(x), |y, b| b.forward(y));
         self.cv3.forward(Tensor::cat(vec![main, bypass], 1))
+    }
+}
+
+impl C3 {
+    /// The block on the CPU core with its activations in one buffer: cv1 and cv2 read the
+    /// input once, as one convolution whose output is the concatenation cv3 reads, and each
+    /// bottleneck writes its result back over cv1's channels (NCHW keeps an image's leading
+    /// channels contiguous), so nothing is concatenated. `None` when a convolution is not
+    /// packed.
+    fn forward_in_place(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
+        let pair = self.pair.as_deref()?;
+        let cv3 = self.cv3.core.as_deref()?;
+        let m: Vec<(&PackedConv, &PackedConv, bool)> = self
+            .m
+            .iter()
+            .map(|b| Some((b.cv1.core.as_deref()?, b.cv2.core.as_deref()?, b.add)))
+            .collect::<Option<_>>()?;
+        let [n, _, h, w] = x.dims();
+        let (mut both, h, w) =
+            crate::conv::with_host_values(x, |v| pair.forward(v, n, h, w)).and_then(|r| r.ok())?;
+        let hidden = pair.c_out() / 2;
+        for image in both.chunks_exact_mut(2 * hidden * h * w) {
+            let main = &mut image[..hidden * h * w];
+            for (c1, c2, add) in &m {
+                // Fresh buffers, not zeroed ones: the core writes every value.
+                let (mid, _, _) = c1.forward(main, 1, h, w).ok()?;
+                if *add {
+                    let (y, _, _) = c2.forward(&mid, 1, h, w).ok()?;
+                    crate::ops::add_in_place(main, &y);
+                } else {
+                    c2.forward_image(&mid, h, w, main).ok()?;
+                }
+            }
+        }
+        let (out, oh, ow) = cv3.forward(&both, n, h, w).ok()?;
+        Some(Tensor::from_data(
+            burn::tensor::TensorData::new(out, [n, cv3.c_out(), oh, ow]),
+            &x.device(),
+        ))
     }
 }
 
@@ -294,5 +360,36 @@ impl Sppf {
         let y2 = self.pool.forward(y1.clone());
         let y3 = self.pool.forward(y2.clone());
         self.cv2.forward(Tensor::cat(vec![x, y1, y2, y3], 1))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// C3's in-place form on the CPU core against the checkpoint form on burn's operations,
+    /// with and without the residuals, on a map Winograd takes and one it does not.
+    #[test]
+    fn c3_in_place_matches_burn_operations() {
+        let device = Device::flex();
+        for (shortcut, [h, w]) in [(true, [13, 11]), (false, [13, 11]), (true, [24, 20])] {
+            let block = C3Config::new(24, 40)
+                .with_repeats(2)
+                .with_shortcut(shortcut)
+                .init(&device);
+            let x = Tensor::<4>::random([2, 24, h, w], Distribution::Uniform(-2.0, 2.0), &device);
+            let want = block.forward(x.clone());
+            let reference_cv2 = block.cv2.clone().fuse().conv.weight.val();
+            let fused = block.fuse();
+            assert!(fused.pair.is_some() && fused.cv1.core.is_none() && fused.cv2.core.is_none());
+            let got = fused.forward(x);
+            let diff: f32 = (got - want).abs().max().into_scalar();
+            assert!(diff < 1e-4, "shortcut {shortcut}, {h}x{w}: off by {diff}");
+            // cv2's burn weight is rebuilt, exactly, from its rows of the pair.
+            assert!(!fused.cv2.conv.weight.is_initialized());
+            let rebuilt = fused.cv2.conv.weight.val();
+            assert_eq!(rebuilt.into_data(), reference_cv2.into_data());
+        }
     }
 }

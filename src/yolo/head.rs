@@ -88,12 +88,92 @@ impl Detect {
     /// Decodes raw maps into `[B, rows, nc + 5]` rows of `(cx, cy, w, h, obj, classes...)` in
     /// input pixels, ordered level, anchor, row, column: the inference output of ultralytics.
     pub fn decode(&self, raw: [Tensor<4>; 3]) -> Tensor<3> {
+        if raw.iter().all(on_core)
+            && let Some(rows) = self.decode_host(&raw)
+        {
+            return rows;
+        }
         let levels = raw
             .into_iter()
             .enumerate()
             .map(|(i, x)| self.decode_level(i, x))
             .collect();
         Tensor::cat(levels, 1)
+    }
+
+    /// [`Self::decode`] in one pass on the host buffers of the CPU backend, the same arithmetic
+    /// in the same order: burn's permute, slices and concatenations copied the maps about seven
+    /// times (6.5 ms of a yolov5s@640 forward, against 0.5 now). `None` where a map does not
+    /// have the head's shape or its values are not contiguous.
+    fn decode_host(&self, raw: &[Tensor<4>; 3]) -> Option<Tensor<3>> {
+        use rayon::prelude::*;
+        /// Pixels a task decodes: its `no` rows of the transposed output stay in the L1 cache.
+        const BLOCK: usize = 64;
+        let (no, na) = (self.num_classes + 5, NUM_ANCHORS);
+        let b = raw[0].dims()[0];
+        let anchors = self.anchors.val().into_data().try_into_vec::<f32>().ok()?;
+        let mut rows = 0;
+        for x in raw {
+            let [bx, c, ny, nx] = x.dims();
+            if bx != b || c != na * no {
+                return None;
+            }
+            rows += na * ny * nx;
+        }
+        // Not zeroed: every value is written below (a zeroing pass was 0.5 ms at 640).
+        let mut out = Vec::<f32>::with_capacity(b * rows * no);
+        let dst = &mut out.spare_capacity_mut()[..b * rows * no];
+        let mut first = 0;
+        for (level, x) in raw.iter().enumerate() {
+            let [_, _, ny, nx] = x.dims();
+            let hw = ny * nx;
+            let stride = STRIDES[level] as f32;
+            crate::conv::with_host_values(x, |v| {
+                // Per image and anchor, `hw` rows of `no` values, in blocks of pixels.
+                let regions = dst
+                    .chunks_exact_mut(rows * no)
+                    .flat_map(|image| image[first * no..][..na * hw * no].chunks_exact_mut(hw * no))
+                    .enumerate();
+                let blocks = regions.flat_map(|(i, region)| {
+                    region
+                        .chunks_mut(BLOCK * no)
+                        .enumerate()
+                        .map(move |(j, block)| (i, j * BLOCK, block))
+                });
+                let blocks: Vec<_> = blocks.collect();
+                blocks.into_par_iter().for_each(|(i, p0, block)| {
+                    let (image, a) = (i / na, i % na);
+                    let maps = &v[(image * na + a) * no * hw..][..no * hw];
+                    let anchor = &anchors[(level * na + a) * 2..][..2];
+                    let len = block.len() / no;
+                    let mut s = [0f32; BLOCK];
+                    for j in 0..no {
+                        let s = &mut s[..len];
+                        s.copy_from_slice(&maps[j * hw + p0..][..len]);
+                        crate::ops::sigmoid_in_place(s);
+                        for (q, &s) in s.iter().enumerate() {
+                            let p = p0 + q;
+                            // As the burn path: `(2 s + grid) * stride`, the grid holding
+                            // the -0.5; `(2 s)^2 * (anchor * stride)`.
+                            block[q * no + j].write(match j {
+                                0 => (s * 2.0 + ((p % nx) as f32 - 0.5)) * stride,
+                                1 => (s * 2.0 + ((p / nx) as f32 - 0.5)) * stride,
+                                2 | 3 => (s * 2.0) * (s * 2.0) * (anchor[j - 2] * stride),
+                                _ => s,
+                            });
+                        }
+                    }
+                });
+            })?;
+            first += na * hw;
+        }
+        // SAFETY: the levels' regions tile each image's rows, and every block of a region had
+        // its `no` values written for each of its pixels.
+        unsafe { out.set_len(b * rows * no) };
+        Some(Tensor::from_data(
+            TensorData::new(out, [b, rows, no]),
+            &raw[0].device(),
+        ))
     }
 
     fn decode_level(&self, level: usize, x: Tensor<4>) -> Tensor<3> {
@@ -133,5 +213,44 @@ impl Detect {
         let wh2 = wh.mul_scalar(2.0);
         let wh = wh2.clone() * wh2 * anchor_grid;
         Tensor::cat(vec![xy, wh, rest], 4).reshape([b, na * ny * nx, no])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// The host decode against burn's operations: the same arithmetic, so the same values,
+    /// over two images, odd map sizes and a class count that is not 80.
+    #[test]
+    fn the_host_decode_equals_burn_operations() {
+        let device = Device::flex();
+        let cfg = Yolov5Config::new().with_num_classes(3);
+        let head = Detect::init(&cfg, [8, 16, 32], &device);
+        let c = NUM_ANCHORS * cfg.outputs_per_anchor();
+        let raw = [[9, 13], [5, 7], [3, 4]].map(|[h, w]| {
+            Tensor::<4>::random([2, c, h, w], Distribution::Uniform(-4.0, 4.0), &device)
+        });
+        let want: Vec<Tensor<3>> = raw
+            .iter()
+            .enumerate()
+            .map(|(i, x)| head.decode_level(i, x.clone()))
+            .collect();
+        let want = Tensor::cat(want, 1);
+        let got = head.decode_host(&raw).expect("maps of the head's shape");
+        assert_eq!(got.dims(), [2, 3 * (9 * 13 + 5 * 7 + 3 * 4), 8]);
+        let (got, want) = (
+            got.into_data().try_into_vec::<f32>().unwrap(),
+            want.into_data().try_into_vec::<f32>().unwrap(),
+        );
+        assert_eq!(got, want);
+        // A map of the wrong channel count is left to burn's path.
+        let odd = [
+            raw[0].clone(),
+            raw[1].clone(),
+            raw[2].clone().slice([0..2, 0..c - 1]),
+        ];
+        assert!(head.decode_host(&odd).is_none());
     }
 }

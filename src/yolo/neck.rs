@@ -6,7 +6,7 @@ use burn::tensor::{Device, Tensor};
 use super::backbone::BackboneFeatures;
 use super::blocks::{C3, C3Config, Conv, ConvConfig};
 use super::config::Yolov5Config;
-use crate::ops::upsample2;
+use crate::ops::upsample2_cat;
 
 /// Top-down then bottom-up fusion of the backbone's three maps.
 #[derive(Module, Debug)]
@@ -74,13 +74,9 @@ impl Neck {
     /// Returns the P3, P4 and P5 maps (strides 8, 16, 32).
     pub fn forward(&self, f: BackboneFeatures) -> [Tensor<4>; 3] {
         let l5 = self.lateral5.forward(f.c5);
-        let x = self
-            .top_down4
-            .forward(Tensor::cat(vec![upsample2(l5.clone()), f.c4], 1));
+        let x = self.top_down4.forward(upsample2_cat(l5.clone(), f.c4));
         let l4 = self.lateral4.forward(x);
-        let p3 = self
-            .top_down3
-            .forward(Tensor::cat(vec![upsample2(l4.clone()), f.c3], 1));
+        let p3 = self.top_down3.forward(upsample2_cat(l4.clone(), f.c3));
         let p4 = self
             .bottom_up4
             .forward(Tensor::cat(vec![self.down3.forward(p3.clone()), l4], 1));
