@@ -26,10 +26,12 @@ pub enum Start<'a> {
     Accumulate,
 }
 
-/// Computes one tile. `a` holds `kc * MR` packed weights, `b` `kc` rows of `NR` pixels,
-/// `ldb` apart (`NR` when packed; a 1x1 convolution's input plane size when read in place), `c`
-/// the tile's top-left output with rows `ldc` apart; all MR x NR outputs are written, after
-/// `act` (in registers on AVX-512; over the stored tile elsewhere).
+/// Computes one tile, or its first `cols` columns (rounded up to whole vectors: a last,
+/// partial panel of pixels or Winograd tiles costs only the vectors it fills). `a` holds
+/// `kc * MR` packed weights, `b` `kc` rows of `NR` pixels, `ldb` apart (`NR` when packed; a 1x1
+/// convolution's input plane size when read in place), `c` the tile's top-left output with rows
+/// `ldc` apart; the MR x (those columns) outputs are written, after `act` (in registers on
+/// AVX-512; over the stored tile elsewhere), and the columns past them left as they were.
 ///
 /// # Safety
 /// `c` must be valid for reads and writes of `MR` rows of `NR` floats, `ldc` apart, `a` and
@@ -40,28 +42,46 @@ pub unsafe fn run(
     kc: usize,
     a: &[f32],
     (b, ldb): (&[f32], usize),
-    c: *mut f32,
-    ldc: usize,
+    (c, ldc): (*mut f32, usize),
+    cols: usize,
     start: Start,
     act: Activation,
 ) {
     let (mr, nr) = tile(isa);
     assert!(a.len() >= kc * mr && ldb >= nr && (kc == 0 || b.len() >= (kc - 1) * ldb + nr));
+    assert!(cols > 0 && cols <= nr);
     if let Start::Bias(bias) = start {
         debug_assert!(bias.len() >= mr);
     }
+    #[cfg(target_arch = "x86_64")]
+    let (ap, bp) = (a.as_ptr(), b.as_ptr());
     // SAFETY: the caller's contract, forwarded.
     unsafe {
-        match isa {
+        let done = match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => return avx512(kc, a.as_ptr(), b.as_ptr(), ldb, c, ldc, start, act),
+            Isa::Avx512 => {
+                // The activation is applied in registers.
+                let _ = match cols.div_ceil(16) {
+                    1 => avx512::<1>(kc, ap, bp, ldb, c, ldc, start, act),
+                    2 => avx512::<2>(kc, ap, bp, ldb, c, ldc, start, act),
+                    _ => avx512::<3>(kc, ap, bp, ldb, c, ldc, start, act),
+                };
+                return;
+            }
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => avx2(kc, a.as_ptr(), b.as_ptr(), ldb, c, ldc, start, act),
-            _ => portable(kc, a, (b, ldb), c, ldc, start),
-        }
+            Isa::Avx2 => match cols.div_ceil(8) {
+                1 => avx2::<1>(kc, ap, bp, ldb, c, ldc, start, act) * 8,
+                2 => avx2::<2>(kc, ap, bp, ldb, c, ldc, start, act) * 8,
+                _ => avx2::<3>(kc, ap, bp, ldb, c, ldc, start, act) * 8,
+            },
+            _ => {
+                portable(kc, a, (b, ldb), c, ldc, start);
+                nr
+            }
+        };
         if act != Activation::Identity {
             for r in 0..mr {
-                act.apply(std::slice::from_raw_parts_mut(c.add(r * ldc), nr));
+                act.apply(std::slice::from_raw_parts_mut(c.add(r * ldc), done));
             }
         }
     }
@@ -114,15 +134,15 @@ pub(super) fn act512(act: Activation, x: std::arch::x86_64::__m512) -> std::arch
     }
 }
 
-/// One micro-kernel per instruction set from one body: `MR` rows of 3 vectors of `L` lanes in
-/// registers, a broadcast of each weight against 3 loads of pixels per reduction step, the
-/// epilogue applied on the way out.
+/// One micro-kernel per instruction set from one body: `MR` rows of `NV` (1 to 3) vectors of `L`
+/// lanes in registers, a broadcast of each weight against `NV` loads of pixels per reduction
+/// step, the epilogue applied on the way out; returns `NV`.
 macro_rules! vector_kernel {
     ($(#[$attr:meta])* $name:ident, $mr:literal, $lanes:literal, $zero:ident, $set1:ident,
      $load:ident, $store:ident, $fma:ident, $epilogue:ident) => {
         $(#[$attr])*
         #[allow(clippy::too_many_arguments)]
-        unsafe fn $name(
+        unsafe fn $name<const NV: usize>(
             kc: usize,
             a: *const f32,
             b: *const f32,
@@ -131,10 +151,9 @@ macro_rules! vector_kernel {
             ldc: usize,
             start: Start,
             act: Activation,
-        ) {
+        ) -> usize {
             use std::arch::x86_64::*;
             const MR: usize = $mr;
-            const NV: usize = 3;
             const L: usize = $lanes;
             // SAFETY: bounds are the caller's contract (see `run`).
             unsafe {
@@ -155,7 +174,10 @@ macro_rules! vector_kernel {
                 }
                 let (mut a, mut b) = (a, b);
                 for _ in 0..kc {
-                    let bv = [$load(b), $load(b.add(L)), $load(b.add(2 * L))];
+                    let mut bv = [$zero(); NV];
+                    for (v, x) in bv.iter_mut().enumerate() {
+                        *x = $load(b.add(v * L));
+                    }
                     for (r, row) in acc.iter_mut().enumerate() {
                         let av = $set1(*a.add(r));
                         for (x, bv) in row.iter_mut().zip(bv) {
@@ -171,6 +193,7 @@ macro_rules! vector_kernel {
                     }
                 }
             }
+            NV
         }
     };
 }

@@ -561,9 +561,11 @@ impl PackedConv {
             let (pn, grp) = (task / groups, task % groups);
             let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
             let t0 = pn * nr;
+            // A last, partial panel's GEMMs run only the vectors its tiles fill.
+            let tiles = nr.min(n_tiles - t0);
             let mut runs = [winograd::Run::default(); 64];
             let mut n_runs = 0;
-            for run in winograd::runs(tw, t0, nr.min(n_tiles - t0)) {
+            for run in winograd::runs(tw, t0, tiles) {
                 runs[n_runs] = run;
                 n_runs += 1;
             }
@@ -604,8 +606,8 @@ impl PackedConv {
                                 kc,
                                 a,
                                 (b, nr),
-                                c,
-                                nr,
+                                (c, nr),
+                                tiles,
                                 start,
                                 Activation::Identity,
                             );
@@ -688,7 +690,7 @@ impl PackedConv {
         // SAFETY: the caller's contract; the ISA was checked at construction.
         unsafe {
             if rows == mr && cols == nr {
-                kernel::run(self.isa, kc, a, b, c, ldc, start, act);
+                kernel::run(self.isa, kc, a, b, (c, ldc), nr, start, act);
                 return;
             }
             let mut local = [0f32; 8 * 48];
@@ -701,7 +703,16 @@ impl PackedConv {
                     );
                 }
             }
-            kernel::run(self.isa, kc, a, b, local.as_mut_ptr(), nr, start, act);
+            kernel::run(
+                self.isa,
+                kc,
+                a,
+                b,
+                (local.as_mut_ptr(), nr),
+                cols,
+                start,
+                act,
+            );
             for r in 0..rows {
                 std::ptr::copy_nonoverlapping(local.as_ptr().add(r * nr), c.add(r * ldc), cols);
             }

@@ -354,6 +354,67 @@ fn a_shared_weight_is_rebuilt_exactly_from_the_packed_copy() {
 }
 
 #[test]
+fn a_narrow_tile_computes_its_vectors_and_leaves_the_rest() {
+    let mut rng = Rng::new(5);
+    for isa in isas() {
+        let (mr, nr) = kernel::tile(isa);
+        let kc = 13;
+        let a = random(&mut rng, kc * mr, 1.0);
+        let b = random(&mut rng, kc * nr, 1.0);
+        let bias = random(&mut rng, mr, 1.0);
+        let full = {
+            let mut c = vec![0f32; mr * nr];
+            // SAFETY: c holds the whole tile; the ISA is supported (filtered above).
+            unsafe {
+                kernel::run(
+                    isa,
+                    kc,
+                    &a,
+                    (&b, nr),
+                    (c.as_mut_ptr(), nr),
+                    nr,
+                    kernel::Start::Bias(&bias),
+                    Activation::Silu,
+                )
+            };
+            c
+        };
+        for cols in [1, 5, 16, 17, 33, nr].into_iter().filter(|&c| c <= nr) {
+            let mut c = vec![f32::NAN; mr * nr];
+            // SAFETY: as above.
+            unsafe {
+                kernel::run(
+                    isa,
+                    kc,
+                    &a,
+                    (&b, nr),
+                    (c.as_mut_ptr(), nr),
+                    cols,
+                    kernel::Start::Bias(&bias),
+                    Activation::Silu,
+                )
+            };
+            for (r, (got, want)) in c.chunks_exact(nr).zip(full.chunks_exact(nr)).enumerate() {
+                assert_eq!(&got[..cols], &want[..cols], "{isa:?} cols {cols} row {r}");
+                // Whole vectors are computed; past the last one nothing is touched.
+                let vector = if isa == Isa::Avx512 {
+                    16
+                } else if isa == Isa::Avx2 {
+                    8
+                } else {
+                    nr
+                };
+                let end = cols.div_ceil(vector) * vector;
+                assert!(
+                    got[end.min(nr)..].iter().all(|v| v.is_nan()),
+                    "{isa:?} cols {cols}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
 fn stacked_convolutions_are_their_outputs_one_after_the_other() {
     let mut rng = Rng::new(11);
     let (c_in, h, w) = (7, 9, 10);
