@@ -439,9 +439,15 @@ impl PackedConv {
         // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
         // tasks a thread on small maps, groups of output channels (each group packs its
         // pixels again, but the weights, the larger stream there, are read once per block).
-        let want = 2 * rayon::current_num_threads();
+        let threads = rayon::current_num_threads();
+        let want = 2 * threads;
         let panels = pixels.div_ceil(nr);
-        let per_block = panels.div_ceil(panels.div_ceil(PANELS_PER_BLOCK)).max(1);
+        // Few blocks (small maps): as many per thread, or one thread waits on the last.
+        let mut n_blocks = panels.div_ceil(PANELS_PER_BLOCK);
+        if n_blocks < 8 * threads {
+            n_blocks = n_blocks.next_multiple_of(threads).min(panels);
+        }
+        let per_block = panels.div_ceil(n_blocks).max(1);
         let block = per_block * nr;
         let blocks = pixels.div_ceil(block);
         let co_panels = self.c_out.div_ceil(mr);
@@ -459,7 +465,9 @@ impl PackedConv {
             && per_group <= IN_PLACE_PANELS;
         let out_ptr = OutPtr(out);
         (0..blocks * groups).into_par_iter().for_each(|task| {
-            let (blk, grp) = (task / groups, task % groups);
+            // Blocks vary fastest: each thread's half of the tasks holds every block, the
+            // short last one included, once per group.
+            let (blk, grp) = (task % blocks, task / blocks);
             let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
             let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
             PANELS.with_borrow_mut(|buf| {
