@@ -21,6 +21,8 @@ sys.stderr.write(out.stderr)
 rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
 print(out.stdout.strip(), "process_peak_mib=%.0f" % rss, "rc=%d" % out.returncode)' "$@"
 }
+# The sgemm rate at the start and the end: the table's fraction of the peak uses their mean.
+"$py" tools/sgemm_peak.py "$threads"
 for r in $(seq "$rounds"); do
   peak "$bin" --model yolov5s --size 640x640 --device flex --runs "$runs"
   peak "$py" "$peers/ort_bench.py" "$peers/yolov5s-640.onnx" 3 640 640 --runs "$runs" --threads "$threads"
@@ -39,3 +41,4 @@ peak "$bin" --model discriminator --size 256x256 --device ndarray --runs "$runs"
 peak "$bin" --model generator --size 512x384 --device ndarray --runs 3
 peak "$bin" --model yolov5s --size 320x320 --device wgpu --runs 3
 peak "$bin" --model yolov5s --size 320x320 --device wgpu --runs 3 --precision f16
+"$py" tools/sgemm_peak.py "$threads"

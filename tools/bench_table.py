@@ -2,20 +2,26 @@
 """BENCHMARKS.md's table from the log of tools/bench.sh (standard library only).
 
 Rows: model x backend x size -> median ms (the median of the alternating invocations'
-medians), GFLOP/s, fraction of the sgemm peak (305 GFLOP/s measured on this machine),
-ratio to ONNX Runtime measured in the same session, peak memory of the process."""
+medians), GFLOP/s, fraction of the sgemm peak (the mean of the `sgemm_peak_gflops` lines
+tools/sgemm_peak.py logged in the same session; 305 GFLOP/s, this machine's usual figure, for
+a log without them), ratio to ONNX Runtime measured in the same session, peak memory of the
+process."""
 import re
 import statistics
 import sys
 from collections import defaultdict
 
 SGEMM_PEAK = 305.0
+peaks = []
 ORT_MODEL = {"yolov5s-640.onnx": ("yolov5s", "640x640"),
              "dehaze-generator-zero-weights.onnx": ("generator", "512x384")}
 
 ours, ort = defaultdict(list), defaultdict(list)
 for line in open(sys.argv[1]):
     kv = dict(re.findall(r"(\w+)=([^\s]+)", line))
+    if "sgemm_peak_gflops" in kv:
+        peaks.append(float(kv["sgemm_peak_gflops"]))
+        continue
     if "median_ms" not in kv:
         continue
     if line.startswith("ort "):
@@ -29,6 +35,9 @@ for line in open(sys.argv[1]):
         ours[(kv["model"], kv["size"], backend)].append(
             (float(kv["median_ms"]), float(kv["gflops"]), float(kv["gflop"]), float(kv["process_peak_mib"]), int(kv["runs"])))
 
+if peaks:
+    SGEMM_PEAK = statistics.mean(peaks)
+    print(f"sgemm peak this session: {SGEMM_PEAK:.0f} GFLOP/s (mean of {len(peaks)}: " + ", ".join(f"{p:.0f}" for p in peaks) + ")\n")
 print("| model | backend | size | median ms | GFLOP/s | of sgemm peak | vs ONNX Runtime | peak memory (MiB) | invocations x runs |")
 print("|---|---|---|---|---|---|---|---|---|")
 for (model, size) in sorted({(m, s) for (m, s, _) in ours} | set(ort)):
