@@ -362,26 +362,10 @@ fn a_narrow_tile_computes_its_vectors_and_leaves_the_rest() {
         let a = random(&mut rng, kc * mr, 1.0);
         let b = random(&mut rng, kc * nr, 1.0);
         let bias = random(&mut rng, mr, 1.0);
-        let full = {
-            let mut c = vec![0f32; mr * nr];
-            // SAFETY: c holds the whole tile; the ISA is supported (filtered above).
-            unsafe {
-                kernel::run(
-                    isa,
-                    kc,
-                    &a,
-                    (&b, nr),
-                    (c.as_mut_ptr(), nr),
-                    nr,
-                    kernel::Start::Bias(&bias),
-                    Activation::Silu,
-                )
-            };
-            c
-        };
-        for cols in [1, 5, 16, 17, 33, nr].into_iter().filter(|&c| c <= nr) {
+        // The tile's first `cols` columns over a buffer of NaN (what the kernel leaves shows).
+        let tile = |cols: usize| {
             let mut c = vec![f32::NAN; mr * nr];
-            // SAFETY: as above.
+            // SAFETY: c holds the whole tile; the ISA is supported (filtered above).
             unsafe {
                 kernel::run(
                     isa,
@@ -394,6 +378,11 @@ fn a_narrow_tile_computes_its_vectors_and_leaves_the_rest() {
                     Activation::Silu,
                 )
             };
+            c
+        };
+        let full = tile(nr);
+        for cols in [1, 5, 16, 17, 33, nr].into_iter().filter(|&c| c <= nr) {
+            let c = tile(cols);
             for (r, (got, want)) in c.chunks_exact(nr).zip(full.chunks_exact(nr)).enumerate() {
                 assert_eq!(&got[..cols], &want[..cols], "{isa:?} cols {cols} row {r}");
                 // Whole vectors are computed; past the last one nothing is touched.
