@@ -218,8 +218,12 @@ pub struct C3 {
 }
 
 impl C3 {
-    /// Folds every norm of the block.
+    /// Folds every norm of the block (a no-op on a block already fused).
     pub fn fuse(self) -> Self {
+        if self.pair.is_some() {
+            // cv1's and cv2's own packed copies were given up for the pair.
+            return self;
+        }
         let (mut cv1, mut cv2) = (self.cv1.fuse(), self.cv2.fuse());
         let pair = match (cv1.core.as_deref(), cv2.core.as_deref()) {
             (Some(a), Some(b)) if a.c_out() == b.c_out() => {
@@ -381,7 +385,8 @@ mod tests {
             let x = Tensor::<4>::random([2, 24, h, w], Distribution::Uniform(-2.0, 2.0), &device);
             let want = block.forward(x.clone());
             let reference_cv2 = block.cv2.clone().fuse().conv.weight.val();
-            let fused = block.fuse();
+            // Fusing twice keeps the pair.
+            let fused = block.fuse().fuse();
             assert!(fused.pair.is_some() && fused.cv1.core.is_none() && fused.cv2.core.is_none());
             let got = fused.forward(x);
             let diff: f32 = (got - want).abs().max().into_scalar();
