@@ -410,7 +410,6 @@ pub fn leaky_relu_inference<const D: usize>(x: Tensor<D>, slope: f64) -> Tensor<
 /// `relu(x + y)` for inference (a residual block's end): in place in `y`'s buffer on the CPU
 /// backend, with burn's operations elsewhere or where `y` is shared.
 pub fn add_relu_inference<const D: usize>(x: &Tensor<D>, y: Tensor<D>) -> Tensor<D> {
-    use rayon::prelude::*;
     if x.dims() != y.dims() || !crate::conv::on_core(&y) || !crate::conv::on_core(x) {
         return burn::tensor::activation::relu(x.clone() + y);
     }
@@ -419,15 +418,8 @@ pub fn add_relu_inference<const D: usize>(x: &Tensor<D>, y: Tensor<D>) -> Tensor
         .into_data()
         .try_into_vec::<f32>()
         .expect("an f32 tensor reads back as f32");
-    let added = crate::conv::with_host_values(x, |xs| {
-        sum.par_chunks_mut(16 * 1024)
-            .zip(xs.par_chunks(16 * 1024))
-            .for_each(|(s, xs)| {
-                s.iter_mut()
-                    .zip(xs)
-                    .for_each(|(s, &x)| *s = (*s + x).max(0.0))
-            })
-    });
+    let added =
+        crate::conv::with_host_values(x, |xs| zip_in_place(&mut sum, xs, |s, x| (s + x).max(0.0)));
     let out = Tensor::from_data(TensorData::new(sum, shape), &device);
     match added {
         Some(()) => out,
@@ -438,10 +430,16 @@ pub fn add_relu_inference<const D: usize>(x: &Tensor<D>, y: Tensor<D>) -> Tensor
 
 /// `a += b` elementwise, split over threads: a residual added on the host.
 pub fn add_in_place(a: &mut [f32], b: &[f32]) {
+    zip_in_place(a, b, |a, b| a + b)
+}
+
+/// `a[i] = f(a[i], b[i])`, split over threads in chunks, each compiled for the CPU's widest
+/// vectors ([`multiversion`]).
+fn zip_in_place(a: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy + Sync) {
     use rayon::prelude::*;
     a.par_chunks_mut(16 * 1024)
         .zip(b.par_chunks(16 * 1024))
-        .for_each(|(a, b)| multiversion(|| a.iter_mut().zip(b).for_each(|(a, b)| *a += b)));
+        .for_each(|(a, b)| multiversion(|| a.iter_mut().zip(b).for_each(|(a, &b)| *a = f(*a, b))));
 }
 
 /// `f` over the host buffer of an f32 burn-flex tensor, split over threads; `fallback`
