@@ -79,12 +79,17 @@ fn peak_rss_mib() -> f64 {
 
 type Forward = Box<dyn Fn(Tensor<4>) -> Result<Vec<f32>>>;
 
-fn build(args: &Args, device: &Device, (h, w): (usize, usize)) -> Result<(Forward, f64)> {
+/// The model `args` names, in precision `p` on `device`, as a timed forward, and its FLOP.
+fn build(
+    args: &Args,
+    p: Precision,
+    device: &Device,
+    (h, w): (usize, usize),
+) -> Result<(Forward, f64)> {
     let read = |t: burn::tensor::TensorData| {
         t.try_into_vec_as::<f32>()
             .map_err(|e| Error::Readback(format!("{e:?}")))
     };
-    let p: Precision = args.precision.parse()?;
     let area = (h * w) as f64;
     Ok(match args.model.as_str() {
         "yolov5n" | "yolov5s" => {
@@ -137,7 +142,7 @@ fn bench(args: &Args) -> Result<()> {
     }
     let device = select_device(&args.device)?;
     let precision: Precision = args.precision.parse()?;
-    let (forward, flops) = build(args, &device, (h, w))?;
+    let (forward, flops) = build(args, precision, &device, (h, w))?;
     // The generator and discriminator take [-1, 1], YOLOv5 [0, 1]; timing does not care.
     let input = || Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
     let mut last: Option<Vec<f32>> = None;

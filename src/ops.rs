@@ -428,6 +428,10 @@ pub fn add_relu_inference<const D: usize>(x: &Tensor<D>, y: Tensor<D>) -> Tensor
     }
 }
 
+/// Values an elementwise task takes at a time (64 KiB): enough that handing tasks to threads
+/// costs little beside the work.
+const CHUNK: usize = 16 * 1024;
+
 /// `a += b` elementwise, split over threads: a residual added on the host.
 pub fn add_in_place(a: &mut [f32], b: &[f32]) {
     zip_in_place(a, b, |a, b| a + b)
@@ -437,8 +441,8 @@ pub fn add_in_place(a: &mut [f32], b: &[f32]) {
 /// vectors ([`multiversion`]).
 fn zip_in_place(a: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy + Sync) {
     use rayon::prelude::*;
-    a.par_chunks_mut(16 * 1024)
-        .zip(b.par_chunks(16 * 1024))
+    a.par_chunks_mut(CHUNK)
+        .zip(b.par_chunks(CHUNK))
         .for_each(|(a, b)| multiversion(|| a.iter_mut().zip(b).for_each(|(a, &b)| *a = f(*a, b))));
 }
 
@@ -459,7 +463,7 @@ fn map_in_place<const D: usize>(
         .into_data()
         .try_into_vec::<f32>()
         .expect("an f32 tensor reads back as f32");
-    v.par_chunks_mut(16 * 1024).for_each(&f);
+    v.par_chunks_mut(CHUNK).for_each(&f);
     Tensor::from_data(burn::tensor::TensorData::new(v, shape), &device)
 }
 
