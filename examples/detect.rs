@@ -20,10 +20,13 @@ use usv_vision::progress::files_bar;
 use usv_vision::yolo::{Detection, Detector, Letterbox};
 use usv_vision::{Error, Result};
 
+mod support;
+
 #[derive(Parser, Debug)]
 #[command(about = "Detect objects with YOLOv5 (exact to ultralytics detect.py)")]
 struct Args {
-    /// Converted checkpoint (tools/fetch_yolov5s.sh writes weights/yolov5s.safetensors).
+    /// Converted checkpoint; weights/yolov5s.safetensors is fetched and converted on first use
+    /// where it is missing (tools/fetch_yolov5s.sh).
     #[arg(long)]
     weights: PathBuf,
     /// Inference size: the longer side is scaled to this, padded to a multiple of 32.
@@ -69,6 +72,7 @@ fn run(args: &Args) -> Result<()> {
             "--conf and --iou must lie in [0, 1]".into(),
         ));
     }
+    support::ensure_yolov5s("detect", &args.weights)?;
     let device = select_device(&args.device)?;
     let mut detector = Detector::load(&args.weights, &device)?;
     detector.config.letterbox = Letterbox::auto(args.img_size);

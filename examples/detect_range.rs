@@ -16,9 +16,12 @@ use usv_vision::haze::{HazeConfig, Weather};
 use usv_vision::sim::{CameraPose, Dhow, DhowConfig, Pose, Renderer, SimWeather};
 use usv_vision::yolo::Detector;
 
+mod support;
+
 #[derive(Parser)]
 struct Args {
-    #[arg(long, default_value = "weights/yolov5s.safetensors")]
+    /// YOLOv5 weights [fetched and converted on first use where this default is missing].
+    #[arg(long, default_value = support::YOLOV5S)]
     detector: PathBuf,
     #[arg(
         long,
@@ -47,6 +50,7 @@ struct Args {
 }
 
 fn run(args: Args) -> Result<()> {
+    support::ensure_yolov5s("detect_range", &args.detector)?;
     let device = select_device(&args.device)?;
     let detector = Detector::load(&args.detector, &device)?;
     let boat = detector.class_id("boat");

@@ -23,6 +23,8 @@ use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::yolo::{Detection, Detector};
 use usv_vision::{Error, Result};
 
+mod support;
+
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
 enum Method {
     /// The hazy frame itself.
@@ -115,7 +117,10 @@ fn run(args: &Args) -> Result<()> {
     let detector = args
         .detector
         .as_ref()
-        .map(|w| Detector::load(w, &device))
+        .map(|w| {
+            support::ensure_yolov5s("evaluate", w)?;
+            Detector::load(w, &device)
+        })
         .transpose()?;
     // Three distances: the first, middle and last pair (the vessel approaches as N grows).
     let n = data.pairs.len();

@@ -26,6 +26,8 @@ use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
+mod support;
+
 #[derive(Parser, Debug)]
 #[command(about = "Closed-loop visual servoing of a USV towards a dhow in fog or sand")]
 struct Args {
@@ -43,7 +45,8 @@ struct Args {
     #[arg(long)]
     weights: Option<PathBuf>,
     /// YOLOv5 weights.
-    #[arg(long, default_value = "weights/yolov5s.safetensors")]
+    /// YOLOv5 weights [fetched and converted on first use where this default is missing].
+    #[arg(long, default_value = support::YOLOV5S)]
     detector: PathBuf,
     /// Seed of the scenario (geometry, camera noise, sea motion).
     #[arg(long, default_value_t = 0)]
@@ -196,6 +199,7 @@ fn run_sim(args: &Args) -> Result<()> {
             args.max_time
         )));
     }
+    support::ensure_yolov5s("servo_sim", &args.detector)?;
     let device = select_device(&args.device)?;
     let weights = args.weights.clone().unwrap_or_else(|| {
         PathBuf::from(match weather {
@@ -204,12 +208,6 @@ fn run_sim(args: &Args) -> Result<()> {
         })
     });
     let dehazer = Dehazer::load(method, Some(&weights), &device)?;
-    if !args.detector.exists() {
-        return Err(Error::InvalidInput(format!(
-            "{} is missing: `bash tools/fetch_yolov5s.sh` fetches and converts yolov5s (see the README's set-up)",
-            args.detector.display()
-        )));
-    }
     let detector = Detector::load(&args.detector, &device)?;
     let mut config = ScenarioConfig::random(weather, args.visibility, args.seed);
     config.max_time_s = args.max_time;

@@ -24,6 +24,8 @@ use usv_vision::sim::{PinholeCamera, ScenarioConfig, SimWeather, run};
 use usv_vision::yolo::{Detector, Letterbox};
 use usv_vision::{Error, Result};
 
+mod support;
+
 #[derive(Parser, Debug)]
 #[command(
     about = "Run the pipeline over thousands of simulated frames and check memory stays flat"
@@ -38,8 +40,8 @@ struct Args {
     /// Generator weights for --dehaze gan.
     #[arg(long, default_value = "weights/dehaze-fog.safetensors")]
     weights: PathBuf,
-    /// YOLOv5 weights.
-    #[arg(long, default_value = "weights/yolov5s.safetensors")]
+    /// YOLOv5 weights [fetched and converted on first use where this default is missing].
+    #[arg(long, default_value = support::YOLOV5S)]
     detector: PathBuf,
     /// Camera size WxH (smaller is faster; 60 degrees either way).
     #[arg(long, default_value = "320x240")]
@@ -73,6 +75,7 @@ fn soak(args: &Args) -> Result<()> {
         .split_once('x')
         .and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)))
         .ok_or_else(|| Error::InvalidInput(format!("--size {} is not WxH", args.size)))?;
+    support::ensure_yolov5s("soak", &args.detector)?;
     let device = select_device(&args.device)?;
     let method: DehazeMethod = args.dehaze.parse()?;
     let mut detector = Detector::load(&args.detector, &device)?;

@@ -89,6 +89,25 @@ pub enum Error {
         /// Why it cannot be used.
         reason: String,
     },
+    /// A device that lacks a feature the request needs (f16 shaders on a wgpu adapter, say):
+    /// refused when the request is made, before any work is queued on it.
+    #[error("{device} lacks {feature}: {reason}")]
+    Unsupported {
+        /// The device, named as precisely as it is known (a wgpu adapter's name and API).
+        device: String,
+        /// The missing feature, under its API's name (`shader-f16`).
+        feature: String,
+        /// What the feature is needed for, and what to do instead.
+        reason: String,
+    },
+    /// A set-up step that an example runs on its own (fetching the YOLOv5s weights) failed.
+    #[error("set-up of {what} failed: {reason}")]
+    Setup {
+        /// What was being set up (a file).
+        what: String,
+        /// What went wrong, and what to do about it.
+        reason: String,
+    },
     /// An input above a configured size limit, refused before anything is allocated for it.
     #[error("{what}: {found} {unit}, above the limit of {limit}")]
     TooLarge {

@@ -38,9 +38,14 @@ impl Precision {
         }
     }
 
-    /// Whether `device` computes in this precision: f16 is refused on the CPU backends.
+    /// Whether `device` computes in this precision: f16 is refused on the CPU backends, and on
+    /// a wgpu adapter without f16 shaders ([`crate::device::Adapter::require_f16`]), here
+    /// rather than at the first shader compilation.
     pub fn check(self, device: &Device) -> Result<()> {
-        if self == Precision::F16 && crate::device::is_cpu(device) {
+        if self != Precision::F16 {
+            return Ok(());
+        }
+        if crate::device::is_cpu(device) {
             return Err(Error::Device {
                 name: format!("{device:?}"),
                 reason: "f16 runs on wgpu only: the CPU convolution core computes in f32 and \
@@ -48,7 +53,15 @@ impl Precision {
                     .into(),
             });
         }
-        Ok(())
+        match crate::device::adapter(device) {
+            Some(adapter) => adapter.require_f16(),
+            None if device.supports_dtype(DType::F16) => Ok(()),
+            None => Err(Error::Unsupported {
+                device: format!("{device:?}"),
+                feature: "f16 arithmetic".into(),
+                reason: "the backend cannot compute in f16 on it; use f32".into(),
+            }),
+        }
     }
 
     /// `x` in this precision (a no-op when it is already).

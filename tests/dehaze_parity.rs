@@ -166,7 +166,7 @@ fn dehaze_cli_reproduces_the_pytorch_image() {
 fn the_generator_in_f16_on_wgpu_stays_within_half_a_level() {
     use usv_vision::dehaze::GanDehazer;
     use usv_vision::precision::Precision;
-    let Some(device) = wgpu_device("f16") else {
+    let Some(device) = wgpu_f16_device("f16 on wgpu") else {
         return;
     };
     let weights = root().join("weights/dehaze-fog.safetensors");

@@ -168,7 +168,7 @@ fn f16_on_wgpu_stays_within_half_precision_of_pytorch() {
         .with_precision(Precision::F16)
         .unwrap_err();
     assert!(err.to_string().contains("wgpu only"), "{err}");
-    let Some(device) = wgpu_device("f16") else {
+    let Some(device) = wgpu_f16_device("f16 on wgpu") else {
         return;
     };
     // The decoded head on the golden input: boxes (pixels) and scores ([0, 1]).

@@ -60,23 +60,36 @@ pub fn read_f32_file(path: &Path) -> Vec<f32> {
         .collect()
 }
 
-/// The backends to check: every one compiled in. wgpu is skipped (with a note) where no
-/// adapter exists, unless `USV_REQUIRE_WGPU=1` (CI) makes that a failure.
+/// Whether `USV_REQUIRE_WGPU=1` (CI) turns a skipped wgpu test into a failure.
+pub fn wgpu_required() -> bool {
+    std::env::var("USV_REQUIRE_WGPU").as_deref() == Ok("1")
+}
+
+/// Skips (with a note) what `what` needs and this machine lacks, or fails under
+/// `USV_REQUIRE_WGPU=1`.
+pub fn skip_wgpu(what: &str, why: &str) {
+    assert!(!wgpu_required(), "USV_REQUIRE_WGPU=1 but {what} cannot run: {why}");
+    eprintln!("skipping {what}: {why}");
+}
+
+/// The backends to check: every one compiled in, with the wgpu adapter named in the test's
+/// output. wgpu is skipped (with a note) where no adapter exists, unless `USV_REQUIRE_WGPU=1`
+/// (CI) makes that a failure.
 pub fn backends() -> Vec<(Backend, Device)> {
     let mut out = Vec::new();
     for b in Backend::ALL.into_iter().filter(|b| b.is_compiled()) {
         match b.device() {
-            Ok(d) => out.push((b, d)),
-            Err(e)
-                if b == Backend::Wgpu
-                    && std::env::var("USV_REQUIRE_WGPU").as_deref() != Ok("1") =>
-            {
-                eprintln!("skipping wgpu: {e}");
+            Ok(d) => {
+                if let Some(adapter) = usv_vision::device::adapter(&d) {
+                    eprintln!("{b}: adapter {adapter}");
+                }
+                out.push((b, d));
             }
+            Err(e) if b == Backend::Wgpu => skip_wgpu("wgpu", &e.to_string()),
             Err(e) => panic!("backend {b}: {e}"),
         }
     }
-    if std::env::var("USV_REQUIRE_WGPU").as_deref() == Ok("1") {
+    if wgpu_required() {
         assert!(
             out.iter().any(|(b, _)| *b == Backend::Wgpu),
             "USV_REQUIRE_WGPU=1 but wgpu is not compiled in"
@@ -94,6 +107,18 @@ pub fn wgpu_device(what: &str) -> Option<Device> {
         eprintln!("skipping {what}: no wgpu adapter");
     }
     found
+}
+
+/// The wgpu device where its adapter computes in f16, or `None` (with a note saying which
+/// adapter lacks it) where `what` is skipped; a failure under `USV_REQUIRE_WGPU=1`.
+pub fn wgpu_f16_device(what: &str) -> Option<Device> {
+    let device = wgpu_device(what)?;
+    let adapter = usv_vision::device::adapter(&device).expect("opened by select_device");
+    if adapter.shader_f16 {
+        return Some(device);
+    }
+    skip_wgpu(what, &format!("adapter {adapter} has no shader-f16"));
+    None
 }
 
 /// Max abs difference between two equally long slices.
