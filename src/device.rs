@@ -198,10 +198,12 @@ pub fn wgpu_on(api: burn::tensor::wgpu::WgpuBackend) -> Result<Device> {
             found
         }
     };
-    found.map(|(device, _)| device).map_err(|reason| Error::Device {
-        name: format!("wgpu ({api:?})"),
-        reason: format!("no usable adapter: {reason}"),
-    })
+    found
+        .map(|(device, _)| device)
+        .map_err(|reason| Error::Device {
+            name: format!("wgpu ({api:?})"),
+            reason: format!("no usable adapter: {reason}"),
+        })
 }
 
 #[cfg(feature = "wgpu")]

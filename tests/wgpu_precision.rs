@@ -40,7 +40,10 @@ fn f16_is_refused_up_front_where_the_adapter_lacks_shader_f16() {
             let msg = err.to_string();
             eprintln!("refused: {msg}");
             assert!(matches!(err, Error::Unsupported { .. }), "{err:?}");
-            assert!(msg.contains(&adapter.name) && msg.contains("shader-f16"), "{msg}");
+            assert!(
+                msg.contains(&adapter.name) && msg.contains("shader-f16"),
+                "{msg}"
+            );
         }
     }
 }

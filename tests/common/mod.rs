@@ -68,7 +68,10 @@ pub fn wgpu_required() -> bool {
 /// Skips (with a note) what `what` needs and this machine lacks, or fails under
 /// `USV_REQUIRE_WGPU=1`.
 pub fn skip_wgpu(what: &str, why: &str) {
-    assert!(!wgpu_required(), "USV_REQUIRE_WGPU=1 but {what} cannot run: {why}");
+    assert!(
+        !wgpu_required(),
+        "USV_REQUIRE_WGPU=1 but {what} cannot run: {why}"
+    );
     eprintln!("skipping {what}: {why}");
 }
 
