@@ -44,7 +44,6 @@ struct Args {
     /// weights/dehaze-fog.safetensors otherwise].
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// YOLOv5 weights.
     /// YOLOv5 weights [fetched and converted on first use where this default is missing].
     #[arg(long, default_value = support::YOLOV5S)]
     detector: PathBuf,
