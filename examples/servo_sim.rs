@@ -4,7 +4,7 @@
 //! ```text
 //! cargo run --release --example servo_sim -- [--weather clear|fog|sand] [--visibility M]
 //!     [--dehaze none|dcp|gan] [--weights G] [--detector weights/yolov5s.safetensors]
-//!     [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
+//!     [--start-range M] [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
 //! ```
 //!
 //! With no arguments: fog at 150 m visibility, the Dark Channel Prior dehazing, seed 0.
@@ -18,11 +18,11 @@ use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::select_device;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
-use usv_vision::pipeline::{Pipeline, StageTimes};
+use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot, top_view};
 use usv_vision::progress::sim_bar;
 use usv_vision::servo::{Servo, ServoConfig};
-use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -47,7 +47,10 @@ struct Args {
     /// YOLOv5 weights [fetched and converted on first use where this default is missing].
     #[arg(long, default_value = support::YOLOV5S)]
     detector: PathBuf,
-    /// Seed of the scenario (geometry, camera noise, sea motion).
+    /// Initial distance to the target, metres [default: drawn by the seed from 100-140].
+    #[arg(long)]
+    start_range: Option<f32>,
+    /// Seed of the scenario (the geometry that --start-range leaves, camera noise, sea motion).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Longest run, simulated seconds.
@@ -65,24 +68,6 @@ struct Args {
     /// Write a plot: top view of both tracks, pixel error and thrusts over time.
     #[arg(long)]
     plot: Option<PathBuf>,
-}
-
-/// The JSON the issue specifies, plus the scenario that made it.
-#[derive(serde::Serialize)]
-struct Report<'a> {
-    reached: bool,
-    time_s: f32,
-    final_distance_m: f32,
-    min_distance_m: f32,
-    detected_fraction: f32,
-    collision: bool,
-    lost_events: usize,
-    weather: &'a str,
-    visibility_m: f32,
-    dehaze: &'a str,
-    seed: u64,
-    frames: usize,
-    mean_stage_ms: StageTimes,
 }
 
 fn labelled(img: &RgbImage, label: &str) -> RgbImage {
@@ -200,24 +185,25 @@ fn run_sim(args: &Args) -> Result<()> {
     }
     support::ensure_yolov5s("servo_sim", &args.detector)?;
     let device = select_device(&args.device)?;
-    let weights = args.weights.clone().unwrap_or_else(|| {
-        PathBuf::from(match weather {
-            SimWeather::Sand => "weights/dehaze-sand.safetensors",
-            _ => "weights/dehaze-fog.safetensors",
-        })
-    });
+    let weights = args
+        .weights
+        .clone()
+        .unwrap_or_else(|| support::default_generator(weather));
     let dehazer = Dehazer::load(method, Some(&weights), &device)?;
     let detector = Detector::load(&args.detector, &device)?;
     let mut config = ScenarioConfig::random(weather, args.visibility, args.seed);
     config.max_time_s = args.max_time;
-    let mut servo_config = ServoConfig {
-        focal_px: config.camera.focal_px(),
-        ..ServoConfig::default()
-    };
-    if let Some(boat) = detector.class_id("boat") {
-        servo_config.selector.classes = vec![boat];
+    if let Some(range) = args.start_range {
+        if !(range > 0.0 && range.is_finite()) {
+            return Err(Error::InvalidInput(format!(
+                "--start-range {range} must be a positive distance in metres"
+            )));
+        }
+        config.start_range_m = range;
     }
-    let mut pipeline = Pipeline::new(dehazer, detector, Servo::new(servo_config)?);
+    // The servo is made for the scenario by `run_closed_loop`.
+    let servo = Servo::new(ServoConfig::default())?;
+    let mut pipeline = Pipeline::new(dehazer, detector, servo);
     if let Some(dir) = &args.frames {
         std::fs::create_dir_all(dir).map_err(|e| Error::Io {
             path: dir.clone(),
@@ -225,7 +211,7 @@ fn run_sim(args: &Args) -> Result<()> {
         })?;
     }
     let bar = sim_bar(config.max_time_s);
-    let outcome = run(&config, &mut pipeline, |rec| {
+    let outcome = support::run_closed_loop(&config, &mut pipeline, |rec| {
         bar.set_position(rec.time_s as u64);
         bar.set_message(format!(
             "range {:.0} m, {}",
@@ -248,35 +234,8 @@ fn run_sim(args: &Args) -> Result<()> {
     for e in &outcome.events {
         eprintln!("event: {e:?}");
     }
-    let report = Report {
-        reached: outcome.reached,
-        time_s: outcome.time_s,
-        final_distance_m: outcome.final_distance_m,
-        min_distance_m: outcome.min_distance_m,
-        detected_fraction: outcome.detected_fraction,
-        collision: outcome.collision,
-        lost_events: outcome.lost_events,
-        weather: weather.name(),
-        visibility_m: args.visibility,
-        dehaze: method.name(),
-        seed: args.seed,
-        frames: outcome.frames,
-        mean_stage_ms: outcome.mean_times,
-    };
-    println!(
-        "weather={} visibility_m={} dehaze={} seed={} reached={} time_s={:.1} final_distance_m={:.1} min_distance_m={:.1} detected_fraction={:.2} collision={} lost_events={}",
-        report.weather,
-        report.visibility_m,
-        report.dehaze,
-        report.seed,
-        report.reached,
-        report.time_s,
-        report.final_distance_m,
-        report.min_distance_m,
-        report.detected_fraction,
-        report.collision,
-        report.lost_events
-    );
+    let report = support::Report::new(&outcome, &config, method);
+    println!("{}", report.line());
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&report).expect("plain data serialises");
         write_atomic(path, text.as_bytes())?;

@@ -197,6 +197,8 @@ fn servo_sim_writes_the_json_plot_and_frames_of_the_interface() {
             "dcp",
             "--seed",
             "2",
+            "--start-range",
+            "75",
             "--max-time",
             "2",
             "--device",
@@ -228,6 +230,10 @@ fn servo_sim_writes_the_json_plot_and_frames_of_the_interface() {
         assert!(v[key].is_number(), "{key}: {v}");
     }
     assert!(v["lost_events"].is_u64());
+    assert_eq!(
+        v["start_range_m"], 75.0,
+        "--start-range sets the initial distance"
+    );
     assert_eq!(v["reached"], false, "2 s is too short to arrive");
     let plot = image::open(&plot).unwrap();
     assert!(plot.width() > 800 && plot.height() > 400);
@@ -239,6 +245,7 @@ fn servo_sim_writes_the_json_plot_and_frames_of_the_interface() {
         ("--weather", "snow", "snow"),
         ("--dehaze", "magic", "magic"),
         ("--max-time", "-1", "max-time"),
+        ("--start-range", "0", "start-range"),
     ] {
         let out = Command::new(example_bin("servo_sim"))
             .current_dir(root())
@@ -251,4 +258,50 @@ fn servo_sim_writes_the_json_plot_and_frames_of_the_interface() {
             "{err}"
         );
     }
+}
+
+#[test]
+fn servo_sweep_writes_its_runs_table_and_picture_and_resumes() {
+    let dir = scratch("servo-sweep");
+    let sweep = || {
+        let out = Command::new(example_bin("servo_sweep"))
+            .current_dir(root())
+            .arg("--out")
+            .arg(&dir)
+            .args(["--weather", "clear", "--visibilities", "200"])
+            .args(["--ranges", "60,90", "--dehazers", "none", "--seeds", "0"])
+            .args(["--max-time", "2", "--device", "cpu"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let table = sweep();
+    assert_eq!(
+        table.lines().count(),
+        2 + 2,
+        "a header and one row per cell: {table}"
+    );
+    assert_eq!(std::fs::read_dir(dir.join("runs")).unwrap().count(), 2);
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("sweep.json")).unwrap()).unwrap();
+    let cells = v["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 2);
+    assert_eq!(cells[1]["start_range_m"], 90.0);
+    assert_eq!(cells[0]["arrived"], 0, "2 s is too short to arrive");
+    for key in ["reached", "detected_fraction", "collision", "start_range_m"] {
+        assert!(!v["runs"][0][key].is_null(), "{key}: {v}");
+    }
+    let picture = image::open(dir.join("sweep-clear.png")).unwrap();
+    assert!(picture.width() > 200 && picture.height() > 100);
+    // A run whose file is there is read, not run again: a sweep resumes where it stopped.
+    let run = dir.join("runs/clear-v200-r60-none-s0.json");
+    let mut r: serde_json::Value = serde_json::from_slice(&std::fs::read(&run).unwrap()).unwrap();
+    r["detected_fraction"] = serde_json::json!(0.123);
+    std::fs::write(&run, serde_json::to_vec(&r).unwrap()).unwrap();
+    assert!(sweep().contains("| 0.12 |"), "the kept run was not read");
 }

@@ -1,8 +1,15 @@
-//! What the examples share beyond the library: the set-up step they run on their own.
+//! What the examples share beyond the library: the set-up step they run on their own, and the
+//! closed-loop run that `servo_sim` and `servo_sweep` both make.
+#![allow(dead_code)] // each example uses its own part
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
+use usv_vision::dehaze::DehazeMethod;
+use usv_vision::pipeline::{Pipeline, StageTimes};
+use usv_vision::servo::{Servo, ServoConfig};
+use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
 /// Where the README's set-up puts YOLOv5s, relative to the repository root.
@@ -67,4 +74,91 @@ pub fn ensure_yolov5s(tool: &str, path: &Path) -> Result<()> {
         )));
     }
     Ok(())
+}
+
+/// The generator the closed loop uses for `weather` unless told otherwise.
+pub fn default_generator(weather: SimWeather) -> PathBuf {
+    PathBuf::from(match weather {
+        SimWeather::Sand => "weights/dehaze-sand.safetensors",
+        _ => "weights/dehaze-fog.safetensors",
+    })
+}
+
+/// One closed-loop run of `config` with `pipeline`, its servo made anew for the scenario's
+/// camera (the detector and dehazer are kept across runs).
+pub fn run_closed_loop(
+    config: &ScenarioConfig,
+    pipeline: &mut Pipeline<Detector>,
+    on_frame: impl FnMut(&FrameRecord) -> Result<()>,
+) -> Result<SimOutcome> {
+    let mut servo_config = ServoConfig {
+        focal_px: config.camera.focal_px(),
+        ..ServoConfig::default()
+    };
+    if let Some(boat) = pipeline.detector.class_id("boat") {
+        servo_config.selector.classes = vec![boat];
+    }
+    pipeline.servo = Servo::new(servo_config)?;
+    run(config, pipeline, on_frame)
+}
+
+/// What a closed-loop run reports (`servo_sim --json`, one file per run of `servo_sweep`):
+/// the keys other tools read, plus the scenario that made it.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Report {
+    pub reached: bool,
+    pub time_s: f32,
+    pub final_distance_m: f32,
+    pub min_distance_m: f32,
+    pub detected_fraction: f32,
+    pub collision: bool,
+    pub lost_events: usize,
+    pub weather: String,
+    pub visibility_m: f32,
+    pub dehaze: String,
+    pub start_range_m: f32,
+    pub seed: u64,
+    pub frames: usize,
+    pub mean_stage_ms: StageTimes,
+}
+
+impl Report {
+    /// The report of `outcome`, a run of `config` dehazed by `method`.
+    pub fn new(outcome: &SimOutcome, config: &ScenarioConfig, method: DehazeMethod) -> Self {
+        Report {
+            reached: outcome.reached,
+            time_s: outcome.time_s,
+            final_distance_m: outcome.final_distance_m,
+            min_distance_m: outcome.min_distance_m,
+            detected_fraction: outcome.detected_fraction,
+            collision: outcome.collision,
+            lost_events: outcome.lost_events,
+            weather: config.weather.name().into(),
+            visibility_m: config.visibility_m,
+            dehaze: method.name().into(),
+            start_range_m: config.start_range_m,
+            seed: config.seed,
+            frames: outcome.frames,
+            mean_stage_ms: outcome.mean_times,
+        }
+    }
+
+    /// The one line `servo_sim` prints.
+    pub fn line(&self) -> String {
+        format!(
+            "weather={} visibility_m={} dehaze={} start_range_m={:.0} seed={} reached={} time_s={:.1} final_distance_m={:.1} min_distance_m={:.1} detected_fraction={:.2} collision={} lost_events={}",
+            self.weather,
+            self.visibility_m,
+            self.dehaze,
+            self.start_range_m,
+            self.seed,
+            self.reached,
+            self.time_s,
+            self.final_distance_m,
+            self.min_distance_m,
+            self.detected_fraction,
+            self.collision,
+            self.lost_events
+        )
+    }
 }
