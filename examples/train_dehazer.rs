@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! cargo run --release --example train_dehazer -- --data DIR --epochs N --size WxH [--device cpu] \
-//!     [--resume CKPT | --init G.safetensors] --out OUT.safetensors
+//!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W]
+//!     [--identity-fraction F] --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg`; `--data` may be given more
 //! than once (one generator for several conditions). Writes OUT (the generator, fp16, PyTorch
@@ -19,6 +20,7 @@ use usv_vision::device::select_device;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::train::data::{PairedDataset, parse_range};
+use usv_vision::train::detection::DetectionLoss;
 use usv_vision::train::perceptual::Perceptual;
 use usv_vision::train::{TrainConfig, Trainer};
 use usv_vision::{Error, Result};
@@ -68,6 +70,16 @@ struct Args {
     /// Weight of the perceptual term (the code uses 0.6).
     #[arg(long, default_value_t = 0.6)]
     perceptual_weight: f32,
+    /// YOLOv5 weights for the term through the frozen detector (P3-P5 features of the output
+    /// against the clear frame's); give it again with --resume.
+    #[arg(long)]
+    detector: Option<PathBuf>,
+    /// Weight of the term through the detector.
+    #[arg(long, default_value_t = 1.0)]
+    detection_weight: f32,
+    /// Fraction of the samples given the clear frame as input (identity pairs).
+    #[arg(long, default_value_t = 0.0)]
+    identity_fraction: f32,
     /// Random crops of the training size instead of resizing whole frames.
     #[arg(long)]
     crop: bool,
@@ -133,6 +145,12 @@ fn run(args: &Args) -> Result<()> {
                 },
                 crop: args.crop,
                 seed: args.seed,
+                detection_weight: if args.detector.is_some() {
+                    args.detection_weight
+                } else {
+                    0.0
+                },
+                identity_fraction: args.identity_fraction,
                 ..TrainConfig::default()
             };
             let mut t = Trainer::new(config, perceptual, &device)?;
@@ -142,6 +160,16 @@ fn run(args: &Args) -> Result<()> {
             t
         }
     };
+    if let Some(path) = &args.detector {
+        if trainer.config.detection_weight == 0.0 {
+            eprintln!("train_dehazer: this run's detection weight is 0: --detector is not used");
+        }
+        trainer = trainer.with_detection(DetectionLoss::load(path, &device)?);
+    } else if trainer.config.detection_weight > 0.0 {
+        return Err(Error::InvalidInput(
+            "this checkpoint trains with the detection term: give --detector again".into(),
+        ));
+    }
     eprintln!(
         "training on {} pairs at {}x{}, epochs {}..={}, checkpoint {}",
         data.pairs.len(),
@@ -165,8 +193,8 @@ fn run(args: &Args) -> Result<()> {
         trainer.epoch(&data, |l| {
             let rate = bar.position() as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let msg = format!(
-                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3}) D {:.3} {rate:.2} steps/s",
-                args.epochs, l.step, l.g, l.l1, l.d
+                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3} det {:.3}) D {:.3} {rate:.2} steps/s",
+                args.epochs, l.step, l.g, l.l1, l.det, l.d
             );
             if log_lines && l.step % 25 == 0 {
                 eprintln!("{msg}");

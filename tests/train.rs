@@ -3,38 +3,16 @@
 
 mod common;
 
-use std::path::Path;
-
 use burn::module::Module;
 use common::*;
 use usv_vision::Error;
 use usv_vision::dehaze::generator::GeneratorNames;
 use usv_vision::dehaze::{Dehaze, GanDehazer, Generator};
 use usv_vision::device::select_device;
-use usv_vision::haze::{Depth, HazeConfig, Weather, synthesize};
 use usv_vision::imageio::load_rgb;
 use usv_vision::train::data::PairedDataset;
 use usv_vision::train::{TrainConfig, Trainer};
 use usv_vision::weights::state_dict;
-
-/// A tiny paired dataset in the USV_Dataset layout, from fixture photos and synthetic fog.
-fn tiny_dataset(dir: &Path) {
-    std::fs::create_dir_all(dir.join("Clear")).unwrap();
-    std::fs::create_dir_all(dir.join("Hazed")).unwrap();
-    for (n, name) in [(1, "giraffe.png"), (2, "horses.png"), (3, "person.png")] {
-        let clear = load_rgb(fixture(&format!("yolo/images/{name}"))).unwrap();
-        let clear = image::imageops::resize(&clear, 96, 80, image::imageops::FilterType::Triangle);
-        let depth = Depth::Map(vec![120.0; 96 * 80]);
-        let hazy = synthesize(&clear, &depth, &HazeConfig::new(Weather::Fog, 200.0))
-            .unwrap()
-            .image;
-        clear
-            .save(dir.join(format!("Clear/{n}_indoor_GT.jpg")))
-            .unwrap();
-        hazy.save(dir.join(format!("Hazed/{n}_indoor_hazy.jpg")))
-            .unwrap();
-    }
-}
 
 fn config() -> TrainConfig {
     TrainConfig {

@@ -1043,9 +1043,12 @@ pub fn share_weight_rows<S: PackedSource>(
     );
 }
 
-/// Whether a tensor can take the CPU core: f32 on burn-flex.
+/// Whether a tensor can take the CPU core: f32 on burn-flex, outside autodiff (burn's device
+/// equality ignores autodiff, and the core's host buffers would cut the graph: a tensor that
+/// needs gradients takes burn's operations).
 pub fn on_core<const D: usize>(x: &Tensor<D>) -> bool {
-    x.device() == Device::flex() && x.dtype() == DType::F32
+    let device = x.device();
+    device == Device::flex() && !device.is_autodiff() && x.dtype() == DType::F32
 }
 
 /// Calls `f` with the values of a contiguous f32 tensor of burn-flex, borrowed: a tensor

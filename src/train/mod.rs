@@ -3,12 +3,18 @@
 //! user-supplied weights), discriminator loss `BCE(D(y), 1) + BCE(D(pool(G(x))), 0)` with an
 //! image pool of 10, Adam (G 1e-4, D 0.8e-4), joint random 90-degree rotations.
 //!
+//! Beyond the paper, two terms keep the vessel: a loss through the frozen detector
+//! ([`detection::DetectionLoss`], weight `detection_weight`), and identity pairs (a clear frame
+//! given as its own input, a fraction `identity_fraction` of the samples), so that a clear
+//! region stays as it is.
+//!
 //! A checkpoint is one safetensors file holding both nets (`generator.*`, `discriminator.*`,
 //! PyTorch names), both optimisers' moments (`adam_g.*`, `adam_d.*`) and, in its metadata, the
 //! config, the epoch and the loss history: training resumes exactly where it stopped.
 
 pub mod adam;
 pub mod data;
+pub mod detection;
 pub mod perceptual;
 
 use std::collections::{BTreeMap, HashMap};
@@ -30,6 +36,7 @@ pub use crate::rng::Rng;
 use crate::weights::{META_MODEL, Prefixed, WeightsFile, state_dict, write_safetensors};
 use adam::{Adam, AdamConfig};
 use data::PairedDataset;
+use detection::DetectionLoss;
 use perceptual::Perceptual;
 
 /// What training does; the defaults are the paper's (text form of the loss).
@@ -59,6 +66,12 @@ pub struct TrainConfig {
     pub rotate: bool,
     /// Seed of every random choice.
     pub seed: u64,
+    /// Weight of the term through the frozen detector (needs [`Trainer::with_detection`]).
+    #[serde(default)]
+    pub detection_weight: f32,
+    /// Fraction of the samples whose input is the clear frame itself (identity pairs).
+    #[serde(default)]
+    pub identity_fraction: f32,
 }
 
 impl Default for TrainConfig {
@@ -76,6 +89,8 @@ impl Default for TrainConfig {
             crop: false,
             rotate: true,
             seed: 0,
+            detection_weight: 0.0,
+            identity_fraction: 0.0,
         }
     }
 }
@@ -93,6 +108,15 @@ impl TrainConfig {
             return Err(Error::InvalidConfig(
                 "batch size and learning rates must be positive".into(),
             ));
+        }
+        if !(0.0..=1.0).contains(&self.identity_fraction)
+            || !(self.detection_weight >= 0.0 && self.detection_weight.is_finite())
+        {
+            return Err(Error::InvalidConfig(format!(
+                "identity fraction {} must lie in [0, 1] and detection weight {} be finite and \
+                 not negative",
+                self.identity_fraction, self.detection_weight
+            )));
         }
         Ok(())
     }
@@ -115,6 +139,9 @@ pub struct StepLosses {
     pub mse: f32,
     /// Adversarial term.
     pub adv: f32,
+    /// Term through the frozen detector (0 without it).
+    #[serde(default)]
+    pub det: f32,
 }
 
 /// pix2pix's image pool: once full, half the time the discriminator sees an older fake.
@@ -184,6 +211,7 @@ pub struct Trainer {
     adam_d: Adam,
     pool: ImagePool,
     perceptual: Option<Perceptual>,
+    detection: Option<DetectionLoss>,
     device: Device,
     /// Epochs completed.
     pub epoch: usize,
@@ -222,11 +250,19 @@ impl Trainer {
             adam_d: Adam::new(AdamConfig::new(config.lr_d)),
             pool: ImagePool::new(config.pool_size),
             perceptual,
+            detection: None,
             device,
             epoch: 0,
             history: Vec::new(),
             config,
         })
+    }
+
+    /// Adds the term through the frozen detector, weighted by `detection_weight` (not held
+    /// in checkpoints: give it again on resume).
+    pub fn with_detection(mut self, loss: DetectionLoss) -> Self {
+        self.detection = Some(loss);
+        self
     }
 
     /// Starts the generator from trained weights (fine-tuning) instead of its random init.
@@ -379,6 +415,11 @@ impl Trainer {
     fn sample(&self, pair: (&RgbImage, &RgbImage), rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
         let (w, h) = self.config.size;
         let (mut clear, mut hazy) = (pair.0.clone(), pair.1.clone());
+        // Drawn only when asked for, so that runs without identity pairs keep their stream.
+        if self.config.identity_fraction > 0.0 && rng.unit() < self.config.identity_fraction as f64
+        {
+            hazy = clear.clone();
+        }
         if self.config.rotate {
             let k = rng.below(4);
             let rot = |img: &RgbImage| match k {
@@ -438,7 +479,15 @@ impl Trainer {
             + mse.clone().mul_scalar(c.mse_weight)
             + adv.clone().mul_scalar(c.adv_weight);
         if let (Some(p), true) = (&self.perceptual, c.perceptual_weight > 0.0) {
-            g_loss = g_loss + p.loss(fake, y).mul_scalar(c.perceptual_weight);
+            g_loss = g_loss
+                + p.loss(fake.clone(), y.clone())
+                    .mul_scalar(c.perceptual_weight);
+        }
+        let mut det = 0.0;
+        if let (Some(d), true) = (&self.detection, c.detection_weight > 0.0) {
+            let term = d.loss(fake, y)?;
+            det = scalar(&term)?;
+            g_loss = g_loss + term.mul_scalar(c.detection_weight);
         }
         let g_grads = g_loss.backward();
         self.generator = self
@@ -453,6 +502,7 @@ impl Trainer {
             l1: scalar(&l1)?,
             mse: scalar(&mse)?,
             adv: scalar(&adv)?,
+            det,
         };
         if !(losses.g.is_finite() && losses.d.is_finite()) {
             return Err(Error::InvalidInput(format!(
@@ -487,13 +537,13 @@ impl Trainer {
         Ok(())
     }
 
-    /// The losses as CSV (`epoch,step,g,d,l1,mse,adv`).
+    /// The losses as CSV (`epoch,step,g_loss,d_loss,l1,mse,adv,det`).
     pub fn history_csv(&self) -> String {
-        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv\n");
+        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv,det\n");
         for h in &self.history {
             s.push_str(&format!(
-                "{},{},{},{},{},{},{}\n",
-                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv
+                "{},{},{},{},{},{},{},{}\n",
+                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv, h.det
             ));
         }
         s

@@ -36,12 +36,17 @@ impl Yolov5Config {
 }
 
 impl Yolov5 {
+    /// The neck's P3, P4 and P5 maps (strides 8, 16, 32), which the Detect head reads, for a
+    /// `[B, 3, H, W]` batch in [0, 1]: what a loss through the detector compares.
+    pub fn features(&self, x: Tensor<4>) -> Result<[Tensor<4>; 3]> {
+        check_image_batch(&x, "YOLOv5")?;
+        Ok(self.neck.forward(self.backbone.forward(x)))
+    }
+
     /// The raw per-level head maps (before the sigmoid) for a `[B, 3, H, W]` batch in [0, 1].
     pub fn forward_raw(&self, x: Tensor<4>) -> Result<[Tensor<4>; 3]> {
         check_image_batch(&x, "YOLOv5")?;
-        Ok(self
-            .head
-            .forward_raw(self.neck.forward(self.backbone.forward(x))))
+        Ok(self.head.forward_raw(self.features(x)?))
     }
 
     /// The decoded predictions `[B, rows, nc + 5]` (boxes as centre, size in input pixels;

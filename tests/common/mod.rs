@@ -233,3 +233,23 @@ pub fn example_bin(name: &str) -> PathBuf {
     assert!(bin.exists(), "{} not built", bin.display());
     bin
 }
+
+/// A tiny paired dataset in the USV_Dataset layout, from fixture photos and synthetic fog.
+pub fn tiny_dataset(dir: &Path) {
+    std::fs::create_dir_all(dir.join("Clear")).unwrap();
+    std::fs::create_dir_all(dir.join("Hazed")).unwrap();
+    for (n, name) in [(1, "giraffe.png"), (2, "horses.png"), (3, "person.png")] {
+        let clear = usv_vision::imageio::load_rgb(fixture(&format!("yolo/images/{name}"))).unwrap();
+        let clear = image::imageops::resize(&clear, 96, 80, image::imageops::FilterType::Triangle);
+        let depth = usv_vision::haze::Depth::Map(vec![120.0; 96 * 80]);
+        let haze = usv_vision::haze::HazeConfig::new(usv_vision::haze::Weather::Fog, 200.0);
+        let hazy = usv_vision::haze::synthesize(&clear, &depth, &haze)
+            .unwrap()
+            .image;
+        clear
+            .save(dir.join(format!("Clear/{n}_indoor_GT.jpg")))
+            .unwrap();
+        hazy.save(dir.join(format!("Hazed/{n}_indoor_hazy.jpg")))
+            .unwrap();
+    }
+}
