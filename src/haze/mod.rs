@@ -5,7 +5,10 @@
 //! 253 -> 172, dust a brown ramp (165, 110, 68) -> (70, 47, 29)), brighter at the top of the
 //! frame; a sandstorm adds fine, seeded texture.
 
+pub mod fit;
+
 use image::RgbImage;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::rng::hash01;
@@ -14,12 +17,23 @@ use crate::rng::hash01;
 pub const KOSCHMIEDER: f32 = 3.912;
 
 /// The weather to synthesise.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Weather {
     /// Grey fog.
     Fog,
     /// Brown dust with fine texture.
     Sand,
+}
+
+impl Weather {
+    /// The name used on command lines.
+    pub fn name(self) -> &'static str {
+        match self {
+            Weather::Fog => "fog",
+            Weather::Sand => "sand",
+        }
+    }
 }
 
 impl std::str::FromStr for Weather {
