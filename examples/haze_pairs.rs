@@ -5,8 +5,12 @@
 //! ```text
 //! cargo run --release --example haze_pairs -- --data ../shared/data/usv_dataset_train/Foggy \
 //!     --weather fog --out data/fog-pairs [--exclude 251-275] [--per-frame 2] [--spread 0.3]
-//!     [--fy F] [--camera-height 0.96] [--detector weights/yolov5s.safetensors] [--seed 0]
+//!     [--fy F] [--camera-height 0.96] [--crop WxH] [--detector weights/yolov5s.safetensors]
+//!     [--seed 0]
 //! ```
+//!
+//! With `--crop WxH` each pair is a window of that size at the frame's own scale, placed at
+//! random so that it holds the whole vessel: every sample then shows the detector's target.
 //!
 //! Writes `OUT/Clear/K_indoor_GT.jpg` and `OUT/Hazed/K_indoor_hazy.jpg` (the layout
 //! `train_dehazer --data` reads), `OUT/fit.json` (the fitted haze and, per pair, its source
@@ -63,6 +67,9 @@ struct Args {
     /// Camera height above the water, metres.
     #[arg(long, default_value_t = 0.96)]
     camera_height: f32,
+    /// Write windows of WxH holding the vessel instead of whole frames.
+    #[arg(long)]
+    crop: Option<String>,
     /// YOLOv5 weights [fetched and converted on first use where this default is missing].
     #[arg(long, default_value = support::YOLOV5S)]
     detector: PathBuf,
@@ -80,6 +87,9 @@ struct Made {
     index: usize,
     source_frame: u32,
     horizon_row: f32,
+    /// The window's top-left corner in the frame (0, 0 without `--crop`).
+    window: [u32; 2],
+    /// In the frame's pixels.
     vessel_box: [f32; 4],
     vessel_confidence: f32,
     visibility_m: f32,
@@ -96,6 +106,22 @@ fn write_jpeg(path: &Path, img: &RgbImage) -> Result<()> {
     write_atomic(path, &bytes)
 }
 
+/// A window of `size` in a `frame`-sized image that holds `bbox` whole where it fits (else
+/// centred on it), placed at random.
+fn window((fw, fh): (u32, u32), (w, h): (u32, u32), bbox: [f32; 4], rng: &mut Rng) -> [u32; 2] {
+    let mut axis = |lo: f32, hi: f32, size: u32, frame: u32| -> u32 {
+        let max_start = frame.saturating_sub(size) as f32;
+        let (a, b) = ((hi - size as f32).max(0.0), lo.min(max_start));
+        let start = if a <= b {
+            rng.uniform(a as f64, b as f64) as f32
+        } else {
+            ((lo + hi - size as f32) / 2.0).clamp(0.0, max_start)
+        };
+        start.round() as u32
+    };
+    [axis(bbox[0], bbox[2], w, fw), axis(bbox[1], bbox[3], h, fh)]
+}
+
 fn make(args: &Args) -> Result<()> {
     let weather: Weather = args.weather.parse()?;
     if args.per_frame == 0 || !(args.spread >= 0.0 && args.spread.is_finite()) {
@@ -103,12 +129,24 @@ fn make(args: &Args) -> Result<()> {
             "--per-frame must be at least 1 and --spread finite and not negative".into(),
         ));
     }
+    let crop = args
+        .crop
+        .as_deref()
+        .map(|s| support::parse_size("--crop", s))
+        .transpose()?;
     support::ensure_yolov5s("haze_pairs", &args.detector)?;
     let exclude = args.exclude.as_deref().map(parse_range).transpose()?;
     let data = PairedDataset::open(&args.data, exclude.as_ref(), None)?;
     let clear: Vec<RgbImage> = data.pairs.iter().map(|p| p.clear.clone()).collect();
     let hazy: Vec<RgbImage> = data.pairs.iter().map(|p| p.hazy.clone()).collect();
-    let w = clear[0].width();
+    let (w, h) = clear[0].dimensions();
+    if let Some((cw, ch)) = crop
+        && (cw > w || ch > h || cw == 0 || ch == 0)
+    {
+        return Err(Error::InvalidInput(format!(
+            "--crop {cw}x{ch} does not fit in the {w}x{h} frames"
+        )));
+    }
     let mut horizons = clear.iter().map(horizon_row).collect::<Result<Vec<_>>>()?;
     let per_frame_horizon = horizons.clone();
     horizons.sort_by(f32::total_cmp);
@@ -169,13 +207,23 @@ fn make(args: &Args) -> Result<()> {
             let cfg = fitted.config(visibility, rng.next_u64());
             let hazed = synthesize(&pair.clear, &depth, &cfg)?;
             let index = made.len() + 1;
+            let (at, clear_out, hazy_out) = match crop {
+                Some(size) => {
+                    let [x, y] = window((w, h), size, vessel.bbox, &mut rng);
+                    let cut = |img: &RgbImage| {
+                        image::imageops::crop_imm(img, x, y, size.0, size.1).to_image()
+                    };
+                    ([x, y], cut(&pair.clear), cut(&hazed.image))
+                }
+                None => ([0, 0], pair.clear.clone(), hazed.image.clone()),
+            };
             write_jpeg(
                 &args.out.join(format!("Clear/{index}_indoor_GT.jpg")),
-                &pair.clear,
+                &clear_out,
             )?;
             write_jpeg(
                 &args.out.join(format!("Hazed/{index}_indoor_hazy.jpg")),
-                &hazed.image,
+                &hazy_out,
             )?;
             if samples.len() < 3 && made.len() % args.per_frame == 0 && i % 20 == 0 {
                 samples.push(hstack(&[&pair.hazy, &hazed.image, &pair.clear]));
@@ -184,6 +232,7 @@ fn make(args: &Args) -> Result<()> {
                 index,
                 source_frame: pair.index,
                 horizon_row: frame_camera.horizon_row,
+                window: at,
                 vessel_box: vessel.bbox,
                 vessel_confidence: vessel.confidence,
                 visibility_m: visibility,

@@ -25,6 +25,8 @@ use usv_vision::train::perceptual::Perceptual;
 use usv_vision::train::{TrainConfig, Trainer};
 use usv_vision::{Error, Result};
 
+mod support;
+
 #[derive(Parser, Debug)]
 #[command(about = "Train the paper's dehazing GAN")]
 struct Args {
@@ -80,6 +82,10 @@ struct Args {
     /// Fraction of the samples given the clear frame as input (identity pairs).
     #[arg(long, default_value_t = 0.0)]
     identity_fraction: f32,
+    /// No joint random 90-degree rotations (the paper's augmentation): a vessel on an upright
+    /// sea is what the detector must keep finding.
+    #[arg(long)]
+    no_rotate: bool,
     /// Random crops of the training size instead of resizing whole frames.
     #[arg(long)]
     crop: bool,
@@ -89,12 +95,6 @@ struct Args {
     /// Write the generator in f32 instead of fp16.
     #[arg(long)]
     f32: bool,
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize)> {
-    let bad = || Error::InvalidInput(format!("--size `{s}` is not WxH"));
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
-    Ok((w.parse().map_err(|_| bad())?, h.parse().map_err(|_| bad())?))
 }
 
 fn sibling(out: &Path, suffix: &str) -> PathBuf {
@@ -133,7 +133,10 @@ fn run(args: &Args) -> Result<()> {
         Some(ckpt) => Trainer::resume(ckpt, perceptual, &device)?,
         None => {
             let config = TrainConfig {
-                size: parse_size(&args.size)?,
+                size: {
+                    let (w, h) = support::parse_size("--size", &args.size)?;
+                    (w as usize, h as usize)
+                },
                 batch_size: args.batch_size,
                 l1_weight: args.l1_weight,
                 mse_weight: args.mse_weight,
@@ -144,6 +147,7 @@ fn run(args: &Args) -> Result<()> {
                     0.0
                 },
                 crop: args.crop,
+                rotate: !args.no_rotate,
                 seed: args.seed,
                 detection_weight: if args.detector.is_some() {
                     args.detection_weight

@@ -76,6 +76,13 @@ pub fn ensure_yolov5s(tool: &str, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// A `WxH` size given to `flag`.
+pub fn parse_size(flag: &str, s: &str) -> Result<(u32, u32)> {
+    let bad = || Error::InvalidInput(format!("{flag} `{s}` is not WxH"));
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    Ok((w.parse().map_err(|_| bad())?, h.parse().map_err(|_| bad())?))
+}
+
 /// The generator the closed loop uses for `weather` unless told otherwise.
 pub fn default_generator(weather: SimWeather) -> PathBuf {
     PathBuf::from(match weather {
