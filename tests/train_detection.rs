@@ -79,3 +79,24 @@ fn the_detection_term_and_identity_pairs_train_and_resume_exactly() {
             .starts_with("epoch,step,g_loss,d_loss,l1,mse,adv,det")
     );
 }
+
+/// The loaded, folded yolov5s (whose folded weights the CPU core shares with its packed
+/// copies) passes gradients back to its input like the freshly built one.
+#[test]
+fn gradients_reach_the_generator_through_the_loaded_yolov5s() {
+    use burn::tensor::{Distribution, Tensor};
+    let cpu = select_device("cpu").unwrap();
+    let loss = DetectionLoss::load(yolov5s_weights(), &cpu).unwrap();
+    let device = cpu.autodiff();
+    let g = burn::nn::conv::Conv2dConfig::new([3, 3], [1, 1])
+        .init(&device)
+        .train();
+    let hazy = Tensor::<4>::random([1, 3, 64, 96], Distribution::Uniform(-1.0, 1.0), &device);
+    let clear = Tensor::<4>::random([1, 3, 64, 96], Distribution::Uniform(-1.0, 1.0), &device);
+    let l = loss.loss(g.forward(hazy), clear).unwrap();
+    let grads = l.backward();
+    let gw = g.weight.grad(&grads).expect("a gradient for the generator");
+    let norm: f32 = gw.abs().sum().into_scalar();
+    eprintln!("gradient norm through yolov5s: {norm:e}");
+    assert!(norm > 0.0 && norm.is_finite(), "{norm}");
+}
