@@ -269,7 +269,11 @@ impl Trainer {
     pub fn init_generator(&mut self, path: &Path) -> Result<()> {
         let file = WeightsFile::open(path)?;
         crate::dehaze::check_dehaze_family(&file, GENERATOR_FAMILY)?;
-        self.generator = file.load_into(self.generator.clone(), &GeneratorNames, &self.device)?;
+        // `train()` re-applies gradient tracking to the loaded tensors: without it the
+        // generator would never move.
+        self.generator = file
+            .load_into(self.generator.clone(), &GeneratorNames, &self.device)?
+            .train();
         Ok(())
     }
 
