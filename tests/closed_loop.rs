@@ -273,12 +273,7 @@ fn servo_sweep_writes_its_runs_table_and_picture_and_resumes() {
             .args(["--max-time", "2", "--device", "cpu"])
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8(out.stdout).unwrap()
+        String::from_utf8(succeeded(out).stdout).unwrap()
     };
     let table = sweep();
     assert_eq!(

@@ -74,16 +74,9 @@ fn the_vessel_is_hazed_at_the_range_of_its_waterline() {
 
 #[test]
 fn haze_fitted_to_the_papers_frames_has_their_colour_and_hazes_the_vessel_at_its_waterline() {
-    let data = root().join("../shared/data/usv_dataset_train");
-    if !data.exists() {
-        assert!(
-            std::env::var("USV_REQUIRE_SHARED").as_deref() != Ok("1"),
-            "USV_REQUIRE_SHARED=1 but {} is missing",
-            data.display()
-        );
-        eprintln!("skipping: {} is not beside this clone", data.display());
+    let Some(data) = shared_data() else {
         return;
-    }
+    };
     let detector = Detector::load(yolov5s_weights(), &select_device("cpu").unwrap()).unwrap();
     for (dir, weather) in [("Foggy", Weather::Fog), ("Sand_Storm", Weather::Sand)] {
         let set = PairedDataset::open(&data.join(dir), None, Some(&(51..=62))).unwrap();

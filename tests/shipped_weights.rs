@@ -51,19 +51,9 @@ struct FrameScore {
 
 #[test]
 fn shipped_generators_score_as_recorded_on_held_out_frames() {
-    let data = root().join("../shared/data/usv_dataset_train");
-    if !data.exists() {
-        assert!(
-            std::env::var("USV_REQUIRE_SHARED").as_deref() != Ok("1"),
-            "USV_REQUIRE_SHARED=1 but {} is missing",
-            data.display()
-        );
-        eprintln!(
-            "skipping: {} is not beside this clone (the paper's data is not shipped)",
-            data.display()
-        );
+    let Some(data) = shared_data() else {
         return;
-    }
+    };
     let device = select_device("cpu").unwrap();
     for (name, dir) in CONDITIONS {
         let recorded: Eval = serde_json::from_str(

@@ -3,16 +3,13 @@
 
 mod common;
 
-use burn::module::Module;
 use common::*;
 use usv_vision::Error;
-use usv_vision::dehaze::generator::GeneratorNames;
 use usv_vision::dehaze::{Dehaze, GanDehazer, Generator};
 use usv_vision::device::select_device;
 use usv_vision::imageio::load_rgb;
 use usv_vision::train::data::PairedDataset;
 use usv_vision::train::{TrainConfig, Trainer};
-use usv_vision::weights::state_dict;
 
 fn config() -> TrainConfig {
     TrainConfig {
@@ -20,14 +17,6 @@ fn config() -> TrainConfig {
         seed: 5,
         ..TrainConfig::default()
     }
-}
-
-fn generator_values(t: &Trainer) -> Vec<f32> {
-    state_dict(&t.generator.valid(), &GeneratorNames)
-        .unwrap()
-        .into_iter()
-        .flat_map(|(_, _, v)| v)
-        .collect()
 }
 
 #[test]
@@ -62,7 +51,10 @@ fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
         resumed.history, straight.history,
         "resumed losses differ from an uninterrupted run"
     );
-    let (a, b) = (generator_values(&straight), generator_values(&resumed));
+    let (a, b) = (
+        generator_values(&straight, false),
+        generator_values(&resumed, false),
+    );
     assert_eq!(a.len(), b.len());
     let diff = max_abs_diff(&a, &b);
     assert!(diff == 0.0, "resumed weights differ by {diff}");

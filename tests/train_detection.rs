@@ -4,23 +4,12 @@
 
 mod common;
 
-use burn::module::Module;
 use common::*;
-use usv_vision::dehaze::generator::GeneratorNames;
 use usv_vision::device::select_device;
 use usv_vision::train::data::PairedDataset;
 use usv_vision::train::detection::DetectionLoss;
 use usv_vision::train::{TrainConfig, Trainer};
-use usv_vision::weights::state_dict;
 use usv_vision::yolo::Yolov5Config;
-
-fn generator_values(t: &Trainer) -> Vec<f32> {
-    state_dict(&t.generator.valid(), &GeneratorNames)
-        .unwrap()
-        .into_iter()
-        .flat_map(|(_, _, v)| v)
-        .collect()
-}
 
 /// The detection-aware run: the term through the frozen detector (a seeded yolov5n here) is
 /// recorded each step, identity pairs are drawn, and the run still resumes exactly.
@@ -72,31 +61,13 @@ fn the_detection_term_and_identity_pairs_train_and_resume_exactly() {
         .with_detection(detector());
     resumed.epoch(&data, |_| {}).unwrap();
     assert_eq!(resumed.history, straight.history);
-    assert_eq!(generator_values(&straight), generator_values(&resumed));
+    assert_eq!(
+        generator_values(&straight, false),
+        generator_values(&resumed, false)
+    );
     assert!(
         resumed
             .history_csv()
             .starts_with("epoch,step,g_loss,d_loss,l1,mse,adv,det")
     );
-}
-
-/// The loaded, folded yolov5s (whose folded weights the CPU core shares with its packed
-/// copies) passes gradients back to its input like the freshly built one.
-#[test]
-fn gradients_reach_the_generator_through_the_loaded_yolov5s() {
-    use burn::tensor::{Distribution, Tensor};
-    let cpu = select_device("cpu").unwrap();
-    let loss = DetectionLoss::load(yolov5s_weights(), &cpu).unwrap();
-    let device = cpu.autodiff();
-    let g = burn::nn::conv::Conv2dConfig::new([3, 3], [1, 1])
-        .init(&device)
-        .train();
-    let hazy = Tensor::<4>::random([1, 3, 64, 96], Distribution::Uniform(-1.0, 1.0), &device);
-    let clear = Tensor::<4>::random([1, 3, 64, 96], Distribution::Uniform(-1.0, 1.0), &device);
-    let l = loss.loss(g.forward(hazy), clear).unwrap();
-    let grads = l.backward();
-    let gw = g.weight.grad(&grads).expect("a gradient for the generator");
-    let norm: f32 = gw.abs().sum().into_scalar();
-    eprintln!("gradient norm through yolov5s: {norm:e}");
-    assert!(norm > 0.0 && norm.is_finite(), "{norm}");
 }

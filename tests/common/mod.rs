@@ -253,3 +253,48 @@ pub fn tiny_dataset(dir: &Path) {
             .unwrap();
     }
 }
+
+/// A trainer's generator as one list of values, every tensor of its state (with BatchNorm's
+/// running statistics) or, with `trainable_only`, the parameters alone (running statistics
+/// move without any gradient).
+pub fn generator_values(t: &usv_vision::train::Trainer, trainable_only: bool) -> Vec<f32> {
+    use burn::module::Module;
+    usv_vision::weights::state_dict(
+        &t.generator.valid(),
+        &usv_vision::dehaze::generator::GeneratorNames,
+    )
+    .unwrap()
+    .into_iter()
+    .filter(|(name, _, _)| !(trainable_only && name.contains("running_")))
+    .flat_map(|(_, _, v)| v)
+    .collect()
+}
+
+/// The paper's data beside the clone (`../shared/data/usv_dataset_train`), or `None` with a
+/// note where it is not; a failure under `USV_REQUIRE_SHARED=1` (CI).
+pub fn shared_data() -> Option<PathBuf> {
+    let data = root().join("../shared/data/usv_dataset_train");
+    if data.exists() {
+        return Some(data);
+    }
+    assert!(
+        std::env::var("USV_REQUIRE_SHARED").as_deref() != Ok("1"),
+        "USV_REQUIRE_SHARED=1 but {} is missing",
+        data.display()
+    );
+    eprintln!(
+        "skipping: {} is not beside this clone (the paper's data is not shipped)",
+        data.display()
+    );
+    None
+}
+
+/// A finished command's output, after checking that it succeeded (its stderr otherwise).
+pub fn succeeded(out: std::process::Output) -> std::process::Output {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
