@@ -137,8 +137,10 @@ fn make(args: &Args) -> Result<()> {
     support::ensure_yolov5s("haze_pairs", &args.detector)?;
     let exclude = args.exclude.as_deref().map(parse_range).transpose()?;
     let data = PairedDataset::open(&args.data, exclude.as_ref(), None)?;
-    let clear: Vec<RgbImage> = data.pairs.iter().map(|p| p.clear.clone()).collect();
-    let hazy: Vec<RgbImage> = data.pairs.iter().map(|p| p.hazy.clone()).collect();
+    // Taken apart, not copied: the fit wants the runs as slices, and frames are large.
+    let indices: Vec<u32> = data.pairs.iter().map(|p| p.index).collect();
+    let (clear, hazy): (Vec<RgbImage>, Vec<RgbImage>) =
+        data.pairs.into_iter().map(|p| (p.clear, p.hazy)).unzip();
     let (w, h) = clear[0].dimensions();
     if let Some((cw, ch)) = crop
         && (cw > w || ch > h || cw == 0 || ch == 0)
@@ -178,18 +180,18 @@ fn make(args: &Args) -> Result<()> {
         })?;
     }
     let mut rng = Rng::new(args.seed);
-    let bar = files_bar(data.pairs.len());
+    let bar = files_bar(clear.len());
     let (mut made, mut skipped) = (Vec::new(), Vec::new());
     let mut samples: Vec<RgbImage> = Vec::new();
-    for (i, pair) in data.pairs.iter().enumerate() {
+    for (i, frame) in clear.iter().enumerate() {
         bar.inc(1);
         let best = detector
-            .detect(&pair.clear)?
+            .detect(frame)?
             .into_iter()
             .filter(|d| Some(d.class_id) == boat)
             .max_by(|a, b| a.confidence.total_cmp(&b.confidence));
         let Some(vessel) = best else {
-            skipped.push(pair.index);
+            skipped.push(indices[i]);
             continue;
         };
         // This frame's own horizon (the sea may pitch between frames).
@@ -197,15 +199,14 @@ fn make(args: &Args) -> Result<()> {
             horizon_row: per_frame_horizon[i],
             ..camera
         };
-        let depth = vessel_depth(&frame_camera, &pair.clear, Some(vessel.bbox))?;
-        let waterline =
-            frame_camera.sea_distance(vessel.bbox[3].max(frame_camera.horizon_row + 1.0));
+        let depth = vessel_depth(&frame_camera, frame, Some(vessel.bbox))?;
+        let waterline = frame_camera.waterline_distance(vessel.bbox[3]);
         let depth = Depth::Map(depth);
         for _ in 0..args.per_frame {
             let visibility =
                 fitted.visibility_m * (rng.uniform(-1.0, 1.0) as f32 * args.spread).exp();
             let cfg = fitted.config(visibility, rng.next_u64());
-            let hazed = synthesize(&pair.clear, &depth, &cfg)?;
+            let hazed = synthesize(frame, &depth, &cfg)?;
             let index = made.len() + 1;
             let (at, clear_out, hazy_out) = match crop {
                 Some(size) => {
@@ -213,9 +214,9 @@ fn make(args: &Args) -> Result<()> {
                     let cut = |img: &RgbImage| {
                         image::imageops::crop_imm(img, x, y, size.0, size.1).to_image()
                     };
-                    ([x, y], cut(&pair.clear), cut(&hazed.image))
+                    ([x, y], cut(frame), cut(&hazed.image))
                 }
-                None => ([0, 0], pair.clear.clone(), hazed.image.clone()),
+                None => ([0, 0], frame.clone(), hazed.image.clone()),
             };
             write_jpeg(
                 &args.out.join(format!("Clear/{index}_indoor_GT.jpg")),
@@ -226,11 +227,11 @@ fn make(args: &Args) -> Result<()> {
                 &hazy_out,
             )?;
             if samples.len() < 3 && made.len() % args.per_frame == 0 && i % 20 == 0 {
-                samples.push(hstack(&[&pair.hazy, &hazed.image, &pair.clear]));
+                samples.push(hstack(&[&hazy[i], &hazed.image, frame]));
             }
             made.push(Made {
                 index,
-                source_frame: pair.index,
+                source_frame: indices[i],
                 horizon_row: frame_camera.horizon_row,
                 window: at,
                 vessel_box: vessel.bbox,
@@ -262,7 +263,7 @@ fn make(args: &Args) -> Result<()> {
     println!(
         "wrote {} pairs from {} frames to {} ({} frames without a boat left out)",
         made.len(),
-        data.pairs.len() - skipped.len(),
+        clear.len() - skipped.len(),
         args.out.display(),
         skipped.len()
     );

@@ -21,8 +21,7 @@ use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot, top_view};
 use usv_vision::progress::sim_bar;
-use usv_vision::servo::{Servo, ServoConfig};
-use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather};
+use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -201,8 +200,7 @@ fn run_sim(args: &Args) -> Result<()> {
         }
         config.start_range_m = range;
     }
-    // The servo is made for the scenario by `run_closed_loop`.
-    let servo = Servo::new(ServoConfig::default())?;
+    let servo = support::servo_for(&config.camera, &detector)?;
     let mut pipeline = Pipeline::new(dehazer, detector, servo);
     if let Some(dir) = &args.frames {
         std::fs::create_dir_all(dir).map_err(|e| Error::Io {
@@ -211,7 +209,7 @@ fn run_sim(args: &Args) -> Result<()> {
         })?;
     }
     let bar = sim_bar(config.max_time_s);
-    let outcome = support::run_closed_loop(&config, &mut pipeline, |rec| {
+    let outcome = run(&config, &mut pipeline, |rec| {
         bar.set_position(rec.time_s as u64);
         bar.set_message(format!(
             "range {:.0} m, {}",

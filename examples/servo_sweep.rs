@@ -25,8 +25,7 @@ use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::pipeline::Pipeline;
 use usv_vision::progress::files_bar;
-use usv_vision::servo::{Servo, ServoConfig};
-use usv_vision::sim::{ScenarioConfig, SimWeather};
+use usv_vision::sim::{PinholeCamera, ScenarioConfig, SimWeather, run};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -245,7 +244,9 @@ fn sweep(args: &Args) -> Result<()> {
         source: e,
     })?;
     let device = select_device(&args.device)?;
-    let mut detector = Some(Detector::load(&args.detector, &device)?);
+    let detector = Detector::load(&args.detector, &device)?;
+    let servo = support::servo_for(&PinholeCamera::default(), &detector)?;
+    let mut pipeline = Pipeline::new(Dehazer::None, detector, servo);
     let total = weathers.len()
         * methods.len()
         * args.visibilities.len()
@@ -259,9 +260,7 @@ fn sweep(args: &Args) -> Result<()> {
                 SimWeather::Sand => &args.sand_weights,
                 _ => &args.fog_weights,
             };
-            let dehazer = Dehazer::load(method, Some(weights), &device)?;
-            let servo = Servo::new(ServoConfig::default())?;
-            let mut pipeline = Pipeline::new(dehazer, detector.take().expect("put back"), servo);
+            pipeline.dehazer = Dehazer::load(method, Some(weights), &device)?;
             for &vis in &args.visibilities {
                 for &range in &args.ranges {
                     for &seed in &args.seeds {
@@ -278,8 +277,9 @@ fn sweep(args: &Args) -> Result<()> {
                                 let mut config = ScenarioConfig::random(weather, vis, seed);
                                 config.max_time_s = args.max_time;
                                 config.start_range_m = range;
-                                let outcome =
-                                    support::run_closed_loop(&config, &mut pipeline, |_| Ok(()))?;
+                                pipeline.servo =
+                                    support::servo_for(&config.camera, &pipeline.detector)?;
+                                let outcome = run(&config, &mut pipeline, |_| Ok(()))?;
                                 let report = Report::new(&outcome, &config, method);
                                 let text = serde_json::to_string_pretty(&report)
                                     .expect("plain data serialises");
@@ -293,7 +293,6 @@ fn sweep(args: &Args) -> Result<()> {
                     }
                 }
             }
-            detector = Some(pipeline.detector);
         }
     }
     bar.finish_and_clear();

@@ -1,14 +1,14 @@
-//! What the examples share beyond the library: the set-up step they run on their own, and the
-//! closed-loop run that `servo_sim` and `servo_sweep` both make.
+//! What the examples share beyond the library: the set-up step they run on their own, a
+//! `WxH` parser, and the servo and report of a closed-loop run (`servo_sim`, `servo_sweep`).
 #![allow(dead_code)] // each example uses its own part
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use usv_vision::dehaze::DehazeMethod;
-use usv_vision::pipeline::{Pipeline, StageTimes};
+use usv_vision::pipeline::StageTimes;
 use usv_vision::servo::{Servo, ServoConfig};
-use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::sim::{PinholeCamera, ScenarioConfig, SimOutcome, SimWeather};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -91,22 +91,17 @@ pub fn default_generator(weather: SimWeather) -> PathBuf {
     })
 }
 
-/// One closed-loop run of `config` with `pipeline`, its servo made anew for the scenario's
-/// camera (the detector and dehazer are kept across runs).
-pub fn run_closed_loop(
-    config: &ScenarioConfig,
-    pipeline: &mut Pipeline<Detector>,
-    on_frame: impl FnMut(&FrameRecord) -> Result<()>,
-) -> Result<SimOutcome> {
-    let mut servo_config = ServoConfig {
-        focal_px: config.camera.focal_px(),
+/// A fresh servo for `camera`, steering on `detector`'s `boat` class: one per closed-loop run
+/// (the detector and dehazer may serve many).
+pub fn servo_for(camera: &PinholeCamera, detector: &Detector) -> Result<Servo> {
+    let mut config = ServoConfig {
+        focal_px: camera.focal_px(),
         ..ServoConfig::default()
     };
-    if let Some(boat) = pipeline.detector.class_id("boat") {
-        servo_config.selector.classes = vec![boat];
+    if let Some(boat) = detector.class_id("boat") {
+        config.selector.classes = vec![boat];
     }
-    pipeline.servo = Servo::new(servo_config)?;
-    run(config, pipeline, on_frame)
+    Servo::new(config)
 }
 
 /// What a closed-loop run reports (`servo_sim --json`, one file per run of `servo_sweep`):

@@ -48,6 +48,12 @@ impl SeaCamera {
             f32::INFINITY
         }
     }
+
+    /// The distance to a vessel whose box ends at row `bottom`: the sea under its waterline.
+    /// A box ending at or above the horizon has no sea under it; it is put one row below.
+    pub fn waterline_distance(&self, bottom: f32) -> f32 {
+        self.sea_distance(bottom.max(self.horizon_row + 1.0))
+    }
 }
 
 /// The horizon of a clear sea frame: the row where the mean brightness of the rows changes
@@ -97,8 +103,7 @@ pub fn vessel_depth(
             [x1, y1, x2, y2]
         )));
     }
-    // Its waterline is on the sea below the horizon; a box ending above it has no sea under it.
-    let waterline = camera.sea_distance(y2.max(camera.horizon_row + 1.0));
+    let waterline = camera.waterline_distance(y2);
     let clip = |v: f32, n: u32| (v.max(0.0) as u32).min(n);
     let (x1, x2) = (clip(x1.floor(), width), clip(x2.ceil(), width));
     let (y1, y2) = (clip(y1.floor(), height), clip(y2.ceil(), height));
