@@ -297,18 +297,20 @@ fn ramp(samples: &[(f32, [f32; 3])]) -> [[f32; 3]; 2] {
     let n = samples.len().max(1) as f32;
     let ms = samples.iter().map(|p| p.0).sum::<f32>() / n;
     let vs = samples.iter().map(|p| (p.0 - ms).powi(2)).sum::<f32>();
-    let mut out = [[0f32; 3]; 2];
-    for c in 0..3 {
+    // Per channel: the line's value at the top (s = 0) and at the bottom (s = 1).
+    let ends = [0, 1, 2].map(|c| {
         let mc = samples.iter().map(|p| p.1[c]).sum::<f32>() / n;
         let cov = samples
             .iter()
             .map(|p| (p.0 - ms) * (p.1[c] - mc))
             .sum::<f32>();
         let slope = if vs > 1e-9 { cov / vs } else { 0.0 };
-        out[0][c] = (mc - slope * ms).clamp(0.0, 1.0);
-        out[1][c] = (mc + slope * (1.0 - ms)).clamp(0.0, 1.0);
-    }
-    out
+        (
+            (mc - slope * ms).clamp(0.0, 1.0),
+            (mc + slope * (1.0 - ms)).clamp(0.0, 1.0),
+        )
+    });
+    [ends.map(|e| e.0), ends.map(|e| e.1)]
 }
 
 #[cfg(test)]

@@ -109,8 +109,9 @@ impl TrainConfig {
                 "batch size and learning rates must be positive".into(),
             ));
         }
-        if !(0.0..=1.0).contains(&self.identity_fraction)
-            || !(self.detection_weight >= 0.0 && self.detection_weight.is_finite())
+        if !((0.0..=1.0).contains(&self.identity_fraction)
+            && self.detection_weight >= 0.0
+            && self.detection_weight.is_finite())
         {
             return Err(Error::InvalidConfig(format!(
                 "identity fraction {} must lie in [0, 1] and detection weight {} be finite and \
