@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run --release --example dehaze -- --method gan|dcp [--weights W.safetensors] \
-//!     [--device cpu] [--resize-mode reference|pad] [--side-by-side] --output DIR IMAGE...
+//!     [--device cpu] [--resize-mode margin|reference|pad] [--side-by-side] --output DIR IMAGE...
 //! ```
 
 use std::path::PathBuf;
@@ -38,8 +38,9 @@ struct Args {
     /// Backend: cpu (= flex), flex, ndarray or wgpu.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// How the GAN handles sides that are not multiples of 32.
-    #[arg(long, default_value = "reference")]
+    /// How the GAN meets frame sizes and its own borders: margin, reference (the PyTorch
+    /// demo's resize) or pad.
+    #[arg(long, default_value = "margin")]
     resize_mode: String,
     /// Also write DIR/<stem>.compare.png (input | output).
     #[arg(long)]

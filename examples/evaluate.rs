@@ -4,7 +4,9 @@
 //! ```text
 //! cargo run --release --example evaluate -- --data DIR --method none|dcp|gan [--weights W] \
 //!     [--detector weights/yolov5s.safetensors] [--device cpu] [--json OUT.json] [--samples OUT.png]
+//!     [--resize-mode margin|reference|pad]
 //! ```
+//! Each output is also scored for a band along its edges (`metrics::border_seam`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -13,11 +15,11 @@ use clap::{Parser, ValueEnum};
 use image::RgbImage;
 use serde::Serialize;
 use usv_vision::annotate::{draw_detections, draw_text};
-use usv_vision::dehaze::{DehazeMethod, Dehazer};
+use usv_vision::dehaze::{DehazeMethod, Dehazer, ResizeMode};
 use usv_vision::device::select_device;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
-use usv_vision::metrics::{SsimWindow, mse, psnr, ssim};
+use usv_vision::metrics::{SsimWindow, border_seam, mse, psnr, ssim};
 use usv_vision::progress::files_bar;
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::yolo::{Detection, Detector};
@@ -62,6 +64,10 @@ struct Args {
     /// Write a strip of hazy frames at three distances, their outputs and detections.
     #[arg(long)]
     samples: Option<PathBuf>,
+    /// How the GAN meets frame sizes and its own borders: margin, reference (the PyTorch
+    /// demo's resize) or pad.
+    #[arg(long, default_value = "margin")]
+    resize_mode: String,
 }
 
 #[derive(Serialize)]
@@ -73,6 +79,10 @@ struct Summary<'a> {
     detect_clear: Option<f64>,
     detect_hazy: Option<f64>,
     detect_output: Option<f64>,
+    /// The largest band along the output's edges, levels (`metrics::border_seam`).
+    border_seam: f64,
+    /// The GAN's resize mode (`margin`, `reference` or `pad`; `-` for the other methods).
+    resize_mode: &'a str,
     /// Per frame, for checking a subset later.
     frames: &'a [Row],
 }
@@ -83,6 +93,7 @@ struct Row {
     psnr: f64,
     ssim: f64,
     mse: f64,
+    border_seam: f64,
     found: Option<[bool; 3]>,
 }
 
@@ -112,8 +123,11 @@ fn run(args: &Args) -> Result<()> {
     if method == DehazeMethod::Gan && args.weights.is_none() {
         return Err(Error::InvalidInput("--method gan needs --weights".into()));
     }
-    // The GAN in the reference demo's resize mode (its default).
-    let dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
+    let mode = args.resize_mode.parse::<ResizeMode>()?;
+    let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
+    if let Dehazer::Gan(gan) = &mut dehazer {
+        gan.mode = mode;
+    }
     let detector = args
         .detector
         .as_ref()
@@ -158,6 +172,7 @@ fn run(args: &Args) -> Result<()> {
             psnr: psnr(&output, &pair.clear)?,
             ssim: ssim(&output, &pair.clear, SsimWindow::Uniform7)?,
             mse: mse(&output, &pair.clear)?,
+            border_seam: border_seam(&output, &pair.hazy)?,
             found,
         });
         bar.inc(1);
@@ -178,6 +193,12 @@ fn run(args: &Args) -> Result<()> {
         detect_clear: frac(0),
         detect_hazy: frac(1),
         detect_output: frac(2),
+        border_seam: rows.iter().map(|r| r.border_seam).fold(0.0, f64::max),
+        resize_mode: if method == DehazeMethod::Gan {
+            mode.name()
+        } else {
+            "-"
+        },
         frames: &rows,
     };
     let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}%", v * 100.0));
@@ -187,10 +208,12 @@ fn run(args: &Args) -> Result<()> {
         rows[rows.len() - 1].index,
         args.data.display()
     );
-    println!("| method | n | PSNR (dB) | SSIM | MSE | boat found: clear | hazy | output |");
-    println!("|---|---|---|---|---|---|---|---|");
     println!(
-        "| {:?} | {} | {:.2} | {:.3} | {:.2} | {} | {} | {} |",
+        "| method | n | PSNR (dB) | SSIM | MSE | boat found: clear | hazy | output | border seam (levels) |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    println!(
+        "| {:?} | {} | {:.2} | {:.4} | {:.2} | {} | {} | {} | {:.1} |",
         args.method,
         summary.n,
         summary.psnr,
@@ -198,7 +221,8 @@ fn run(args: &Args) -> Result<()> {
         summary.mse,
         pct(summary.detect_clear),
         pct(summary.detect_hazy),
-        pct(summary.detect_output)
+        pct(summary.detect_output),
+        summary.border_seam
     );
     if let Some(json) = &args.json {
         write_atomic(

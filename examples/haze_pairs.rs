@@ -5,6 +5,7 @@
 //! ```text
 //! cargo run --release --example haze_pairs -- --data ../shared/data/usv_dataset_train/Foggy \
 //!     --weather fog --out data/fog-pairs [--exclude 251-275] [--per-frame 2] [--spread 0.3]
+//!     [--airlight-jitter 0.15]
 //!     [--fy F] [--camera-height 0.96] [--crop WxH] [--detector weights/yolov5s.safetensors]
 //!     [--seed 0]
 //! ```
@@ -28,7 +29,7 @@ use usv_vision::device::select_device;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::fit::{FittedHaze, SeaCamera, fit, horizon_row, vessel_depth};
-use usv_vision::haze::{Depth, Weather, synthesize};
+use usv_vision::haze::{Depth, HazeConfig, Weather, synthesize};
 use usv_vision::progress::files_bar;
 use usv_vision::train::Rng;
 use usv_vision::train::data::{PairedDataset, parse_range};
@@ -61,6 +62,11 @@ struct Args {
     /// Visibilities drawn log-uniformly within this factor of exp(+-spread) of the fitted one.
     #[arg(long, default_value_t = 0.3)]
     spread: f32,
+    /// Each channel of the fitted airlight is scaled by its own draw within exp(+-jitter): the
+    /// real haze's colour drifts within a run, and a generator that has seen one colour only
+    /// repaints every other one.
+    #[arg(long, default_value_t = 0.15)]
+    airlight_jitter: f32,
     /// Focal length in pixels [default: the MBZIRC camera's 554.3 at 640 px, scaled to the frame].
     #[arg(long)]
     fy: Option<f32>,
@@ -93,6 +99,8 @@ struct Made {
     vessel_box: [f32; 4],
     vessel_confidence: f32,
     visibility_m: f32,
+    /// The airlight `[top, bottom]` this pair was hazed with (the fitted one, jittered).
+    airlight: [[f32; 3]; 2],
     vessel_transmission: f32,
 }
 
@@ -205,7 +213,16 @@ fn make(args: &Args) -> Result<()> {
         for _ in 0..args.per_frame {
             let visibility =
                 fitted.visibility_m * (rng.uniform(-1.0, 1.0) as f32 * args.spread).exp();
-            let cfg = fitted.config(visibility, rng.next_u64());
+            let scale: [f32; 3] = std::array::from_fn(|_| {
+                (rng.uniform(-1.0, 1.0) as f32 * args.airlight_jitter).exp()
+            });
+            let airlight = fitted
+                .airlight
+                .map(|colour| std::array::from_fn(|c| (colour[c] * scale[c]).min(1.0)));
+            let cfg = HazeConfig {
+                airlight: Some(airlight),
+                ..fitted.config(visibility, rng.next_u64())
+            };
             let hazed = synthesize(frame, &depth, &cfg)?;
             let index = made.len() + 1;
             let (at, clear_out, hazy_out) = match crop {
@@ -237,6 +254,7 @@ fn make(args: &Args) -> Result<()> {
                 vessel_box: vessel.bbox,
                 vessel_confidence: vessel.confidence,
                 visibility_m: visibility,
+                airlight,
                 vessel_transmission: (-usv_vision::haze::KOSCHMIEDER / visibility * waterline)
                     .exp(),
             });

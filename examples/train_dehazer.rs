@@ -3,12 +3,13 @@
 //! ```text
 //! cargo run --release --example train_dehazer -- --data DIR --epochs N --size WxH [--device cpu] \
 //!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W]
-//!     [--identity-fraction F] --out OUT.safetensors
+//!     [--identity-fraction F] [--keep-epochs] --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg`; `--data` may be given more
 //! than once (one generator for several conditions). Writes OUT (the generator, fp16, PyTorch
 //! names), OUT's checkpoint `OUT.ckpt.safetensors` after every epoch (both nets and optimisers:
-//! `--resume` it), and the losses as `OUT.losses.csv` and `OUT.losses.png`.
+//! `--resume` it), and the losses as `OUT.losses.csv` and `OUT.losses.png`; with `--keep-epochs`
+//! also each epoch's generator as `OUT.eN.safetensors`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -95,6 +96,10 @@ struct Args {
     /// Write the generator in f32 instead of fp16.
     #[arg(long)]
     f32: bool,
+    /// Also keep each epoch's generator as `OUT.eN.safetensors`: the best epoch on held-out
+    /// frames is not always the last.
+    #[arg(long)]
+    keep_epochs: bool,
 }
 
 fn sibling(out: &Path, suffix: &str) -> PathBuf {
@@ -207,12 +212,13 @@ fn run(args: &Args) -> Result<()> {
             bar.inc(1);
         })?;
         trainer.save_checkpoint(&checkpoint)?;
-        trainer.save_generator(&args.out, !args.f32)?;
-        write_atomic(
-            &sibling(&args.out, ".losses.csv"),
-            trainer.history_csv().as_bytes(),
-        )?;
-        write_png(&sibling(&args.out, ".losses.png"), &trainer.loss_plot())?;
+        export(&trainer, args)?;
+        if args.keep_epochs {
+            trainer.save_generator(
+                &sibling(&args.out, &format!(".e{epoch}.safetensors")),
+                !args.f32,
+            )?;
+        }
         bar.suspend(|| eprintln!("epoch {epoch} done in {:.0?}", started.elapsed()));
     }
     bar.finish_and_clear();

@@ -1,5 +1,6 @@
 //! Image-quality metrics as the field computes them: MSE on the 0-255 scale, PSNR, and SSIM
-//! exactly as scikit-image's `structural_similarity(channel_axis=2, data_range=255)`.
+//! exactly as scikit-image's `structural_similarity(channel_axis=2, data_range=255)`; and
+//! [`border_seam`], the band a dehazer paints along a frame's edges.
 
 use image::RgbImage;
 
@@ -140,6 +141,64 @@ pub fn ssim(a: &RgbImage, b: &RgbImage, kind: SsimWindow) -> Result<f64> {
     Ok(total / 3.0)
 }
 
+/// Lines along each edge that [`border_seam`] inspects: wide enough for a learned band.
+pub const SEAM_LINES: usize = 48;
+
+/// Lines inward of each inspected line that [`border_seam`] extrapolates it from.
+const SEAM_FIT: usize = 16;
+
+/// The band a dehazer leaves along the frame's edges, in 8-bit levels: the largest difference,
+/// over the four sides, the three channels and the [`SEAM_LINES`] outermost lines (columns or
+/// rows), between one line's mean change `output - input` and that change extrapolated (a
+/// least-squares line) from the 16 lines just inward of it. A dehazer changes a frame smoothly,
+/// even where the scene's depth changes from row to row; a seam is a step that only the edge
+/// gets. Frames need 64 px a side.
+pub fn border_seam(output: &RgbImage, input: &RgbImage) -> Result<f64> {
+    check_pair(output, input)?;
+    let (w, h) = (output.width() as usize, output.height() as usize);
+    let span = SEAM_LINES + SEAM_FIT;
+    if w < span || h < span {
+        return Err(Error::InvalidInput(format!(
+            "border_seam needs {span} px a side, the frame is {w}x{h}"
+        )));
+    }
+    let (o, i) = (output.as_raw(), input.as_raw());
+    let change = |x: usize, y: usize, c: usize| {
+        let k = (y * w + x) * 3 + c;
+        o[k] as f64 - i[k] as f64
+    };
+    // Mean change of channel `c` along line `l` from one side: columns for the left and right
+    // sides, rows for the top and bottom.
+    let line = |side: usize, l: usize, c: usize| -> f64 {
+        match side {
+            0 => (0..h).map(|y| change(l, y, c)).sum::<f64>() / h as f64,
+            1 => (0..h).map(|y| change(w - 1 - l, y, c)).sum::<f64>() / h as f64,
+            2 => (0..w).map(|x| change(x, l, c)).sum::<f64>() / w as f64,
+            _ => (0..w).map(|x| change(x, h - 1 - l, c)).sum::<f64>() / w as f64,
+        }
+    };
+    let mut worst = 0f64;
+    for side in 0..4 {
+        for c in 0..3 {
+            let profile: Vec<f64> = (0..span).map(|l| line(side, l, c)).collect();
+            for l in 0..SEAM_LINES {
+                let xs = (l + 1..=l + SEAM_FIT).map(|x| x as f64);
+                let n = SEAM_FIT as f64;
+                let mx = xs.clone().sum::<f64>() / n;
+                let my = profile[l + 1..=l + SEAM_FIT].iter().sum::<f64>() / n;
+                let (sxy, sxx) = xs
+                    .zip(&profile[l + 1..=l + SEAM_FIT])
+                    .fold((0.0, 0.0), |(sxy, sxx), (x, y)| {
+                        (sxy + (x - mx) * (y - my), sxx + (x - mx).powi(2))
+                    });
+                let predicted = my + sxy / sxx * (l as f64 - mx);
+                worst = worst.max((profile[l] - predicted).abs());
+            }
+        }
+    }
+    Ok(worst)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -160,5 +219,40 @@ mod tests {
         let a = RgbImage::new(8, 8);
         assert!(mse(&a, &RgbImage::new(8, 9)).is_err());
         assert!(ssim(&a, &a, SsimWindow::Gaussian).is_err());
+        assert!(border_seam(&a, &a).is_err());
+    }
+
+    #[test]
+    fn a_band_along_one_edge_is_a_seam_and_a_smooth_change_is_not() {
+        let input = RgbImage::from_fn(200, 150, |x, y| {
+            image::Rgb([(x % 200) as u8, (y + 50) as u8, ((x + y) % 200) as u8])
+        });
+        // A change that varies smoothly across the frame and grows towards the bottom (as
+        // dehazing the near sea does): no seam.
+        let smooth = RgbImage::from_fn(200, 150, |x, y| {
+            let p = input.get_pixel(x, y).0;
+            let step = (x as f32 / 25.0 + (y as f32 / 12.0).powi(2) / 4.0).round() as u8;
+            image::Rgb(p.map(|v| v.saturating_add(step)))
+        });
+        let s = border_seam(&smooth, &input).unwrap();
+        assert!(s < 1.5, "smooth change scored {s}");
+        // The same, plus 3 dark columns of blue along the right edge.
+        let mut banded = smooth.clone();
+        for y in 0..150 {
+            for x in 197..200 {
+                banded.get_pixel_mut(x, y).0[2] = banded.get_pixel(x, y).0[2].saturating_sub(30);
+            }
+        }
+        let b = border_seam(&banded, &input).unwrap();
+        assert!(b > 25.0, "band scored {b}, smooth {s}");
+        // A faint band 40 columns wide along the left edge.
+        let mut wide = smooth.clone();
+        for y in 0..150 {
+            for x in 0..40 {
+                wide.get_pixel_mut(x, y).0[0] = wide.get_pixel(x, y).0[0].saturating_sub(5);
+            }
+        }
+        let b = border_seam(&wide, &input).unwrap();
+        assert!((b - 5.0).abs() < 1.5, "5-level band scored {b}");
     }
 }

@@ -127,6 +127,38 @@ fn whole_frames_match_the_pytorch_images_within_one_level() {
     }
 }
 
+/// `ResizeMode::Margin` is the PyTorch-checked generator (above) on the frame reflected at least
+/// 16 px beyond each edge, up to multiples of 32, cropped back: built here by hand, by mirror
+/// coordinates, and run in `Pad` mode, which on multiples of 32 is the generator alone.
+#[test]
+fn the_margin_mode_is_the_generator_on_the_mirrored_frame_cropped_back() {
+    let device = select_device("cpu").unwrap();
+    let mut gan = GanDehazer::load(seeded_generator(), &device).unwrap();
+    let frame = load_rgb(fixture("yolo/images/horses.png")).unwrap();
+    let (w, h) = frame.dimensions();
+    let outer = |n: u32| (n + 32).div_ceil(32) * 32;
+    let (ow, oh) = (outer(w), outer(h));
+    let (left, top) = ((ow - w) / 2, (oh - h) / 2);
+    assert!(left >= 16 && top >= 16 && ow - w - left >= 16 && oh - h - top >= 16);
+    let mirror = |i: i64, n: u32| {
+        let i = i.unsigned_abs() as u32;
+        if i < n { i } else { 2 * (n - 1) - i }
+    };
+    let canvas = image::RgbImage::from_fn(ow, oh, |x, y| {
+        *frame.get_pixel(
+            mirror(x as i64 - left as i64, w),
+            mirror(y as i64 - top as i64, h),
+        )
+    });
+    gan.mode = ResizeMode::Pad;
+    let whole = gan.dehaze(&canvas).unwrap();
+    let want = image::imageops::crop_imm(&whole, left, top, w, h).to_image();
+    gan.mode = ResizeMode::Margin;
+    let got = gan.dehaze(&frame).unwrap();
+    eprintln!("{w}x{h} in {ow}x{oh} at ({left}, {top})");
+    assert_eq!(max_level_diff(&got, &want), 0);
+}
+
 #[test]
 fn dehaze_cli_reproduces_the_pytorch_image() {
     let bin = example_bin("dehaze");

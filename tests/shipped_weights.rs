@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use common::*;
 use serde::Deserialize;
-use usv_vision::dehaze::{Dehaze, GanDehazer};
+use usv_vision::dehaze::{Dehaze, GanDehazer, ResizeMode};
 use usv_vision::device::select_device;
 use usv_vision::imageio::load_rgb;
 use usv_vision::metrics::{SsimWindow, mse, psnr, ssim};
@@ -25,7 +25,11 @@ fn shipped_generators_load_and_dehaze() {
     for (name, _) in CONDITIONS {
         let bytes = std::fs::metadata(shipped(name)).unwrap().len();
         assert!(bytes <= 60 * 1000 * 1000, "{name}: {bytes} bytes");
-        let gan = GanDehazer::load(shipped(name), &device).unwrap();
+        // In the reference demo's resize, as when their scores were recorded. (Both paint
+        // this land photo almost white, and the sand one paints the simulator's sandstorm one
+        // flat colour: issue #15 replaces them.)
+        let mut gan = GanDehazer::load(shipped(name), &device).unwrap();
+        gan.mode = ResizeMode::Reference;
         let out = gan.dehaze(&frame).unwrap();
         assert_eq!(out.dimensions(), frame.dimensions());
         let first = out.get_pixel(0, 0).0;
@@ -38,7 +42,19 @@ fn shipped_generators_load_and_dehaze() {
 
 #[derive(Deserialize)]
 struct Eval {
+    /// The mode the scores were recorded in (`reference` before `evaluate` wrote it).
+    #[serde(default = "reference_mode", deserialize_with = "resize_mode")]
+    resize_mode: ResizeMode,
     frames: Vec<FrameScore>,
+}
+
+fn reference_mode() -> ResizeMode {
+    ResizeMode::Reference
+}
+
+fn resize_mode<'de, D: serde::Deserializer<'de>>(d: D) -> Result<ResizeMode, D::Error> {
+    let name = String::deserialize(d)?;
+    name.parse().map_err(serde::de::Error::custom)
 }
 
 #[derive(Deserialize)]
@@ -60,7 +76,8 @@ fn shipped_generators_score_as_recorded_on_held_out_frames() {
             &std::fs::read_to_string(root().join(format!("weights/eval/{name}-gan.json"))).unwrap(),
         )
         .unwrap();
-        let gan = GanDehazer::load(shipped(name), &device).unwrap();
+        let mut gan = GanDehazer::load(shipped(name), &device).unwrap();
+        gan.mode = recorded.resize_mode;
         // Every sixth held-out frame: a spot check of the recorded table, not a re-run of it.
         for want in recorded.frames.iter().step_by(6) {
             let clear =

@@ -30,15 +30,34 @@ pub trait Dehaze {
     fn dehaze(&self, frame: &RgbImage) -> Result<RgbImage>;
 }
 
-/// How the GAN handles frames whose sides are not multiples of 32.
+/// How the GAN handles frames whose sides are not multiples of 32, and its own borders.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ResizeMode {
+    /// Reflect-pad all four sides by at least [`MARGIN`] px, up to the next multiple of 32, run,
+    /// crop the middle: every pixel kept, and the generator's own border (the zero padding of
+    /// its convolutions, which trained weights answer with a seam a few pixels wide) falls
+    /// outside the frame.
+    #[default]
+    Margin,
     /// The reference demo: bicubic resize to the nearest lower multiple of 32, run, bicubic
     /// resize back.
-    #[default]
     Reference,
     /// Reflect-pad right and bottom up to the next multiple of 32, run, crop: every pixel kept.
     Pad,
+}
+
+/// The least reflected margin [`ResizeMode::Margin`] puts around a frame, pixels.
+pub const MARGIN: usize = 16;
+
+impl ResizeMode {
+    /// The name `FromStr` reads.
+    pub fn name(self) -> &'static str {
+        match self {
+            ResizeMode::Margin => "margin",
+            ResizeMode::Reference => "reference",
+            ResizeMode::Pad => "pad",
+        }
+    }
 }
 
 impl std::str::FromStr for ResizeMode {
@@ -46,10 +65,11 @@ impl std::str::FromStr for ResizeMode {
 
     fn from_str(s: &str) -> Result<Self> {
         match s {
+            "margin" => Ok(ResizeMode::Margin),
             "reference" => Ok(ResizeMode::Reference),
             "pad" => Ok(ResizeMode::Pad),
             _ => Err(Error::InvalidInput(format!(
-                "unknown resize mode `{s}`; expected reference or pad"
+                "unknown resize mode `{s}`; expected margin, reference or pad"
             ))),
         }
     }
@@ -142,17 +162,39 @@ fn tensor_to_hwc(t: Tensor<4>) -> Result<Vec<f32>> {
     Ok(hwc)
 }
 
-/// Reflect-pads an interleaved 3-channel frame on the right and bottom (no edge repeat,
-/// numpy's `reflect`).
-fn reflect_pad(data: &[f32], (w, h): (usize, usize), (nw, nh): (usize, usize)) -> Vec<f32> {
-    let reflect = |i: usize, n: usize| if i < n { i } else { 2 * (n - 1) - i };
+/// Reflect-pads an interleaved 3-channel `w x h` frame into `nw x nh` with its top-left corner
+/// at `(left, top)` (no edge repeat, numpy's `reflect`; each margin under the frame's side).
+fn reflect_pad(
+    data: &[f32],
+    (w, h): (usize, usize),
+    (nw, nh): (usize, usize),
+    (left, top): (usize, usize),
+) -> Vec<f32> {
+    let reflect = |i: usize, at: usize, n: usize| {
+        let i = i.abs_diff(at);
+        if i < n { i } else { 2 * (n - 1) - i }
+    };
     let mut out = Vec::with_capacity(nw * nh * 3);
     for y in 0..nh {
-        let sy = reflect(y, h);
+        let sy = reflect(y, top, h);
         for x in 0..nw {
-            let sx = reflect(x, w);
+            let sx = reflect(x, left, w);
             out.extend_from_slice(&data[(sy * w + sx) * 3..][..3]);
         }
+    }
+    out
+}
+
+/// The `w x h` window at `(left, top)` of an interleaved 3-channel frame `stride` pixels wide.
+fn crop(
+    data: &[f32],
+    stride: usize,
+    (w, h): (usize, usize),
+    (left, top): (usize, usize),
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(w * h * 3);
+    for row in top..top + h {
+        out.extend_from_slice(&data[(row * stride + left) * 3..][..w * 3]);
     }
     out
 }
@@ -215,14 +257,23 @@ impl GanDehazer {
                 let small = resize_bicubic_f32(data, (w, h), 3, inner);
                 Ok(resize_bicubic_f32(&run(&small, inner)?, inner, 3, (w, h)))
             }
-            ResizeMode::Pad => {
-                let outer = (w.div_ceil(32) * 32, h.div_ceil(32) * 32);
-                let y = run(&reflect_pad(data, (w, h), outer), outer)?;
-                let mut out = Vec::with_capacity(w * h * 3);
-                for row in 0..h {
-                    out.extend_from_slice(&y[row * outer.0 * 3..][..w * 3]);
-                }
-                Ok(out)
+            ResizeMode::Pad | ResizeMode::Margin => {
+                let margin = if self.mode == ResizeMode::Pad {
+                    0
+                } else {
+                    2 * MARGIN
+                };
+                let outer = (
+                    (w + margin).div_ceil(32) * 32,
+                    (h + margin).div_ceil(32) * 32,
+                );
+                let at = if self.mode == ResizeMode::Pad {
+                    (0, 0)
+                } else {
+                    ((outer.0 - w) / 2, (outer.1 - h) / 2)
+                };
+                let y = run(&reflect_pad(data, (w, h), outer, at), outer)?;
+                Ok(crop(&y, outer.0, (w, h), at))
             }
         }
     }
@@ -336,8 +387,32 @@ mod tests {
     #[test]
     fn reflect_pad_mirrors_without_repeating_the_edge() {
         let data: Vec<f32> = (0..3).flat_map(|v| [v as f32; 3]).collect();
-        let padded = reflect_pad(&data, (3, 1), (5, 1));
+        let padded = reflect_pad(&data, (3, 1), (5, 1), (0, 0));
         let row: Vec<f32> = padded.chunks(3).map(|p| p[0]).collect();
         assert_eq!(row, [0.0, 1.0, 2.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn reflect_pad_mirrors_on_all_four_sides_and_crop_takes_the_frame_back() {
+        // A 3x2 frame whose pixel (x, y) holds 10 y + x, set at (2, 1) in a 7x4 canvas.
+        let data: Vec<f32> = (0..2)
+            .flat_map(|y| (0..3).flat_map(move |x| [(10 * y + x) as f32; 3]))
+            .collect();
+        let padded = reflect_pad(&data, (3, 2), (7, 4), (2, 1));
+        let rows: Vec<Vec<f32>> = padded
+            .chunks(7 * 3)
+            .map(|r| r.chunks(3).map(|p| p[0]).collect())
+            .collect();
+        let mirrored = |y: f32| -> Vec<f32> {
+            [2.0, 1.0, 0.0, 1.0, 2.0, 1.0, 0.0]
+                .iter()
+                .map(|x| 10.0 * y + x)
+                .collect()
+        };
+        assert_eq!(
+            rows,
+            [mirrored(1.0), mirrored(0.0), mirrored(1.0), mirrored(0.0)]
+        );
+        assert_eq!(crop(&padded, 7, (3, 2), (2, 1)), data);
     }
 }
