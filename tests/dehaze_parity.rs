@@ -11,7 +11,7 @@ use usv_vision::dehaze::discriminator::{DISCRIMINATOR_FAMILY, DiscriminatorNames
 use usv_vision::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames};
 use usv_vision::dehaze::{
     Dehaze, Discriminator, DiscriminatorConfig, DiscriminatorHead, GanDehazer, Generator,
-    GeneratorConfig, ResizeMode,
+    GeneratorConfig, MARGIN, ResizeMode,
 };
 use usv_vision::device::select_device;
 use usv_vision::imageio::load_rgb;
@@ -128,18 +128,19 @@ fn whole_frames_match_the_pytorch_images_within_one_level() {
 }
 
 /// `ResizeMode::Margin` is the PyTorch-checked generator (above) on the frame reflected at least
-/// 16 px beyond each edge, up to multiples of 32, cropped back: built here by hand, by mirror
-/// coordinates, and run in `Pad` mode, which on multiples of 32 is the generator alone.
+/// `MARGIN` px beyond each edge, up to multiples of 32, cropped back: built here by hand, by
+/// mirror coordinates, and run in `Pad` mode, which on multiples of 32 is the generator alone.
 #[test]
 fn the_margin_mode_is_the_generator_on_the_mirrored_frame_cropped_back() {
     let device = select_device("cpu").unwrap();
     let mut gan = GanDehazer::load(seeded_generator(), &device).unwrap();
     let frame = load_rgb(fixture("yolo/images/horses.png")).unwrap();
     let (w, h) = frame.dimensions();
-    let outer = |n: u32| (n + 32).div_ceil(32) * 32;
+    let m = MARGIN as u32;
+    let outer = |n: u32| (n + 2 * m).div_ceil(32) * 32;
     let (ow, oh) = (outer(w), outer(h));
     let (left, top) = ((ow - w) / 2, (oh - h) / 2);
-    assert!(left >= 16 && top >= 16 && ow - w - left >= 16 && oh - h - top >= 16);
+    assert!(left >= m && top >= m && ow - w - left >= m && oh - h - top >= m);
     let mirror = |i: i64, n: u32| {
         let i = i.unsigned_abs() as u32;
         if i < n { i } else { 2 * (n - 1) - i }

@@ -35,8 +35,8 @@ pub trait Dehaze {
 pub enum ResizeMode {
     /// Reflect-pad all four sides by at least [`MARGIN`] px, up to the next multiple of 32, run,
     /// crop the middle: every pixel kept, and the generator's own border (the zero padding of
-    /// its convolutions, which trained weights answer with a seam a few pixels wide) falls
-    /// outside the frame.
+    /// its convolutions, which trained weights answer with a seam a few pixels wide, reaching
+    /// as far in as its coarsest maps' 32 px cells) falls outside the frame.
     #[default]
     Margin,
     /// The reference demo: bicubic resize to the nearest lower multiple of 32, run, bicubic
@@ -47,7 +47,7 @@ pub enum ResizeMode {
 }
 
 /// The least reflected margin [`ResizeMode::Margin`] puts around a frame, pixels.
-pub const MARGIN: usize = 16;
+pub const MARGIN: usize = 32;
 
 impl ResizeMode {
     /// The name `FromStr` reads.
@@ -162,8 +162,9 @@ fn tensor_to_hwc(t: Tensor<4>) -> Result<Vec<f32>> {
     Ok(hwc)
 }
 
-/// Reflect-pads an interleaved 3-channel `w x h` frame into `nw x nh` with its top-left corner
-/// at `(left, top)` (no edge repeat, numpy's `reflect`; each margin under the frame's side).
+/// Reflect-pads an interleaved 3-channel `w x h` frame into `nw x nh`
+/// with its top-left corner at `(left, top)` (no edge repeat, numpy's `reflect`, repeated where
+/// a margin is wider than the frame).
 fn reflect_pad(
     data: &[f32],
     (w, h): (usize, usize),
@@ -171,8 +172,12 @@ fn reflect_pad(
     (left, top): (usize, usize),
 ) -> Vec<f32> {
     let reflect = |i: usize, at: usize, n: usize| {
-        let i = i.abs_diff(at);
-        if i < n { i } else { 2 * (n - 1) - i }
+        if n == 1 {
+            return 0;
+        }
+        let period = 2 * (n - 1);
+        let i = i.abs_diff(at) % period;
+        if i < n { i } else { period - i }
     };
     let mut out = Vec::with_capacity(nw * nh * 3);
     for y in 0..nh {
@@ -414,5 +419,11 @@ mod tests {
             [mirrored(1.0), mirrored(0.0), mirrored(1.0), mirrored(0.0)]
         );
         assert_eq!(crop(&padded, 7, (3, 2), (2, 1)), data);
+        // Margins wider than the frame mirror again.
+        let row: Vec<f32> = reflect_pad(&data[..9], (3, 1), (11, 1), (5, 0))
+            .chunks(3)
+            .map(|p| p[0])
+            .collect();
+        assert_eq!(row, [1.0, 0.0, 1.0, 2.0, 1.0, 0.0, 1.0, 2.0, 1.0, 0.0, 1.0]);
     }
 }
