@@ -147,12 +147,14 @@ pub const SEAM_LINES: usize = 48;
 /// Lines inward of each inspected line that [`border_seam`] extrapolates it from.
 const SEAM_FIT: usize = 16;
 
-/// The band a dehazer leaves along the frame's edges, in 8-bit levels: the largest difference,
-/// over the four sides, the three channels and the [`SEAM_LINES`] outermost lines (columns or
-/// rows), between one line's mean change `output - input` and that change extrapolated (a
-/// least-squares line) from the 16 lines just inward of it. A dehazer changes a frame smoothly,
-/// even where the scene's depth changes from row to row; a seam is a step that only the edge
-/// gets. Frames need 64 px a side.
+/// The band a dehazer leaves along the frame's edges, in 8-bit levels. For each pixel of one of
+/// the [`SEAM_LINES`] outermost lines (columns or rows) of a side, the change `output - input`
+/// is compared with that pixel's change extrapolated (a least-squares line) from the 16 pixels
+/// just inward of it; the line's step is the median of those differences along it, and the
+/// result the largest step over the lines, the four sides and the three channels. A dehazer
+/// changes a frame smoothly, even where the scene's depth changes from row to row; a seam is a
+/// step all along an edge. The median keeps an object the edge cuts (under half of the line)
+/// from counting as one. Frames need 64 px a side.
 pub fn border_seam(output: &RgbImage, input: &RgbImage) -> Result<f64> {
     check_pair(output, input)?;
     let (w, h) = (output.width() as usize, output.height() as usize);
@@ -163,36 +165,42 @@ pub fn border_seam(output: &RgbImage, input: &RgbImage) -> Result<f64> {
         )));
     }
     let (o, i) = (output.as_raw(), input.as_raw());
-    let change = |x: usize, y: usize, c: usize| {
+    // The change of channel `c` at depth `l` from one side, at position `p` along it: columns
+    // for the left and right sides, rows for the top and bottom.
+    let change = |side: usize, l: usize, p: usize, c: usize| {
+        let (x, y) = match side {
+            0 => (l, p),
+            1 => (w - 1 - l, p),
+            2 => (p, l),
+            _ => (p, h - 1 - l),
+        };
         let k = (y * w + x) * 3 + c;
         o[k] as f64 - i[k] as f64
     };
-    // Mean change of channel `c` along line `l` from one side: columns for the left and right
-    // sides, rows for the top and bottom.
-    let line = |side: usize, l: usize, c: usize| -> f64 {
-        match side {
-            0 => (0..h).map(|y| change(l, y, c)).sum::<f64>() / h as f64,
-            1 => (0..h).map(|y| change(w - 1 - l, y, c)).sum::<f64>() / h as f64,
-            2 => (0..w).map(|x| change(x, l, c)).sum::<f64>() / w as f64,
-            _ => (0..w).map(|x| change(x, h - 1 - l, c)).sum::<f64>() / w as f64,
-        }
-    };
+    // The least-squares line through offsets 1..=SEAM_FIT, read at offset 0, as weights.
+    let n = SEAM_FIT as f64;
+    let mean = (n + 1.0) / 2.0;
+    let spread: f64 = (1..=SEAM_FIT).map(|k| (k as f64 - mean).powi(2)).sum();
+    let weights: Vec<f64> = (1..=SEAM_FIT)
+        .map(|k| 1.0 / n - mean * (k as f64 - mean) / spread)
+        .collect();
     let mut worst = 0f64;
     for side in 0..4 {
+        let along = if side < 2 { h } else { w };
         for c in 0..3 {
-            let profile: Vec<f64> = (0..span).map(|l| line(side, l, c)).collect();
             for l in 0..SEAM_LINES {
-                let xs = (l + 1..=l + SEAM_FIT).map(|x| x as f64);
-                let n = SEAM_FIT as f64;
-                let mx = xs.clone().sum::<f64>() / n;
-                let my = profile[l + 1..=l + SEAM_FIT].iter().sum::<f64>() / n;
-                let (sxy, sxx) = xs
-                    .zip(&profile[l + 1..=l + SEAM_FIT])
-                    .fold((0.0, 0.0), |(sxy, sxx), (x, y)| {
-                        (sxy + (x - mx) * (y - my), sxx + (x - mx).powi(2))
-                    });
-                let predicted = my + sxy / sxx * (l as f64 - mx);
-                worst = worst.max((profile[l] - predicted).abs());
+                let mut steps: Vec<f64> = (0..along)
+                    .map(|p| {
+                        let predicted: f64 = weights
+                            .iter()
+                            .enumerate()
+                            .map(|(k, wk)| wk * change(side, l + 1 + k, p, c))
+                            .sum();
+                        change(side, l, p, c) - predicted
+                    })
+                    .collect();
+                let mid = steps.len() / 2;
+                worst = worst.max(steps.select_nth_unstable_by(mid, f64::total_cmp).1.abs());
             }
         }
     }
@@ -254,5 +262,15 @@ mod tests {
         }
         let b = border_seam(&wide, &input).unwrap();
         assert!((b - 5.0).abs() < 1.5, "5-level band scored {b}");
+        // A dark hull cut by the right edge, brightened 60 levels by the dehazer: content, not
+        // a seam.
+        let mut hull = smooth.clone();
+        for y in 60..110 {
+            for x in 150..200 {
+                hull.get_pixel_mut(x, y).0 = [250, 250, 250];
+            }
+        }
+        let b = border_seam(&hull, &input).unwrap();
+        assert!(b < 1.5, "a hull at the edge scored {b}");
     }
 }
