@@ -3,14 +3,15 @@
 # vessel windows with the airlight jittered (data/CONDITION-crops-jitter) and the simulator's
 # aligned pairs (data/sim-CONDITION) together, so that one generator serves the dataset and the
 # closed loop; weights/README.md says how haze_pairs and sim_dataset make both. The stage-B
-# losses: L1 + 0.1 x the term through the frozen YOLOv5s + 20 % identity pairs + adversarial
+# losses: L1 + W x the term through the frozen YOLOv5s + 20 % identity pairs + adversarial
 # weight 0.01, no rotations. Resumes exactly from its checkpoint where one is there.
-# Usage: [RUNS=DIR] bash weights/train/stage-c.sh fog|sand EPOCHS INIT.safetensors
-#   writes DIR/CONDITION-c/ (DIR defaults to runs), one generator per epoch.
+# Usage: [RUNS=DIR] [DETECTION_WEIGHT=W] bash weights/train/stage-c.sh fog|sand EPOCHS INIT [NAME]
+#   writes DIR/CONDITION-c[-NAME]/ (DIR defaults to runs), one generator per epoch; W
+#   (default 0.1) weighs the term through the frozen YOLOv5s.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-cond=$1 epochs=$2 init=$3 runs=${RUNS:-runs}
-dir=$runs/$cond-c
+cond=$1 epochs=$2 init=$3 name=${4:+-$4} runs=${RUNS:-runs}
+dir=$runs/$cond-c$name
 ckpt=$dir/dehaze-$cond.ckpt.safetensors
 train=(cargo run --release --example train_dehazer -- --data "data/$cond-crops-jitter"
   --data "data/sim-$cond" --epochs "$epochs" --detector weights/yolov5s.safetensors
@@ -18,6 +19,6 @@ train=(cargo run --release --example train_dehazer -- --data "data/$cond-crops-j
 if [ -s "$ckpt" ]; then
   "${train[@]}" --resume "$ckpt"
 else
-  "${train[@]}" --init "$init" --size 256x192 --crop --no-rotate --detection-weight 0.1 \
+  "${train[@]}" --init "$init" --size 256x192 --crop --no-rotate --detection-weight "${DETECTION_WEIGHT:-0.1}" \
     --identity-fraction 0.2 --adv-weight 0.01 --mse-weight 0 --l1-weight 1 --seed 0
 fi
