@@ -69,9 +69,7 @@ fn run(args: &Args) -> Result<()> {
         _ => burn::tensor::Device::flex(),
     };
     let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
-    if let Dehazer::Gan(gan) = &mut dehazer {
-        gan.mode = mode;
-    }
+    dehazer.set_resize_mode(mode);
     let bar = files_bar(args.images.len());
     let outputs = output_paths(&args.output, &args.images, ".png")?;
     let compares = output_paths(&args.output, &args.images, ".compare.png")?;

@@ -125,9 +125,7 @@ fn run(args: &Args) -> Result<()> {
     }
     let mode = args.resize_mode.parse::<ResizeMode>()?;
     let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
-    if let Dehazer::Gan(gan) = &mut dehazer {
-        gan.mode = mode;
-    }
+    dehazer.set_resize_mode(mode);
     let detector = args
         .detector
         .as_ref()
@@ -194,11 +192,7 @@ fn run(args: &Args) -> Result<()> {
         detect_hazy: frac(1),
         detect_output: frac(2),
         border_seam: rows.iter().map(|r| r.border_seam).fold(0.0, f64::max),
-        resize_mode: if method == DehazeMethod::Gan {
-            mode.name()
-        } else {
-            "-"
-        },
+        resize_mode: dehazer.resize_mode().map_or("-", ResizeMode::name),
         frames: &rows,
     };
     let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}%", v * 100.0));

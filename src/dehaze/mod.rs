@@ -263,19 +263,16 @@ impl GanDehazer {
                 Ok(resize_bicubic_f32(&run(&small, inner)?, inner, 3, (w, h)))
             }
             ResizeMode::Pad | ResizeMode::Margin => {
-                let margin = if self.mode == ResizeMode::Pad {
-                    0
-                } else {
-                    2 * MARGIN
-                };
+                let centred = self.mode == ResizeMode::Margin;
+                let margin = if centred { 2 * MARGIN } else { 0 };
                 let outer = (
                     (w + margin).div_ceil(32) * 32,
                     (h + margin).div_ceil(32) * 32,
                 );
-                let at = if self.mode == ResizeMode::Pad {
-                    (0, 0)
-                } else {
+                let at = if centred {
                     ((outer.0 - w) / 2, (outer.1 - h) / 2)
+                } else {
+                    (0, 0)
                 };
                 let y = run(&reflect_pad(data, (w, h), outer, at), outer)?;
                 Ok(crop(&y, outer.0, (w, h), at))
@@ -361,6 +358,21 @@ impl Dehazer {
             Dehazer::None => DehazeMethod::None,
             Dehazer::Dcp(_) => DehazeMethod::Dcp,
             Dehazer::Gan(_) => DehazeMethod::Gan,
+        }
+    }
+
+    /// Sets the GAN's [`ResizeMode`]; the other methods take frames of any size as they are.
+    pub fn set_resize_mode(&mut self, mode: ResizeMode) {
+        if let Dehazer::Gan(gan) = self {
+            gan.mode = mode;
+        }
+    }
+
+    /// The GAN's [`ResizeMode`]; `None` for the other methods.
+    pub fn resize_mode(&self) -> Option<ResizeMode> {
+        match self {
+            Dehazer::Gan(gan) => Some(gan.mode),
+            _ => None,
         }
     }
 
