@@ -6,7 +6,7 @@
 //!
 //! ```text
 //! cargo run --release --example sim_dataset -- --out DIR [--pairs 400] [--weather fog|sand]
-//!     [--visibility 50-400] [--size 256x192] [--seed 0]
+//!     [--visibility 50-400] [--range 30-220] [--size 256x192] [--seed 0]
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -38,6 +38,10 @@ struct Args {
     /// Visibility range LO-HI in metres, drawn log-uniformly.
     #[arg(long, default_value = "50-400")]
     visibility: String,
+    /// Distance to the vessel LO-HI in metres, drawn uniformly: narrow it to the band where
+    /// detection starts to fail.
+    #[arg(long, default_value = "30-220")]
+    range: String,
     /// Frame size WxH, at the VGA camera's focal length (a window of its view).
     #[arg(long, default_value = "256x192")]
     size: String,
@@ -52,6 +56,17 @@ fn parse_pair<T: std::str::FromStr>(s: &str, sep: char, what: &str) -> Result<(T
         .ok_or_else(|| Error::InvalidInput(format!("{what} `{s}` is not A{sep}B")))
 }
 
+/// A band `LO-HI` of positive metres.
+fn parse_band(s: &str, what: &str) -> Result<(f64, f64)> {
+    let (lo, hi): (f64, f64) = parse_pair(s, '-', what)?;
+    if !(lo > 0.0 && hi >= lo && hi.is_finite()) {
+        return Err(Error::InvalidInput(format!(
+            "{what} {lo}-{hi} must be 0 < LO <= HI"
+        )));
+    }
+    Ok((lo, hi))
+}
+
 fn write_jpeg(path: &Path, img: &RgbImage) -> Result<()> {
     let mut bytes = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 95)
@@ -62,12 +77,8 @@ fn write_jpeg(path: &Path, img: &RgbImage) -> Result<()> {
 
 fn generate(args: &Args) -> Result<()> {
     let weather: Weather = args.weather.parse()?;
-    let (lo, hi): (f64, f64) = parse_pair(&args.visibility, '-', "--visibility")?;
-    if !(lo > 0.0 && hi >= lo && hi.is_finite()) {
-        return Err(Error::InvalidInput(format!(
-            "--visibility {lo}-{hi} must be 0 < LO <= HI"
-        )));
-    }
+    let (lo, hi) = parse_band(&args.visibility, "--visibility")?;
+    let (near, far) = parse_band(&args.range, "--range")?;
     let (w, h): (u32, u32) = parse_pair(&args.size, 'x', "--size")?;
     let vga = PinholeCamera::default();
     let camera = PinholeCamera {
@@ -85,9 +96,9 @@ fn generate(args: &Args) -> Result<()> {
     let mut rng = Rng::new(args.seed);
     let bar = files_bar(args.pairs);
     for n in 1..=args.pairs {
-        // The vessel anywhere in view, 30-220 m away, at any aspect; the sky's clouds and the
-        // camera's yaw vary with it.
-        let range = rng.uniform(30.0, 220.0) as f32;
+        // The vessel anywhere in view, in the range band, at any aspect; the sky's clouds and
+        // the camera's yaw vary with it.
+        let range = rng.uniform(near, far) as f32;
         let half_fov = camera.hfov_rad / 2.0;
         let bearing = rng.uniform(-0.8, 0.8) as f32 * half_fov;
         let yaw = rng.uniform(-PI, PI) as f32;

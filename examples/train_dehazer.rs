@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! cargo run --release --example train_dehazer -- --data DIR --epochs N --size WxH [--device cpu] \
-//!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W]
+//!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W
+//!     [--detection-head-weight H]]
 //!     [--identity-fraction F] [--keep-epochs] --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg`; `--data` may be given more
@@ -80,6 +81,10 @@ struct Args {
     /// Weight of the term through the detector.
     #[arg(long, default_value_t = 1.0)]
     detection_weight: f32,
+    /// Weight of the detector's head term: its objectness and boat class on the output
+    /// against the clear frame's (needs --detector).
+    #[arg(long, default_value_t = 0.0)]
+    detection_head_weight: f32,
     /// Fraction of the samples given the clear frame as input (identity pairs).
     #[arg(long, default_value_t = 0.0)]
     identity_fraction: f32,
@@ -159,6 +164,11 @@ fn run(args: &Args) -> Result<()> {
                 } else {
                     0.0
                 },
+                detection_head_weight: if args.detector.is_some() {
+                    args.detection_head_weight
+                } else {
+                    0.0
+                },
                 identity_fraction: args.identity_fraction,
                 ..TrainConfig::default()
             };
@@ -170,11 +180,11 @@ fn run(args: &Args) -> Result<()> {
         }
     };
     if let Some(path) = &args.detector {
-        if trainer.config.detection_weight == 0.0 {
+        if trainer.config.detection_weight == 0.0 && trainer.config.detection_head_weight == 0.0 {
             eprintln!("train_dehazer: this run's detection weight is 0: --detector is not used");
         }
         trainer = trainer.with_detection(DetectionLoss::load(path, &device)?);
-    } else if trainer.config.detection_weight > 0.0 {
+    } else if trainer.config.detection_weight > 0.0 || trainer.config.detection_head_weight > 0.0 {
         return Err(Error::InvalidInput(
             "this checkpoint trains with the detection term: give --detector again".into(),
         ));
@@ -202,8 +212,9 @@ fn run(args: &Args) -> Result<()> {
         trainer.epoch(&data, |l| {
             let rate = bar.position() as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let msg = format!(
-                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3} det {:.3}) D {:.3} {rate:.2} steps/s",
-                args.epochs, l.step, l.g, l.l1, l.det, l.d
+                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3} det {:.3} head {:.3}) D {:.3} \
+                 {rate:.2} steps/s",
+                args.epochs, l.step, l.g, l.l1, l.det, l.det_head, l.d
             );
             if log_lines && l.step % 25 == 0 {
                 eprintln!("{msg}");

@@ -1,22 +1,43 @@
-//! The detection-aware term: the generator's output must keep what YOLOv5 looks at. It is the
-//! mean squared difference between the frozen detector's P3, P4 and P5 maps (the neck's
-//! outputs, which its Detect head reads) of the generator's output and of the aligned clear
-//! frame, each level divided by the clear frame's mean square so that the three scales weigh
-//! alike. The detector runs in its folded inference form, so no BatchNorm statistics move, and
-//! its parameters are frozen: gradients reach the generator only.
+//! The detection-aware terms: the generator's output must keep what YOLOv5 looks at. Both run
+//! the frozen detector on the generator's output and on the aligned clear frame:
+//!
+//! - the feature term: the mean squared difference between the P3, P4 and P5 maps (the neck's
+//!   outputs, which its Detect head reads), each level divided by the clear frame's mean
+//!   square so that the three scales weigh alike;
+//! - the head term: YOLOv5's own objectness and boat-class outputs, with the clear frame's as
+//!   soft targets (binary cross-entropy, as YOLOv5's training loss scores them), summed over
+//!   every anchor and divided by the clear frame's summed objectness. It asks for the vessel
+//!   where the detector finds it in the clear frame and for nothing elsewhere, where the
+//!   feature term spreads its weight over the whole sea and sky.
+//!
+//! The detector runs in its folded inference form, so no BatchNorm statistics move, and its
+//! parameters are frozen: gradients reach the generator only.
 
 use std::path::Path;
 
 use burn::module::Module;
+use burn::tensor::activation::{log_sigmoid, sigmoid};
 use burn::tensor::{Device, Tensor};
 
 use crate::error::Result;
 use crate::yolo::Yolov5;
 
-/// The frozen detector and the loss through it.
+/// COCO's class id of `boat`, the target the head term asks for.
+pub const BOAT_CLASS: usize = 8;
+
+/// The frozen detector and the losses through it.
 #[derive(Debug)]
 pub struct DetectionLoss {
     yolo: Yolov5,
+}
+
+/// The two terms of one step (scalars, still on the autodiff graph).
+#[derive(Debug, Clone)]
+pub struct DetectionTerms {
+    /// P3-P5 feature matching.
+    pub features: Tensor<1>,
+    /// Objectness and boat class against the clear frame's.
+    pub head: Tensor<1>,
 }
 
 impl DetectionLoss {
@@ -40,22 +61,64 @@ impl DetectionLoss {
         &self.yolo
     }
 
-    /// The term for the generator's `fake` against the `clear` frame, both `[B, 3, H, W]` in
-    /// the generator's [-1, 1] (sides multiples of 32).
+    /// The feature term for the generator's `fake` against the `clear` frame, both
+    /// `[B, 3, H, W]` in the generator's [-1, 1] (sides multiples of 32).
     pub fn loss(&self, fake: Tensor<4>, clear: Tensor<4>) -> Result<Tensor<1>> {
+        Ok(self.terms(fake, clear, false)?.features)
+    }
+
+    /// Both terms, from one pass of the detector over each image; `head: false` skips the
+    /// head (its term is then zero).
+    pub fn terms(&self, fake: Tensor<4>, clear: Tensor<4>, head: bool) -> Result<DetectionTerms> {
         let unit = |x: Tensor<4>| x.add_scalar(1.0).mul_scalar(0.5);
         let want = self.yolo.features(unit(clear.detach()))?;
         let got = self.yolo.features(unit(fake))?;
-        let mut total: Option<Tensor<1>> = None;
-        for (g, w) in got.into_iter().zip(want) {
+        let mut features: Option<Tensor<1>> = None;
+        for (g, w) in got.iter().zip(&want) {
             let scale = w.clone().powi_scalar(2).mean().add_scalar(1e-6);
-            let level = (g - w).powi_scalar(2).mean() / scale;
-            total = Some(match total {
+            let level = (g.clone() - w.clone()).powi_scalar(2).mean() / scale;
+            features = Some(match features {
                 Some(t) => t + level,
                 None => level,
             });
         }
-        Ok(total.expect("three levels"))
+        let features = features.expect("three levels");
+        let head = if head {
+            let want = self.yolo.head.forward_raw(want);
+            let got = self.yolo.head.forward_raw(got);
+            self.head_term(got, want)
+        } else {
+            features.zeros_like()
+        };
+        Ok(DetectionTerms { features, head })
+    }
+
+    fn head_term(&self, got: [Tensor<4>; 3], want: [Tensor<4>; 3]) -> Tensor<1> {
+        let nc = self.yolo.num_classes();
+        // Soft-target BCE on logits, -(p log s(z) + (1 - p) log s(-z)), less its value at the
+        // clear frame's own logits (the same gradient; zero when the output detects alike).
+        let bce = |z: Tensor<5>, p: Tensor<5>| {
+            (p.clone() * log_sigmoid(z.clone()) + p.neg().add_scalar(1.0) * log_sigmoid(z.neg()))
+                .neg()
+        };
+        let excess = |z: Tensor<5>, zw: Tensor<5>, p: Tensor<5>| bce(z, p.clone()) - bce(zw, p);
+        let mut total: Option<Tensor<1>> = None;
+        let mut mass: Option<Tensor<1>> = None;
+        for (g, w) in got.into_iter().zip(want) {
+            let [b, c, h, wd] = g.dims();
+            let split = |x: Tensor<4>| x.reshape([b, c / (nc + 5), nc + 5, h, wd]);
+            let (g, w) = (split(g), split(w.detach()));
+            let pick = |x: &Tensor<5>, i: usize| x.clone().narrow(2, i, 1);
+            let obj = sigmoid(pick(&w, 4));
+            let boat = sigmoid(pick(&w, 5 + BOAT_CLASS));
+            let term = excess(pick(&g, 4), pick(&w, 4), obj.clone()).sum()
+                + (excess(pick(&g, 5 + BOAT_CLASS), pick(&w, 5 + BOAT_CLASS), boat) * obj.clone())
+                    .sum();
+            let m = obj.sum();
+            total = Some(total.map_or(term.clone(), |t| t + term));
+            mass = Some(mass.map_or(m.clone(), |t| t + m));
+        }
+        total.expect("three levels") / mass.expect("three levels").add_scalar(1.0)
     }
 }
 
@@ -73,38 +136,48 @@ mod tests {
     }
 
     #[test]
-    fn gradients_reach_the_generator_and_none_reach_the_detector() {
+    fn both_terms_send_gradients_to_the_generator_and_none_to_the_detector() {
         let cpu = Device::flex();
         cpu.seed(3);
         let loss = DetectionLoss::new(small_yolo(&cpu), &cpu);
         let device = cpu.autodiff();
         let clear = Tensor::<4>::random([1, 3, 64, 96], Distribution::Uniform(-1.0, 1.0), &device);
-        let same = loss.loss(clear.clone(), clear.clone()).unwrap();
-        assert_eq!(same.into_scalar::<f32>(), 0.0);
+        let same = loss.terms(clear.clone(), clear.clone(), true).unwrap();
+        assert_eq!(same.features.into_scalar::<f32>(), 0.0);
+        assert_eq!(same.head.into_scalar::<f32>(), 0.0);
         // A stand-in generator: one trainable convolution in front of the loss.
         let g = burn::nn::conv::Conv2dConfig::new([3, 3], [1, 1])
             .init(&device)
             .train();
         let hazy = Tensor::<4>::random([1, 3, 64, 96], Distribution::Uniform(-1.0, 1.0), &device);
-        let l = loss.loss(g.forward(hazy), clear).unwrap();
-        assert!(l.clone().into_scalar::<f32>() > 0.0);
-        let grads = l.backward();
-        let gw = g
-            .weight
-            .grad(&grads)
-            .expect("the generator's weight gets a gradient");
-        let norm: f32 = gw.abs().sum().into_scalar();
-        assert!(norm > 0.0 && norm.is_finite(), "{norm}");
-        let mut reached = 0;
-        let mut frozen = 0;
-        let mut count = Counter {
-            grads: &grads,
-            reached: &mut reached,
-            frozen: &mut frozen,
-        };
-        loss.model().visit(&mut count);
-        assert!(frozen > 50, "only {frozen} detector tensors seen");
-        assert_eq!(reached, 0, "a gradient reached the detector's weights");
+        for head in [false, true] {
+            let terms = loss
+                .terms(g.forward(hazy.clone()), clear.clone(), true)
+                .unwrap();
+            let term = if head { terms.head } else { terms.features };
+            let value: f32 = term.clone().into_scalar();
+            assert!(value > 0.0 && value.is_finite(), "head {head}: {value}");
+            let grads = term.backward();
+            let gw = g
+                .weight
+                .grad(&grads)
+                .expect("the generator's weight gets a gradient");
+            let norm: f32 = gw.abs().sum().into_scalar();
+            assert!(norm > 0.0 && norm.is_finite(), "head {head}: {norm}");
+            let mut reached = 0;
+            let mut frozen = 0;
+            let mut count = Counter {
+                grads: &grads,
+                reached: &mut reached,
+                frozen: &mut frozen,
+            };
+            loss.model().visit(&mut count);
+            assert!(frozen > 50, "only {frozen} detector tensors seen");
+            assert_eq!(
+                reached, 0,
+                "head {head}: a gradient reached the detector's weights"
+            );
+        }
     }
 
     struct Counter<'a> {

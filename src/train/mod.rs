@@ -72,6 +72,10 @@ pub struct TrainConfig {
     /// Fraction of the samples whose input is the clear frame itself (identity pairs).
     #[serde(default)]
     pub identity_fraction: f32,
+    /// Weight of the detector's head term (objectness and boat class against the clear
+    /// frame's; needs [`Trainer::with_detection`]).
+    #[serde(default)]
+    pub detection_head_weight: f32,
 }
 
 impl Default for TrainConfig {
@@ -91,6 +95,7 @@ impl Default for TrainConfig {
             seed: 0,
             detection_weight: 0.0,
             identity_fraction: 0.0,
+            detection_head_weight: 0.0,
         }
     }
 }
@@ -109,14 +114,15 @@ impl TrainConfig {
                 "batch size and learning rates must be positive".into(),
             ));
         }
+        let weight = |w: f32| w >= 0.0 && w.is_finite();
         if !((0.0..=1.0).contains(&self.identity_fraction)
-            && self.detection_weight >= 0.0
-            && self.detection_weight.is_finite())
+            && weight(self.detection_weight)
+            && weight(self.detection_head_weight))
         {
             return Err(Error::InvalidConfig(format!(
-                "identity fraction {} must lie in [0, 1] and detection weight {} be finite and \
-                 not negative",
-                self.identity_fraction, self.detection_weight
+                "identity fraction {} must lie in [0, 1] and detection weights {} and {} be \
+                 finite and not negative",
+                self.identity_fraction, self.detection_weight, self.detection_head_weight
             )));
         }
         Ok(())
@@ -140,9 +146,12 @@ pub struct StepLosses {
     pub mse: f32,
     /// Adversarial term.
     pub adv: f32,
-    /// Term through the frozen detector (0 without it).
+    /// Feature term through the frozen detector (0 without it).
     #[serde(default)]
     pub det: f32,
+    /// Head term through the frozen detector (0 without it).
+    #[serde(default)]
+    pub det_head: f32,
 }
 
 /// pix2pix's image pool: once full, half the time the discriminator sees an older fake.
@@ -488,11 +497,15 @@ impl Trainer {
                 + p.loss(fake.clone(), y.clone())
                     .mul_scalar(c.perceptual_weight);
         }
-        let mut det = 0.0;
-        if let (Some(d), true) = (&self.detection, c.detection_weight > 0.0) {
-            let term = d.loss(fake, y)?;
-            det = scalar(&term)?;
-            g_loss = g_loss + term.mul_scalar(c.detection_weight);
+        let (mut det, mut det_head) = (0.0, 0.0);
+        let head = c.detection_head_weight > 0.0;
+        if let (Some(d), true) = (&self.detection, c.detection_weight > 0.0 || head) {
+            let terms = d.terms(fake, y, head)?;
+            det = scalar(&terms.features)?;
+            det_head = scalar(&terms.head)?;
+            g_loss = g_loss
+                + terms.features.mul_scalar(c.detection_weight)
+                + terms.head.mul_scalar(c.detection_head_weight);
         }
         let g_grads = g_loss.backward();
         self.generator = self
@@ -508,6 +521,7 @@ impl Trainer {
             mse: scalar(&mse)?,
             adv: scalar(&adv)?,
             det,
+            det_head,
         };
         if !(losses.g.is_finite() && losses.d.is_finite()) {
             return Err(Error::InvalidInput(format!(
@@ -542,13 +556,13 @@ impl Trainer {
         Ok(())
     }
 
-    /// The losses as CSV (`epoch,step,g_loss,d_loss,l1,mse,adv,det`).
+    /// The losses as CSV (`epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head`).
     pub fn history_csv(&self) -> String {
-        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv,det\n");
+        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head\n");
         for h in &self.history {
             s.push_str(&format!(
-                "{},{},{},{},{},{},{},{}\n",
-                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv, h.det
+                "{},{},{},{},{},{},{},{},{}\n",
+                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv, h.det, h.det_head
             ));
         }
         s
