@@ -40,7 +40,7 @@ enum Method {
 #[derive(Parser, Debug)]
 #[command(about = "Evaluate a dehazer on clear / hazy pairs (PSNR, SSIM, MSE, detection)")]
 struct Args {
-    /// Directory with Clear/N_indoor_GT.jpg and Hazed/N_indoor_hazy.jpg.
+    /// Directory with Clear/N_indoor_GT.jpg and Hazed/N_indoor_hazy.jpg (or .png).
     #[arg(long)]
     data: PathBuf,
     /// Method to score.

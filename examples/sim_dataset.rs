@@ -6,7 +6,7 @@
 //!
 //! ```text
 //! cargo run --release --example sim_dataset -- --out DIR [--pairs 400] [--weather fog|sand]
-//!     [--visibility 50-400] [--range 30-220] [--size 256x192] [--seed 0]
+//!     [--visibility 50-400] [--range 30-220] [--size 256x192] [--png] [--seed 0]
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -16,7 +16,7 @@ use std::f64::consts::PI;
 use clap::Parser;
 use image::RgbImage;
 use usv_vision::error::exit_with;
-use usv_vision::fsutil::write_atomic;
+use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::{HazeConfig, Weather};
 use usv_vision::progress::files_bar;
 use usv_vision::rng::Rng;
@@ -48,6 +48,10 @@ struct Args {
     /// Seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Write lossless PNGs instead of JPEGs (quality 95): a vessel a few levels above the haze
+    /// survives only losslessly.
+    #[arg(long)]
+    png: bool,
 }
 
 fn parse_pair<T: std::str::FromStr>(s: &str, sep: char, what: &str) -> Result<(T, T)> {
@@ -73,6 +77,14 @@ fn write_jpeg(path: &Path, img: &RgbImage) -> Result<()> {
         .encode_image(img)
         .map_err(|e| Error::InvalidInput(format!("{}: {e}", path.display())))?;
     write_atomic(path, &bytes)
+}
+
+fn write_frame(path: &Path, img: &RgbImage, png: bool) -> Result<()> {
+    if png {
+        write_png(&path.with_extension("png"), img)
+    } else {
+        write_jpeg(path, img)
+    }
 }
 
 fn generate(args: &Args) -> Result<()> {
@@ -123,13 +135,15 @@ fn generate(args: &Args) -> Result<()> {
         };
         let noise = rng.next_u64();
         let frame = renderer.render(&pose, &target, &dhow, Some(&haze), noise)?;
-        write_jpeg(
+        write_frame(
             &args.out.join(format!("Clear/{n}_indoor_GT.jpg")),
             &frame.clear,
+            args.png,
         )?;
-        write_jpeg(
+        write_frame(
             &args.out.join(format!("Hazed/{n}_indoor_hazy.jpg")),
             &frame.image,
+            args.png,
         )?;
         bar.inc(1);
     }

@@ -4,9 +4,9 @@
 //! cargo run --release --example train_dehazer -- --data DIR --epochs N --size WxH [--device cpu] \
 //!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W
 //!     [--detection-head-weight H]]
-//!     [--identity-fraction F] [--keep-epochs] --out OUT.safetensors
+//!     [--identity-fraction F] [--lr-g R] [--lr-d R] [--keep-epochs] --out OUT.safetensors
 //! ```
-//! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg`; `--data` may be given more
+//! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be given more
 //! than once (one generator for several conditions). Writes OUT (the generator, fp16, PyTorch
 //! names), OUT's checkpoint `OUT.ckpt.safetensors` after every epoch (both nets and optimisers:
 //! `--resume` it), and the losses as `OUT.losses.csv` and `OUT.losses.png`; with `--keep-epochs`
@@ -88,6 +88,12 @@ struct Args {
     /// Fraction of the samples given the clear frame as input (identity pairs).
     #[arg(long, default_value_t = 0.0)]
     identity_fraction: f32,
+    /// Generator learning rate (Adam).
+    #[arg(long, default_value_t = TrainConfig::default().lr_g)]
+    lr_g: f64,
+    /// Discriminator learning rate (Adam).
+    #[arg(long, default_value_t = TrainConfig::default().lr_d)]
+    lr_d: f64,
     /// No joint random 90-degree rotations (the paper's augmentation): a vessel on an upright
     /// sea is what the detector must keep finding.
     #[arg(long)]
@@ -170,6 +176,8 @@ fn run(args: &Args) -> Result<()> {
                     0.0
                 },
                 identity_fraction: args.identity_fraction,
+                lr_g: args.lr_g,
+                lr_d: args.lr_d,
                 ..TrainConfig::default()
             };
             let mut t = Trainer::new(config, perceptual, &device)?;

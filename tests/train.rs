@@ -76,6 +76,37 @@ fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
 }
 
 #[test]
+fn lossless_pairs_are_read_and_a_frame_in_both_formats_is_an_error() {
+    let dir = scratch("train-png");
+    tiny_dataset(&dir);
+    let jpeg = PairedDataset::open(&dir, None, None).unwrap();
+    // Frame 2 as PNGs: read back pixel for pixel, beside the JPEG pairs.
+    for (sub, stem) in [("Clear", "2_indoor_GT"), ("Hazed", "2_indoor_hazy")] {
+        let jpg = dir.join(format!("{sub}/{stem}.jpg"));
+        image::open(&jpg)
+            .unwrap()
+            .save(dir.join(format!("{sub}/{stem}.png")))
+            .unwrap();
+        std::fs::remove_file(jpg).unwrap();
+    }
+    let mixed = PairedDataset::open(&dir, None, None).unwrap();
+    assert_eq!(mixed.pairs.len(), 3);
+    assert!(mixed.pairs[1].hazy_path.ends_with("2_indoor_hazy.png"));
+    assert_eq!(mixed.pairs[1].hazy, jpeg.pairs[1].hazy);
+    assert_eq!(mixed.pairs[1].clear, jpeg.pairs[1].clear);
+    std::fs::copy(
+        dir.join("Hazed/2_indoor_hazy.png"),
+        dir.join("Hazed/2_indoor_hazy.jpg"),
+    )
+    .unwrap();
+    let e = PairedDataset::open(&dir, None, None).unwrap_err();
+    assert!(
+        matches!(e, Error::BadImage { .. }) && e.to_string().contains("frame 2 is also"),
+        "{e}"
+    );
+}
+
+#[test]
 fn bad_training_data_is_reported_by_name() {
     let dir = scratch("train-bad");
     tiny_dataset(&dir);

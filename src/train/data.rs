@@ -1,5 +1,6 @@
 //! Paired training data: `Clear/N_indoor_GT.jpg` with `Hazed/N_indoor_hazy.jpg`, matched by N
-//! (the layout of the paper's USV_Dataset).
+//! (the layout of the paper's USV_Dataset). Either frame may be a `.png` instead: lossless
+//! pairs keep the faintest vessels, which JPEG's quantisation wipes out.
 
 use std::collections::BTreeMap;
 use std::ops::RangeInclusive;
@@ -32,7 +33,8 @@ pub struct PairedDataset {
     pub pairs: Vec<Pair>,
 }
 
-fn numbered(dir: &Path, suffix: &str) -> Result<BTreeMap<u32, PathBuf>> {
+/// The files `N{stem}.jpg` or `N{stem}.png` of `dir`, by N; both for one N is an error.
+fn numbered(dir: &Path, stem: &str) -> Result<BTreeMap<u32, PathBuf>> {
     let mut out = BTreeMap::new();
     let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
     for entry in entries {
@@ -40,18 +42,26 @@ fn numbered(dir: &Path, suffix: &str) -> Result<BTreeMap<u32, PathBuf>> {
         let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
             continue;
         };
-        if let Some(n) = name
-            .strip_suffix(suffix)
+        let Some(n) = [".jpg", ".png"]
+            .iter()
+            .find_map(|ext| name.strip_suffix(ext))
+            .and_then(|n| n.strip_suffix(stem))
             .and_then(|n| n.parse::<u32>().ok())
-        {
-            out.insert(n, path);
+        else {
+            continue;
+        };
+        if let Some(other) = out.insert(n, path.clone()) {
+            return Err(Error::BadImage {
+                path,
+                reason: format!("frame {n} is also {}: keep one of them", other.display()),
+            });
         }
     }
     Ok(out)
 }
 
 impl PairedDataset {
-    /// Lists `DIR/Clear` and `DIR/Hazed` (`N_indoor_GT.jpg`, `N_indoor_hazy.jpg`), pairs them by
+    /// Lists `DIR/Clear` and `DIR/Hazed` (`N_indoor_GT.jpg`, `N_indoor_hazy.jpg`, or `.png`), pairs them by
     /// N, skips the numbers in `exclude` (a held-out validation block), and decodes every frame.
     /// A frame without its partner, an unreadable frame or an empty directory is an error naming
     /// the file.
@@ -64,14 +74,14 @@ impl PairedDataset {
             path: path.to_path_buf(),
             reason,
         };
-        let clear = numbered(&dir.join("Clear"), "_indoor_GT.jpg")?;
-        let hazy = numbered(&dir.join("Hazed"), "_indoor_hazy.jpg")?;
+        let clear = numbered(&dir.join("Clear"), "_indoor_GT")?;
+        let hazy = numbered(&dir.join("Hazed"), "_indoor_hazy")?;
         for (n, p) in &clear {
             if !hazy.contains_key(n) {
                 return Err(bad(
                     p,
                     format!(
-                        "no hazy partner {n}_indoor_hazy.jpg in {}",
+                        "no hazy partner {n}_indoor_hazy.jpg (or .png) in {}",
                         dir.join("Hazed").display()
                     ),
                 ));
@@ -82,7 +92,7 @@ impl PairedDataset {
                 return Err(bad(
                     p,
                     format!(
-                        "no clear partner {n}_indoor_GT.jpg in {}",
+                        "no clear partner {n}_indoor_GT.jpg (or .png) in {}",
                         dir.join("Clear").display()
                     ),
                 ));
