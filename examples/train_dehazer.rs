@@ -6,8 +6,8 @@
 //!     [--detection-head-weight H]]
 //!     [--identity-fraction F] [--lr-g R] [--lr-d R] [--keep-epochs] --out OUT.safetensors
 //! ```
-//! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be given more
-//! than once (one generator for several conditions). Writes OUT (the generator, fp16, PyTorch
+//! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be
+//! given more than once (one generator for several conditions). Writes OUT (the generator, fp16, PyTorch
 //! names), OUT's checkpoint `OUT.ckpt.safetensors` after every epoch (both nets and optimisers:
 //! `--resume` it), and the losses as `OUT.losses.csv` and `OUT.losses.png`; with `--keep-epochs`
 //! also each epoch's generator as `OUT.eN.safetensors`.
