@@ -7,10 +7,10 @@
 //!     [--identity-fraction F] [--lr-g R] [--lr-d R] [--keep-epochs] --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be
-//! given more than once (one generator for several conditions). Writes OUT (the generator, fp16, PyTorch
-//! names), OUT's checkpoint `OUT.ckpt.safetensors` after every epoch (both nets and optimisers:
-//! `--resume` it), and the losses as `OUT.losses.csv` and `OUT.losses.png`; with `--keep-epochs`
-//! also each epoch's generator as `OUT.eN.safetensors`.
+//! given more than once (one generator for several conditions). Writes OUT (the generator, fp16,
+//! PyTorch names), OUT's checkpoint `OUT.ckpt.safetensors` after every epoch (both nets and
+//! optimisers: `--resume` it), and the losses as `OUT.losses.csv` and `OUT.losses.png`; with
+//! `--keep-epochs` also each epoch's generator as `OUT.eN.safetensors`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
