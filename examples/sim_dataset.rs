@@ -49,7 +49,7 @@ struct Args {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Write lossless PNGs instead of JPEGs (quality 95): a vessel a few levels above the haze
-    /// survives only losslessly.
+    /// is of the size of JPEG's quantisation.
     #[arg(long)]
     png: bool,
 }

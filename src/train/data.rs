@@ -1,6 +1,6 @@
 //! Paired training data: `Clear/N_indoor_GT.jpg` with `Hazed/N_indoor_hazy.jpg`, matched by N
-//! (the layout of the paper's USV_Dataset). Either frame may be a `.png` instead: lossless
-//! pairs keep the faintest vessels, which JPEG's quantisation wipes out.
+//! (the layout of the paper's USV_Dataset). Either frame may be a `.png` instead: a vessel a few
+//! levels above the haze is of the size of JPEG's quantisation, and lossless pairs keep it.
 
 use std::collections::BTreeMap;
 use std::ops::RangeInclusive;
@@ -61,10 +61,10 @@ fn numbered(dir: &Path, stem: &str) -> Result<BTreeMap<u32, PathBuf>> {
 }
 
 impl PairedDataset {
-    /// Lists `DIR/Clear` and `DIR/Hazed` (`N_indoor_GT.jpg`, `N_indoor_hazy.jpg`, or `.png`), pairs them by
-    /// N, skips the numbers in `exclude` (a held-out validation block), and decodes every frame.
-    /// A frame without its partner, an unreadable frame or an empty directory is an error naming
-    /// the file.
+    /// Lists `DIR/Clear` and `DIR/Hazed` (`N_indoor_GT.jpg`, `N_indoor_hazy.jpg`, or `.png`),
+    /// pairs them by N, skips the numbers in `exclude` (a held-out validation block), and decodes
+    /// every frame. A frame without its partner, a frame in both formats, an unreadable frame or
+    /// an empty directory is an error naming the file.
     pub fn open(
         dir: &Path,
         exclude: Option<&RangeInclusive<u32>>,

@@ -5,8 +5,9 @@
 //!   outputs, which its Detect head reads), each level divided by the clear frame's mean
 //!   square so that the three scales weigh alike;
 //! - the head term: YOLOv5's own objectness and boat-class outputs, with the clear frame's as
-//!   soft targets (binary cross-entropy, as YOLOv5's training loss scores them), summed over
-//!   every anchor and divided by the clear frame's summed objectness. It asks for the vessel
+//!   soft targets (binary cross-entropy, as YOLOv5's training loss scores them, less its value
+//!   at the clear frame's own outputs), summed over every anchor and divided by the clear
+//!   frame's summed objectness. It asks for the vessel
 //!   where the detector finds it in the clear frame and for nothing elsewhere, where the
 //!   feature term spreads its weight over the whole sea and sky.
 //!
