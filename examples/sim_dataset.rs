@@ -79,11 +79,12 @@ fn write_jpeg(path: &Path, img: &RgbImage) -> Result<()> {
     write_atomic(path, &bytes)
 }
 
-fn write_frame(path: &Path, img: &RgbImage, png: bool) -> Result<()> {
+/// Writes `STEM.png` or `STEM.jpg`.
+fn write_frame(stem: &Path, img: &RgbImage, png: bool) -> Result<()> {
     if png {
-        write_png(&path.with_extension("png"), img)
+        write_png(&stem.with_extension("png"), img)
     } else {
-        write_jpeg(path, img)
+        write_jpeg(&stem.with_extension("jpg"), img)
     }
 }
 
@@ -136,12 +137,12 @@ fn generate(args: &Args) -> Result<()> {
         let noise = rng.next_u64();
         let frame = renderer.render(&pose, &target, &dhow, Some(&haze), noise)?;
         write_frame(
-            &args.out.join(format!("Clear/{n}_indoor_GT.jpg")),
+            &args.out.join(format!("Clear/{n}_indoor_GT")),
             &frame.clear,
             args.png,
         )?;
         write_frame(
-            &args.out.join(format!("Hazed/{n}_indoor_hazy.jpg")),
+            &args.out.join(format!("Hazed/{n}_indoor_hazy")),
             &frame.image,
             args.png,
         )?;

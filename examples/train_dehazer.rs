@@ -131,6 +131,11 @@ fn export(trainer: &Trainer, args: &Args) -> Result<()> {
     write_png(&sibling(&args.out, ".losses.png"), &trainer.loss_plot())
 }
 
+/// A term's weight where the weights it needs were given, else 0 (the term is off).
+fn weight_if(given: bool, weight: f32) -> f32 {
+    if given { weight } else { 0.0 }
+}
+
 fn run(args: &Args) -> Result<()> {
     let device = select_device(&args.device)?;
     let exclude = args.exclude.as_deref().map(parse_range).transpose()?;
@@ -157,24 +162,15 @@ fn run(args: &Args) -> Result<()> {
                 l1_weight: args.l1_weight,
                 mse_weight: args.mse_weight,
                 adv_weight: args.adv_weight,
-                perceptual_weight: if args.perceptual.is_some() {
-                    args.perceptual_weight
-                } else {
-                    0.0
-                },
+                perceptual_weight: weight_if(args.perceptual.is_some(), args.perceptual_weight),
                 crop: args.crop,
                 rotate: !args.no_rotate,
                 seed: args.seed,
-                detection_weight: if args.detector.is_some() {
-                    args.detection_weight
-                } else {
-                    0.0
-                },
-                detection_head_weight: if args.detector.is_some() {
-                    args.detection_head_weight
-                } else {
-                    0.0
-                },
+                detection_weight: weight_if(args.detector.is_some(), args.detection_weight),
+                detection_head_weight: weight_if(
+                    args.detector.is_some(),
+                    args.detection_head_weight,
+                ),
                 identity_fraction: args.identity_fraction,
                 lr_g: args.lr_g,
                 lr_d: args.lr_d,
@@ -188,11 +184,11 @@ fn run(args: &Args) -> Result<()> {
         }
     };
     if let Some(path) = &args.detector {
-        if trainer.config.detection_weight == 0.0 && trainer.config.detection_head_weight == 0.0 {
+        if !trainer.config.uses_detector() {
             eprintln!("train_dehazer: this run's detection weight is 0: --detector is not used");
         }
         trainer = trainer.with_detection(DetectionLoss::load(path, &device)?);
-    } else if trainer.config.detection_weight > 0.0 || trainer.config.detection_head_weight > 0.0 {
+    } else if trainer.config.uses_detector() {
         return Err(Error::InvalidInput(
             "this checkpoint trains with the detection term: give --detector again".into(),
         ));

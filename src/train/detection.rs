@@ -7,9 +7,9 @@
 //! - the head term: YOLOv5's own objectness and boat-class outputs, with the clear frame's as
 //!   soft targets (binary cross-entropy, as YOLOv5's training loss scores them, less its value
 //!   at the clear frame's own outputs), summed over every anchor and divided by the clear
-//!   frame's summed objectness. It asks for the vessel
-//!   where the detector finds it in the clear frame and for nothing elsewhere, where the
-//!   feature term spreads its weight over the whole sea and sky.
+//!   frame's summed objectness. It asks for the vessel where the detector finds it in the
+//!   clear frame and for nothing elsewhere, where the feature term spreads its weight over the
+//!   whole sea and sky.
 //!
 //! The detector runs in its folded inference form, so no BatchNorm statistics move, and its
 //! parameters are frozen: gradients reach the generator only.
@@ -74,16 +74,15 @@ impl DetectionLoss {
         let unit = |x: Tensor<4>| x.add_scalar(1.0).mul_scalar(0.5);
         let want = self.yolo.features(unit(clear.detach()))?;
         let got = self.yolo.features(unit(fake))?;
-        let mut features: Option<Tensor<1>> = None;
-        for (g, w) in got.iter().zip(&want) {
-            let scale = w.clone().powi_scalar(2).mean().add_scalar(1e-6);
-            let level = (g.clone() - w.clone()).powi_scalar(2).mean() / scale;
-            features = Some(match features {
-                Some(t) => t + level,
-                None => level,
-            });
-        }
-        let features = features.expect("three levels");
+        let features = got
+            .iter()
+            .zip(&want)
+            .map(|(g, w)| {
+                let scale = w.clone().powi_scalar(2).mean().add_scalar(1e-6);
+                (g.clone() - w.clone()).powi_scalar(2).mean() / scale
+            })
+            .reduce(|a, b| a + b)
+            .expect("three levels");
         let head = if head {
             let want = self.yolo.head.forward_raw(want);
             let got = self.yolo.head.forward_raw(got);
@@ -103,23 +102,24 @@ impl DetectionLoss {
                 .neg()
         };
         let excess = |z: Tensor<5>, zw: Tensor<5>, p: Tensor<5>| bce(z, p.clone()) - bce(zw, p);
-        let mut total: Option<Tensor<1>> = None;
-        let mut mass: Option<Tensor<1>> = None;
-        for (g, w) in got.into_iter().zip(want) {
-            let [b, c, h, wd] = g.dims();
-            let split = |x: Tensor<4>| x.reshape([b, c / (nc + 5), nc + 5, h, wd]);
-            let (g, w) = (split(g), split(w.detach()));
-            let pick = |x: &Tensor<5>, i: usize| x.clone().narrow(2, i, 1);
-            let obj = sigmoid(pick(&w, 4));
-            let boat = sigmoid(pick(&w, 5 + BOAT_CLASS));
-            let term = excess(pick(&g, 4), pick(&w, 4), obj.clone()).sum()
-                + (excess(pick(&g, 5 + BOAT_CLASS), pick(&w, 5 + BOAT_CLASS), boat) * obj.clone())
-                    .sum();
-            let m = obj.sum();
-            total = Some(total.map_or(term.clone(), |t| t + term));
-            mass = Some(mass.map_or(m.clone(), |t| t + m));
-        }
-        total.expect("three levels") / mass.expect("three levels").add_scalar(1.0)
+        let (total, mass) = got
+            .into_iter()
+            .zip(want)
+            .map(|(g, w)| {
+                let [b, c, h, wd] = g.dims();
+                let split = |x: Tensor<4>| x.reshape([b, c / (nc + 5), nc + 5, h, wd]);
+                let (g, w) = (split(g), split(w.detach()));
+                let pick = |x: &Tensor<5>, i: usize| x.clone().narrow(2, i, 1);
+                let (want_obj, want_boat) = (pick(&w, 4), pick(&w, 5 + BOAT_CLASS));
+                let obj = sigmoid(want_obj.clone());
+                let boat = sigmoid(want_boat.clone());
+                let term = excess(pick(&g, 4), want_obj, obj.clone()).sum()
+                    + (excess(pick(&g, 5 + BOAT_CLASS), want_boat, boat) * obj.clone()).sum();
+                (term, obj.sum())
+            })
+            .reduce(|(t, m), (t2, m2)| (t + t2, m + m2))
+            .expect("three levels");
+        total / mass.add_scalar(1.0)
     }
 }
 

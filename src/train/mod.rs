@@ -127,6 +127,11 @@ impl TrainConfig {
         }
         Ok(())
     }
+
+    /// Whether a term through the frozen detector is on (its feature or its head term).
+    pub fn uses_detector(&self) -> bool {
+        self.detection_weight > 0.0 || self.detection_head_weight > 0.0
+    }
 }
 
 /// Losses of one step.
@@ -498,9 +503,8 @@ impl Trainer {
                     .mul_scalar(c.perceptual_weight);
         }
         let (mut det, mut det_head) = (0.0, 0.0);
-        let head = c.detection_head_weight > 0.0;
-        if let (Some(d), true) = (&self.detection, c.detection_weight > 0.0 || head) {
-            let terms = d.terms(fake, y, head)?;
+        if let (Some(d), true) = (&self.detection, c.uses_detector()) {
+            let terms = d.terms(fake, y, c.detection_head_weight > 0.0)?;
             det = scalar(&terms.features)?;
             det_head = scalar(&terms.head)?;
             g_loss = g_loss

@@ -5,7 +5,8 @@
 # closed loop; weights/README.md says how haze_pairs and sim_dataset make both. The stage-B
 # losses: L1 + W x the term through the frozen YOLOv5s + 20 % identity pairs + adversarial
 # weight 0.01, no rotations. Resumes exactly from its checkpoint where one is there.
-# Usage: [RUNS=DIR] [DETECTION_WEIGHT=W] [HEAD_WEIGHT=H] [SIM=SET] bash weights/train/stage-c.sh fog|sand EPOCHS INIT [NAME]
+# Usage: [RUNS=DIR] [DETECTION_WEIGHT=W] [HEAD_WEIGHT=H] [SIM=SET] \
+#          bash weights/train/stage-c.sh fog|sand EPOCHS INIT [NAME]
 #   writes DIR/CONDITION-c[-NAME]/ (DIR defaults to runs), one generator per epoch; W
 #   (default 0.1) weighs the feature term through the frozen YOLOv5s and H (default 0) its head
 #   term (objectness and boat class against the clear frame's); SET (default sim-CONDITION) names
@@ -21,7 +22,7 @@ train=(cargo run --release --example train_dehazer -- --data "data/$cond-crops-j
 if [ -s "$ckpt" ]; then
   "${train[@]}" --resume "$ckpt"
 else
-  "${train[@]}" --init "$init" --size 256x192 --crop --no-rotate --detection-weight "${DETECTION_WEIGHT:-0.1}" \
-    --detection-head-weight "${HEAD_WEIGHT:-0}" \
+  "${train[@]}" --init "$init" --size 256x192 --crop --no-rotate \
+    --detection-weight "${DETECTION_WEIGHT:-0.1}" --detection-head-weight "${HEAD_WEIGHT:-0}" \
     --identity-fraction 0.2 --adv-weight 0.01 --mse-weight 0 --l1-weight 1 --seed 0
 fi
