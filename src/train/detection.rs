@@ -140,7 +140,14 @@ mod tests {
     fn both_terms_send_gradients_to_the_generator_and_none_to_the_detector() {
         let cpu = Device::flex();
         cpu.seed(3);
-        let loss = DetectionLoss::new(small_yolo(&cpu), &cpu);
+        // A randomly initialised detector answers two random images almost alike (its head term
+        // there is at f32's rounding, either sign); a head 1e4x as sensitive makes them detect
+        // apart, the term then some 1e-4.
+        let mut model = small_yolo(&cpu);
+        for m in &mut model.head.m {
+            m.weight = m.weight.clone().map(|w| w.mul_scalar(1e4));
+        }
+        let loss = DetectionLoss::new(model, &cpu);
         let device = cpu.autodiff();
         let clear = Tensor::<4>::random([1, 3, 64, 96], Distribution::Uniform(-1.0, 1.0), &device);
         let same = loss.terms(clear.clone(), clear.clone(), true).unwrap();
