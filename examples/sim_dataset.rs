@@ -2,7 +2,9 @@
 //! without fog or dust, at random ranges, aspects, bearings and visibilities, written in the
 //! USV_Dataset layout (`DIR/Clear/N_indoor_GT.jpg`, `DIR/Hazed/N_indoor_hazy.jpg`) that
 //! `train_dehazer` and `evaluate` read. Unlike the paper's dataset, every pair is
-//! pixel-aligned, so a generator cannot lower its loss by erasing the vessel.
+//! pixel-aligned, so a generator cannot lower its loss by erasing the vessel. `DIR/boxes.csv`
+//! records the vessel's box in each frame that shows it (`n,x1,y1,x2,y2`, pixels), for
+//! `train_dehazer --vessel-weight`.
 //!
 //! ```text
 //! cargo run --release --example sim_dataset -- --out DIR [--pairs 400] [--weather fog|sand]
@@ -108,6 +110,7 @@ fn generate(args: &Args) -> Result<()> {
     }
     let mut rng = Rng::new(args.seed);
     let bar = files_bar(args.pairs);
+    let mut boxes = String::from("n,x1,y1,x2,y2\n");
     for n in 1..=args.pairs {
         // The vessel anywhere in view, in the range band, at any aspect; the sky's clouds and
         // the camera's yaw vary with it.
@@ -146,8 +149,12 @@ fn generate(args: &Args) -> Result<()> {
             &frame.image,
             args.png,
         )?;
+        if let Some([x1, y1, x2, y2]) = frame.truth {
+            boxes += &format!("{n},{x1:.1},{y1:.1},{x2:.1},{y2:.1}\n");
+        }
         bar.inc(1);
     }
+    write_atomic(&args.out.join("boxes.csv"), boxes.as_bytes())?;
     bar.finish_and_clear();
     println!("{} pairs in {}", args.pairs, args.out.display());
     Ok(())

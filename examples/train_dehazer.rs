@@ -4,7 +4,8 @@
 //! cargo run --release --example train_dehazer -- --data DIR --epochs N --size WxH [--device cpu] \
 //!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W
 //!     [--detection-head-weight H]]
-//!     [--identity-fraction F] [--lr-g R] [--lr-d R] [--keep-epochs] --out OUT.safetensors
+//!     [--identity-fraction F] [--vessel-weight W] [--lr-g R] [--lr-d R] [--keep-epochs]
+//!     --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be
 //! given more than once (one generator for several conditions). Writes OUT (the generator, fp16,
@@ -88,6 +89,10 @@ struct Args {
     /// Fraction of the samples given the clear frame as input (identity pairs).
     #[arg(long, default_value_t = 0.0)]
     identity_fraction: f32,
+    /// Extra L1 weight inside the vessel's box, for data sets that record it (`boxes.csv`, from
+    /// sim_dataset): a pixel there counts 1 + W times.
+    #[arg(long, default_value_t = 0.0)]
+    vessel_weight: f32,
     /// Generator learning rate (Adam).
     #[arg(long, default_value_t = TrainConfig::default().lr_g)]
     lr_g: f64,
@@ -172,6 +177,7 @@ fn run(args: &Args) -> Result<()> {
                     args.detection_head_weight,
                 ),
                 identity_fraction: args.identity_fraction,
+                vessel_weight: args.vessel_weight,
                 lr_g: args.lr_g,
                 lr_d: args.lr_d,
                 ..TrainConfig::default()

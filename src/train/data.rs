@@ -1,6 +1,8 @@
 //! Paired training data: `Clear/N_indoor_GT.jpg` with `Hazed/N_indoor_hazy.jpg`, matched by N
 //! (the layout of the paper's USV_Dataset). Either frame may be a `.png` instead: a vessel a few
 //! levels above the haze is of the size of JPEG's quantisation, and lossless pairs keep it.
+//! `DIR/boxes.csv` (`n,x1,y1,x2,y2`, written by `sim_dataset`), where present, gives the vessel's
+//! box in frame N, for a loss that weights the vessel's pixels up.
 
 use std::collections::BTreeMap;
 use std::ops::RangeInclusive;
@@ -24,6 +26,8 @@ pub struct Pair {
     pub clear: RgbImage,
     /// The hazy frame.
     pub hazy: RgbImage,
+    /// The vessel's box `[x1, y1, x2, y2]` in the frame's pixels, where `boxes.csv` gives one.
+    pub vessel: Option<[f32; 4]>,
 }
 
 /// All pairs of a data directory, decoded.
@@ -60,11 +64,46 @@ fn numbered(dir: &Path, stem: &str) -> Result<BTreeMap<u32, PathBuf>> {
     Ok(out)
 }
 
+/// The vessel boxes of `DIR/boxes.csv` by frame number; none when the file is absent.
+fn vessel_boxes(dir: &Path) -> Result<BTreeMap<u32, [f32; 4]>> {
+    let path = dir.join("boxes.csv");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(BTreeMap::new()),
+        Err(e) => return Err(Error::io(&path, e)),
+    };
+    let mut out = BTreeMap::new();
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let bad = |reason: String| {
+            Error::InvalidInput(format!("{} line {}: {reason}", path.display(), i + 1))
+        };
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        let [n, rest @ ..] = fields.as_slice() else {
+            continue;
+        };
+        let n: u32 = n
+            .parse()
+            .map_err(|_| bad(format!("`{n}` is not a frame number")))?;
+        let b: Vec<f32> = rest.iter().filter_map(|v| v.parse().ok()).collect();
+        let [x1, y1, x2, y2] = b[..] else {
+            return Err(bad(format!("`{line}` is not n,x1,y1,x2,y2")));
+        };
+        if !(b.iter().all(|v| v.is_finite()) && x1 <= x2 && y1 <= y2) {
+            return Err(bad(format!("box {b:?} is not x1 <= x2, y1 <= y2")));
+        }
+        if out.insert(n, [x1, y1, x2, y2]).is_some() {
+            return Err(bad(format!("frame {n} has a second box")));
+        }
+    }
+    Ok(out)
+}
+
 impl PairedDataset {
     /// Lists `DIR/Clear` and `DIR/Hazed` (`N_indoor_GT.jpg`, `N_indoor_hazy.jpg`, or `.png`),
     /// pairs them by N, skips the numbers in `exclude` (a held-out validation block), and decodes
-    /// every frame. A frame without its partner, a frame in both formats, an unreadable frame or
-    /// an empty directory is an error naming the file.
+    /// every frame, with its vessel box where `boxes.csv` has one. A frame without its partner, a
+    /// frame in both formats, an unreadable frame, a malformed box or an empty directory is an
+    /// error naming the file.
     pub fn open(
         dir: &Path,
         exclude: Option<&RangeInclusive<u32>>,
@@ -98,6 +137,13 @@ impl PairedDataset {
                 ));
             }
         }
+        let mut boxes = vessel_boxes(dir)?;
+        if let Some(n) = boxes.keys().find(|n| !clear.contains_key(n)) {
+            return Err(Error::InvalidInput(format!(
+                "{}: a box for frame {n}, which has no pair",
+                dir.join("boxes.csv").display()
+            )));
+        }
         let wanted = |n: &u32| {
             exclude.is_none_or(|r| !r.contains(n)) && keep_only.is_none_or(|r| r.contains(n))
         };
@@ -121,6 +167,7 @@ impl PairedDataset {
                 hazy_path,
                 clear: c,
                 hazy: h,
+                vessel: boxes.remove(&n),
             });
         }
         if pairs.is_empty() {

@@ -3,10 +3,11 @@
 //! user-supplied weights), discriminator loss `BCE(D(y), 1) + BCE(D(pool(G(x))), 0)` with an
 //! image pool of 10, Adam (G 1e-4, D 0.8e-4), joint random 90-degree rotations.
 //!
-//! Beyond the paper, two terms keep the vessel: a loss through the frozen detector
-//! ([`detection::DetectionLoss`], weight `detection_weight`), and identity pairs (a clear frame
+//! Beyond the paper, three terms keep the vessel: a loss through the frozen detector
+//! ([`detection::DetectionLoss`], weight `detection_weight`), identity pairs (a clear frame
 //! given as its own input, a fraction `identity_fraction` of the samples), so that a clear
-//! region stays as it is.
+//! region stays as it is, and an L1 weighted up inside the vessel's box where the data records
+//! it (`vessel_weight`).
 //!
 //! A checkpoint is one safetensors file holding both nets (`generator.*`, `discriminator.*`,
 //! PyTorch names), both optimisers' moments (`adam_g.*`, `adam_d.*`) and, in its metadata, the
@@ -35,7 +36,7 @@ use crate::resize::resize_bicubic_f32;
 pub use crate::rng::Rng;
 use crate::weights::{META_MODEL, Prefixed, WeightsFile, state_dict, write_safetensors};
 use adam::{Adam, AdamConfig};
-use data::PairedDataset;
+use data::{Pair, PairedDataset};
 use detection::DetectionLoss;
 use perceptual::Perceptual;
 
@@ -76,6 +77,11 @@ pub struct TrainConfig {
     /// frame's; needs [`Trainer::with_detection`]).
     #[serde(default)]
     pub detection_head_weight: f32,
+    /// Extra L1 weight inside the vessel's box, where a pair records one
+    /// ([`data::Pair::vessel`]): a pixel there counts `1 + vessel_weight` times. The vessel is a
+    /// few hundred pixels of a frame, so the unweighted L1 hardly notices it fading into the haze.
+    #[serde(default)]
+    pub vessel_weight: f32,
 }
 
 impl Default for TrainConfig {
@@ -96,6 +102,7 @@ impl Default for TrainConfig {
             detection_weight: 0.0,
             identity_fraction: 0.0,
             detection_head_weight: 0.0,
+            vessel_weight: 0.0,
         }
     }
 }
@@ -117,12 +124,16 @@ impl TrainConfig {
         let weight = |w: f32| w >= 0.0 && w.is_finite();
         if !((0.0..=1.0).contains(&self.identity_fraction)
             && weight(self.detection_weight)
-            && weight(self.detection_head_weight))
+            && weight(self.detection_head_weight)
+            && weight(self.vessel_weight))
         {
             return Err(Error::InvalidConfig(format!(
-                "identity fraction {} must lie in [0, 1] and detection weights {} and {} be \
-                 finite and not negative",
-                self.identity_fraction, self.detection_weight, self.detection_head_weight
+                "identity fraction {} must lie in [0, 1] and detection weights {} and {} and \
+                 vessel weight {} be finite and not negative",
+                self.identity_fraction,
+                self.detection_weight,
+                self.detection_head_weight,
+                self.vessel_weight
             )));
         }
         Ok(())
@@ -431,35 +442,66 @@ impl Trainer {
         write_safetensors(path, &tensors, metadata, false)
     }
 
-    fn sample(&self, pair: (&RgbImage, &RgbImage), rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
+    /// The clear target, the input and (with a vessel weight) the vessel's mask, each rotated,
+    /// cropped or resized alike to the training size, as HWC values in [0, 1].
+    fn sample(&self, pair: &Pair, rng: &mut Rng) -> [Vec<f32>; 3] {
         let (w, h) = self.config.size;
-        let (mut clear, mut hazy) = (pair.0.clone(), pair.1.clone());
+        let (fw, fh) = pair.clear.dimensions();
+        let mut hazy = &pair.hazy;
         // Drawn only when asked for, so that runs without identity pairs keep their stream.
         if self.config.identity_fraction > 0.0 && rng.unit() < self.config.identity_fraction as f64
         {
-            hazy = clear.clone();
+            hazy = &pair.clear;
         }
+        let mask = (self.config.vessel_weight > 0.0).then(|| {
+            let inside = |x: u32, y: u32| {
+                pair.vessel.is_some_and(|[x1, y1, x2, y2]| {
+                    let (cx, cy) = (x as f32 + 0.5, y as f32 + 0.5);
+                    (x1..=x2).contains(&cx) && (y1..=y2).contains(&cy)
+                })
+            };
+            RgbImage::from_fn(fw, fh, |x, y| image::Rgb([255 * inside(x, y) as u8; 3]))
+        });
+        let mut images = [pair.clear.clone(), hazy.clone()]
+            .into_iter()
+            .chain(mask)
+            .collect::<Vec<_>>();
         if self.config.rotate {
             let k = rng.below(4);
-            let rot = |img: &RgbImage| match k {
-                1 => image::imageops::rotate90(img),
-                2 => image::imageops::rotate180(img),
-                3 => image::imageops::rotate270(img),
-                _ => img.clone(),
-            };
-            clear = rot(&clear);
-            hazy = rot(&hazy);
+            for img in &mut images {
+                *img = match k {
+                    1 => image::imageops::rotate90(img),
+                    2 => image::imageops::rotate180(img),
+                    3 => image::imageops::rotate270(img),
+                    _ => continue,
+                };
+            }
         }
-        let (fw, fh) = (clear.width() as usize, clear.height() as usize);
-        if self.config.crop && fw >= w && fh >= h {
+        let (fw, fh) = (images[0].width() as usize, images[0].height() as usize);
+        let mut out: Vec<Vec<f32>> = if self.config.crop && fw >= w && fh >= h {
             let (x0, y0) = (rng.below(fw - w + 1) as u32, rng.below(fh - h + 1) as u32);
-            let crop = |img: &RgbImage| {
-                image::imageops::crop_imm(img, x0, y0, w as u32, h as u32).to_image()
-            };
-            return (to_unit_range(&crop(&clear)), to_unit_range(&crop(&hazy)));
-        }
-        let resize = |img: &RgbImage| resize_bicubic_f32(&to_unit_range(img), (fw, fh), 3, (w, h));
-        (resize(&clear), resize(&hazy))
+            images
+                .iter()
+                .map(|img| {
+                    to_unit_range(
+                        &image::imageops::crop_imm(img, x0, y0, w as u32, h as u32).to_image(),
+                    )
+                })
+                .collect()
+        } else {
+            images
+                .iter()
+                .map(|img| resize_bicubic_f32(&to_unit_range(img), (fw, fh), 3, (w, h)))
+                .collect()
+        };
+        // Bicubic overshoot at the box's edges stays a weight in [0, 1].
+        let mask = out.get_mut(2).map(|m| {
+            m.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+            std::mem::take(m)
+        });
+        let hazy = out.swap_remove(1);
+        let clear = out.swap_remove(0);
+        [clear, hazy, mask.unwrap_or_default()]
     }
 
     fn batch(&self, frames: &[Vec<f32>]) -> Tensor<4> {
@@ -474,8 +516,14 @@ impl Trainer {
     }
 
     /// One optimisation step of D then G on a batch of pairs.
-    pub fn step(&mut self, pairs: &[(&RgbImage, &RgbImage)], rng: &mut Rng) -> Result<StepLosses> {
-        let (clear, hazy): (Vec<_>, Vec<_>) = pairs.iter().map(|p| self.sample(*p, rng)).unzip();
+    pub fn step(&mut self, pairs: &[&Pair], rng: &mut Rng) -> Result<StepLosses> {
+        let (mut clear, mut hazy, mut masks) = (Vec::new(), Vec::new(), Vec::new());
+        for p in pairs {
+            let [c, h, m] = self.sample(p, rng);
+            clear.push(c);
+            hazy.push(h);
+            masks.push(m);
+        }
         let (y, x) = (self.batch(&clear), self.batch(&hazy));
         let c = &self.config;
         let fake = self.generator.forward(x)?;
@@ -491,7 +539,15 @@ impl Trainer {
 
         // Generator: reconstruction against the clear frame, and fooling the updated D.
         let diff = fake.clone() - y.clone();
-        let l1 = diff.clone().abs().mean();
+        let l1 = if c.vessel_weight > 0.0 {
+            let weight = self
+                .batch(&masks)
+                .mul_scalar(c.vessel_weight)
+                .add_scalar(1.0);
+            (diff.clone().abs() * weight).mean()
+        } else {
+            diff.clone().abs().mean()
+        };
         let mse = diff.clone().powi_scalar(2).mean();
         let adv = bce(self.discriminator.forward(fake.clone())?, 1.0);
         let mut g_loss = l1.clone().mul_scalar(c.l1_weight)
@@ -549,10 +605,7 @@ impl Trainer {
             order.swap(i, rng.below(i + 1));
         }
         for chunk in order.chunks(self.config.batch_size) {
-            let pairs: Vec<_> = chunk
-                .iter()
-                .map(|&i| (&data.pairs[i].clear, &data.pairs[i].hazy))
-                .collect();
+            let pairs: Vec<_> = chunk.iter().map(|&i| &data.pairs[i]).collect();
             let losses = self.step(&pairs, &mut rng)?;
             on_step(&losses);
         }
