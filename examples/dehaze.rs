@@ -1,7 +1,7 @@
-//! Dehaze frames with the paper's GAN or the Dark Channel Prior.
+//! Dehaze frames with the paper's GAN, the Dark Channel Prior or a local-contrast stretch.
 //!
 //! ```text
-//! cargo run --release --example dehaze -- --method gan|dcp [--weights W.safetensors] \
+//! cargo run --release --example dehaze -- --method gan|dcp|contrast [--weights W.safetensors] \
 //!     [--device cpu] [--resize-mode margin|reference|pad] [--side-by-side] --output DIR IMAGE...
 //! ```
 
@@ -24,6 +24,8 @@ enum Method {
     Gan,
     /// Dark Channel Prior with guided-filter refinement (no weights).
     Dcp,
+    /// Local-contrast stretch (no weights).
+    Contrast,
 }
 
 #[derive(Parser, Debug)]
@@ -57,6 +59,7 @@ fn run(args: &Args) -> Result<()> {
     let method = match args.method {
         Method::Dcp => DehazeMethod::Dcp,
         Method::Gan => DehazeMethod::Gan,
+        Method::Contrast => DehazeMethod::Contrast,
     };
     if method == DehazeMethod::Gan && args.weights.is_none() {
         return Err(Error::InvalidInput(

@@ -37,7 +37,7 @@ struct Args {
     /// Visibility, metres.
     #[arg(long, default_value_t = 300.0)]
     visibility: f32,
-    /// Dehazer: none, dcp or gan.
+    /// Dehazer: none, dcp, gan or contrast.
     #[arg(long, default_value = "none")]
     dehaze: String,
     /// Generator weights for --dehaze gan.

@@ -2,7 +2,7 @@
 //! finds the vessel before and after.
 //!
 //! ```text
-//! cargo run --release --example evaluate -- --data DIR --method none|dcp|gan [--weights W] \
+//! cargo run --release --example evaluate -- --data DIR --method none|dcp|gan|contrast [--weights W] \
 //!     [--detector weights/yolov5s.safetensors] [--device cpu] [--json OUT.json] [--samples OUT.png]
 //!     [--resize-mode margin|reference|pad]
 //! ```
@@ -35,6 +35,8 @@ enum Method {
     Dcp,
     /// The GAN generator (needs --weights).
     Gan,
+    /// Local-contrast stretch (no weights).
+    Contrast,
 }
 
 #[derive(Parser, Debug)]
@@ -119,6 +121,7 @@ fn run(args: &Args) -> Result<()> {
         Method::None => DehazeMethod::None,
         Method::Dcp => DehazeMethod::Dcp,
         Method::Gan => DehazeMethod::Gan,
+        Method::Contrast => DehazeMethod::Contrast,
     };
     if method == DehazeMethod::Gan && args.weights.is_none() {
         return Err(Error::InvalidInput("--method gan needs --weights".into()));

@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! cargo run --release --example servo_sim -- [--weather clear|fog|sand] [--visibility M]
-//!     [--dehaze none|dcp|gan] [--weights G] [--detector weights/yolov5s.safetensors]
+//!     [--dehaze none|dcp|gan|contrast] [--weights G] [--detector weights/yolov5s.safetensors]
 //!     [--start-range M] [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
 //! ```
 //!
@@ -36,7 +36,7 @@ struct Args {
     /// Meteorological visibility, metres.
     #[arg(long, default_value_t = 150.0)]
     visibility: f32,
-    /// Dehazer before detection: none, dcp or gan.
+    /// Dehazer before detection: none, dcp, gan or contrast (a local-contrast stretch).
     #[arg(long, default_value = "dcp")]
     dehaze: String,
     /// Generator weights for --dehaze gan [default: weights/dehaze-sand.safetensors in sand,

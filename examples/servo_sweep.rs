@@ -51,7 +51,7 @@ struct Args {
     /// Initial distances to the target, metres.
     #[arg(long, value_delimiter = ',', default_value = "60,90,120")]
     ranges: Vec<f32>,
-    /// Dehazers: none, dcp, gan.
+    /// Dehazers: none, dcp, gan, contrast.
     #[arg(long, value_delimiter = ',', default_value = "none,dcp,gan")]
     dehazers: Vec<String>,
     /// Seeds per cell (each draws the bearing, the target's course, noise and sea motion).

@@ -3,7 +3,7 @@
 //! fails if memory grows.
 //!
 //! ```text
-//! cargo run --release --example soak -- [--frames 3000] [--dehaze none|dcp|gan] [--weights G]
+//! cargo run --release --example soak -- [--frames 3000] [--dehaze none|dcp|gan|contrast] [--weights G]
 //!     [--detector weights/yolov5s.safetensors] [--size 320x240] [--device cpu]
 //!     [--csv OUT.csv] [--plot OUT.png]
 //! ```
@@ -34,7 +34,7 @@ struct Args {
     /// Frames to process in all.
     #[arg(long, default_value_t = 3000)]
     frames: usize,
-    /// Dehazer: none, dcp or gan.
+    /// Dehazer: none, dcp, gan or contrast.
     #[arg(long, default_value = "dcp")]
     dehaze: String,
     /// Generator weights for --dehaze gan.

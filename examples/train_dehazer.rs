@@ -4,7 +4,8 @@
 //! cargo run --release --example train_dehazer -- --data DIR --epochs N --size WxH [--device cpu] \
 //!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W
 //!     [--detection-head-weight H]]
-//!     [--identity-fraction F] [--vessel-weight W] [--lr-g R] [--lr-d R] [--keep-epochs]
+//!     [--identity-fraction F] [--vessel-weight W] [--lr-g R] [--lr-d R] [--refine-lr-scale S]
+//!     [--keep-epochs]
 //!     --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be
@@ -93,6 +94,10 @@ struct Args {
     /// sim_dataset): a pixel there counts 1 + W times.
     #[arg(long, default_value_t = 0.0)]
     vessel_weight: f32,
+    /// Learning-rate multiplier of the generator's two refinement layers (conv_refin, refout),
+    /// which alone see the input at full resolution.
+    #[arg(long, default_value_t = 1.0)]
+    refine_lr_scale: f64,
     /// Generator learning rate (Adam).
     #[arg(long, default_value_t = TrainConfig::default().lr_g)]
     lr_g: f64,
@@ -178,6 +183,7 @@ fn run(args: &Args) -> Result<()> {
                 ),
                 identity_fraction: args.identity_fraction,
                 vessel_weight: args.vessel_weight,
+                refine_lr_scale: args.refine_lr_scale,
                 lr_g: args.lr_g,
                 lr_d: args.lr_d,
                 ..TrainConfig::default()

@@ -149,6 +149,58 @@ fn vessel_boxes_are_read_and_weight_the_l1_inside_them_alone() {
 }
 
 #[test]
+fn the_refinement_layers_step_at_their_own_learning_rate() {
+    use burn::module::Module;
+    use usv_vision::dehaze::generator::GeneratorNames;
+    use usv_vision::train::REFINE_LAYERS;
+    let dir = scratch("train-refine-lr");
+    tiny_dataset(&dir);
+    let data = PairedDataset::open(&dir, None, Some(&(1..=1))).unwrap();
+    let device = select_device("cpu").unwrap();
+    let weights = |t: &Trainer| {
+        usv_vision::weights::state_dict(&t.generator.valid(), &GeneratorNames).unwrap()
+    };
+    // One step from the same seeded weights at scale 1 and 10: Adam's first step is about
+    // lr * sign(grad) per weight, so the refinement layers move 10x as far, the rest alike.
+    let moved = |refine_lr_scale: f64| {
+        let config = TrainConfig {
+            refine_lr_scale,
+            ..config()
+        };
+        let mut t = Trainer::new(config, None, &device).unwrap();
+        let before = weights(&t);
+        t.epoch(&data, |_| {}).unwrap();
+        before
+            .into_iter()
+            .zip(weights(&t))
+            .filter(|(b, _)| !b.0.contains("running_") && !b.0.contains("num_batches"))
+            .map(|(b, a)| {
+                let step: Vec<f32> = a.2.iter().zip(&b.2).map(|(x, y)| x - y).collect();
+                (b.0, step)
+            })
+            .collect::<Vec<_>>()
+    };
+    let (plain, scaled) = (moved(1.0), moved(10.0));
+    let mut refine = 0;
+    for ((name, p), (_, s)) in plain.iter().zip(&scaled) {
+        let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+        let ratio = norm(s) / norm(p);
+        if REFINE_LAYERS.iter().any(|l| name.starts_with(l)) {
+            refine += 1;
+            assert!((ratio - 10.0).abs() < 0.05, "{name}: moved x{ratio}");
+        } else {
+            assert_eq!(p, s, "{name} moved differently");
+        }
+    }
+    assert_eq!(refine, 4, "conv_refin and refout, weight and bias");
+    let bad = TrainConfig {
+        refine_lr_scale: 0.0,
+        ..config()
+    };
+    assert!(Trainer::new(bad, None, &device).is_err());
+}
+
+#[test]
 fn bad_training_data_is_reported_by_name() {
     let dir = scratch("train-bad");
     tiny_dataset(&dir);

@@ -1,14 +1,21 @@
 #!/usr/bin/env python3
-"""Is the vessel still in a hazy frame? A probe, not a dehazer: it stretches each image's local
-contrast (the 3x3 mean's offset from the (2R+1)^2 box mean, times K, added back to that mean)
-and writes the result to OUT under the same name, for `detect --json` to score. A detection there
-says the frame still carries the vessel, so a learned dehazer can recover it; none says the
-haze (or the file's compression) has wiped it out.
+"""A local-contrast stretch: the 3x3 mean's offset from the (2R+1)^2 box mean, times K, added
+back to that mean. Two uses:
 
-Usage: python3 tools/contrast_probe.py OUT [--gain K] [--radius R] [--crop WxH] IMAGE...
+- A probe. `contrast_probe.py OUT IMAGE...` writes each image's stretch to OUT under the same
+  name, for `detect --json` to score. A detection there says the hazy frame still carries the
+  vessel, so a learned dehazer can recover it; none says the haze (or the file's compression)
+  has wiped it out.
+- Targets. `contrast_probe.py OUT --targets SET` copies a pair set's `Hazed/` frames to
+  `OUT/Hazed/` and writes their stretch as `OUT/Clear/`: pairs that teach a generator the stretch,
+  which in the simulator's thick fog lets the closed loop find a dhow the plain detector misses.
+
+Usage: python3 tools/contrast_probe.py OUT [--gain K] [--radius R] [--crop WxH]
+           (IMAGE... | --targets SET)
 (numpy and Pillow; `--crop 640x480` keeps the left panel of `servo_sim --frames` strips.)"""
 import argparse
 import os
+import shutil
 
 import numpy as np
 from PIL import Image
@@ -21,26 +28,51 @@ def box_mean(a, r):
     return (s[n:, n:] - s[:-n, n:] - s[n:, :-n] + s[:-n, :-n]) / (n * n)
 
 
+def stretch(img, gain, radius):
+    """The stretched image, rounded to 8 bits."""
+    a = np.asarray(img.convert("RGB")).astype(np.float64)
+    mean = box_mean(a, radius)
+    out = mean + gain * (box_mean(a, 1) - mean)
+    return Image.fromarray(np.clip(out, 0, 255).round().astype(np.uint8))
+
+
+def targets(out, pairs, gain, radius):
+    """`OUT/Hazed/` = SET's hazy frames, `OUT/Clear/` = their stretch (PNG)."""
+    for sub in ("Clear", "Hazed"):
+        os.makedirs(os.path.join(out, sub), exist_ok=True)
+    hazed = os.path.join(pairs, "Hazed")
+    names = sorted(f for f in os.listdir(hazed) if f.endswith("_indoor_hazy.png"))
+    if not names:
+        raise SystemExit(f"{hazed}: no N_indoor_hazy.png frames (sim_dataset --png writes them)")
+    for name in names:
+        shutil.copy(os.path.join(hazed, name), os.path.join(out, "Hazed", name))
+        target = name.replace("_indoor_hazy", "_indoor_GT")
+        stretch(Image.open(os.path.join(hazed, name)), gain, radius).save(
+            os.path.join(out, "Clear", target)
+        )
+    print(f"{len(names)} pairs in {out}")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("out")
-    p.add_argument("images", nargs="+")
+    p.add_argument("images", nargs="*")
+    p.add_argument("--targets", metavar="SET", help="a pair set whose Hazed/ frames to stretch")
     p.add_argument("--gain", type=float, default=8.0)
     p.add_argument("--radius", type=int, default=16)
     p.add_argument("--crop", default=None, help="keep the top-left WxH")
-    args = p.parse_args()
+    args = p.parse_intermixed_args()
+    if args.targets:
+        return targets(args.out, args.targets, args.gain, args.radius)
     os.makedirs(args.out, exist_ok=True)
     for path in args.images:
-        img = Image.open(path).convert("RGB")
+        img = Image.open(path)
         if args.crop:
             w, h = (int(v) for v in args.crop.split("x"))
             img = img.crop((0, 0, w, h))
-        a = np.asarray(img).astype(np.float64)
-        mean = box_mean(a, args.radius)
-        out = np.clip(mean + args.gain * (box_mean(a, 1) - mean), 0, 255).round().astype(np.uint8)
         name = os.path.splitext(os.path.basename(path))[0]
         parent = os.path.basename(os.path.dirname(os.path.abspath(path)))
-        Image.fromarray(out).save(os.path.join(args.out, f"{parent}-{name}.png"))
+        stretch(img, args.gain, args.radius).save(os.path.join(args.out, f"{parent}-{name}.png"))
 
 
 if __name__ == "__main__":

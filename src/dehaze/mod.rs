@@ -1,7 +1,8 @@
 //! Dehazing: the paper's GAN (generator and discriminator, exact to the PyTorch reference),
-//! the Dark Channel Prior baseline, and the frame handling both share.
+//! the Dark Channel Prior baseline, a local-contrast stretch, and the frame handling they share.
 
 pub mod blocks;
+pub mod contrast;
 pub mod dcp;
 pub mod densenet;
 pub mod discriminator;
@@ -12,6 +13,7 @@ use std::path::Path;
 use burn::tensor::{Device, Tensor, TensorData};
 use image::RgbImage;
 
+pub use contrast::LocalContrast;
 pub use dcp::{DarkChannelPrior, DcpConfig};
 pub use discriminator::{Discriminator, DiscriminatorConfig, DiscriminatorHead};
 pub use generator::{Generator, GeneratorConfig};
@@ -298,6 +300,8 @@ pub enum DehazeMethod {
     Dcp,
     /// The paper's GAN generator (needs weights).
     Gan,
+    /// A local-contrast stretch ([`LocalContrast`], no weights).
+    Contrast,
 }
 
 impl std::str::FromStr for DehazeMethod {
@@ -308,20 +312,22 @@ impl std::str::FromStr for DehazeMethod {
             "none" => Ok(DehazeMethod::None),
             "dcp" => Ok(DehazeMethod::Dcp),
             "gan" => Ok(DehazeMethod::Gan),
+            "contrast" => Ok(DehazeMethod::Contrast),
             _ => Err(Error::InvalidInput(format!(
-                "unknown dehazer `{s}`; expected none, dcp or gan"
+                "unknown dehazer `{s}`; expected none, dcp, gan or contrast"
             ))),
         }
     }
 }
 
 impl DehazeMethod {
-    /// `none`, `dcp` or `gan`.
+    /// `none`, `dcp`, `gan` or `contrast`.
     pub fn name(self) -> &'static str {
         match self {
             DehazeMethod::None => "none",
             DehazeMethod::Dcp => "dcp",
             DehazeMethod::Gan => "gan",
+            DehazeMethod::Contrast => "contrast",
         }
     }
 }
@@ -335,6 +341,8 @@ pub enum Dehazer {
     Dcp(DarkChannelPrior),
     /// The GAN (boxed: it is large).
     Gan(Box<GanDehazer>),
+    /// Local-contrast stretch.
+    Contrast(LocalContrast),
 }
 
 impl Dehazer {
@@ -343,6 +351,7 @@ impl Dehazer {
         Ok(match method {
             DehazeMethod::None => Dehazer::None,
             DehazeMethod::Dcp => Dehazer::Dcp(DarkChannelPrior::default()),
+            DehazeMethod::Contrast => Dehazer::Contrast(LocalContrast::default()),
             DehazeMethod::Gan => {
                 let w = weights.ok_or_else(|| {
                     Error::InvalidInput("the gan dehazer needs generator weights".into())
@@ -358,6 +367,7 @@ impl Dehazer {
             Dehazer::None => DehazeMethod::None,
             Dehazer::Dcp(_) => DehazeMethod::Dcp,
             Dehazer::Gan(_) => DehazeMethod::Gan,
+            Dehazer::Contrast(_) => DehazeMethod::Contrast,
         }
     }
 
@@ -382,6 +392,7 @@ impl Dehazer {
             Dehazer::None => Ok(None),
             Dehazer::Dcp(d) => d.dehaze(frame).map(Some),
             Dehazer::Gan(g) => g.dehaze(frame).map(Some),
+            Dehazer::Contrast(c) => c.dehaze(frame).map(Some),
         }
     }
 }

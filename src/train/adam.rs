@@ -20,16 +20,22 @@ pub struct AdamConfig {
     pub beta2: f64,
     /// Denominator term.
     pub eps: f64,
+    /// Parameters whose PyTorch name starts with one of these step at `lr * scale`.
+    pub scaled: &'static [&'static str],
+    /// Learning-rate multiplier of the `scaled` parameters.
+    pub scale: f64,
 }
 
 impl AdamConfig {
-    /// Default betas (0.9, 0.999), eps 1e-8, no weight decay.
+    /// Default betas (0.9, 0.999), eps 1e-8, no weight decay, one learning rate for all.
     pub fn new(lr: f64) -> Self {
         AdamConfig {
             lr,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
+            scaled: &[],
+            scale: 1.0,
         }
     }
 }
@@ -79,13 +85,18 @@ impl<N: TorchNames> ModuleMapper for Update<'_, N> {
         };
         let c = self.adam.config;
         let t = self.adam.step as i32;
+        let lr = if c.scaled.iter().any(|p| name.starts_with(p)) {
+            c.lr * c.scale
+        } else {
+            c.lr
+        };
         let (m, v) = self
             .adam
             .moments
             .entry(name)
             .or_insert_with(|| (vec![0.0; g.len()], vec![0.0; g.len()]));
         let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
-        let step = (c.lr * (1.0 - c.beta2.powi(t)).sqrt() / (1.0 - c.beta1.powi(t))) as f32;
+        let step = (lr * (1.0 - c.beta2.powi(t)).sqrt() / (1.0 - c.beta1.powi(t))) as f32;
         let eps_hat = (c.eps * (1.0 - c.beta2.powi(t)).sqrt()) as f32;
         for i in 0..g.len() {
             m[i] = b1 * m[i] + (1.0 - b1) * g[i];

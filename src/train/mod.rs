@@ -82,6 +82,20 @@ pub struct TrainConfig {
     /// few hundred pixels of a frame, so the unweighted L1 hardly notices it fading into the haze.
     #[serde(default)]
     pub vessel_weight: f32,
+    /// Learning-rate multiplier of the generator's last two convolutions ([`REFINE_LAYERS`]),
+    /// the only layers that see the input frame at full resolution: sharpening the faint detail
+    /// of a far vessel means growing their input weights several times over, which Adam's
+    /// steps of about `lr_g` each would take thousands of steps to do.
+    #[serde(default = "one")]
+    pub refine_lr_scale: f64,
+}
+
+/// The generator's refinement layers (PyTorch name prefixes), see
+/// [`TrainConfig::refine_lr_scale`].
+pub const REFINE_LAYERS: &[&str] = &["conv_refin.", "refout."];
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for TrainConfig {
@@ -103,6 +117,7 @@ impl Default for TrainConfig {
             identity_fraction: 0.0,
             detection_head_weight: 0.0,
             vessel_weight: 0.0,
+            refine_lr_scale: 1.0,
         }
     }
 }
@@ -116,10 +131,15 @@ impl TrainConfig {
                 "training size {w}x{h} must be multiples of 32, at least 96 (the PatchGAN's minimum)"
             )));
         }
-        if self.batch_size == 0 || !(self.lr_g > 0.0 && self.lr_d > 0.0) {
-            return Err(Error::InvalidConfig(
-                "batch size and learning rates must be positive".into(),
-            ));
+        if self.batch_size == 0
+            || !(self.lr_g > 0.0 && self.lr_d > 0.0)
+            || !(self.refine_lr_scale > 0.0 && self.refine_lr_scale.is_finite())
+        {
+            return Err(Error::InvalidConfig(format!(
+                "batch size {}, learning rates {} and {} and the refinement layers' scale {} \
+                 must be positive",
+                self.batch_size, self.lr_g, self.lr_d, self.refine_lr_scale
+            )));
         }
         let weight = |w: f32| w >= 0.0 && w.is_finite();
         if !((0.0..=1.0).contains(&self.identity_fraction)
@@ -137,6 +157,15 @@ impl TrainConfig {
             )));
         }
         Ok(())
+    }
+
+    /// The generator's optimiser settings.
+    fn adam_g(&self) -> AdamConfig {
+        AdamConfig {
+            scaled: REFINE_LAYERS,
+            scale: self.refine_lr_scale,
+            ..AdamConfig::new(self.lr_g)
+        }
     }
 
     /// Whether a term through the frozen detector is on (its feature or its head term).
@@ -272,7 +301,7 @@ impl Trainer {
         Ok(Trainer {
             generator: GeneratorConfig::new().init(&device),
             discriminator: DiscriminatorConfig::new().init(&device)?,
-            adam_g: Adam::new(AdamConfig::new(config.lr_g)),
+            adam_g: Adam::new(config.adam_g()),
             adam_d: Adam::new(AdamConfig::new(config.lr_d)),
             pool: ImagePool::new(config.pool_size),
             perceptual,
@@ -333,12 +362,7 @@ impl Trainer {
                 &t.device,
             )?
             .train();
-        t.adam_g = Adam::restore(
-            AdamConfig::new(meta.config.lr_g),
-            meta.step_g,
-            &file,
-            "adam_g.",
-        )?;
+        t.adam_g = Adam::restore(meta.config.adam_g(), meta.step_g, &file, "adam_g.")?;
         t.adam_d = Adam::restore(
             AdamConfig::new(meta.config.lr_d),
             meta.step_d,
@@ -494,14 +518,11 @@ impl Trainer {
                 .map(|img| resize_bicubic_f32(&to_unit_range(img), (fw, fh), 3, (w, h)))
                 .collect()
         };
-        // Bicubic overshoot at the box's edges stays a weight in [0, 1].
-        let mask = out.get_mut(2).map(|m| {
-            m.iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
-            std::mem::take(m)
-        });
-        let hazy = out.swap_remove(1);
-        let clear = out.swap_remove(0);
-        [clear, hazy, mask.unwrap_or_default()]
+        // No vessel weight: an empty mask. Bicubic overshoot at the box's edges stays a weight
+        // in [0, 1].
+        out.resize_with(3, Vec::new);
+        out[2].iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+        out.try_into().expect("clear, hazy and mask")
     }
 
     fn batch(&self, frames: &[Vec<f32>]) -> Tensor<4> {
