@@ -117,6 +117,11 @@ mod tests {
         assert!((centre - expected).abs() <= 0.5, "{centre} vs {expected}");
         assert!(out.get_pixel(2, 24)[0] >= 199, "background stays");
 
+        for (w, h) in [(1, 1), (2, 1), (0, 5), (1, 40)] {
+            let tiny = RgbImage::from_pixel(w, h, image::Rgb([9, 99, 199]));
+            assert_eq!(LocalContrast::default().dehaze(&tiny).unwrap(), tiny, "{w}x{h}");
+        }
+
         let bad = LocalContrast {
             gain: f32::NAN,
             ..LocalContrast::default()
