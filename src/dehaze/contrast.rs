@@ -119,7 +119,11 @@ mod tests {
 
         for (w, h) in [(1, 1), (2, 1), (0, 5), (1, 40)] {
             let tiny = RgbImage::from_pixel(w, h, image::Rgb([9, 99, 199]));
-            assert_eq!(LocalContrast::default().dehaze(&tiny).unwrap(), tiny, "{w}x{h}");
+            assert_eq!(
+                LocalContrast::default().dehaze(&tiny).unwrap(),
+                tiny,
+                "{w}x{h}"
+            );
         }
 
         let bad = LocalContrast {
