@@ -94,6 +94,9 @@ pub struct TrainConfig {
 /// [`TrainConfig::refine_lr_scale`].
 pub const REFINE_LAYERS: &[&str] = &["conv_refin.", "refout."];
 
+/// Held while a trainer seeds the backend's (global) generator and draws its initial weights.
+static SEEDED_INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn one() -> f64 {
     1.0
 }
@@ -296,11 +299,23 @@ impl Trainer {
     ) -> Result<Self> {
         config.validate()?;
         let device = device.clone().autodiff();
-        // The backend's generator draws the initial weights: seeded, a run is reproducible.
-        device.seed(config.seed);
+        // The backend's generator draws the initial weights: seeded, a run is reproducible. It
+        // is global, so seeding and drawing are one step that other threads' trainers wait for.
+        let (generator, discriminator) = {
+            let _one_at_a_time = SEEDED_INIT.lock().unwrap_or_else(|e| e.into_inner());
+            device.seed(config.seed);
+            let nets = (
+                GeneratorConfig::new().init(&device),
+                DiscriminatorConfig::new().init(&device)?,
+            );
+            // burn draws a parameter's values when it is first read: read them all now.
+            state_dict(&nets.0, &GeneratorNames)?;
+            state_dict(&nets.1, &DiscriminatorNames)?;
+            nets
+        };
         Ok(Trainer {
-            generator: GeneratorConfig::new().init(&device),
-            discriminator: DiscriminatorConfig::new().init(&device)?,
+            generator,
+            discriminator,
             adam_g: Adam::new(config.adam_g()),
             adam_d: Adam::new(AdamConfig::new(config.lr_d)),
             pool: ImagePool::new(config.pool_size),
