@@ -125,7 +125,7 @@ fn vessel_boxes_are_read_and_weight_the_l1_inside_them_alone() {
         t.epoch(&data, |_| {}).unwrap();
         t.history[0].l1
     };
-    let half = with_boxes("1,0,0,48,80\n3,1,2,3,4\n").unwrap();
+    let half = with_boxes("1,0,0,48,80\n\n3,1,2,3,4\n").unwrap();
     assert_eq!(half.pairs[0].vessel, Some([0.0, 0.0, 48.0, 80.0]));
 
     let plain = first_l1("", 0.0);

@@ -77,10 +77,11 @@ fn vessel_boxes(dir: &Path) -> Result<BTreeMap<u32, [f32; 4]>> {
         let bad = |reason: String| {
             Error::InvalidInput(format!("{} line {}: {reason}", path.display(), i + 1))
         };
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        let [n, rest @ ..] = fields.as_slice() else {
+        if line.trim().is_empty() {
             continue;
-        };
+        }
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        let (n, rest) = (fields[0], &fields[1..]);
         let n: u32 = n
             .parse()
             .map_err(|_| bad(format!("`{n}` is not a frame number")))?;
