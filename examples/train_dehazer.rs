@@ -5,8 +5,7 @@
 //!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W
 //!     [--detection-head-weight H]]
 //!     [--identity-fraction F] [--vessel-weight W] [--lr-g R] [--lr-d R] [--refine-lr-scale S]
-//!     [--keep-epochs]
-//!     --out OUT.safetensors
+//!     [--keep-epochs] --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be
 //! given more than once (one generator for several conditions). Writes OUT (the generator, fp16,

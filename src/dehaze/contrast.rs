@@ -29,43 +29,44 @@ impl Default for LocalContrast {
     }
 }
 
-/// Index `i` (may lie outside `0..n`) mirrored into `0..n` without repeating the edge, as
-/// numpy's `reflect` padding does.
-fn reflect(i: isize, n: usize) -> usize {
-    if n == 1 {
-        return 0;
-    }
-    let period = 2 * (n as isize - 1);
-    let i = i.rem_euclid(period);
-    (if i < n as isize { i } else { period - i }) as usize
+/// Per-channel box sums of an HWC frame reflect-padded by `pad` on every side (numpy's
+/// `reflect`, as the Python tool pads): a summed-area table, so any window of radius up to `pad`
+/// around a frame pixel is one lookup. Integer levels keep every sum exact in f64.
+struct BoxSums {
+    table: Vec<f64>,
+    stride: usize,
+    pad: usize,
 }
 
-/// The (2r+1)^2 box mean of each channel of an HWC f64 image, edges reflected.
-fn box_mean(a: &[f64], (w, h): (usize, usize), r: usize) -> Vec<f64> {
-    let n = (2 * r + 1) as f64;
-    let mut rows = vec![0.0; a.len()];
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let s: f64 = (-(r as isize)..=r as isize)
-                    .map(|d| a[(y * w + reflect(x as isize + d, w)) * 3 + c])
-                    .sum();
-                rows[(y * w + x) * 3 + c] = s / n;
+impl BoxSums {
+    fn new(frame: &RgbImage, pad: usize) -> Self {
+        let (w, h) = (frame.width() as usize, frame.height() as usize);
+        let levels: Vec<f32> = frame.as_raw().iter().map(|&v| v as f32).collect();
+        let (pw, ph) = (w + 2 * pad, h + 2 * pad);
+        let padded = super::reflect_pad(&levels, (w, h), (pw, ph), (pad, pad));
+        let stride = pw + 1;
+        let mut table = vec![0f64; stride * (ph + 1) * 3];
+        for y in 0..ph {
+            let mut run = [0f64; 3];
+            for x in 0..pw {
+                for c in 0..3 {
+                    run[c] += padded[(y * pw + x) * 3 + c] as f64;
+                    let above = table[(y * stride + x + 1) * 3 + c];
+                    table[((y + 1) * stride + x + 1) * 3 + c] = above + run[c];
+                }
             }
         }
+        BoxSums { table, stride, pad }
     }
-    let mut out = vec![0.0; a.len()];
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let s: f64 = (-(r as isize)..=r as isize)
-                    .map(|d| rows[(reflect(y as isize + d, h) * w + x) * 3 + c])
-                    .sum();
-                out[(y * w + x) * 3 + c] = s / n;
-            }
-        }
+
+    /// The mean of channel `c` over the `(2r + 1)^2` window around frame pixel `(x, y)`.
+    fn mean(&self, (x, y): (usize, usize), c: usize, r: usize) -> f64 {
+        let (x0, y0) = (x + self.pad - r, y + self.pad - r);
+        let (x1, y1) = (x + self.pad + r + 1, y + self.pad + r + 1);
+        let at = |x: usize, y: usize| self.table[(y * self.stride + x) * 3 + c];
+        let n = (2 * r + 1) as f64;
+        (at(x1, y1) - at(x1, y0) - at(x0, y1) + at(x0, y0)) / (n * n)
     }
-    out
 }
 
 impl Dehaze for LocalContrast {
@@ -77,13 +78,17 @@ impl Dehaze for LocalContrast {
             )));
         }
         let (w, h) = (frame.width() as usize, frame.height() as usize);
-        let a: Vec<f64> = frame.as_raw().iter().map(|&v| v as f64).collect();
-        let (mean, fine) = (box_mean(&a, (w, h), self.radius), box_mean(&a, (w, h), 1));
+        if w == 0 || h == 0 {
+            return Ok(frame.clone()); // nothing to reflect
+        }
+        let sums = BoxSums::new(frame, self.radius.max(1));
         let g = self.gain as f64;
-        let out = mean
-            .iter()
-            .zip(&fine)
-            .map(|(m, f)| (m + g * (f - m)).clamp(0.0, 255.0).round_ties_even() as u8)
+        let out = (0..w * h * 3)
+            .map(|i| {
+                let (p, c) = ((i / 3 % w, i / 3 / w), i % 3);
+                let (m, f) = (sums.mean(p, c, self.radius), sums.mean(p, c, 1));
+                (m + g * (f - m)).clamp(0.0, 255.0).round_ties_even() as u8
+            })
             .collect();
         Ok(RgbImage::from_raw(frame.width(), frame.height(), out).expect("same size"))
     }
@@ -94,10 +99,22 @@ mod tests {
     use super::*;
 
     #[test]
-    fn reflection_mirrors_without_the_edge_and_wraps_far_indices() {
-        let idx: Vec<usize> = (-4..8).map(|i| reflect(i, 4)).collect();
-        assert_eq!(idx, [2, 3, 2, 1, 0, 1, 2, 3, 2, 1, 0, 1]);
-        assert_eq!(reflect(-7, 1), 0);
+    fn the_edges_are_reflected_without_repeating_the_edge_pixel() {
+        // One row of levels 0, 10, 20, 30 (3 rows alike), radius 2, gain 2. At column 0 the
+        // reflected row reads 20 10 | 0 10 20 30 | 20 10, so the 5x5 mean there is
+        // (20 + 10 + 0 + 10 + 20) / 5 = 12 and the 3x3 mean (10 + 0 + 10) / 3; at column 3 they
+        // are (10 + 20 + 30 + 20 + 10) / 5 = 18 and (20 + 30 + 20) / 3.
+        let row = [0u8, 10, 20, 30];
+        let frame = RgbImage::from_fn(4, 3, |x, _| image::Rgb([row[x as usize]; 3]));
+        let out = LocalContrast {
+            gain: 2.0,
+            radius: 2,
+        }
+        .dehaze(&frame)
+        .unwrap();
+        let stretch = |m: f64, f: f64| (m + 2.0 * (f - m)).round_ties_even() as u8;
+        assert_eq!(out.get_pixel(0, 1)[0], stretch(12.0, 20.0 / 3.0));
+        assert_eq!(out.get_pixel(3, 1)[2], stretch(18.0, 70.0 / 3.0));
     }
 
     #[test]
