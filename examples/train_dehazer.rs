@@ -5,7 +5,7 @@
 //!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W
 //!     [--detection-head-weight H]]
 //!     [--identity-fraction F] [--vessel-weight W] [--lr-g R] [--lr-d R] [--refine-lr-scale S]
-//!     [--keep-epochs] --out OUT.safetensors
+//!     [--train-only quarter|half|refinement] [--keep-epochs] --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be
 //! given more than once (one generator for several conditions). Writes OUT (the generator, fp16,
@@ -17,8 +17,9 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::Parser;
+use clap::{Parser, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use usv_vision::dehaze::generator::Tail;
 use usv_vision::device::select_device;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
@@ -29,6 +30,27 @@ use usv_vision::train::{TrainConfig, Trainer};
 use usv_vision::{Error, Result};
 
 mod support;
+
+/// The generator's tails that `--train-only` trains.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum TailArg {
+    /// The decoder from its 1/4-resolution stage on.
+    Quarter,
+    /// The decoder from its 1/2-resolution stage on.
+    Half,
+    /// The two refinement layers alone.
+    Refinement,
+}
+
+impl From<TailArg> for Tail {
+    fn from(t: TailArg) -> Tail {
+        match t {
+            TailArg::Quarter => Tail::Quarter,
+            TailArg::Half => Tail::Half,
+            TailArg::Refinement => Tail::Refinement,
+        }
+    }
+}
 
 #[derive(Parser, Debug)]
 #[command(about = "Train the paper's dehazing GAN")]
@@ -97,6 +119,11 @@ struct Args {
     /// which alone see the input at full resolution.
     #[arg(long, default_value_t = 1.0)]
     refine_lr_scale: f64,
+    /// Train this tail of the generator alone, the rest frozen: its trunk then runs in
+    /// inference form, for a fraction of a full step's cost (the discriminator trains only
+    /// with --adv-weight above 0).
+    #[arg(long, value_enum)]
+    train_only: Option<TailArg>,
     /// Generator learning rate (Adam).
     #[arg(long, default_value_t = TrainConfig::default().lr_g)]
     lr_g: f64,
@@ -183,6 +210,7 @@ fn run(args: &Args) -> Result<()> {
                 identity_fraction: args.identity_fraction,
                 vessel_weight: args.vessel_weight,
                 refine_lr_scale: args.refine_lr_scale,
+                train_only: args.train_only.map(Tail::from),
                 lr_g: args.lr_g,
                 lr_d: args.lr_d,
                 ..TrainConfig::default()

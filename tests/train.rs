@@ -201,6 +201,69 @@ fn the_refinement_layers_step_at_their_own_learning_rate() {
 }
 
 #[test]
+fn a_partly_frozen_generator_trains_its_tail_alone_and_resumes_exactly() {
+    use burn::module::Module;
+    use usv_vision::dehaze::discriminator::DiscriminatorNames;
+    use usv_vision::dehaze::generator::{GeneratorNames, Tail};
+    use usv_vision::weights::state_dict;
+    let dir = scratch("train-tail");
+    tiny_dataset(&dir.join("data"));
+    let data = PairedDataset::open(&dir.join("data"), None, None).unwrap();
+    let device = select_device("cpu").unwrap();
+    let nets = |t: &Trainer| {
+        let g = state_dict(&t.generator.valid(), &GeneratorNames).unwrap();
+        (
+            g,
+            state_dict(&t.discriminator.valid(), &DiscriminatorNames).unwrap(),
+        )
+    };
+    for (tail, adv_weight) in [(Tail::Half, 0.0), (Tail::Refinement, 0.5)] {
+        let config = TrainConfig {
+            train_only: Some(tail),
+            adv_weight,
+            ..config()
+        };
+        let mut straight = Trainer::new(config.clone(), None, &device).unwrap();
+        let (g0, d0) = nets(&straight);
+        straight.epoch(&data, |_| {}).unwrap();
+        let ckpt = dir.join(format!("{tail:?}.ckpt.safetensors"));
+        straight.save_checkpoint(&ckpt).unwrap();
+        let (g1, d1) = nets(&straight);
+        let mut moved = std::collections::BTreeSet::new();
+        for ((name, _, before), (_, _, after)) in g0.iter().zip(&g1) {
+            let layer = tail.layers().iter().find(|l| name.starts_with(*l));
+            match layer {
+                Some(l) if before != after => {
+                    moved.insert(*l);
+                }
+                Some(_) => {}
+                None => assert_eq!(before, after, "{tail:?}: frozen {name} moved"),
+            }
+        }
+        assert_eq!(
+            moved.len(),
+            tail.layers().len(),
+            "{tail:?}: moved only {moved:?}"
+        );
+        assert_eq!(
+            d0 == d1,
+            adv_weight == 0.0,
+            "{tail:?}: the discriminator trains iff adv > 0"
+        );
+
+        straight.epoch(&data, |_| {}).unwrap();
+        let mut resumed = Trainer::resume(&ckpt, None, &device).unwrap();
+        assert_eq!(resumed.config.train_only, Some(tail));
+        resumed.epoch(&data, |_| {}).unwrap();
+        assert_eq!(resumed.history, straight.history, "{tail:?}");
+        assert!(
+            nets(&resumed) == nets(&straight),
+            "{tail:?}: resumed weights differ"
+        );
+    }
+}
+
+#[test]
 fn bad_training_data_is_reported_by_name() {
     let dir = scratch("train-bad");
     tiny_dataset(&dir);

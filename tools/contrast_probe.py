@@ -9,9 +9,12 @@ back to that mean. Two uses:
 - Targets. `contrast_probe.py OUT --targets SET` copies a pair set's `Hazed/` frames to
   `OUT/Hazed/` and writes their stretch as `OUT/Clear/`: pairs that teach a generator the stretch,
   which in the simulator's thick fog lets the closed loop find a dhow the plain detector misses.
+  With `--base DIR` (a dehazer's outputs of those frames, under the same names) the target is
+  the base plus the stretch's detail (stretch minus input): the dehazer's frame, sharpened as
+  the stretch sharpens the hazy one.
 
 Usage: python3 tools/contrast_probe.py OUT [--gain K] [--radius R] [--crop WxH]
-           (IMAGE... | --targets SET)
+           (IMAGE... | --targets SET [--base DIR])
 (numpy and Pillow; `--crop 640x480` keeps the left panel of `servo_sim --frames` strips.)"""
 import argparse
 import os
@@ -28,16 +31,28 @@ def box_mean(a, r):
     return (s[n:, n:] - s[:-n, n:] - s[n:, :-n] + s[:-n, :-n]) / (n * n)
 
 
+def rgb(img):
+    return np.asarray(img.convert("RGB")).astype(np.float64)
+
+
+def to_image(a):
+    return Image.fromarray(np.clip(a, 0, 255).round().astype(np.uint8))
+
+
+def stretched(a, gain, radius):
+    """The stretch of an HxWx3 array, unrounded."""
+    mean = box_mean(a, radius)
+    return mean + gain * (box_mean(a, 1) - mean)
+
+
 def stretch(img, gain, radius):
     """The stretched image, rounded to 8 bits."""
-    a = np.asarray(img.convert("RGB")).astype(np.float64)
-    mean = box_mean(a, radius)
-    out = mean + gain * (box_mean(a, 1) - mean)
-    return Image.fromarray(np.clip(out, 0, 255).round().astype(np.uint8))
+    return to_image(stretched(rgb(img), gain, radius))
 
 
-def targets(out, pairs, gain, radius):
-    """`OUT/Hazed/` = SET's hazy frames, `OUT/Clear/` = their stretch (PNG)."""
+def targets(out, pairs, gain, radius, base=None):
+    """`OUT/Hazed/` = SET's hazy frames, `OUT/Clear/` = their stretch, or BASE's frames plus
+    the stretch's detail (PNG)."""
     for sub in ("Clear", "Hazed"):
         os.makedirs(os.path.join(out, sub), exist_ok=True)
     hazed = os.path.join(pairs, "Hazed")
@@ -47,9 +62,11 @@ def targets(out, pairs, gain, radius):
     for name in names:
         shutil.copy(os.path.join(hazed, name), os.path.join(out, "Hazed", name))
         target = name.replace("_indoor_hazy", "_indoor_GT")
-        stretch(Image.open(os.path.join(hazed, name)), gain, radius).save(
-            os.path.join(out, "Clear", target)
-        )
+        a = rgb(Image.open(os.path.join(hazed, name)))
+        t = stretched(a, gain, radius)
+        if base:
+            t = rgb(Image.open(os.path.join(base, name))) + t - a
+        to_image(t).save(os.path.join(out, "Clear", target))
     print(f"{len(names)} pairs in {out}")
 
 
@@ -58,12 +75,13 @@ def main():
     p.add_argument("out")
     p.add_argument("images", nargs="*")
     p.add_argument("--targets", metavar="SET", help="a pair set whose Hazed/ frames to stretch")
+    p.add_argument("--base", metavar="DIR", help="with --targets: add the detail to these frames")
     p.add_argument("--gain", type=float, default=8.0)
     p.add_argument("--radius", type=int, default=16)
     p.add_argument("--crop", default=None, help="keep the top-left WxH")
     args = p.parse_intermixed_args()
     if args.targets:
-        return targets(args.out, args.targets, args.gain, args.radius)
+        return targets(args.out, args.targets, args.gain, args.radius, args.base)
     os.makedirs(args.out, exist_ok=True)
     for path in args.images:
         img = Image.open(path)

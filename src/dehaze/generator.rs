@@ -20,9 +20,46 @@ use crate::conv::{
 use crate::error::Result;
 use crate::ops::{avg_pool, check_image_batch, leaky_relu_inference, max_pool, tanh_inference};
 use crate::weights::{TorchNames, WeightsFile};
+use serde::{Deserialize, Serialize};
 
 /// Model family tag in a generator file's metadata.
 pub const GENERATOR_FAMILY: &str = "dehaze-generator";
+
+/// The generator's last layers, from one of three points on: what a partly frozen fine-tune
+/// trains ([`crate::train::TrainConfig::train_only`]). Each tail sees the input frame through
+/// its pooled skips, at the coarsest scale it starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub enum Tail {
+    /// The decoder from its 1/4-resolution stage on (`res61` ... `refout`).
+    Quarter,
+    /// The decoder from its 1/2-resolution stage on (`res71` ... `refout`).
+    Half,
+    /// The two refinement layers alone (`conv_refin`, `refout`).
+    Refinement,
+}
+
+impl Tail {
+    /// PyTorch name prefixes of the tail's parameters.
+    pub const fn layers(self) -> &'static [&'static str] {
+        const ALL: &[&str] = &[
+            "res61.",
+            "res62.",
+            "dense_block7.",
+            "trans_block7.",
+            "res71.",
+            "res72.",
+            "dense_block8.",
+            "trans_block8.",
+            "conv_refin.",
+            "refout.",
+        ];
+        match self {
+            Tail::Quarter => ALL,
+            Tail::Half => ALL.split_at(4).1,
+            Tail::Refinement => ALL.split_at(8).1,
+        }
+    }
+}
 
 /// Config of the [`Generator`]; the architecture is fixed by the paper's code.
 #[derive(Config, Debug)]
@@ -187,6 +224,13 @@ impl TorchNames for GeneratorNames {
 impl Generator {
     /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
+        let features = self.trunk(x.clone(), Tail::Refinement)?;
+        self.forward_tail(Tail::Refinement, features, x)
+    }
+
+    /// Everything before `tail`: the features it starts from, of a `[B, 3, H, W]` batch in
+    /// [-1, 1] (H, W multiples of 32). The tail needs only these and the input.
+    pub(crate) fn trunk(&self, x: Tensor<4>, tail: Tail) -> Result<Tensor<4>> {
         check_image_batch(&x, "the generator")?;
         let core = self.core.as_deref().filter(|_| on_core(&x));
         let x0 = match core {
@@ -202,7 +246,8 @@ impl Generator {
             .trans_block3
             .forward(self.dense_block3.forward(x2.clone()));
         let x3 = self.res32.forward(self.res31.forward(x3));
-        let [p2, p4, p8, p16] = self.input_pools.each_ref().map(|p| avg_pool(p, x.clone()));
+        let [p8, p16] =
+            [&self.input_pools[2], &self.input_pools[3]].map(|p| avg_pool(p, x.clone()));
 
         let x4 = self.trans_block4.forward(self.dense_block4.forward(x3));
         let x42 = self
@@ -213,15 +258,19 @@ impl Generator {
             .res52
             .forward(self.res51.forward(Tensor::cat(vec![x5, x1, p8], 1)));
         let x6 = self.trans_block6.forward(self.dense_block6.forward(x52));
-        let x62 = self
-            .res62
-            .forward(self.res61.forward(Tensor::cat(vec![x6, p4], 1)));
-        let x7 = self.trans_block7.forward(self.dense_block7.forward(x62));
-        let x72 = self
-            .res72
-            .forward(self.res71.forward(Tensor::cat(vec![x7, p2], 1)));
-        let x8 = self.trans_block8.forward(self.dense_block8.forward(x72));
-        let refin = Tensor::cat(vec![x8, x], 1);
+        Ok(self.decoder_stages(Tail::Quarter, tail, x6, &x))
+    }
+
+    /// The layers of `tail`, given the [`Generator::trunk`]'s features for it and the input.
+    pub(crate) fn forward_tail(
+        &self,
+        tail: Tail,
+        features: Tensor<4>,
+        x: Tensor<4>,
+    ) -> Result<Tensor<4>> {
+        let refin = self.decoder_stages(tail, Tail::Refinement, features, &x);
+        let core = self.core.as_deref().filter(|_| on_core(&x));
+        let refin = Tensor::cat(vec![refin, x], 1);
         let refin = match core {
             Some([_, c, _]) => c.forward(refin)?,
             None => self.conv_refin.forward(refin),
@@ -232,6 +281,25 @@ impl Generator {
             }
             None => tanh(self.refout.forward(leaky_relu(refin, self.refine_slope))),
         })
+    }
+
+    /// The decoder's stages at 1/4 and 1/2 of the input's resolution that lie between the
+    /// starts of `from` and `to`, from the features before the first.
+    fn decoder_stages(&self, from: Tail, to: Tail, mut f: Tensor<4>, x: &Tensor<4>) -> Tensor<4> {
+        let pooled = |i: usize| avg_pool(&self.input_pools[i], x.clone());
+        if from <= Tail::Quarter && to > Tail::Quarter {
+            let x62 = self
+                .res62
+                .forward(self.res61.forward(Tensor::cat(vec![f, pooled(1)], 1)));
+            f = self.trans_block7.forward(self.dense_block7.forward(x62));
+        }
+        if from <= Tail::Half && to > Tail::Half {
+            let x72 = self
+                .res72
+                .forward(self.res71.forward(Tensor::cat(vec![f, pooled(0)], 1)));
+            f = self.trans_block8.forward(self.dense_block8.forward(x72));
+        }
+        f
     }
 
     /// The inference form: every convolution packed for the CPU core, with the encoder's
@@ -312,5 +380,29 @@ impl Generator {
     /// Trainable parameters (29,025,263; BatchNorm running statistics excluded).
     pub fn trainable_param_count(&self) -> usize {
         crate::weights::trainable_param_count(self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn every_tail_on_its_trunk_is_the_whole_generator() {
+        let device = crate::device::select_device("cpu").unwrap();
+        device.seed(3);
+        let g = GeneratorConfig::new().init(&device);
+        let x = Tensor::<4>::random([1, 3, 64, 96], Distribution::Uniform(-1.0, 1.0), &device);
+        let values = |t: Tensor<4>| t.try_into_vec_as::<f32>().unwrap();
+        let whole = values(g.forward(x.clone()).unwrap());
+        for tail in [Tail::Quarter, Tail::Half, Tail::Refinement] {
+            let features = g.trunk(x.clone(), tail).unwrap();
+            let split = values(g.forward_tail(tail, features, x.clone()).unwrap());
+            assert_eq!(split, whole, "{tail:?}");
+        }
+        assert_eq!(Tail::Quarter.layers().len(), 10);
+        assert_eq!(Tail::Half.layers()[0], "res71.");
+        assert_eq!(Tail::Refinement.layers(), ["conv_refin.", "refout."]);
     }
 }

@@ -27,7 +27,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::dehaze::discriminator::{DISCRIMINATOR_FAMILY, DiscriminatorNames};
-use crate::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames};
+use crate::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames, Tail};
 use crate::dehaze::{
     Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, to_unit_range,
 };
@@ -88,11 +88,18 @@ pub struct TrainConfig {
     /// steps of about `lr_g` each would take thousands of steps to do.
     #[serde(default = "one")]
     pub refine_lr_scale: f64,
+    /// Train this tail of the generator alone, the rest frozen. The frozen trunk then runs in
+    /// its inference form, outside autodiff, so a step costs a small fraction of a full one and
+    /// the tail can take the thousands of steps that a new gain asks of it. The trunk's
+    /// BatchNorms use their running statistics, as at inference. The discriminator is trained
+    /// only while `adv_weight` is above 0.
+    #[serde(default)]
+    pub train_only: Option<Tail>,
 }
 
 /// The generator's refinement layers (PyTorch name prefixes), see
 /// [`TrainConfig::refine_lr_scale`].
-pub const REFINE_LAYERS: &[&str] = &["conv_refin.", "refout."];
+pub const REFINE_LAYERS: &[&str] = Tail::Refinement.layers();
 
 /// Held while a trainer seeds the backend's (global) generator and draws its initial weights.
 static SEEDED_INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -121,6 +128,7 @@ impl Default for TrainConfig {
             detection_head_weight: 0.0,
             vessel_weight: 0.0,
             refine_lr_scale: 1.0,
+            train_only: None,
         }
     }
 }
@@ -270,6 +278,8 @@ pub struct Trainer {
     pool: ImagePool,
     perceptual: Option<Perceptual>,
     detection: Option<DetectionLoss>,
+    /// The frozen trunk's inference form, made at the first step of a `train_only` run.
+    trunk: Option<Generator>,
     device: Device,
     /// Epochs completed.
     pub epoch: usize,
@@ -321,6 +331,7 @@ impl Trainer {
             pool: ImagePool::new(config.pool_size),
             perceptual,
             detection: None,
+            trunk: None,
             device,
             epoch: 0,
             history: Vec::new(),
@@ -561,17 +572,37 @@ impl Trainer {
             masks.push(m);
         }
         let (y, x) = (self.batch(&clear), self.batch(&hazy));
+        let fake = match self.config.train_only {
+            Some(tail) => {
+                // The weights it is made from never change in this mode, a resumed run's included.
+                let trunk = match self.trunk.take() {
+                    Some(t) => t,
+                    None => self.generator.valid().for_inference(),
+                };
+                let features = trunk.trunk(x.clone().inner(), tail);
+                self.trunk = Some(trunk);
+                self.generator
+                    .forward_tail(tail, Tensor::from_inner(features?), x)?
+            }
+            None => self.generator.forward(x)?,
+        };
         let c = &self.config;
-        let fake = self.generator.forward(x)?;
 
         // Discriminator: real against (pooled) fake.
-        let pooled = self.pool.query(fake.clone(), rng);
-        let d_loss = bce(self.discriminator.forward(y.clone())?, 1.0)
-            + bce(self.discriminator.forward(pooled)?, 0.0);
-        let d_grads = d_loss.backward();
-        self.discriminator =
-            self.adam_d
-                .step(self.discriminator.clone(), &d_grads, &DiscriminatorNames)?;
+        let adversarial = c.train_only.is_none() || c.adv_weight > 0.0;
+        let zero = || Tensor::<1>::zeros([1], &self.device);
+        let d_loss = if adversarial {
+            let pooled = self.pool.query(fake.clone(), rng);
+            let d_loss = bce(self.discriminator.forward(y.clone())?, 1.0)
+                + bce(self.discriminator.forward(pooled)?, 0.0);
+            let d_grads = d_loss.backward();
+            self.discriminator =
+                self.adam_d
+                    .step(self.discriminator.clone(), &d_grads, &DiscriminatorNames)?;
+            d_loss
+        } else {
+            zero()
+        };
 
         // Generator: reconstruction against the clear frame, and fooling the updated D.
         let diff = fake.clone() - y.clone();
@@ -585,7 +616,11 @@ impl Trainer {
             diff.clone().abs().mean()
         };
         let mse = diff.clone().powi_scalar(2).mean();
-        let adv = bce(self.discriminator.forward(fake.clone())?, 1.0);
+        let adv = if adversarial {
+            bce(self.discriminator.forward(fake.clone())?, 1.0)
+        } else {
+            zero()
+        };
         let mut g_loss = l1.clone().mul_scalar(c.l1_weight)
             + mse.clone().mul_scalar(c.mse_weight)
             + adv.clone().mul_scalar(c.adv_weight);
