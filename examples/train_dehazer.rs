@@ -111,8 +111,8 @@ struct Args {
     /// Fraction of the samples given the clear frame as input (identity pairs).
     #[arg(long, default_value_t = 0.0)]
     identity_fraction: f32,
-    /// Extra L1 weight inside the vessel's box, for data sets that record it (`boxes.csv`, from
-    /// sim_dataset): a pixel there counts 1 + W times.
+    /// Extra weight of the L1 and MSE inside the vessel's box, for data sets that record it
+    /// (`boxes.csv`, from sim_dataset): a pixel there counts 1 + W times.
     #[arg(long, default_value_t = 0.0)]
     vessel_weight: f32,
     /// Learning-rate multiplier of the generator's two refinement layers (conv_refin, refout),

@@ -107,7 +107,7 @@ fn lossless_pairs_are_read_and_a_frame_in_both_formats_is_an_error() {
 }
 
 #[test]
-fn vessel_boxes_are_read_and_weight_the_l1_inside_them_alone() {
+fn vessel_boxes_are_read_and_weight_the_pixel_terms_inside_them_alone() {
     let dir = scratch("train-boxes");
     tiny_dataset(&dir);
     let device = select_device("cpu").unwrap();
@@ -115,7 +115,7 @@ fn vessel_boxes_are_read_and_weight_the_l1_inside_them_alone() {
         std::fs::write(dir.join("boxes.csv"), format!("n,x1,y1,x2,y2\n{rows}")).unwrap();
         PairedDataset::open(&dir, None, Some(&(1..=1)))
     };
-    let first_l1 = |rows: &str, vessel_weight: f32| {
+    let first_terms = |rows: &str, vessel_weight: f32| {
         let data = with_boxes(rows).unwrap();
         let config = TrainConfig {
             vessel_weight,
@@ -123,19 +123,26 @@ fn vessel_boxes_are_read_and_weight_the_l1_inside_them_alone() {
         };
         let mut t = Trainer::new(config, None, &device).unwrap();
         t.epoch(&data, |_| {}).unwrap();
-        t.history[0].l1
+        (t.history[0].l1, t.history[0].mse)
     };
     let half = with_boxes("1,0,0,48,80\n\n3,1,2,3,4\n").unwrap();
     assert_eq!(half.pairs[0].vessel, Some([0.0, 0.0, 48.0, 80.0]));
 
-    let plain = first_l1("", 0.0);
+    let plain = first_terms("", 0.0);
     // The same first step (same weights, same draws): a box holding no pixel centre changes
-    // nothing, a box over the whole 96x80 frame scales the L1 by 1 + W, half of it by less.
-    assert_eq!(first_l1("1,10,10,10,10\n", 10.0), plain);
-    let whole = first_l1("1,0,0,96,80\n", 10.0) / plain;
-    assert!((whole - 11.0).abs() < 1e-3, "whole-frame box: L1 x{whole}");
-    let part = first_l1("1,0,0,48,80\n", 10.0) / plain;
-    assert!(part > 1.01 && part < 10.99, "half-frame box: L1 x{part}");
+    // nothing, a box over the whole 96x80 frame scales the L1 and the MSE by 1 + W, half of it
+    // by less.
+    assert_eq!(first_terms("1,10,10,10,10\n", 10.0), plain);
+    let ratios = |rows: &str| {
+        let (l1, mse) = first_terms(rows, 10.0);
+        [l1 / plain.0, mse / plain.1]
+    };
+    for whole in ratios("1,0,0,96,80\n") {
+        assert!((whole - 11.0).abs() < 1e-3, "whole-frame box: x{whole}");
+    }
+    for part in ratios("1,0,0,48,80\n") {
+        assert!(part > 1.01 && part < 10.99, "half-frame box: x{part}");
+    }
 
     for (rows, says) in [
         ("1,0,0,x,80\n", "boxes.csv line 2"),

@@ -77,9 +77,10 @@ pub struct TrainConfig {
     /// frame's; needs [`Trainer::with_detection`]).
     #[serde(default)]
     pub detection_head_weight: f32,
-    /// Extra L1 weight inside the vessel's box, where a pair records one
-    /// ([`data::Pair::vessel`]): a pixel there counts `1 + vessel_weight` times. The vessel is a
-    /// few hundred pixels of a frame, so the unweighted L1 hardly notices it fading into the haze.
+    /// Extra weight of the pixel terms (L1 and MSE) inside the vessel's box, where a pair
+    /// records one ([`data::Pair::vessel`]): a pixel there counts `1 + vessel_weight` times. The
+    /// vessel is a few hundred pixels of a frame, so the unweighted terms hardly notice it
+    /// fading into the haze.
     #[serde(default)]
     pub vessel_weight: f32,
     /// Learning-rate multiplier of the generator's last two convolutions ([`REFINE_LAYERS`]),
@@ -606,16 +607,16 @@ impl Trainer {
 
         // Generator: reconstruction against the clear frame, and fooling the updated D.
         let diff = fake.clone() - y.clone();
-        let l1 = if c.vessel_weight > 0.0 {
+        let (l1, mse) = (diff.clone().abs(), diff.powi_scalar(2));
+        let (l1, mse) = if c.vessel_weight > 0.0 {
             let weight = self
                 .batch(&masks)
                 .mul_scalar(c.vessel_weight)
                 .add_scalar(1.0);
-            (diff.clone().abs() * weight).mean()
+            ((l1 * weight.clone()).mean(), (mse * weight).mean())
         } else {
-            diff.clone().abs().mean()
+            (l1.mean(), mse.mean())
         };
-        let mse = diff.clone().powi_scalar(2).mean();
         let adv = if adversarial {
             bce(self.discriminator.forward(fake.clone())?, 1.0)
         } else {
