@@ -14,10 +14,12 @@ back to that mean. Two uses:
   the stretch sharpens the hazy one. `--box-margin M` adds that detail only around the
   vessel's box (SET/boxes.csv, from sim_dataset), widened by M px on each side and feathered
   over M px: the rest of the target is the base alone, so sky, sea and camera noise are left
-  as the dehazer has them.
+  as the dehazer has them. `--window WxH` writes a window of each frame that holds its
+  vessel, at a seeded random place, instead of the whole frame: every training step then sees
+  the vessel.
 
 Usage: python3 tools/contrast_probe.py OUT [--gain K] [--radius R] [--crop WxH]
-           (IMAGE... | --targets SET [--base DIR [--box-margin M]])
+           (IMAGE... | --targets SET [--base DIR [--box-margin M]] [--window WxH [--seed S]])
 (numpy and Pillow; `--crop 640x480` keeps the left panel of `servo_sim --frames` strips.)"""
 import argparse
 import os
@@ -75,29 +77,62 @@ def box_mask(shape, box, margin):
     return np.clip(1 - np.hypot(dx, dy) / margin, 0, 1)[..., None]
 
 
-def targets(out, pairs, gain, radius, base=None, box_margin=None):
+def window_at(box, size, frame, rng):
+    """A seeded window of `size` that holds the box (or as much of it as fits)."""
+    (w, h), (fw, fh) = size, frame
+    x1, y1, x2, y2 = box
+    lo_x, hi_x = max(0, int(np.ceil(x2)) - w), min(int(x1), fw - w)
+    lo_y, hi_y = max(0, int(np.ceil(y2)) - h), min(int(y1), fh - h)
+    x0 = int(rng.integers(lo_x, hi_x + 1)) if lo_x <= hi_x else max(0, min(fw - w, int(x1)))
+    y0 = int(rng.integers(lo_y, hi_y + 1)) if lo_y <= hi_y else max(0, min(fh - h, int(y1)))
+    return x0, y0
+
+
+def targets(out, pairs, gain, radius, base=None, box_margin=None, window=None, seed=0):
     """`OUT/Hazed/` = SET's hazy frames, `OUT/Clear/` = their stretch, or BASE's frames plus
-    the stretch's detail, everywhere or around the vessel (PNG)."""
+    the stretch's detail, everywhere or around the vessel (PNG); with `window` (W, H), a window
+    of each frame around its vessel instead of the whole frame. The boxes that SET records go
+    to `OUT/boxes.csv`, moved with the windows."""
     for sub in ("Clear", "Hazed"):
         os.makedirs(os.path.join(out, sub), exist_ok=True)
     hazed = os.path.join(pairs, "Hazed")
     names = sorted(f for f in os.listdir(hazed) if f.endswith("_indoor_hazy.png"))
     if not names:
         raise SystemExit(f"{hazed}: no N_indoor_hazy.png frames (sim_dataset --png writes them)")
-    boxes = read_boxes(pairs) if box_margin else {}
+    has_boxes = os.path.exists(os.path.join(pairs, "boxes.csv"))
+    if (box_margin or window) and not has_boxes:
+        raise SystemExit(f"{pairs}: no boxes.csv (sim_dataset writes it)")
+    boxes = read_boxes(pairs) if has_boxes else {}
+    rng = np.random.default_rng(seed)
+    rows = []
     for name in names:
-        shutil.copy(os.path.join(hazed, name), os.path.join(out, "Hazed", name))
-        target = name.replace("_indoor_hazy", "_indoor_GT")
+        n = int(name.split("_")[0])
+        box = boxes.get(n)
         a = rgb(Image.open(os.path.join(hazed, name)))
         t = stretched(a, gain, radius)
         if base:
             detail = t - a
             if box_margin:
-                box = boxes.get(int(name.split("_")[0]))
                 detail = detail * box_mask(a.shape[:2], box, box_margin) if box else 0
             t = rgb(Image.open(os.path.join(base, name))) + detail
-        to_image(t).save(os.path.join(out, "Clear", target))
-    print(f"{len(names)} pairs in {out}")
+        x0, y0 = 0, 0
+        if window:
+            if not box:
+                continue
+            x0, y0 = window_at(box, window, (a.shape[1], a.shape[0]), rng)
+            a, t = (v[y0 : y0 + window[1], x0 : x0 + window[0]] for v in (a, t))
+        if window:
+            to_image(a).save(os.path.join(out, "Hazed", name))
+        else:
+            shutil.copy(os.path.join(hazed, name), os.path.join(out, "Hazed", name))
+        to_image(t).save(os.path.join(out, "Clear", name.replace("_indoor_hazy", "_indoor_GT")))
+        if box:
+            x1, y1, x2, y2 = box
+            rows.append(f"{n},{x1 - x0:.1f},{y1 - y0:.1f},{x2 - x0:.1f},{y2 - y0:.1f}\n")
+    if has_boxes:
+        with open(os.path.join(out, "boxes.csv"), "w") as f:
+            f.write("n,x1,y1,x2,y2\n" + "".join(rows))
+    print(f"{len(names) if not window else len(rows)} pairs in {out}")
 
 
 def main():
@@ -107,12 +142,18 @@ def main():
     p.add_argument("--targets", metavar="SET", help="a pair set whose Hazed/ frames to stretch")
     p.add_argument("--base", metavar="DIR", help="with --targets: add the detail to these frames")
     p.add_argument("--box-margin", type=float, metavar="M", help="with --base: detail only here")
+    p.add_argument("--window", metavar="WxH", help="with --targets: a window around the vessel")
+    p.add_argument("--seed", type=int, default=0, help="of the windows' places")
     p.add_argument("--gain", type=float, default=8.0)
     p.add_argument("--radius", type=int, default=16)
     p.add_argument("--crop", default=None, help="keep the top-left WxH")
     args = p.parse_intermixed_args()
     if args.targets:
-        return targets(args.out, args.targets, args.gain, args.radius, args.base, args.box_margin)
+        window = tuple(int(v) for v in args.window.split("x")) if args.window else None
+        return targets(
+            args.out, args.targets, args.gain, args.radius, args.base, args.box_margin,
+            window, args.seed,
+        )
     os.makedirs(args.out, exist_ok=True)
     for path in args.images:
         img = Image.open(path)
