@@ -18,7 +18,7 @@ back to that mean. Two uses:
   vessel, at a seeded random place, instead of the whole frame: every training step then sees
   the vessel.
 
-Usage: python3 tools/contrast_probe.py OUT [--gain K] [--radius R] [--crop WxH]
+Usage: python3 tools/contrast_probe.py OUT [--gain K] [--radius R] [--adapt S0,S1] [--crop WxH]
            (IMAGE... | --targets SET [--base DIR [--box-margin M]] [--window WxH [--seed S]])
 (numpy and Pillow; `--crop 640x480` keeps the left panel of `servo_sim --frames` strips.)"""
 import argparse
@@ -44,15 +44,24 @@ def to_image(a):
     return Image.fromarray(np.clip(a, 0, 255).round().astype(np.uint8))
 
 
-def stretched(a, gain, radius):
-    """The stretch of an HxWx3 array, unrounded."""
+def stretched(a, gain, radius, adapt=None):
+    """The stretch of an HxWx3 array, unrounded. With `adapt` (S0, S1) the gain falls from
+    `gain` where the grey level's local standard deviation (same box) is S0 or less to 1 (no
+    stretch) where it is S1 or more: thick haze is lifted, a vessel already plain to see is
+    left alone."""
     mean = box_mean(a, radius)
+    if adapt:
+        s0, s1 = adapt
+        grey = a.mean(axis=2, keepdims=True)
+        m = box_mean(grey, radius)
+        sd = np.sqrt(np.maximum(box_mean(grey * grey, radius) - m * m, 0))
+        gain = 1 + (gain - 1) * np.clip((s1 - sd) / (s1 - s0), 0, 1)
     return mean + gain * (box_mean(a, 1) - mean)
 
 
-def stretch(img, gain, radius):
+def stretch(img, gain, radius, adapt=None):
     """The stretched image, rounded to 8 bits."""
-    return to_image(stretched(rgb(img), gain, radius))
+    return to_image(stretched(rgb(img), gain, radius, adapt))
 
 
 def read_boxes(pairs):
@@ -88,7 +97,7 @@ def window_at(box, size, frame, rng):
     return x0, y0
 
 
-def targets(out, pairs, gain, radius, base=None, box_margin=None, window=None, seed=0):
+def targets(out, pairs, gain, radius, base=None, box_margin=None, window=None, seed=0, adapt=None):
     """`OUT/Hazed/` = SET's hazy frames, `OUT/Clear/` = their stretch, or BASE's frames plus
     the stretch's detail, everywhere or around the vessel (PNG); with `window` (W, H), a window
     of each frame around its vessel instead of the whole frame. The boxes that SET records go
@@ -109,7 +118,7 @@ def targets(out, pairs, gain, radius, base=None, box_margin=None, window=None, s
         n = int(name.split("_")[0])
         box = boxes.get(n)
         a = rgb(Image.open(os.path.join(hazed, name)))
-        t = stretched(a, gain, radius)
+        t = stretched(a, gain, radius, adapt)
         if base:
             detail = t - a
             if box_margin:
@@ -144,15 +153,19 @@ def main():
     p.add_argument("--box-margin", type=float, metavar="M", help="with --base: detail only here")
     p.add_argument("--window", metavar="WxH", help="with --targets: a window around the vessel")
     p.add_argument("--seed", type=int, default=0, help="of the windows' places")
+    p.add_argument("--adapt", metavar="S0,S1", help="gain falling to 1 from local std S0 to S1")
     p.add_argument("--gain", type=float, default=8.0)
     p.add_argument("--radius", type=int, default=16)
     p.add_argument("--crop", default=None, help="keep the top-left WxH")
     args = p.parse_intermixed_args()
+    adapt = tuple(float(v) for v in args.adapt.split(",")) if args.adapt else None
+    if adapt and not 0 <= adapt[0] < adapt[1]:
+        raise SystemExit(f"--adapt {args.adapt}: need 0 <= S0 < S1")
     if args.targets:
         window = tuple(int(v) for v in args.window.split("x")) if args.window else None
         return targets(
             args.out, args.targets, args.gain, args.radius, args.base, args.box_margin,
-            window, args.seed,
+            window, args.seed, adapt,
         )
     os.makedirs(args.out, exist_ok=True)
     for path in args.images:
@@ -162,7 +175,7 @@ def main():
             img = img.crop((0, 0, w, h))
         name = os.path.splitext(os.path.basename(path))[0]
         parent = os.path.basename(os.path.dirname(os.path.abspath(path)))
-        stretch(img, args.gain, args.radius).save(os.path.join(args.out, f"{parent}-{name}.png"))
+        stretch(img, args.gain, args.radius, adapt).save(os.path.join(args.out, f"{parent}-{name}.png"))
 
 
 if __name__ == "__main__":
