@@ -6,8 +6,9 @@
 //! Beyond the paper, three terms keep the vessel: a loss through the frozen detector
 //! ([`detection::DetectionLoss`], weight `detection_weight`), identity pairs (a clear frame
 //! given as its own input, a fraction `identity_fraction` of the samples), so that a clear
-//! region stays as it is, and an L1 weighted up inside the vessel's box where the data records
-//! it (`vessel_weight`).
+//! region stays as it is, and pixel terms weighted up inside the vessel's box where the data
+//! records it (`vessel_weight`). A fine-tune may train the generator's last layers alone
+//! (`train_only`), its frozen trunk run in inference form.
 //!
 //! A checkpoint is one safetensors file holding both nets (`generator.*`, `discriminator.*`,
 //! PyTorch names), both optimisers' moments (`adam_g.*`, `adam_d.*`) and, in its metadata, the
