@@ -577,14 +577,12 @@ impl Trainer {
         let fake = match self.config.train_only {
             Some(tail) => {
                 // The weights it is made from never change in this mode, a resumed run's included.
-                let trunk = match self.trunk.take() {
-                    Some(t) => t,
-                    None => self.generator.valid().for_inference(),
-                };
-                let features = trunk.trunk(x.clone().inner(), tail);
-                self.trunk = Some(trunk);
+                let trunk = self
+                    .trunk
+                    .get_or_insert_with(|| self.generator.valid().for_inference());
+                let features = trunk.trunk(x.clone().inner(), tail)?;
                 self.generator
-                    .forward_tail(tail, Tensor::from_inner(features?), x)?
+                    .forward_tail(tail, Tensor::from_inner(features), x)?
             }
             None => self.generator.forward(x)?,
         };
