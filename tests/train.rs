@@ -213,10 +213,7 @@ fn a_partly_frozen_generator_trains_its_tail_alone_and_resumes_exactly() {
     use usv_vision::dehaze::discriminator::DiscriminatorNames;
     use usv_vision::dehaze::generator::{GeneratorNames, Tail};
     use usv_vision::weights::state_dict;
-    let dir = scratch("train-tail");
-    tiny_dataset(&dir.join("data"));
-    let data = PairedDataset::open(&dir.join("data"), None, None).unwrap();
-    let device = select_device("cpu").unwrap();
+    let (dir, data, device) = tiny_training_set("train-tail");
     let nets = |t: &Trainer| {
         let g = state_dict(&t.generator.valid(), &GeneratorNames).unwrap();
         (

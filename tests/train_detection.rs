@@ -5,8 +5,6 @@
 mod common;
 
 use common::*;
-use usv_vision::device::select_device;
-use usv_vision::train::data::PairedDataset;
 use usv_vision::train::detection::DetectionLoss;
 use usv_vision::train::{TrainConfig, Trainer};
 use usv_vision::yolo::Yolov5Config;
@@ -16,10 +14,7 @@ use usv_vision::yolo::Yolov5Config;
 /// (`train::detection`'s unit test shows that no gradient reaches the detector.)
 #[test]
 fn the_detection_term_and_identity_pairs_train_and_resume_exactly() {
-    let dir = scratch("train-detection");
-    tiny_dataset(&dir.join("data"));
-    let data = PairedDataset::open(&dir.join("data"), None, None).unwrap();
-    let device = select_device("cpu").unwrap();
+    let (dir, data, device) = tiny_training_set("train-detection");
     let detector = || {
         device.seed(11);
         let model = Yolov5Config::preset("yolov5n")

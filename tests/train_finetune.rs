@@ -8,17 +8,13 @@ use burn::module::Module;
 
 use common::*;
 use usv_vision::device::select_device;
-use usv_vision::train::data::PairedDataset;
 use usv_vision::train::detection::DetectionLoss;
 use usv_vision::train::{TrainConfig, Trainer};
 use usv_vision::yolo::Yolov5Config;
 
 #[test]
 fn a_generator_loaded_with_init_trains_and_the_detection_term_steers_it() {
-    let dir = scratch("train-finetune");
-    tiny_dataset(&dir.join("data"));
-    let data = PairedDataset::open(&dir.join("data"), None, None).unwrap();
-    let device = select_device("cpu").unwrap();
+    let (dir, data, device) = tiny_training_set("train-finetune");
     let base = |detection_weight| TrainConfig {
         size: (96, 96),
         seed: 5,

@@ -495,7 +495,8 @@ impl Trainer {
     }
 
     /// The clear target, the input and (with a vessel weight) the vessel's mask, each rotated,
-    /// cropped or resized alike to the training size, as HWC values in [0, 1].
+    /// cropped or resized alike to the training size, as HWC values: the frames in [-1, 1],
+    /// the mask in [0, 1].
     fn sample(&self, pair: &Pair, rng: &mut Rng) -> [Vec<f32>; 3] {
         let (w, h) = self.config.size;
         let (fw, fh) = pair.clear.dimensions();

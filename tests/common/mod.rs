@@ -254,6 +254,16 @@ pub fn tiny_dataset(dir: &Path) {
     }
 }
 
+/// Where each training test starts: a scratch folder `name` holding [`tiny_dataset`] under
+/// `data/`, that data set opened whole, and the CPU device.
+pub fn tiny_training_set(name: &str) -> (PathBuf, usv_vision::train::data::PairedDataset, Device) {
+    let dir = scratch(name);
+    tiny_dataset(&dir.join("data"));
+    let data = usv_vision::train::data::PairedDataset::open(&dir.join("data"), None, None).unwrap();
+    let device = usv_vision::device::select_device("cpu").unwrap();
+    (dir, data, device)
+}
+
 /// A trainer's generator as one list of values, every tensor of its state (with BatchNorm's
 /// running statistics) or, with `trainable_only`, the parameters alone (running statistics
 /// move without any gradient).
