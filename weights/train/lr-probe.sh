@@ -14,7 +14,7 @@ shift 3
 dir=${RUNS:-runs}/lr-probe
 mkdir -p "$dir"
 for lr in 1e-12 $rates; do
-  # The start's loss is the same in every epoch: one is enough.
+  # Nothing moves at this rate: one epoch measures the start's loss.
   e=$epochs; [ "$lr" = 1e-12 ] && e=1
   cargo run --release --example train_dehazer -- "$@" --init "$init" --epochs "$e" \
     --lr-g "$lr" --seed 12 --out "$dir/$lr/g.safetensors" > "$dir-$lr.log" 2>&1 ||
