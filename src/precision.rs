@@ -6,10 +6,11 @@
 use std::fmt;
 use std::str::FromStr;
 
-use burn::module::{Module, ModuleMapper, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{DType, Device, Tensor};
 
 use crate::error::{Error, Result};
+use crate::weights::track_path;
 
 /// A model's float type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
@@ -94,12 +95,29 @@ impl FromStr for Precision {
     }
 }
 
-/// Casts every float tensor a module holds (weights, biases, BatchNorm statistics).
-struct Cast(DType);
+/// Casts every float tensor a module holds (weights, biases, BatchNorm statistics) to `dtype`,
+/// or to f32 where `f32_at` names its path (burn's field names, dot-joined).
+struct Cast<F> {
+    dtype: DType,
+    f32_at: F,
+    path: Vec<String>,
+}
 
-impl ModuleMapper for Cast {
+impl<F: Fn(&str) -> bool> Cast<F> {
+    fn target(&self) -> DType {
+        if (self.f32_at)(&self.path.join(".")) {
+            DType::F32
+        } else {
+            self.dtype
+        }
+    }
+}
+
+impl<F: Fn(&str) -> bool> ModuleMapper for Cast<F> {
+    track_path!();
+
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let dtype = self.0;
+        let dtype = self.target();
         // A parameter not yet built (burn's lazy init, or a weight the CPU core rebuilds from
         // its packed copy when read: `conv::share_weight`) is built f32: left lazy for f32, so
         // that the inference forms keep holding those weights once.
@@ -110,11 +128,66 @@ impl ModuleMapper for Cast {
     }
 }
 
+/// Whether a [`Cast`] would change any tensor: it reads only built parameters.
+struct Changes<F> {
+    cast: Cast<F>,
+    any: bool,
+}
+
+impl<F: Fn(&str) -> bool> ModuleVisitor for Changes<F> {
+    fn enter_module(&mut self, name: &str, container_type: &str) {
+        self.cast.enter_module(name, container_type);
+    }
+
+    fn exit_module(&mut self, name: &str, container_type: &str) {
+        self.cast.exit_module(name, container_type);
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let dtype = self.cast.target();
+        if param.is_initialized() {
+            self.any |= param.val().dtype() != dtype;
+        } else {
+            self.any |= dtype != DType::F32;
+        }
+    }
+}
+
 /// `module` with every float tensor it holds in `precision`, after checking its device takes
 /// it: the model then expects inputs in that precision ([`Precision::apply`]).
 pub fn cast<M: Module>(module: M, precision: Precision, device: &Device) -> Result<M> {
+    cast_except(module, precision, device, |_| false)
+}
+
+/// [`cast`], but the tensors whose path `f32_at` names (burn's field names, dot-joined, as in
+/// `res61.conv1.weight`) become f32: layers kept in f32 where half precision loses too much,
+/// as an autocast does. The model's forward must cast its activations at those layers.
+///
+/// The original module is never changed, even where `module` is a clone of it: burn's clones
+/// share their BatchNorm running statistics, and mapping those writes in place, so a cast
+/// that changes anything maps a snapshot ([`Module::valid`]) with statistics of its own.
+pub fn cast_except<M: Module>(
+    module: M,
+    precision: Precision,
+    device: &Device,
+    f32_at: impl Fn(&str) -> bool,
+) -> Result<M> {
     precision.check(device)?;
-    Ok(module.map(&mut Cast(precision.dtype())))
+    Ok(cast_unchecked(module, precision.dtype(), f32_at))
+}
+
+fn cast_unchecked<M: Module>(module: M, dtype: DType, f32_at: impl Fn(&str) -> bool) -> M {
+    let cast = Cast {
+        dtype,
+        f32_at,
+        path: Vec::new(),
+    };
+    let mut changes = Changes { cast, any: false };
+    module.visit(&mut changes);
+    if !changes.any {
+        return module;
+    }
+    module.valid().map(&mut changes.cast)
 }
 
 #[cfg(test)]
@@ -153,5 +226,35 @@ mod tests {
         );
         let g = cast(g, Precision::F32, &device).unwrap();
         assert!(lazy(&g), "a cast to f32 rebuilt it");
+    }
+
+    /// burn's clones share BatchNorm running statistics: casting a clone must leave the
+    /// original's as they were (flex holds f16 tensors, so the cast itself runs on the CPU).
+    #[test]
+    fn a_cast_clone_leaves_the_original_whole() {
+        use burn::nn::{BatchNorm, BatchNormConfig};
+        let device = Device::flex();
+        let norm: BatchNorm = BatchNormConfig::new(4).init(&device);
+        let x = Tensor::<4>::ones([1, 4, 2, 2], &device);
+        let before = norm.forward(x.clone()).try_into_vec_as::<f32>().unwrap();
+        let half = cast_unchecked(norm.clone(), DType::F16, |_| false);
+        assert_eq!(half.running_var.value().dtype(), DType::F16);
+        assert_eq!(half.gamma.val().dtype(), DType::F16);
+        assert_eq!(norm.running_var.value().dtype(), DType::F32);
+        assert_eq!(norm.running_mean.value().dtype(), DType::F32);
+        let after = norm.forward(x).try_into_vec_as::<f32>().unwrap();
+        assert_eq!(before, after);
+    }
+
+    #[test]
+    fn f32_at_keeps_the_named_layers_in_f32() {
+        use burn::nn::{BatchNorm, BatchNormConfig};
+        let device = Device::flex();
+        let layers: [BatchNorm; 2] = [0, 1].map(|_| BatchNormConfig::new(4).init(&device));
+        let cast = cast_unchecked(layers.clone(), DType::F16, |path| path.starts_with("1."));
+        assert_eq!(cast[0].running_var.value().dtype(), DType::F16);
+        assert_eq!(cast[0].beta.val().dtype(), DType::F16);
+        assert_eq!(cast[1].running_var.value().dtype(), DType::F32);
+        assert_eq!(cast[1].beta.val().dtype(), DType::F32);
     }
 }

@@ -222,3 +222,65 @@ fn the_generator_in_f16_on_wgpu_stays_within_half_a_level() {
     eprintln!("generator in f16 on wgpu: max abs diff {diff:.3e} from f32");
     assert!(diff <= 1.0 / 255.0, "max abs diff {diff}");
 }
+
+/// A simulator frame in fog, 256x192 at the VGA camera's focal length, the dhow 100 m off at
+/// 110 m of visibility: the kind of frame the fog generators are trained and run on.
+fn fog_frame() -> image::RgbImage {
+    use usv_vision::haze::{HazeConfig, Weather};
+    use usv_vision::sim::{CameraPose, Dhow, DhowConfig, PinholeCamera, Pose, Renderer};
+    let vga = PinholeCamera::default();
+    let camera = PinholeCamera {
+        width: 256,
+        height: 192,
+        hfov_rad: 2.0 * (128.0 / vga.focal_px()).atan(),
+        ..vga
+    };
+    let pose = CameraPose {
+        pose: Pose::default(),
+        pitch: 0.0,
+        roll: 0.0,
+    };
+    let target = Pose {
+        x: 100.0,
+        y: 5.0,
+        yaw: 1.2,
+    };
+    let haze = HazeConfig::new(Weather::Fog, 110.0);
+    let dhow = Dhow::new(DhowConfig::default()).unwrap();
+    Renderer::new(camera)
+        .unwrap()
+        .render(&pose, &target, &dhow, Some(&haze), 7)
+        .unwrap()
+        .image
+}
+
+/// The shipped fog generator and `candidates/dehaze-fog-r1` (which, unlike the shipped one,
+/// does not saturate in fog) in f16 on wgpu, on a simulator fog frame: within half an 8-bit
+/// level of f32 on the CPU. All in f16, r1 misses it (its decoder's last stages round their
+/// long sums in f16); its f16 form keeps them in f32 (`F32_TAIL_IN_F16`).
+#[test]
+fn fog_generators_in_f16_on_wgpu_stay_within_half_a_level_on_a_fog_frame() {
+    use usv_vision::dehaze::GanDehazer;
+    use usv_vision::dehaze::to_unit_range;
+    use usv_vision::precision::Precision;
+    let Some(device) = wgpu_f16_device("f16 on wgpu") else {
+        return;
+    };
+    let cpu = select_device("cpu").unwrap();
+    let frame = to_unit_range(&fog_frame());
+    for name in ["dehaze-fog", "candidates/dehaze-fog-r1"] {
+        let weights = root().join(format!("weights/{name}.safetensors"));
+        let reference = GanDehazer::load(&weights, &cpu)
+            .unwrap()
+            .dehaze_unit(&frame, (256, 192))
+            .unwrap();
+        let half = GanDehazer::load(&weights, &device)
+            .unwrap()
+            .with_precision(Precision::F16)
+            .unwrap();
+        let got = half.dehaze_unit(&frame, (256, 192)).unwrap();
+        let diff = max_abs_diff(&got, &reference);
+        eprintln!("{name} in f16 on wgpu, fog frame: max abs diff {diff:.3e} from f32");
+        assert!(diff <= 1.0 / 255.0, "{name}: max abs diff {diff}");
+    }
+}

@@ -19,6 +19,7 @@ use crate::conv::{
 };
 use crate::error::Result;
 use crate::ops::{avg_pool, check_image_batch, leaky_relu_inference, max_pool, tanh_inference};
+use crate::precision::{self, Precision};
 use crate::weights::{TorchNames, WeightsFile};
 use serde::{Deserialize, Serialize};
 
@@ -59,7 +60,19 @@ impl Tail {
             Tail::Refinement => ALL.split_at(8).1,
         }
     }
+
+    /// Whether the parameter at `path` (a PyTorch name, or burn's path: their layer names
+    /// agree) belongs to the tail.
+    pub fn contains(self, path: &str) -> bool {
+        self.layers().iter().any(|layer| path.starts_with(layer))
+    }
 }
+
+/// The tail that stays f32 in the generator's f16 form ([`Generator::with_precision`]): the
+/// decoder at 1/4 of the input's resolution and finer, the stages whose f16 rounding the
+/// output shows most. All in f16, a generator that does not saturate in fog misses half an
+/// 8-bit level on a fog frame; with this tail in f32 it keeps within it (BENCHMARKS.md).
+pub const F32_TAIL_IN_F16: Tail = Tail::Quarter;
 
 /// Config of the [`Generator`]; the architecture is fixed by the paper's code.
 #[derive(Config, Debug)]
@@ -141,6 +154,10 @@ pub struct Generator {
     /// ([`Generator::for_inference`]).
     #[module(skip)]
     pub core: Cores<3>,
+    /// The tail that computes in f32 whatever the rest's precision
+    /// ([`Generator::with_precision`]); `None`: all in one precision.
+    #[module(skip)]
+    pub f32_tail: Option<Tail>,
 }
 
 fn conv3x3_bias(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -196,6 +213,7 @@ impl GeneratorConfig {
             input_pools: [pool(2), pool(4), pool(8), pool(16)],
             refine_slope: self.refine_slope,
             core: None,
+            f32_tail: None,
         }
     }
 }
@@ -270,6 +288,7 @@ impl Generator {
     ) -> Result<Tensor<4>> {
         let refin = self.decoder_stages(tail, Tail::Refinement, features, &x);
         let core = self.core.as_deref().filter(|_| on_core(&x));
+        let [refin, x] = [refin, x].map(|t| self.at_stage(Tail::Refinement, t));
         let refin = Tensor::cat(vec![refin, x], 1);
         let refin = match core {
             Some([_, c, _]) => c.forward(refin)?,
@@ -286,20 +305,46 @@ impl Generator {
     /// The decoder's stages at 1/4 and 1/2 of the input's resolution that lie between the
     /// starts of `from` and `to`, from the features before the first.
     fn decoder_stages(&self, from: Tail, to: Tail, mut f: Tensor<4>, x: &Tensor<4>) -> Tensor<4> {
-        let pooled = |i: usize| avg_pool(&self.input_pools[i], x.clone());
+        let input = |stage: Tail, f: Tensor<4>, pool: usize| {
+            let pooled = avg_pool(&self.input_pools[pool], x.clone());
+            Tensor::cat([f, pooled].map(|t| self.at_stage(stage, t)).into(), 1)
+        };
         if from <= Tail::Quarter && to > Tail::Quarter {
             let x62 = self
                 .res62
-                .forward(self.res61.forward(Tensor::cat(vec![f, pooled(1)], 1)));
+                .forward(self.res61.forward(input(Tail::Quarter, f, 1)));
             f = self.trans_block7.forward(self.dense_block7.forward(x62));
         }
         if from <= Tail::Half && to > Tail::Half {
             let x72 = self
                 .res72
-                .forward(self.res71.forward(Tensor::cat(vec![f, pooled(0)], 1)));
+                .forward(self.res71.forward(input(Tail::Half, f, 0)));
             f = self.trans_block8.forward(self.dense_block8.forward(x72));
         }
         f
+    }
+
+    /// `t` in the float type of the layers from `stage` on: f32 inside
+    /// [`Generator::f32_tail`], as it is elsewhere (a no-op in one precision).
+    fn at_stage(&self, stage: Tail, t: Tensor<4>) -> Tensor<4> {
+        match self.f32_tail {
+            Some(tail) if stage >= tail => Precision::F32.apply(t),
+            _ => t,
+        }
+    }
+
+    /// The generator in `precision`: in f16 (wgpu), all but [`F32_TAIL_IN_F16`], which
+    /// stays f32 as in an autocast, its inputs cast on the way in; the output is then f32.
+    /// `cast`'s checks and its care for clones hold ([`precision::cast_except`]).
+    pub fn with_precision(self, precision: Precision, device: &Device) -> Result<Generator> {
+        let tail = (precision != Precision::F32).then_some(F32_TAIL_IN_F16);
+        let generator = precision::cast_except(self, precision, device, |path| {
+            tail.is_some_and(|tail| tail.contains(path))
+        })?;
+        Ok(Generator {
+            f32_tail: tail,
+            ..generator
+        })
     }
 
     /// The inference form: every convolution packed for the CPU core, with the encoder's

@@ -19,7 +19,7 @@ pub use discriminator::{Discriminator, DiscriminatorConfig, DiscriminatorHead};
 pub use generator::{Generator, GeneratorConfig};
 
 use crate::error::{Error, Result};
-use crate::precision::{self, Precision};
+use crate::precision::Precision;
 use crate::resize::resize_bicubic_f32;
 use crate::weights::{META_MODEL, WeightsFile};
 
@@ -226,7 +226,7 @@ impl GanDehazer {
     /// The generator in `precision` (f16 on wgpu only: an error on the CPU backends); frames
     /// are converted to it and the results read back as f32.
     pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
-        self.generator = precision::cast(self.generator, precision, &self.device)?;
+        self.generator = self.generator.with_precision(precision, &self.device)?;
         self.precision = precision;
         Ok(self)
     }
