@@ -165,7 +165,8 @@ pub fn cast<M: Module>(module: M, precision: Precision, device: &Device) -> Resu
 ///
 /// The original module is never changed, even where `module` is a clone of it: burn's clones
 /// share their BatchNorm running statistics, and mapping those writes in place, so a cast
-/// that changes anything maps a snapshot ([`Module::valid`]) with statistics of its own.
+/// that changes anything maps a snapshot ([`Module::valid`]) with statistics of its own. That
+/// snapshot carries no autodiff state: precisions are for inference.
 pub fn cast_except<M: Module>(
     module: M,
     precision: Precision,
