@@ -191,34 +191,46 @@ fn dehaze_cli_reproduces_the_pytorch_image() {
     assert_eq!(compare.dimensions(), (2 * got.width(), got.height()));
 }
 
-/// The shipped fog generator in f16 on wgpu (lavapipe in CI) against the same in f32 on the
-/// CPU (itself checked against PyTorch above): within half of an 8-bit level (the output is
-/// [-1, 1], a level 2/255). Random weights would not do: their untrained activations are far
-/// wider than trained ones, and f16's relative error grows with them.
-#[test]
-fn the_generator_in_f16_on_wgpu_stays_within_half_a_level() {
+/// Max abs difference between the generator `weights` in f16 on `device` (wgpu) and in f32 on
+/// the CPU (itself checked against PyTorch above), on an interleaved frame in [-1, 1].
+fn f16_against_f32(
+    weights: &str,
+    frame: &[f32],
+    size: (usize, usize),
+    device: &burn::tensor::Device,
+) -> f32 {
     use usv_vision::dehaze::GanDehazer;
     use usv_vision::precision::Precision;
+    let weights = root().join(format!("weights/{weights}.safetensors"));
+    let cpu = select_device("cpu").unwrap();
+    let reference = GanDehazer::load(&weights, &cpu)
+        .unwrap()
+        .dehaze_unit(frame, size)
+        .unwrap();
+    let half = GanDehazer::load(&weights, device)
+        .unwrap()
+        .with_precision(Precision::F16)
+        .unwrap();
+    assert_eq!(half.precision(), Precision::F16);
+    let got = half.dehaze_unit(frame, size).unwrap();
+    max_abs_diff(&got, &reference)
+}
+
+/// The shipped fog generator in f16 on wgpu (lavapipe in CI) against the same in f32 on the
+/// CPU: within half of an 8-bit level (the output is [-1, 1], a level 2/255). Random weights
+/// would not do: their untrained activations are far wider than trained ones, and f16's
+/// relative error grows with them.
+#[test]
+fn the_generator_in_f16_on_wgpu_stays_within_half_a_level() {
     let Some(device) = wgpu_f16_device("f16 on wgpu") else {
         return;
     };
-    let weights = root().join("weights/dehaze-fog.safetensors");
     let cpu = select_device("cpu").unwrap();
     let frame: Vec<f32> = unit_pattern(3, 64, 96, &cpu)
         .permute([0, 2, 3, 1])
         .try_into_vec_as::<f32>()
         .unwrap();
-    let reference = GanDehazer::load(&weights, &cpu)
-        .unwrap()
-        .dehaze_unit(&frame, (96, 64))
-        .unwrap();
-    let half = GanDehazer::load(&weights, &device)
-        .unwrap()
-        .with_precision(Precision::F16)
-        .unwrap();
-    assert_eq!(half.precision(), Precision::F16);
-    let got = half.dehaze_unit(&frame, (96, 64)).unwrap();
-    let diff = max_abs_diff(&got, &reference);
+    let diff = f16_against_f32("dehaze-fog", &frame, (96, 64), &device);
     eprintln!("generator in f16 on wgpu: max abs diff {diff:.3e} from f32");
     assert!(diff <= 1.0 / 255.0, "max abs diff {diff}");
 }
@@ -256,30 +268,16 @@ fn fog_frame() -> image::RgbImage {
 
 /// The shipped fog generator and `candidates/dehaze-fog-r1` (which, unlike the shipped one,
 /// does not saturate in fog) in f16 on wgpu, on a simulator fog frame: within half an 8-bit
-/// level of f32 on the CPU. All in f16, r1 misses it (its decoder's last stages round their
-/// long sums in f16); its f16 form keeps them in f32 (`F32_TAIL_IN_F16`).
+/// level of f32 on the CPU. All in f16, the shipped generator already misses it; the f16 form
+/// keeps the decoder's last stages in f32 (`generator::F32_TAIL_IN_F16`).
 #[test]
 fn fog_generators_in_f16_on_wgpu_stay_within_half_a_level_on_a_fog_frame() {
-    use usv_vision::dehaze::GanDehazer;
-    use usv_vision::dehaze::to_unit_range;
-    use usv_vision::precision::Precision;
     let Some(device) = wgpu_f16_device("f16 on wgpu") else {
         return;
     };
-    let cpu = select_device("cpu").unwrap();
-    let frame = to_unit_range(&fog_frame());
+    let frame = usv_vision::dehaze::to_unit_range(&fog_frame());
     for name in ["dehaze-fog", "candidates/dehaze-fog-r1"] {
-        let weights = root().join(format!("weights/{name}.safetensors"));
-        let reference = GanDehazer::load(&weights, &cpu)
-            .unwrap()
-            .dehaze_unit(&frame, (256, 192))
-            .unwrap();
-        let half = GanDehazer::load(&weights, &device)
-            .unwrap()
-            .with_precision(Precision::F16)
-            .unwrap();
-        let got = half.dehaze_unit(&frame, (256, 192)).unwrap();
-        let diff = max_abs_diff(&got, &reference);
+        let diff = f16_against_f32(name, &frame, (256, 192), &device);
         eprintln!("{name} in f16 on wgpu, fog frame: max abs diff {diff:.3e} from f32");
         assert!(diff <= 1.0 / 255.0, "{name}: max abs diff {diff}");
     }
