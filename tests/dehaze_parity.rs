@@ -269,7 +269,7 @@ fn fog_frame() -> image::RgbImage {
 /// The shipped fog generator and `candidates/dehaze-fog-r1` (which, unlike the shipped one,
 /// does not saturate in fog) in f16 on wgpu, on a simulator fog frame: within half an 8-bit
 /// level of f32 on the CPU. All in f16, the shipped generator already misses it; the f16 form
-/// keeps the decoder's last stages in f32 (`generator::F32_TAIL_IN_F16`).
+/// computes only its coarse middle in f16 (`generator::F16_LAYERS`).
 #[test]
 fn fog_generators_in_f16_on_wgpu_stay_within_half_a_level_on_a_fog_frame() {
     let Some(device) = wgpu_f16_device("f16 on wgpu") else {

@@ -60,19 +60,34 @@ impl Tail {
             Tail::Refinement => ALL.split_at(8).1,
         }
     }
-
-    /// Whether the parameter at `path` (a PyTorch name, or burn's path: their layer names
-    /// agree) belongs to the tail.
-    pub fn contains(self, path: &str) -> bool {
-        self.layers().iter().any(|layer| path.starts_with(layer))
-    }
 }
 
-/// The tail that stays f32 in the generator's f16 form ([`Generator::with_precision`]): the
-/// decoder at 1/4 of the input's resolution and finer, the stages whose f16 rounding the
-/// output shows most. All in f16, a generator that does not saturate in fog misses half an
-/// 8-bit level on a fog frame; with this tail in f32 it keeps within it (BENCHMARKS.md).
-pub const F32_TAIL_IN_F16: Tail = Tail::Quarter;
+/// The layers the generator's f16 form computes in f16 ([`Generator::with_precision`]): its
+/// coarse middle, from the encoder's second dense block (1/8 of the input's resolution) down
+/// to 1/32 and back up to the decoder's transition to 1/8. They hold most of its weights, and
+/// their f16 rounding shows least in the output. The rest stays f32, as in an autocast: the
+/// stem, which sees the frame, and the decoder from 1/8 on, where f16's rounding of a single
+/// stage can cost a non-saturating generator half an 8-bit level (BENCHMARKS.md).
+pub const F16_LAYERS: &[&str] = &[
+    "dense_block2.",
+    "trans_block2.",
+    "dense_block3.",
+    "trans_block3.",
+    "res31.",
+    "res32.",
+    "dense_block4.",
+    "trans_block4.",
+    "res41.",
+    "res42.",
+    "dense_block5.",
+    "trans_block5.",
+];
+
+/// Whether the tensor at `path` (burn's path, or a PyTorch name: their layer names agree)
+/// belongs to [`F16_LAYERS`].
+fn in_f16_layers(path: &str) -> bool {
+    F16_LAYERS.iter().any(|layer| path.starts_with(layer))
+}
 
 /// Config of the [`Generator`]; the architecture is fixed by the paper's code.
 #[derive(Config, Debug)]
@@ -154,10 +169,10 @@ pub struct Generator {
     /// ([`Generator::for_inference`]).
     #[module(skip)]
     pub core: Cores<3>,
-    /// The tail that computes in f32 whatever the rest's precision
-    /// ([`Generator::with_precision`]); `None`: all in one precision.
+    /// Whether this is the f16 form ([`Generator::with_precision`]): [`F16_LAYERS`] in f16,
+    /// the rest in f32. Otherwise every layer computes in the input's float type.
     #[module(skip)]
-    pub f32_tail: Option<Tail>,
+    pub mixed_f16: bool,
 }
 
 fn conv3x3_bias(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -213,7 +228,7 @@ impl GeneratorConfig {
             input_pools: [pool(2), pool(4), pool(8), pool(16)],
             refine_slope: self.refine_slope,
             core: None,
-            f32_tail: None,
+            mixed_f16: false,
         }
     }
 }
@@ -240,7 +255,8 @@ impl TorchNames for GeneratorNames {
 }
 
 impl Generator {
-    /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32).
+    /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32). The f16 form takes
+    /// it in any float type and returns f32.
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         let features = self.trunk(x.clone(), Tail::Refinement)?;
         self.forward_tail(Tail::Refinement, features, x)
@@ -250,6 +266,7 @@ impl Generator {
     /// [-1, 1] (H, W multiples of 32). The tail needs only these and the input.
     pub(crate) fn trunk(&self, x: Tensor<4>, tail: Tail) -> Result<Tensor<4>> {
         check_image_batch(&x, "the generator")?;
+        let x = self.entering(Precision::F32, x);
         let core = self.core.as_deref().filter(|_| on_core(&x));
         let x0 = match core {
             Some([c0, ..]) => c0.forward(x.clone())?,
@@ -257,9 +274,10 @@ impl Generator {
         };
         let x0 = max_pool(&self.pool0, x0);
         let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
-        let x2 = self
-            .trans_block2
-            .forward(self.dense_block2.forward(x1.clone()));
+        let x2 = self.trans_block2.forward(
+            self.dense_block2
+                .forward(self.entering(Precision::F16, x1.clone())),
+        );
         let x3 = self
             .trans_block3
             .forward(self.dense_block3.forward(x2.clone()));
@@ -268,10 +286,14 @@ impl Generator {
             [&self.input_pools[2], &self.input_pools[3]].map(|p| avg_pool(p, x.clone()));
 
         let x4 = self.trans_block4.forward(self.dense_block4.forward(x3));
-        let x42 = self
-            .res42
-            .forward(self.res41.forward(Tensor::cat(vec![x4, x2, p16], 1)));
-        let x5 = self.trans_block5.forward(self.dense_block5.forward(x42));
+        let x42 = self.res42.forward(self.res41.forward(Tensor::cat(
+            vec![x4, x2, self.entering(Precision::F16, p16)],
+            1,
+        )));
+        let x5 = self.entering(
+            Precision::F32,
+            self.trans_block5.forward(self.dense_block5.forward(x42)),
+        );
         let x52 = self
             .res52
             .forward(self.res51.forward(Tensor::cat(vec![x5, x1, p8], 1)));
@@ -286,9 +308,9 @@ impl Generator {
         features: Tensor<4>,
         x: Tensor<4>,
     ) -> Result<Tensor<4>> {
+        let x = self.entering(Precision::F32, x);
         let refin = self.decoder_stages(tail, Tail::Refinement, features, &x);
         let core = self.core.as_deref().filter(|_| on_core(&x));
-        let [refin, x] = [refin, x].map(|t| self.at_stage(Tail::Refinement, t));
         let refin = Tensor::cat(vec![refin, x], 1);
         let refin = match core {
             Some([_, c, _]) => c.forward(refin)?,
@@ -305,44 +327,39 @@ impl Generator {
     /// The decoder's stages at 1/4 and 1/2 of the input's resolution that lie between the
     /// starts of `from` and `to`, from the features before the first.
     fn decoder_stages(&self, from: Tail, to: Tail, mut f: Tensor<4>, x: &Tensor<4>) -> Tensor<4> {
-        let input = |stage: Tail, f: Tensor<4>, pool: usize| {
-            let pooled = avg_pool(&self.input_pools[pool], x.clone());
-            Tensor::cat([f, pooled].map(|t| self.at_stage(stage, t)).into(), 1)
+        let input = |f: Tensor<4>, pool: usize| {
+            Tensor::cat(vec![f, avg_pool(&self.input_pools[pool], x.clone())], 1)
         };
         if from <= Tail::Quarter && to > Tail::Quarter {
-            let x62 = self
-                .res62
-                .forward(self.res61.forward(input(Tail::Quarter, f, 1)));
+            let x62 = self.res62.forward(self.res61.forward(input(f, 1)));
             f = self.trans_block7.forward(self.dense_block7.forward(x62));
         }
         if from <= Tail::Half && to > Tail::Half {
-            let x72 = self
-                .res72
-                .forward(self.res71.forward(input(Tail::Half, f, 0)));
+            let x72 = self.res72.forward(self.res71.forward(input(f, 0)));
             f = self.trans_block8.forward(self.dense_block8.forward(x72));
         }
         f
     }
 
-    /// `t` in the float type of the layers from `stage` on: f32 inside
-    /// [`Generator::f32_tail`], as it is elsewhere (a no-op in one precision).
-    fn at_stage(&self, stage: Tail, t: Tensor<4>) -> Tensor<4> {
-        match self.f32_tail {
-            Some(tail) if stage >= tail => Precision::F32.apply(t),
-            _ => t,
+    /// `t` in the f16 form's `precision` for the layers it enters: f16 for [`F16_LAYERS`],
+    /// f32 for the rest (a no-op in one precision).
+    fn entering(&self, precision: Precision, t: Tensor<4>) -> Tensor<4> {
+        if self.mixed_f16 {
+            precision.apply(t)
+        } else {
+            t
         }
     }
 
-    /// The generator in `precision`: in f16 (wgpu), all but [`F32_TAIL_IN_F16`], which
-    /// stays f32 as in an autocast, its inputs cast on the way in; the output is then f32.
+    /// The generator in `precision`: in f16 (wgpu), the mixed form, [`F16_LAYERS`] in f16
+    /// and the rest in f32 as in an autocast, each part's inputs cast on the way in.
     /// `cast`'s checks and its care for clones hold ([`precision::cast_except`]).
     pub fn with_precision(self, precision: Precision, device: &Device) -> Result<Generator> {
-        let tail = (precision != Precision::F32).then_some(F32_TAIL_IN_F16);
-        let generator = precision::cast_except(self, precision, device, |path| {
-            tail.is_some_and(|tail| tail.contains(path))
-        })?;
+        let mixed_f16 = precision == Precision::F16;
+        let generator =
+            precision::cast_except(self, precision, device, |path| !in_f16_layers(path))?;
         Ok(Generator {
-            f32_tail: tail,
+            mixed_f16,
             ..generator
         })
     }
@@ -449,5 +466,40 @@ mod tests {
         assert_eq!(Tail::Quarter.layers().len(), 10);
         assert_eq!(Tail::Half.layers()[0], "res71.");
         assert_eq!(Tail::Refinement.layers(), ["conv_refin.", "refout."]);
+    }
+
+    /// Each of `F16_LAYERS` names a layer, and together they hold most of the weights: what
+    /// the f16 form is for.
+    #[test]
+    fn the_f16_layers_are_layers_and_hold_most_weights() {
+        use burn::module::{ModuleVisitor, Param};
+        #[derive(Default)]
+        struct Count {
+            path: Vec<String>,
+            layers: std::collections::BTreeSet<&'static str>,
+            in_f16: usize,
+            all: usize,
+        }
+        impl ModuleVisitor for Count {
+            crate::weights::track_path!();
+
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let path = self.path.join(".");
+                let n = param.lazy_shape().num_elements();
+                self.all += n;
+                if in_f16_layers(&path) {
+                    self.in_f16 += n;
+                    let layer = F16_LAYERS.iter().find(|l| path.starts_with(*l));
+                    self.layers.extend(layer);
+                }
+            }
+        }
+        let device = crate::device::select_device("cpu").unwrap();
+        let mut count = Count::default();
+        GeneratorConfig::new().init(&device).visit(&mut count);
+        assert_eq!(count.layers.len(), F16_LAYERS.len(), "{:?}", count.layers);
+        let share = count.in_f16 as f64 / count.all as f64;
+        assert!(share > 0.8, "{share}");
+        assert!(!in_f16_layers("conv0.weight") && !in_f16_layers("res51.conv1.weight"));
     }
 }

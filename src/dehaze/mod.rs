@@ -224,7 +224,8 @@ impl GanDehazer {
     }
 
     /// The generator in `precision` (f16 on wgpu only: an error on the CPU backends); frames
-    /// are converted to it and the results read back as f32.
+    /// go in as f32, the generator casts them where its layers need, and the results are
+    /// read back as f32.
     pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
         self.generator = self.generator.with_precision(precision, &self.device)?;
         self.precision = precision;
@@ -250,14 +251,12 @@ impl GanDehazer {
                 data.len()
             )));
         }
-        let run =
-            |data: &[f32], size: (usize, usize)| {
-                tensor_to_hwc(self.generator.forward(self.precision.apply(hwc_to_tensor(
-                    data,
-                    size,
-                    &self.device,
-                )))?)
-            };
+        let run = |data: &[f32], size: (usize, usize)| {
+            tensor_to_hwc(
+                self.generator
+                    .forward(hwc_to_tensor(data, size, &self.device))?,
+            )
+        };
         match self.mode {
             ResizeMode::Reference => {
                 let inner = (w / 32 * 32, h / 32 * 32);
