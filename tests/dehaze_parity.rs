@@ -266,10 +266,10 @@ fn fog_frame() -> image::RgbImage {
         .image
 }
 
-/// The shipped fog generator and `candidates/dehaze-fog-r1` (which, unlike the shipped one,
-/// does not saturate in fog) in f16 on wgpu, on a simulator fog frame: within half an 8-bit
-/// level of f32 on the CPU. All in f16, the shipped generator already misses it; the f16 form
-/// computes only its coarse middle in f16 (`generator::F16_LAYERS`).
+/// The shipped fog generator (`dehaze-fog-t1`) and its start `candidates/dehaze-fog-r1`, neither
+/// of which saturates in fog, in f16 on wgpu, on a simulator fog frame: within half an 8-bit
+/// level of f32 on the CPU. All in f16, even the first fog generator, which saturated, missed it
+/// (4.2e-3); the f16 form computes only its coarse middle in f16 (`generator::F16_LAYERS`).
 #[test]
 fn fog_generators_in_f16_on_wgpu_stay_within_half_a_level_on_a_fog_frame() {
     let Some(device) = wgpu_f16_device("f16 on wgpu") else {

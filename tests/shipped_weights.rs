@@ -25,9 +25,8 @@ fn shipped_generators_load_and_dehaze() {
     for (name, _) in CONDITIONS {
         let bytes = std::fs::metadata(shipped(name)).unwrap().len();
         assert!(bytes <= 60 * 1000 * 1000, "{name}: {bytes} bytes");
-        // In the reference demo's resize, as when their scores were recorded. (Both paint
-        // this land photo almost white, and the sand one paints the simulator's sandstorm one
-        // flat colour: issue #15 replaces them.)
+        // In the reference demo's resize, on a land photo far from what they were trained on:
+        // an image must still come out (the first generators painted it almost white).
         let mut gan = GanDehazer::load(shipped(name), &device).unwrap();
         gan.mode = ResizeMode::Reference;
         let out = gan.dehaze(&frame).unwrap();
