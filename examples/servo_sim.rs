@@ -5,6 +5,8 @@
 //! cargo run --release --example servo_sim -- [--weather clear|fog|sand] [--visibility M]
 //!     [--dehaze none|dcp|gan|contrast] [--weights G] [--detector weights/yolov5s.safetensors]
 //!     [--start-range M] [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
+//!     [--drop-frames FRACTION] [--thrust-left FRACTION] [--thrust-right FRACTION] [--current MPS]
+//!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S]
 //! ```
 //!
 //! With no arguments: fog at 150 m visibility, the Dark Channel Prior dehazing, seed 0.
@@ -21,7 +23,7 @@ use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot, top_view};
 use usv_vision::progress::sim_bar;
-use usv_vision::sim::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::sim::{Faults, FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -67,6 +69,25 @@ struct Args {
     /// Write a plot: top view of both tracks, pixel error and thrusts over time.
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// Fault: fraction of camera frames lost before perception.
+    #[arg(long, default_value_t = 0.0)]
+    drop_frames: f32,
+    /// Fault: fraction of its command the left thruster delivers.
+    #[arg(long, default_value_t = 1.0)]
+    thrust_left: f32,
+    /// Fault: fraction of its command the right thruster delivers.
+    #[arg(long, default_value_t = 1.0)]
+    thrust_right: f32,
+    /// Fault: a steady current across the initial line of sight, m/s (positive: to the USV's
+    /// left at the start).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    current: f32,
+    /// Fault: the gyro's bias, degrees per second.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    gyro_bias: f32,
+    /// Fault: the gyro's extra white noise (one standard deviation), degrees per second.
+    #[arg(long, default_value_t = 0.0)]
+    gyro_noise: f32,
 }
 
 fn labelled(img: &RgbImage, label: &str) -> RgbImage {
@@ -192,6 +213,14 @@ fn run_sim(args: &Args) -> Result<()> {
     let detector = Detector::load(&args.detector, &device)?;
     let mut config = ScenarioConfig::random(weather, args.visibility, args.seed);
     config.max_time_s = args.max_time;
+    config.faults = Faults {
+        drop_frames: args.drop_frames,
+        thrust_left: args.thrust_left,
+        thrust_right: args.thrust_right,
+        current_mps: args.current,
+        gyro_bias_dps: args.gyro_bias,
+        gyro_noise_dps: args.gyro_noise,
+    };
     if let Some(range) = args.start_range {
         if !(range > 0.0 && range.is_finite()) {
             return Err(Error::InvalidInput(format!(

@@ -13,7 +13,7 @@ use usv_vision::dehaze::Dehazer;
 use usv_vision::device::select_device;
 use usv_vision::pipeline::{Detect, Pipeline};
 use usv_vision::servo::{Servo, ServoConfig, ServoEvent};
-use usv_vision::sim::{ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::sim::{Faults, ScenarioConfig, SimOutcome, SimWeather, run};
 use usv_vision::yolo::{Detection, Detector};
 
 use common::*;
@@ -109,6 +109,70 @@ impl Detect for Dropout {
             Ok(Vec::new())
         } else {
             self.inner.detect(frame)
+        }
+    }
+}
+
+/// Each single fault of issue #19 at the severity it names, in clear weather: the loop still
+/// arrives, and each fault changes the run (it is applied, not ignored).
+#[test]
+fn clear_weather_reaches_the_target_under_each_single_fault() {
+    let mut pipeline = Pipeline::new(Dehazer::None, detector(), servo());
+    let scenario = |faults| ScenarioConfig {
+        faults,
+        ..clear(120.0, 15.0, 75.0)
+    };
+    let baseline = run(&scenario(Faults::NONE), &mut pipeline, |_| Ok(())).unwrap();
+    check_reached("no fault", &baseline);
+    let rate = |o: &SimOutcome| o.frames as f32 / o.trace.last().unwrap().time_s;
+    for (label, faults) in [
+        (
+            "30 % of frames dropped",
+            Faults {
+                drop_frames: 0.3,
+                ..Faults::NONE
+            },
+        ),
+        (
+            "left thruster at 60 %",
+            Faults {
+                thrust_left: 0.6,
+                ..Faults::NONE
+            },
+        ),
+        (
+            "0.3 m/s side current",
+            Faults {
+                current_mps: 0.3,
+                ..Faults::NONE
+            },
+        ),
+        (
+            "gyro bias 0.5 deg/s",
+            Faults {
+                gyro_bias_dps: 0.5,
+                ..Faults::NONE
+            },
+        ),
+    ] {
+        pipeline.servo.reset();
+        let o = run(&scenario(faults), &mut pipeline, |_| Ok(())).unwrap();
+        eprintln!(
+            "{label}: time {:.1} s final {:.1} m detected {:.2} frames {}",
+            o.time_s, o.final_distance_m, o.detected_fraction, o.frames
+        );
+        check_reached(label, &o);
+        assert_ne!(
+            serde_json::to_string(&o.trace).unwrap(),
+            serde_json::to_string(&baseline.trace).unwrap(),
+            "{label}: the fault changed nothing"
+        );
+        if faults.drop_frames > 0.0 {
+            assert!(
+                rate(&o) < 0.85 * rate(&baseline),
+                "{label}: {} frames",
+                o.frames
+            );
         }
     }
 }

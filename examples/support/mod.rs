@@ -122,6 +122,9 @@ pub struct Report {
     pub seed: u64,
     pub frames: usize,
     pub mean_stage_ms: StageTimes,
+    /// The faults applied (absent from runs made before they existed: none).
+    #[serde(default)]
+    pub faults: usv_vision::sim::Faults,
 }
 
 impl Report {
@@ -142,6 +145,7 @@ impl Report {
             seed: config.seed,
             frames: outcome.frames,
             mean_stage_ms: outcome.mean_times,
+            faults: config.faults,
         }
     }
 

@@ -4,12 +4,14 @@
 
 pub mod camera;
 pub mod dynamics;
+pub mod faults;
 pub mod render;
 pub mod scenario;
 pub mod vessel;
 
 pub use camera::PinholeCamera;
 pub use dynamics::{UsvParams, UsvState};
+pub use faults::Faults;
 pub use render::{CameraPose, Pose, RenderedFrame, Renderer};
 pub use scenario::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, TraceSample, run};
 pub use vessel::{Dhow, DhowConfig};

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::camera::PinholeCamera;
 use super::dynamics::{UsvParams, UsvState, rectangles_overlap};
+use super::faults::{FaultDraws, Faults};
 use super::render::{CameraPose, Pose, Renderer};
 use super::vessel::{Dhow, DhowConfig};
 use crate::error::{Error, Result};
@@ -91,6 +92,8 @@ pub struct ScenarioConfig {
     pub dhow: DhowConfig,
     /// The USV.
     pub usv: UsvParams,
+    /// What goes wrong at sea in this run ([`Faults::NONE`]: nothing).
+    pub faults: Faults,
 }
 
 impl ScenarioConfig {
@@ -115,6 +118,7 @@ impl ScenarioConfig {
             camera: PinholeCamera::default(),
             dhow: DhowConfig::default(),
             usv: UsvParams::default(),
+            faults: Faults::NONE,
         }
     }
 
@@ -156,6 +160,7 @@ impl ScenarioConfig {
             )));
         }
         self.camera.validate()?;
+        self.faults.validate()?;
         self.usv.validate()
     }
 
@@ -253,6 +258,7 @@ pub fn run<D: Detect>(
     let camera_every = (1.0 / (config.camera_hz * dt)).round().max(1.0) as usize;
     let control_dt = control_every as f32 * dt;
     let mut rng = Rng::new(config.seed);
+    let mut fault_draws = FaultDraws::new(config.faults, config.seed);
     let phase = [rng.uniform(0.0, 6.3) as f32, rng.uniform(0.0, 6.3) as f32];
 
     // The USV at the origin; the target at the given bearing, crossing the line of sight.
@@ -284,7 +290,7 @@ pub fn run<D: Detect>(
     let mut time = 0.0f32;
     for k in 0..steps {
         time = k as f32 * dt;
-        if k % camera_every == 0 {
+        if k % camera_every == 0 && !fault_draws.frame_lost() {
             let motion = config.sea_motion_deg.to_radians();
             let camera_pose = CameraPose {
                 pose: usv.pose,
@@ -311,7 +317,7 @@ pub fn run<D: Detect>(
         }
         if k % control_every == 0 {
             let odometry = Odometry {
-                yaw_rate_rps: usv.r + gaussian(&mut rng, 0.002),
+                yaw_rate_rps: usv.r + gaussian(&mut rng, 0.002) + fault_draws.gyro_error_rps(),
                 surge_mps: usv.u + gaussian(&mut rng, 0.02),
             };
             command = pipeline.control(odometry, control_dt)?;
@@ -331,7 +337,13 @@ pub fn run<D: Detect>(
                 _ => gave_up_at = None,
             }
         }
-        usv = config.usv.step(&usv, command.thrust, dt);
+        let thrust = config
+            .faults
+            .delivered(command.thrust, &config.usv.thrusters);
+        usv = config.usv.step(&usv, thrust, dt);
+        let (drift_x, drift_y) = config.faults.current_velocity();
+        usv.pose.x += drift_x * dt;
+        usv.pose.y += drift_y * dt;
         let (s, c) = target.yaw.sin_cos();
         target.x += config.target_speed_mps * c * dt;
         target.y += config.target_speed_mps * s * dt;
