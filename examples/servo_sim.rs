@@ -5,7 +5,8 @@
 //! cargo run --release --example servo_sim -- [--weather clear|fog|sand] [--visibility M]
 //!     [--dehaze none|dcp|gan|contrast] [--weights G] [--detector weights/yolov5s.safetensors]
 //!     [--start-range M] [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
-//!     [--drop-frames FRACTION] [--thrust-left FRACTION] [--thrust-right FRACTION] [--current MPS]
+//!     [--drop-frames FRACTION] [--frozen-frames FRACTION] [--thrust-left FRACTION]
+//!     [--thrust-right FRACTION] [--current MPS]
 //!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S]
 //! ```
 //!
@@ -72,6 +73,9 @@ struct Args {
     /// Fault: fraction of camera frames lost before perception.
     #[arg(long, default_value_t = 0.0)]
     drop_frames: f32,
+    /// Fault: fraction of camera frames that repeat the one before (a frozen camera).
+    #[arg(long, default_value_t = 0.0)]
+    frozen_frames: f32,
     /// Fault: fraction of its command the left thruster delivers.
     #[arg(long, default_value_t = 1.0)]
     thrust_left: f32,
@@ -215,6 +219,7 @@ fn run_sim(args: &Args) -> Result<()> {
     config.max_time_s = args.max_time;
     config.faults = Faults {
         drop_frames: args.drop_frames,
+        frozen_frames: args.frozen_frames,
         thrust_left: args.thrust_left,
         thrust_right: args.thrust_right,
         current_mps: args.current,

@@ -65,6 +65,9 @@ pub struct Perception {
     pub events: Vec<ServoEvent>,
     /// Stage timings.
     pub times: StageTimes,
+    /// The frame was bit for bit the one before: a frozen camera (a live sensor's noise never
+    /// repeats), so nothing ran on it and the servo kept its last measurement.
+    pub stale: bool,
 }
 
 /// Dehazer, detector and servo, wired in order.
@@ -76,6 +79,8 @@ pub struct Pipeline<D: Detect = Detector> {
     pub detector: D,
     /// Steers on it.
     pub servo: Servo,
+    /// The last frame perceived, to recognise a frozen camera.
+    last_frame: Option<RgbImage>,
 }
 
 fn ms_since(t: Instant) -> f64 {
@@ -89,11 +94,29 @@ impl<D: Detect> Pipeline<D> {
             dehazer,
             detector,
             servo,
+            last_frame: None,
         }
     }
 
-    /// Runs one camera frame through dehazing, detection and target selection.
+    /// Runs one camera frame through dehazing, detection and target selection. A frame equal
+    /// to the one before is stale ([`Perception::stale`]): it is not perceived again, and the
+    /// servo goes on from its last measurement as it does between frames.
     pub fn perceive(&mut self, frame: &RgbImage) -> Result<Perception> {
+        if self.last_frame.as_ref() == Some(frame) {
+            return Ok(Perception {
+                dehazed: None,
+                detections: Vec::new(),
+                observation: Observation {
+                    target: None,
+                    pixel_error_px: None,
+                    range_estimate_m: None,
+                },
+                events: self.servo.take_events(),
+                times: StageTimes::default(),
+                stale: true,
+            });
+        }
+        self.last_frame = Some(frame.clone());
         let t0 = Instant::now();
         let dehazed = self.dehazer.apply(frame)?;
         let dehaze_ms = ms_since(t0);
@@ -115,11 +138,51 @@ impl<D: Detect> Pipeline<D> {
                 detect_ms,
                 servo_ms,
             },
+            stale: false,
         })
     }
 
     /// One control step: the thrust command for the vessel's measured motion.
     pub fn control(&mut self, odometry: Odometry, dt: f32) -> Result<Command> {
         self.servo.step(odometry, dt)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::servo::ServoConfig;
+    use std::cell::Cell;
+
+    /// Finds one box in every frame, and counts the frames it was given.
+    struct Counting(Cell<usize>);
+
+    impl Detect for Counting {
+        fn detect(&self, _: &RgbImage) -> Result<Vec<Detection>> {
+            self.0.set(self.0.get() + 1);
+            Ok(vec![Detection {
+                class_id: 8,
+                class_name: "boat".into(),
+                confidence: 0.9,
+                bbox: [300.0, 200.0, 340.0, 240.0],
+            }])
+        }
+    }
+
+    #[test]
+    fn a_repeated_frame_is_stale_and_not_perceived_again() {
+        let servo = Servo::new(ServoConfig::default()).unwrap();
+        let mut pipeline = Pipeline::new(Dehazer::None, Counting(Cell::new(0)), servo);
+        let frame = RgbImage::from_pixel(640, 480, image::Rgb([90, 120, 150]));
+        let mut other = frame.clone();
+        other.put_pixel(7, 7, image::Rgb([91, 120, 150]));
+        let fresh = pipeline.perceive(&frame).unwrap();
+        assert!(!fresh.stale && fresh.observation.target.is_some());
+        let again = pipeline.perceive(&frame).unwrap();
+        assert!(again.stale && again.observation.target.is_none());
+        assert!(again.detections.is_empty());
+        // One pixel's noise makes a frame new.
+        assert!(!pipeline.perceive(&other).unwrap().stale);
+        assert_eq!(pipeline.detector.0.get(), 2);
     }
 }

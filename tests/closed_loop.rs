@@ -134,6 +134,13 @@ fn clear_weather_reaches_the_target_under_each_single_fault() {
             },
         ),
         (
+            "10 % of frames frozen",
+            Faults {
+                frozen_frames: 0.1,
+                ..Faults::NONE
+            },
+        ),
+        (
             "left thruster at 60 %",
             Faults {
                 thrust_left: 0.6,
@@ -174,6 +181,7 @@ fn clear_weather_reaches_the_target_under_each_single_fault() {
                 o.frames
             );
         }
+        assert_eq!(o.stale_frames > 0, faults.frozen_frames > 0.0, "{label}");
     }
 }
 

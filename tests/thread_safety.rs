@@ -90,16 +90,23 @@ fn a_camera_thread_and_a_control_thread_share_one_pipeline() {
         y: 10.0,
         yaw: 1.4,
     };
-    let frame = renderer
-        .render(&CameraPose::default(), &target, &dhow, None, 1)
-        .unwrap();
+    // Three frames of the same view with their own camera noise: a repeated frame would be
+    // stale (a frozen camera), and perceived as nothing new.
+    let frames: Vec<_> = (1..=3)
+        .map(|noise| {
+            renderer
+                .render(&CameraPose::default(), &target, &dhow, None, noise)
+                .unwrap()
+                .image
+        })
+        .collect();
     let done = Arc::new(AtomicBool::new(false));
     let camera = {
         let (p, done) = (Arc::clone(&pipeline), Arc::clone(&done));
         std::thread::spawn(move || {
-            for _ in 0..3 {
-                let seen = p.lock().unwrap().perceive(&frame.image).unwrap();
-                assert!(seen.observation.target.is_some());
+            for frame in &frames {
+                let seen = p.lock().unwrap().perceive(frame).unwrap();
+                assert!(seen.observation.target.is_some() && !seen.stale);
             }
             done.store(true, Ordering::SeqCst);
         })

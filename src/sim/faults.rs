@@ -1,5 +1,5 @@
 //! Faults a USV meets at sea, as options of a run ([`crate::sim::ScenarioConfig::faults`]):
-//! lost camera frames, weak thrusters, a steady current and a drifting gyro. Each is off by
+//! lost and frozen camera frames, weak thrusters, a steady current and a drifting gyro. Each is off by
 //! default, and a run without faults is the same, bit for bit, as one from before they
 //! existed: their random draws come from a stream of their own.
 
@@ -14,6 +14,9 @@ use crate::servo::{Thrust, ThrustAllocator};
 pub struct Faults {
     /// Fraction of camera frames lost before perception, drawn per frame (0: none).
     pub drop_frames: f32,
+    /// Fraction of camera frames that deliver the previous image again, drawn per frame (0:
+    /// none); the pipeline must see them as stale ([`crate::pipeline::Perception::stale`]).
+    pub frozen_frames: f32,
     /// Fraction of its (saturated) command the left thruster delivers (1: healthy).
     pub thrust_left: f32,
     /// Fraction of its (saturated) command the right thruster delivers (1: healthy).
@@ -38,6 +41,7 @@ impl Faults {
     /// No fault.
     pub const NONE: Faults = Faults {
         drop_frames: 0.0,
+        frozen_frames: 0.0,
         thrust_left: 1.0,
         thrust_right: 1.0,
         current_mps: 0.0,
@@ -57,6 +61,7 @@ impl Faults {
             }
         };
         fraction("drop_frames", self.drop_frames)?;
+        fraction("frozen_frames", self.frozen_frames)?;
         fraction("thrust_left", self.thrust_left)?;
         fraction("thrust_right", self.thrust_right)?;
         for (name, v) in [
@@ -117,6 +122,11 @@ impl FaultDraws {
         self.faults.drop_frames > 0.0 && self.rng.unit() < self.faults.drop_frames as f64
     }
 
+    /// Whether the next camera frame repeats the one before.
+    pub(crate) fn frame_frozen(&mut self) -> bool {
+        self.faults.frozen_frames > 0.0 && self.rng.unit() < self.faults.frozen_frames as f64
+    }
+
     /// The gyro's error on the next reading, rad/s: its bias and its extra noise.
     pub(crate) fn gyro_error_rps(&mut self) -> f32 {
         let noise = if self.faults.gyro_noise_dps > 0.0 {
@@ -145,6 +155,10 @@ mod tests {
                 ..Faults::NONE
             },
             Faults {
+                frozen_frames: 2.0,
+                ..Faults::NONE
+            },
+            Faults {
                 thrust_right: f32::NAN,
                 ..Faults::NONE
             },
@@ -160,6 +174,7 @@ mod tests {
         let names = [
             "drop_frames",
             "thrust_left",
+            "frozen_frames",
             "thrust_right",
             "current_mps",
             "gyro_noise_dps",

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::camera::PinholeCamera;
 use super::dynamics::{UsvParams, UsvState, rectangles_overlap};
 use super::faults::{FaultDraws, Faults};
-use super::render::{CameraPose, Pose, Renderer};
+use super::render::{CameraPose, Pose, RenderedFrame, Renderer};
 use super::vessel::{Dhow, DhowConfig};
 use crate::error::{Error, Result};
 use crate::haze::{HazeConfig, Weather};
@@ -233,6 +233,9 @@ pub struct SimOutcome {
     pub events: Vec<ServoEvent>,
     /// Frames processed.
     pub frames: usize,
+    /// Frames the pipeline found stale (a frozen camera, [`crate::sim::Faults::frozen_frames`])
+    /// and did not process.
+    pub stale_frames: usize,
     /// Mean stage times over the frames, milliseconds.
     pub mean_times: StageTimes,
     /// Both vessels at every control step.
@@ -259,6 +262,8 @@ pub fn run<D: Detect>(
     let control_dt = control_every as f32 * dt;
     let mut rng = Rng::new(config.seed);
     let mut fault_draws = FaultDraws::new(config.faults, config.seed);
+    let mut last_frame: Option<RenderedFrame> = None;
+    let mut stale_frames = 0usize;
     let phase = [rng.uniform(0.0, 6.3) as f32, rng.uniform(0.0, 6.3) as f32];
 
     // The USV at the origin; the target at the given bearing, crossing the line of sight.
@@ -298,22 +303,30 @@ pub fn run<D: Detect>(
                 roll: motion * (time * std::f32::consts::TAU / 2.7 + phase[1]).sin(),
             };
             let noise_seed = config.seed.wrapping_mul(0x9E37_79B9).wrapping_add(k as u64);
-            let frame = renderer.render(&camera_pose, &target, &dhow, haze.as_ref(), noise_seed)?;
+            let frame = match last_frame.take() {
+                Some(last) if fault_draws.frame_frozen() => last,
+                _ => renderer.render(&camera_pose, &target, &dhow, haze.as_ref(), noise_seed)?,
+            };
             let perception = pipeline.perceive(&frame.image)?;
-            frames += 1;
-            detected += perception.observation.target.is_some() as usize;
-            times.dehaze_ms += perception.times.dehaze_ms;
-            times.detect_ms += perception.times.detect_ms;
-            times.servo_ms += perception.times.servo_ms;
+            let frame = last_frame.insert(frame);
             events.extend(perception.events.iter().cloned());
-            on_frame(&FrameRecord {
-                index: frames - 1,
-                time_s: time,
-                camera: &frame.image,
-                perception: &perception,
-                truth: frame.truth,
-                distance_m: distance(&usv.pose, &target),
-            })?;
+            if perception.stale {
+                stale_frames += 1;
+            } else {
+                frames += 1;
+                detected += perception.observation.target.is_some() as usize;
+                times.dehaze_ms += perception.times.dehaze_ms;
+                times.detect_ms += perception.times.detect_ms;
+                times.servo_ms += perception.times.servo_ms;
+                on_frame(&FrameRecord {
+                    index: frames - 1,
+                    time_s: time,
+                    camera: &frame.image,
+                    perception: &perception,
+                    truth: frame.truth,
+                    distance_m: distance(&usv.pose, &target),
+                })?;
+            }
         }
         if k % control_every == 0 {
             let odometry = Odometry {
@@ -376,6 +389,7 @@ pub fn run<D: Detect>(
         lost_events,
         events,
         frames,
+        stale_frames,
         mean_times: StageTimes {
             dehaze_ms: times.dehaze_ms / n,
             detect_ms: times.detect_ms / n,
