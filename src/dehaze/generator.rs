@@ -351,6 +351,15 @@ impl Generator {
         }
     }
 
+    /// The precision [`Generator::with_precision`] made it in: f16 for the mixed form.
+    pub fn precision(&self) -> Precision {
+        if self.mixed_f16 {
+            Precision::F16
+        } else {
+            Precision::F32
+        }
+    }
+
     /// The generator in `precision`: in f16 (wgpu), the mixed form, [`F16_LAYERS`] in f16
     /// and the rest in f32 as in an autocast, each part's inputs cast on the way in.
     /// `cast`'s checks and its care for clones hold ([`precision::cast_except`]).
@@ -487,10 +496,9 @@ mod tests {
                 let path = self.path.join(".");
                 let n = param.lazy_shape().num_elements();
                 self.all += n;
-                if in_f16_layers(&path) {
+                if let Some(layer) = F16_LAYERS.iter().find(|l| path.starts_with(*l)) {
                     self.in_f16 += n;
-                    let layer = F16_LAYERS.iter().find(|l| path.starts_with(*l));
-                    self.layers.extend(layer);
+                    self.layers.insert(layer);
                 }
             }
         }

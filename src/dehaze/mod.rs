@@ -82,7 +82,6 @@ impl std::str::FromStr for ResizeMode {
 pub struct GanDehazer {
     generator: Generator,
     device: Device,
-    precision: Precision,
     /// Frame-size handling.
     pub mode: ResizeMode,
     /// Largest frame accepted, pixels ([`crate::limits::MAX_GAN_PIXELS`] by default).
@@ -212,7 +211,6 @@ impl GanDehazer {
         GanDehazer {
             generator: generator.for_inference(),
             device: device.clone(),
-            precision: Precision::F32,
             mode: ResizeMode::default(),
             max_pixels: crate::limits::MAX_GAN_PIXELS,
         }
@@ -228,13 +226,12 @@ impl GanDehazer {
     /// read back as f32.
     pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
         self.generator = self.generator.with_precision(precision, &self.device)?;
-        self.precision = precision;
         Ok(self)
     }
 
-    /// The float type the generator computes in.
+    /// The float type the generator computes in ([`Generator::precision`]).
     pub fn precision(&self) -> Precision {
-        self.precision
+        self.generator.precision()
     }
 
     /// Dehazes an interleaved RGB frame in [-1, 1]; returns the same layout and size.

@@ -72,6 +72,19 @@ impl ThrustAllocator {
         })
     }
 
+    /// `thrust` as the thrusters can deliver it: each side clamped to the limits, and a NaN
+    /// (no command a thruster can take) as zero.
+    pub fn saturate(&self, thrust: Thrust) -> Thrust {
+        let side = |n: f32| {
+            let n = n.clamp(self.reverse_limit_n, self.forward_limit_n);
+            if n.is_finite() { n } else { 0.0 }
+        };
+        Thrust {
+            left_n: side(thrust.left_n),
+            right_n: side(thrust.right_n),
+        }
+    }
+
     /// The surge force and yaw moment a thrust pair produces.
     pub fn wrench(&self, thrust: Thrust) -> (f32, f32) {
         (

@@ -82,16 +82,7 @@ impl UsvParams {
     /// Advances the state by `dt` seconds under the (saturated) thrusts, semi-implicit Euler.
     pub fn step(&self, s: &UsvState, thrust: Thrust, dt: f32) -> UsvState {
         let t = &self.thrusters;
-        let left = thrust.left_n.clamp(t.reverse_limit_n, t.forward_limit_n);
-        let right = thrust.right_n.clamp(t.reverse_limit_n, t.forward_limit_n);
-        let (left, right) = (
-            if left.is_finite() { left } else { 0.0 },
-            if right.is_finite() { right } else { 0.0 },
-        );
-        let (surge, moment) = t.wrench(Thrust {
-            left_n: left,
-            right_n: right,
-        });
+        let (surge, moment) = t.wrench(t.saturate(thrust));
         let du = (surge - (self.x_u + self.x_uu * s.u.abs()) * s.u) / self.mass_kg + s.v * s.r;
         let dv = -self.y_v * s.v / self.mass_kg - s.u * s.r;
         let dr = (moment - self.n_r * s.r) / self.izz;

@@ -83,16 +83,13 @@ impl Faults {
         Ok(())
     }
 
-    /// The thrust the vessel gets for `command`: each side saturated to `limits`, then weakened
-    /// by its thruster's fault.
+    /// The thrust the vessel gets for `command`: saturated as the thrusters deliver it
+    /// ([`ThrustAllocator::saturate`]), then weakened by each thruster's fault.
     pub fn delivered(&self, command: Thrust, limits: &ThrustAllocator) -> Thrust {
-        let side = |n: f32, fraction: f32| {
-            let n = if n.is_finite() { n } else { 0.0 };
-            n.clamp(limits.reverse_limit_n, limits.forward_limit_n) * fraction
-        };
+        let full = limits.saturate(command);
         Thrust {
-            left_n: side(command.left_n, self.thrust_left),
-            right_n: side(command.right_n, self.thrust_right),
+            left_n: full.left_n * self.thrust_left,
+            right_n: full.right_n * self.thrust_right,
         }
     }
 
@@ -204,7 +201,7 @@ mod tests {
             right_n: f32::NEG_INFINITY,
         };
         let got = Faults::NONE.delivered(nan, &limits);
-        assert_eq!((got.left_n, got.right_n), (0.0, 0.0));
+        assert_eq!((got.left_n, got.right_n), (0.0, limits.reverse_limit_n));
     }
 
     #[test]
