@@ -5,12 +5,15 @@
 //! cargo run --release --example servo_sim -- [--weather clear|fog|sand] [--visibility M]
 //!     [--dehaze none|dcp|gan|contrast] [--weights G] [--detector weights/yolov5s.safetensors]
 //!     [--start-range M] [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
-//!     [--drop-frames FRACTION] [--frozen-frames FRACTION] [--thrust-left FRACTION]
+//!     [--drop-frames FRACTION] [--frozen-frames FRACTION] [--latency SECONDS|measured]
+//!     [--false-boxes PER_FRAME] [--thrust-left FRACTION]
 //!     [--thrust-right FRACTION] [--current MPS]
 //!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S]
 //! ```
 //!
 //! With no arguments: fog at 150 m visibility, the Dark Channel Prior dehazing, seed 0.
+//! `--latency measured` is the one option that makes a seeded run differ from run to run: each
+//! frame waits the wall time its dehazing and detection took here.
 
 use std::path::PathBuf;
 
@@ -24,7 +27,7 @@ use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot, top_view};
 use usv_vision::progress::sim_bar;
-use usv_vision::sim::{Faults, FrameRecord, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::sim::{Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, SimWeather, run};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -76,6 +79,15 @@ struct Args {
     /// Fault: fraction of camera frames that repeat the one before (a frozen camera).
     #[arg(long, default_value_t = 0.0)]
     frozen_frames: f32,
+    /// Fault: seconds from a frame's capture to its boxes acting on the servo, or `measured`
+    /// (the wall time of dehazing and detection on this machine, frame by frame); frames
+    /// that arrive meanwhile are skipped.
+    #[arg(long, default_value = "0")]
+    latency: Latency,
+    /// Fault: spurious `boat` boxes added to each frame's detections, on average (0.2: one in
+    /// five frames).
+    #[arg(long, default_value_t = 0.0)]
+    false_boxes: f32,
     /// Fault: fraction of its command the left thruster delivers.
     #[arg(long, default_value_t = 1.0)]
     thrust_left: f32,
@@ -112,8 +124,13 @@ fn frame_panel(rec: &FrameRecord, dehaze: &str) -> RgbImage {
     let mut boxes = cleaned.clone();
     draw_detections(&mut boxes, &p.detections);
     let hud = format!(
-        "t {:.1} s  range {:.0} m  error {}",
+        "t {:.1} s{}  range {:.0} m  error {}",
         rec.time_s,
+        if rec.latency_s > 0.0 {
+            format!(" (+{:.2} s)", rec.latency_s)
+        } else {
+            String::new()
+        },
         rec.distance_m,
         p.observation
             .pixel_error_px
@@ -220,6 +237,8 @@ fn run_sim(args: &Args) -> Result<()> {
     config.faults = Faults {
         drop_frames: args.drop_frames,
         frozen_frames: args.frozen_frames,
+        latency: args.latency,
+        false_boxes: args.false_boxes,
         thrust_left: args.thrust_left,
         thrust_right: args.thrust_right,
         current_mps: args.current,

@@ -17,7 +17,10 @@
 //! `perceive` on the camera thread and `control` on a timer, sharing the pipeline behind a
 //! mutex or splitting it (the [`Servo`] is `Clone` and cheap to lock). The servo carries the
 //! pixel error forward between frames with the gyro, so the control rate need not wait for
-//! the detector.
+//! the detector. To act on a slow frame correctly, note [`Servo::time_s`] when the image
+//! arrives, run [`Pipeline::sight`] (dehazing and detection: the servo is not touched), and hand
+//! the result to [`Pipeline::observe`] with that capture time: the servo adds the yaw turned
+//! since. Drop frames that arrive while one is being perceived rather than queue them.
 
 use std::time::Instant;
 
@@ -70,6 +73,21 @@ pub struct Perception {
     pub stale: bool,
 }
 
+/// What dehazing and detection made of one frame, before the servo sees it.
+#[derive(Debug, Clone)]
+pub struct Sighting {
+    /// The dehazed frame (`None` when no dehazer runs).
+    pub dehazed: Option<RgbImage>,
+    /// Every detection in the frame the detector saw.
+    pub detections: Vec<Detection>,
+    /// The frame's `(width, height)`.
+    pub size: (u32, u32),
+    /// Stage timings (the servo's still 0).
+    pub times: StageTimes,
+    /// The frame was bit for bit the one before ([`Perception::stale`]).
+    pub stale: bool,
+}
+
 /// Dehazer, detector and servo, wired in order.
 #[derive(Debug)]
 pub struct Pipeline<D: Detect = Detector> {
@@ -98,20 +116,24 @@ impl<D: Detect> Pipeline<D> {
         }
     }
 
-    /// Runs one camera frame through dehazing, detection and target selection. A frame equal
-    /// to the one before is stale ([`Perception::stale`]): it is not perceived again, and the
-    /// servo goes on from its last measurement as it does between frames.
+    /// Runs one camera frame through dehazing, detection and target selection, as a frame
+    /// captured now: [`Pipeline::sight`] then [`Pipeline::observe`].
     pub fn perceive(&mut self, frame: &RgbImage) -> Result<Perception> {
+        let captured_at_s = self.servo.time_s();
+        let sighting = self.sight(frame)?;
+        self.observe(sighting, captured_at_s)
+    }
+
+    /// Dehazes and detects one camera frame, the slow half of perception, without touching
+    /// the servo. A frame equal to the one before is stale ([`Sighting::stale`]): nothing runs
+    /// on it.
+    pub fn sight(&mut self, frame: &RgbImage) -> Result<Sighting> {
+        let size = (frame.width(), frame.height());
         if self.last_frame.as_ref() == Some(frame) {
-            return Ok(Perception {
+            return Ok(Sighting {
                 dehazed: None,
                 detections: Vec::new(),
-                observation: Observation {
-                    target: None,
-                    pixel_error_px: None,
-                    range_estimate_m: None,
-                },
-                events: self.servo.take_events(),
+                size,
                 times: StageTimes::default(),
                 stale: true,
             });
@@ -123,22 +145,51 @@ impl<D: Detect> Pipeline<D> {
         let t1 = Instant::now();
         let detections = self.detector.detect(dehazed.as_ref().unwrap_or(frame))?;
         let detect_ms = ms_since(t1);
+        Ok(Sighting {
+            dehazed,
+            detections,
+            size,
+            times: StageTimes {
+                dehaze_ms,
+                detect_ms,
+                servo_ms: 0.0,
+            },
+            stale: false,
+        })
+    }
+
+    /// Hands a sighting of a frame captured at servo time `captured_at_s` to the servo
+    /// ([`Servo::observe_captured`]), however late: a stale one leaves the servo going on
+    /// from its last measurement, as it does between frames.
+    pub fn observe(&mut self, sighting: Sighting, captured_at_s: f64) -> Result<Perception> {
+        let Sighting {
+            dehazed,
+            detections,
+            size,
+            mut times,
+            stale,
+        } = sighting;
         let t2 = Instant::now();
-        let observation = self
-            .servo
-            .observe(&detections, (frame.width(), frame.height()))?;
-        let servo_ms = ms_since(t2);
+        let observation = if stale {
+            Observation {
+                target: None,
+                pixel_error_px: None,
+                range_estimate_m: None,
+            }
+        } else {
+            let observation = self
+                .servo
+                .observe_captured(&detections, size, captured_at_s)?;
+            times.servo_ms = ms_since(t2);
+            observation
+        };
         Ok(Perception {
             dehazed,
             detections,
             observation,
             events: self.servo.take_events(),
-            times: StageTimes {
-                dehaze_ms,
-                detect_ms,
-                servo_ms,
-            },
-            stale: false,
+            times,
+            stale,
         })
     }
 

@@ -13,7 +13,7 @@ use usv_vision::dehaze::Dehazer;
 use usv_vision::device::select_device;
 use usv_vision::pipeline::{Detect, Pipeline};
 use usv_vision::servo::{Servo, ServoConfig, ServoEvent};
-use usv_vision::sim::{Faults, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::sim::{Faults, Latency, ScenarioConfig, SimOutcome, SimWeather, run};
 use usv_vision::yolo::{Detection, Detector};
 
 use common::*;
@@ -122,7 +122,14 @@ fn clear_weather_reaches_the_target_under_each_single_fault() {
         faults,
         ..clear(120.0, 15.0, 75.0)
     };
-    let baseline = run(&scenario(Faults::NONE), &mut pipeline, |_| Ok(())).unwrap();
+    // Every box the detector (and a false-box fault) handed the servo.
+    let boxes = Cell::new(0usize);
+    let count = |rec: &usv_vision::sim::FrameRecord| -> Result<()> {
+        boxes.set(boxes.get() + rec.perception.detections.len());
+        Ok(())
+    };
+    let baseline = run(&scenario(Faults::NONE), &mut pipeline, count).unwrap();
+    let baseline_boxes = boxes.take();
     check_reached("no fault", &baseline);
     let rate = |o: &SimOutcome| o.frames as f32 / o.trace.last().unwrap().time_s;
     for (label, faults) in [
@@ -137,6 +144,27 @@ fn clear_weather_reaches_the_target_under_each_single_fault() {
             "10 % of frames frozen",
             Faults {
                 frozen_frames: 0.1,
+                ..Faults::NONE
+            },
+        ),
+        (
+            "latency 0.5 s",
+            Faults {
+                latency: Latency::Seconds(0.5),
+                ..Faults::NONE
+            },
+        ),
+        (
+            "latency 1.5 s, longer than a camera period",
+            Faults {
+                latency: Latency::Seconds(1.5),
+                ..Faults::NONE
+            },
+        ),
+        (
+            "one false box per 5 frames",
+            Faults {
+                false_boxes: 0.2,
                 ..Faults::NONE
             },
         ),
@@ -163,17 +191,24 @@ fn clear_weather_reaches_the_target_under_each_single_fault() {
         ),
     ] {
         pipeline.servo.reset();
-        let o = run(&scenario(faults), &mut pipeline, |_| Ok(())).unwrap();
+        let o = run(&scenario(faults), &mut pipeline, count).unwrap();
+        let run_boxes = boxes.take();
         eprintln!(
             "{label}: time {:.1} s final {:.1} m detected {:.2} frames {}",
             o.time_s, o.final_distance_m, o.detected_fraction, o.frames
         );
         check_reached(label, &o);
-        assert_ne!(
-            serde_json::to_string(&o.trace).unwrap(),
-            serde_json::to_string(&baseline.trace).unwrap(),
-            "{label}: the fault changed nothing"
-        );
+        if faults.false_boxes > 0.0 {
+            // The servo ignores boxes away from its track, so the run may not change: the
+            // boxes must have been there.
+            assert!(run_boxes > baseline_boxes, "{label}: {run_boxes} boxes");
+        } else {
+            let trace = |o: &SimOutcome| serde_json::to_string(&o.trace).unwrap();
+            assert!(
+                trace(&o) != trace(&baseline),
+                "{label}: the fault changed nothing"
+            );
+        }
         if faults.drop_frames > 0.0 {
             assert!(
                 rate(&o) < 0.85 * rate(&baseline),
@@ -182,7 +217,41 @@ fn clear_weather_reaches_the_target_under_each_single_fault() {
             );
         }
         assert_eq!(o.stale_frames > 0, faults.frozen_frames > 0.0, "{label}");
+        let slow = faults.latency.seconds(0.0) > 1.0 / scenario(faults).camera_hz;
+        assert_eq!(
+            o.skipped_frames > 0,
+            slow,
+            "{label}: {} skipped",
+            o.skipped_frames
+        );
     }
+}
+
+/// `--latency measured` with the Dark Channel Prior: each frame acts on the servo after the
+/// wall time its dehazing and detection took (the one fault that makes a run vary).
+#[test]
+fn clear_weather_reaches_the_target_with_the_measured_latency_of_dcp() {
+    let device = select_device("cpu").unwrap();
+    let dcp = Dehazer::load(usv_vision::dehaze::DehazeMethod::Dcp, None, &device).unwrap();
+    let mut pipeline = Pipeline::new(dcp, detector(), servo());
+    let config = ScenarioConfig {
+        faults: Faults {
+            latency: Latency::Measured,
+            ..Faults::NONE
+        },
+        ..clear(120.0, 15.0, 75.0)
+    };
+    let mut latencies = Vec::new();
+    let o = run(&config, &mut pipeline, |rec| {
+        latencies.push(rec.latency_s);
+        Ok(())
+    })
+    .unwrap();
+    check_reached("measured latency, dcp", &o);
+    let mean_ms = o.mean_times.dehaze_ms + o.mean_times.detect_ms;
+    let mean_latency = latencies.iter().sum::<f32>() / latencies.len() as f32;
+    eprintln!("mean latency {mean_latency:.3} s, stages {mean_ms:.0} ms");
+    assert!(((mean_latency * 1e3) as f64 - mean_ms).abs() < 1.0);
 }
 
 #[test]

@@ -408,3 +408,77 @@ fn lost_target_holds_then_searches_towards_its_side_then_stops() {
         [ServoEvent::GaveUp { .. }]
     ));
 }
+
+#[test]
+fn a_late_frame_acts_with_the_yaw_turned_since_its_capture() {
+    // Two servos see the same frame: one at once, the other 0.5 s later, while the vessel
+    // turns left at 0.1 rad/s. Given the capture time, the late one steers on the same
+    // error as the prompt one; told nothing, it would steer on a stale bearing.
+    let dt = 0.05;
+    let turning = Odometry {
+        yaw_rate_rps: 0.1,
+        surge_mps: 0.0,
+    };
+    let frame = [boat(200.0, 40.0)];
+    let mut prompt = Servo::new(ServoConfig::default()).unwrap();
+    let mut late = prompt.clone();
+    let mut naive = prompt.clone();
+    for servo in [&mut prompt, &mut late, &mut naive] {
+        servo.step(turning, dt).unwrap();
+    }
+    let captured = late.time_s();
+    prompt.observe(&frame, (640, 480)).unwrap();
+    for _ in 0..10 {
+        for servo in [&mut prompt, &mut late, &mut naive] {
+            servo.step(turning, dt).unwrap();
+        }
+    }
+    late.observe_captured(&frame, (640, 480), captured).unwrap();
+    naive.observe(&frame, (640, 480)).unwrap();
+    let [p, l, n] = [&mut prompt, &mut late, &mut naive]
+        .map(|s| s.step(turning, dt).unwrap().pixel_error_px.unwrap());
+    assert!((p - l).abs() < 1e-3, "prompt {p} late {l}");
+    // Half a second of turning at 0.1 rad/s moves a target 120 px left of centre by 28 px.
+    assert!((n - p).abs() > 20.0, "prompt {p} naive {n}");
+    // A capture in the future counts as now; before the kept history, as its oldest step.
+    let mut future = naive.clone();
+    future
+        .observe_captured(&frame, (640, 480), future.time_s() + 5.0)
+        .unwrap();
+    let mut now = naive.clone();
+    now.observe(&frame, (640, 480)).unwrap();
+    assert_eq!(
+        future.step(turning, dt).unwrap().pixel_error_px,
+        now.step(turning, dt).unwrap().pixel_error_px
+    );
+    let err = naive
+        .observe_captured(&frame, (640, 480), f64::NAN)
+        .unwrap_err();
+    assert!(err.to_string().contains("capture time"), "{err}");
+}
+
+#[test]
+fn the_yaw_history_is_bounded() {
+    let mut servo = Servo::new(ServoConfig::default()).unwrap();
+    let turning = Odometry {
+        yaw_rate_rps: 0.01,
+        surge_mps: 0.0,
+    };
+    for _ in 0..(usv_vision::servo::YAW_HISTORY_STEPS + 100) {
+        servo.step(turning, 0.01).unwrap();
+    }
+    // The first steps are forgotten: a capture at time 0 is carried from the oldest step
+    // kept, so the turn it sees is the history's span, not the whole run's.
+    let mut from_start = servo.clone();
+    from_start
+        .observe_captured(&[boat(320.0, 40.0)], (640, 480), 0.0)
+        .unwrap();
+    let error = from_start
+        .step(STILL, 0.01)
+        .unwrap()
+        .pixel_error_px
+        .unwrap();
+    let span = 0.01 * 0.01 * (usv_vision::servo::YAW_HISTORY_STEPS as f32 - 1.0);
+    let expected = -554.3 * span.tan();
+    assert!((error - expected).abs() < 0.05, "{error} vs {expected}");
+}

@@ -121,6 +121,12 @@ pub struct Report {
     pub start_range_m: f32,
     pub seed: u64,
     pub frames: usize,
+    /// Frames found stale (a frozen camera) and not processed.
+    #[serde(default)]
+    pub stale_frames: usize,
+    /// Frames skipped while the one before was still being perceived.
+    #[serde(default)]
+    pub skipped_frames: usize,
     pub mean_stage_ms: StageTimes,
     /// The faults applied (absent from runs made before they existed: none).
     #[serde(default)]
@@ -144,6 +150,8 @@ impl Report {
             start_range_m: config.start_range_m,
             seed: config.seed,
             frames: outcome.frames,
+            stale_frames: outcome.stale_frames,
+            skipped_frames: outcome.skipped_frames,
             mean_stage_ms: outcome.mean_times,
             faults: config.faults,
         }

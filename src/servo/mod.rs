@@ -19,6 +19,8 @@ pub use allocator::{Thrust, ThrustAllocator};
 pub use pid::{Pid, PidConfig};
 pub use target::{TargetSelector, iou};
 
+use std::collections::VecDeque;
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
@@ -295,6 +297,10 @@ pub struct Observation {
 /// Most events kept until [`Servo::take_events`] drains them.
 pub const MAX_PENDING_EVENTS: usize = 256;
 
+/// Most control steps of gyro yaw kept to carry a late frame's box to the present
+/// ([`Servo::observe_captured`]): a minute at 60 Hz.
+pub const YAW_HISTORY_STEPS: usize = 3600;
+
 /// The controller and its memory.
 #[derive(Debug, Clone)]
 pub struct Servo {
@@ -310,6 +316,8 @@ pub struct Servo {
     /// Bearing of the target to the right of the optical axis at its last sighting, and the
     /// yaw turned since.
     bearing: Option<(f32, f32)>,
+    /// The gyro's yaw integrated over the steps, radians, with the servo time of each step.
+    yaw_history: VecDeque<(f64, f64)>,
     frame: (f32, f32),
     closeness: f32,
     events: Vec<ServoEvent>,
@@ -330,6 +338,7 @@ impl Servo {
             lost_since_s: 0.0,
             last_box: None,
             bearing: None,
+            yaw_history: VecDeque::from([(0.0, 0.0)]),
             frame: (640.0, 480.0),
             closeness: 0.0,
             events: Vec::new(),
@@ -370,8 +379,36 @@ impl Servo {
         }
     }
 
-    /// Feeds one camera frame's detections (`frame` is its `(width, height)`).
+    /// The yaw turned since servo time `t`, from the gyro: 0 for the present or the future,
+    /// the oldest yaw kept for a time before it.
+    fn yaw_turned_since(&self, t: f64) -> f32 {
+        let &(_, now) = self.yaw_history.back().expect("never empty");
+        let at = self.yaw_history.partition_point(|&(time, _)| time <= t);
+        let (_, then) = self.yaw_history[at.saturating_sub(1)];
+        ((now - then) as f32).clamp(-10.0, 10.0)
+    }
+
+    /// Feeds one camera frame's detections (`frame` is its `(width, height)`), as a frame
+    /// captured now.
     pub fn observe(&mut self, detections: &[Detection], frame: (u32, u32)) -> Result<Observation> {
+        self.observe_captured(detections, frame, self.time_s)
+    }
+
+    /// Feeds the detections of a frame captured at servo time `captured_at_s` ([`Servo::time_s`]
+    /// then), perceived only now: the box is where the target was at capture, and the yaw the
+    /// gyro measured since carries it to the present. A capture time after now counts as now;
+    /// one before the kept history ([`YAW_HISTORY_STEPS`]) as its oldest step.
+    pub fn observe_captured(
+        &mut self,
+        detections: &[Detection],
+        frame: (u32, u32),
+        captured_at_s: f64,
+    ) -> Result<Observation> {
+        if captured_at_s.is_nan() {
+            return Err(Error::InvalidInput(
+                "a frame's capture time is NaN".to_string(),
+            ));
+        }
         if frame.0 == 0 || frame.1 == 0 {
             return Err(Error::InvalidInput(format!(
                 "frame {}x{} has no pixels",
@@ -402,7 +439,8 @@ impl Servo {
         let b = t.bbox;
         let cx = (b[0] + b[2]) / 2.0;
         let f = self.config.focal_px;
-        self.bearing = Some((((cx - w / 2.0) / f).atan(), 0.0));
+        let turned = self.yaw_turned_since(captured_at_s);
+        self.bearing = Some((((cx - w / 2.0) / f).atan(), turned));
         self.last_box = Some(b);
         let range = self.range_estimate(b);
         self.closeness = match (self.config.arrival, range) {
@@ -460,12 +498,17 @@ impl Servo {
         check_finite("yaw rate", odometry.yaw_rate_rps)?;
         check_finite("surge speed", odometry.surge_mps)?;
         self.time_s += dt as f64;
+        // Bounded: a finite but absurd gyro reading times a long step would otherwise
+        // overflow to infinity and then to NaN (found by fuzzing).
+        let dpsi = (odometry.yaw_rate_rps * dt).clamp(-10.0, 10.0);
         if let Some((_, turned)) = &mut self.bearing {
-            // Bounded: a finite but absurd gyro reading times a long step would otherwise
-            // overflow to infinity and then to NaN (found by fuzzing).
-            *turned =
-                (*turned + (odometry.yaw_rate_rps * dt).clamp(-10.0, 10.0)).clamp(-10.0, 10.0);
+            *turned = (*turned + dpsi).clamp(-10.0, 10.0);
         }
+        let &(_, yaw) = self.yaw_history.back().expect("never empty");
+        if self.yaw_history.len() >= YAW_HISTORY_STEPS {
+            self.yaw_history.pop_front();
+        }
+        self.yaw_history.push_back((self.time_s, yaw + dpsi as f64));
         let lost_for = (self.time_s - self.lost_since_s) as f32;
         let policy = self.config.lost.clone();
         match self.state {

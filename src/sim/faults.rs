@@ -1,6 +1,6 @@
 //! Faults a USV meets at sea, as options of a run ([`crate::sim::ScenarioConfig::faults`]):
-//! lost and frozen camera frames, weak thrusters, a steady current and a drifting gyro. Each is off by
-//! default, and a run without faults is the same, bit for bit, as one from before they
+//! lost and frozen camera frames, perception that takes time, weak thrusters, a steady current
+//! and a drifting gyro. Each is off by default, and a run without faults is the same, bit for bit, as one from before they
 //! existed: their random draws come from a stream of their own.
 
 use serde::{Deserialize, Serialize};
@@ -8,6 +8,71 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::rng::Rng;
 use crate::servo::{Thrust, ThrustAllocator};
+use crate::yolo::Detection;
+
+/// How long a camera frame takes to become a measurement: its detections act on the servo
+/// this long after the frame was captured, and frames that arrive while one is still being
+/// perceived are skipped.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Latency {
+    /// A fixed delay, seconds (0: instant, the simulator's ideal).
+    Seconds(f32),
+    /// The wall time this machine took to dehaze and detect each frame. The one setting that
+    /// makes a seeded run vary from run to run.
+    Measured,
+}
+
+impl Default for Latency {
+    fn default() -> Self {
+        Latency::Seconds(0.0)
+    }
+}
+
+impl std::str::FromStr for Latency {
+    type Err = Error;
+
+    /// `measured`, or a delay in seconds.
+    fn from_str(s: &str) -> Result<Self> {
+        if s == "measured" {
+            return Ok(Latency::Measured);
+        }
+        let seconds = s.parse().map_err(|_| {
+            Error::InvalidInput(format!(
+                "latency `{s}`: expected `measured` or a delay in seconds"
+            ))
+        })?;
+        let latency = Latency::Seconds(seconds);
+        latency.validate()?;
+        Ok(latency)
+    }
+}
+
+impl Latency {
+    /// Longest fixed delay accepted, seconds: beyond it no servo could act on a box.
+    pub const MAX_S: f32 = 60.0;
+
+    /// Checks a fixed delay: finite, in [0, [`Latency::MAX_S`]].
+    pub fn validate(&self) -> Result<()> {
+        match *self {
+            Latency::Seconds(s) if !(0.0..=Self::MAX_S).contains(&s) => {
+                Err(Error::InvalidConfig(format!(
+                    "fault latency = {s} s: a delay must lie in [0, {}] seconds",
+                    Self::MAX_S
+                )))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// The delay of a frame whose dehazing and detection took `perception_ms` of wall time.
+    pub fn seconds(&self, perception_ms: f64) -> f32 {
+        match *self {
+            Latency::Seconds(s) => s,
+            Latency::Measured => (perception_ms / 1e3) as f32,
+        }
+    }
+}
 
 /// The faults of one run, each with its severity.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -17,6 +82,14 @@ pub struct Faults {
     /// Fraction of camera frames that deliver the previous image again, drawn per frame (0:
     /// none); the pipeline must see them as stale ([`crate::pipeline::Perception::stale`]).
     pub frozen_frames: f32,
+    /// Delay from a frame's capture to its detections acting on the servo (absent from runs
+    /// made before it existed: none).
+    #[serde(default)]
+    pub latency: Latency,
+    /// Spurious boxes of the target's class added to each frame's detections, on average
+    /// (0.2: one in five frames), at random places and sizes.
+    #[serde(default)]
+    pub false_boxes: f32,
     /// Fraction of its (saturated) command the left thruster delivers (1: healthy).
     pub thrust_left: f32,
     /// Fraction of its (saturated) command the right thruster delivers (1: healthy).
@@ -42,12 +115,17 @@ impl Faults {
     pub const NONE: Faults = Faults {
         drop_frames: 0.0,
         frozen_frames: 0.0,
+        latency: Latency::Seconds(0.0),
+        false_boxes: 0.0,
         thrust_left: 1.0,
         thrust_right: 1.0,
         current_mps: 0.0,
         gyro_bias_dps: 0.0,
         gyro_noise_dps: 0.0,
     };
+
+    /// Most false boxes a frame may get on average.
+    pub const MAX_FALSE_BOXES: f32 = 20.0;
 
     /// Checks each severity: fractions in [0, 1], speeds and rates finite, noise not negative.
     pub fn validate(&self) -> Result<()> {
@@ -62,6 +140,14 @@ impl Faults {
         };
         fraction("drop_frames", self.drop_frames)?;
         fraction("frozen_frames", self.frozen_frames)?;
+        self.latency.validate()?;
+        if !(0.0..=Self::MAX_FALSE_BOXES).contains(&self.false_boxes) {
+            return Err(Error::InvalidConfig(format!(
+                "fault false_boxes = {}: boxes per frame must lie in [0, {}]",
+                self.false_boxes,
+                Self::MAX_FALSE_BOXES
+            )));
+        }
         fraction("thrust_left", self.thrust_left)?;
         fraction("thrust_right", self.thrust_right)?;
         for (name, v) in [
@@ -124,6 +210,31 @@ impl FaultDraws {
         self.faults.frozen_frames > 0.0 && self.rng.unit() < self.faults.frozen_frames as f64
     }
 
+    /// The spurious boxes of class `class` (named `name`) in the next frame of `size`: the
+    /// whole part of the rate always, one more with the fractional part's probability.
+    pub(crate) fn false_boxes(&mut self, size: (u32, u32), class: (usize, &str)) -> Vec<Detection> {
+        let rate = self.faults.false_boxes;
+        if rate <= 0.0 {
+            return Vec::new();
+        }
+        let extra = self.rng.unit() < rate.fract() as f64;
+        let (w, h) = (size.0 as f64, size.1 as f64);
+        (0..rate.trunc() as usize + extra as usize)
+            .map(|_| {
+                let bh = self.rng.uniform(8.0, (0.25 * h).max(9.0)).min(h);
+                let bw = (bh * self.rng.uniform(0.8, 3.0)).min(w);
+                let x = self.rng.uniform(0.0, w - bw);
+                let y = self.rng.uniform(0.0, h - bh);
+                Detection {
+                    class_id: class.0,
+                    class_name: class.1.to_string(),
+                    confidence: self.rng.uniform(0.3, 0.9) as f32,
+                    bbox: [x as f32, y as f32, (x + bw) as f32, (y + bh) as f32],
+                }
+            })
+            .collect()
+    }
+
     /// The gyro's error on the next reading, rad/s: its bias and its extra noise.
     pub(crate) fn gyro_error_rps(&mut self) -> f32 {
         let noise = if self.faults.gyro_noise_dps > 0.0 {
@@ -167,6 +278,14 @@ mod tests {
                 gyro_noise_dps: -1.0,
                 ..Faults::NONE
             },
+            Faults {
+                latency: Latency::Seconds(f32::NAN),
+                ..Faults::NONE
+            },
+            Faults {
+                false_boxes: -0.5,
+                ..Faults::NONE
+            },
         ];
         let names = [
             "drop_frames",
@@ -175,11 +294,24 @@ mod tests {
             "thrust_right",
             "current_mps",
             "gyro_noise_dps",
+            "latency",
+            "false_boxes",
         ];
         for (faults, name) in bad.iter().zip(names) {
             let err = faults.validate().unwrap_err().to_string();
             assert!(err.contains(name), "{err}");
         }
+    }
+
+    #[test]
+    fn a_latency_is_measured_or_a_delay_within_bounds() {
+        assert_eq!("measured".parse::<Latency>().unwrap(), Latency::Measured);
+        assert_eq!("0.5".parse::<Latency>().unwrap(), Latency::Seconds(0.5));
+        for bad in ["-0.1", "inf", "NaN", "61", "soon", ""] {
+            assert!(bad.parse::<Latency>().is_err(), "{bad}");
+        }
+        assert_eq!(Latency::Measured.seconds(250.0), 0.25);
+        assert_eq!(Latency::Seconds(0.5).seconds(250.0), 0.5);
     }
 
     #[test]
@@ -217,6 +349,43 @@ mod tests {
         );
         let lost = (0..4000).filter(|_| draws.frame_lost()).count();
         assert!((1080..=1320).contains(&lost), "{lost} of 4000");
+    }
+
+    #[test]
+    fn false_boxes_come_at_the_stated_rate_inside_the_frame() {
+        let mut none = FaultDraws::new(Faults::NONE, 2);
+        assert!(none.false_boxes((640, 480), (8, "boat")).is_empty());
+        let mut draws = FaultDraws::new(
+            Faults {
+                false_boxes: 0.2,
+                ..Faults::NONE
+            },
+            2,
+        );
+        let boxes: Vec<Detection> = (0..4000)
+            .flat_map(|_| draws.false_boxes((640, 480), (8, "boat")))
+            .collect();
+        assert!(
+            (700..=900).contains(&boxes.len()),
+            "{} in 4000 frames",
+            boxes.len()
+        );
+        for d in &boxes {
+            let [x1, y1, x2, y2] = d.bbox;
+            assert!(0.0 <= x1 && x1 < x2 && x2 <= 640.0 && 0.0 <= y1 && y1 < y2 && y2 <= 480.0);
+            assert!(d.class_id == 8 && d.class_name == "boat" && d.confidence >= 0.3);
+        }
+        let mut many = FaultDraws::new(
+            Faults {
+                false_boxes: 2.5,
+                ..Faults::NONE
+            },
+            2,
+        );
+        let n: usize = (0..1000)
+            .map(|_| many.false_boxes((64, 48), (0, "x")).len())
+            .sum();
+        assert!((2350..=2650).contains(&n), "{n}");
     }
 
     #[test]

@@ -11,7 +11,7 @@ pub mod vessel;
 
 pub use camera::PinholeCamera;
 pub use dynamics::{UsvParams, UsvState};
-pub use faults::Faults;
+pub use faults::{Faults, Latency};
 pub use render::{CameraPose, Pose, RenderedFrame, Renderer};
 pub use scenario::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, TraceSample, run};
 pub use vessel::{Dhow, DhowConfig};

@@ -11,7 +11,7 @@ use super::render::{CameraPose, Pose, RenderedFrame, Renderer};
 use super::vessel::{Dhow, DhowConfig};
 use crate::error::{Error, Result};
 use crate::haze::{HazeConfig, Weather};
-use crate::pipeline::{Detect, Perception, Pipeline, StageTimes};
+use crate::pipeline::{Detect, Perception, Pipeline, Sighting, StageTimes};
 use crate::rng::Rng;
 use crate::servo::{Odometry, ServoEvent, Thrust, TrackState};
 
@@ -199,15 +199,18 @@ pub struct TraceSample {
 pub struct FrameRecord<'a> {
     /// Frame number, from 0.
     pub index: usize,
-    /// Simulated time, seconds.
+    /// Simulated time of the frame's capture, seconds.
     pub time_s: f32,
+    /// How long after its capture the frame acted on the servo, seconds
+    /// ([`crate::sim::Faults::latency`]).
+    pub latency_s: f32,
     /// What the camera delivered.
     pub camera: &'a RgbImage,
     /// What the pipeline made of it.
     pub perception: &'a Perception,
-    /// The target's true box, when it is in view.
+    /// The target's true box at capture, when it is in view.
     pub truth: Option<[f32; 4]>,
-    /// True distance between the vessels' centres, metres.
+    /// True distance between the vessels' centres at capture, metres.
     pub distance_m: f32,
 }
 
@@ -236,6 +239,9 @@ pub struct SimOutcome {
     /// Frames the pipeline found stale (a frozen camera, [`crate::sim::Faults::frozen_frames`])
     /// and did not process.
     pub stale_frames: usize,
+    /// Frames the camera delivered while the one before was still being perceived
+    /// ([`crate::sim::Faults::latency`]), and that perception skipped.
+    pub skipped_frames: usize,
     /// Mean stage times over the frames, milliseconds.
     pub mean_times: StageTimes,
     /// Both vessels at every control step.
@@ -246,7 +252,67 @@ fn gaussian(rng: &mut Rng, sigma: f32) -> f32 {
     rng.normal() as f32 * sigma
 }
 
-/// Runs one scenario with a pipeline, calling `on_frame` for every processed frame.
+/// A frame whose sighting waits to act on the servo until its latency has passed.
+struct InFlight {
+    /// The physics step at which it acts.
+    due_step: usize,
+    latency_s: f32,
+    /// Simulated time of capture.
+    time_s: f32,
+    /// The servo's clock at capture.
+    captured_at_s: f64,
+    sighting: Sighting,
+    distance_m: f32,
+}
+
+/// The frames of a run as perception met them, and the one being perceived.
+#[derive(Default)]
+struct FrameLog {
+    in_flight: Option<InFlight>,
+    frames: usize,
+    detected: usize,
+    stale: usize,
+    skipped: usize,
+    times: StageTimes,
+}
+
+impl FrameLog {
+    /// Hands the frame in flight to the servo if its latency has passed by step `k`;
+    /// `camera` is the frame captured last, which is the one in flight.
+    fn deliver<D: Detect>(
+        &mut self,
+        k: usize,
+        pipeline: &mut Pipeline<D>,
+        camera: Option<&RenderedFrame>,
+        events: &mut Vec<ServoEvent>,
+        on_frame: &mut impl FnMut(&FrameRecord) -> Result<()>,
+    ) -> Result<()> {
+        if self.in_flight.as_ref().is_none_or(|f| f.due_step > k) {
+            return Ok(());
+        }
+        let f = self.in_flight.take().expect("checked above");
+        let frame = camera.expect("a frame in flight was captured");
+        let perception = pipeline.observe(f.sighting, f.captured_at_s)?;
+        events.extend(perception.events.iter().cloned());
+        self.frames += 1;
+        self.detected += perception.observation.target.is_some() as usize;
+        self.times.dehaze_ms += perception.times.dehaze_ms;
+        self.times.detect_ms += perception.times.detect_ms;
+        self.times.servo_ms += perception.times.servo_ms;
+        on_frame(&FrameRecord {
+            index: self.frames - 1,
+            time_s: f.time_s,
+            latency_s: f.latency_s,
+            camera: &frame.image,
+            perception: &perception,
+            truth: frame.truth,
+            distance_m: f.distance_m,
+        })
+    }
+}
+
+/// Runs one scenario with a pipeline, calling `on_frame` for every processed frame when it
+/// acts on the servo.
 pub fn run<D: Detect>(
     config: &ScenarioConfig,
     pipeline: &mut Pipeline<D>,
@@ -263,7 +329,7 @@ pub fn run<D: Detect>(
     let mut rng = Rng::new(config.seed);
     let mut fault_draws = FaultDraws::new(config.faults, config.seed);
     let mut last_frame: Option<RenderedFrame> = None;
-    let mut stale_frames = 0usize;
+    let mut log = FrameLog::default();
     let phase = [rng.uniform(0.0, 6.3) as f32, rng.uniform(0.0, 6.3) as f32];
 
     // The USV at the origin; the target at the given bearing, crossing the line of sight.
@@ -284,8 +350,7 @@ pub fn run<D: Detect>(
     let distance = |a: &Pose, b: &Pose| (a.x - b.x).hypot(a.y - b.y);
     let mut min_distance = distance(&usv.pose, &target);
     let mut final_distance = min_distance;
-    let (mut frames, mut detected, mut collision) = (0usize, 0usize, false);
-    let mut times = StageTimes::default();
+    let mut collision = false;
     let mut events = Vec::new();
     let mut trace = Vec::new();
     let mut command = pipeline.servo.step(Odometry::default(), control_dt)?;
@@ -295,7 +360,11 @@ pub fn run<D: Detect>(
     let mut time = 0.0f32;
     for k in 0..steps {
         time = k as f32 * dt;
-        if k % camera_every == 0 && !fault_draws.frame_lost() {
+        // A frame whose latency ends now frees perception for this step's frame.
+        log.deliver(k, pipeline, last_frame.as_ref(), &mut events, &mut on_frame)?;
+        if k % camera_every == 0 && log.in_flight.is_some() {
+            log.skipped += 1;
+        } else if k % camera_every == 0 && !fault_draws.frame_lost() {
             let motion = config.sea_motion_deg.to_radians();
             let camera_pose = CameraPose {
                 pose: usv.pose,
@@ -307,27 +376,34 @@ pub fn run<D: Detect>(
                 Some(last) if fault_draws.frame_frozen() => last,
                 _ => renderer.render(&camera_pose, &target, &dhow, haze.as_ref(), noise_seed)?,
             };
-            let perception = pipeline.perceive(&frame.image)?;
-            let frame = last_frame.insert(frame);
-            events.extend(perception.events.iter().cloned());
-            if perception.stale {
-                stale_frames += 1;
+            let captured_at_s = pipeline.servo.time_s();
+            let mut sighting = pipeline.sight(&frame.image)?;
+            if !sighting.stale {
+                let class = pipeline.servo.config().selector.classes.first();
+                let false_boxes =
+                    fault_draws.false_boxes(sighting.size, (*class.unwrap_or(&8), "boat"));
+                sighting.detections.extend(false_boxes);
+            }
+            last_frame = Some(frame);
+            if sighting.stale {
+                // Recognised at once: nothing ran on it.
+                let perception = pipeline.observe(sighting, captured_at_s)?;
+                events.extend(perception.events);
+                log.stale += 1;
             } else {
-                frames += 1;
-                detected += perception.observation.target.is_some() as usize;
-                times.dehaze_ms += perception.times.dehaze_ms;
-                times.detect_ms += perception.times.detect_ms;
-                times.servo_ms += perception.times.servo_ms;
-                on_frame(&FrameRecord {
-                    index: frames - 1,
+                let t = &sighting.times;
+                let latency_s = config.faults.latency.seconds(t.dehaze_ms + t.detect_ms);
+                log.in_flight = Some(InFlight {
+                    due_step: k + (latency_s / dt).round() as usize,
+                    latency_s,
                     time_s: time,
-                    camera: &frame.image,
-                    perception: &perception,
-                    truth: frame.truth,
+                    captured_at_s,
+                    sighting,
                     distance_m: distance(&usv.pose, &target),
-                })?;
+                });
             }
         }
+        log.deliver(k, pipeline, last_frame.as_ref(), &mut events, &mut on_frame)?;
         if k % control_every == 0 {
             let odometry = Odometry {
                 yaw_rate_rps: usv.r + gaussian(&mut rng, 0.002) + fault_draws.gyro_error_rps(),
@@ -373,6 +449,7 @@ pub fn run<D: Detect>(
             break;
         }
     }
+    let (frames, times) = (log.frames, log.times);
     let n = frames.max(1) as f64;
     let lost_events = events
         .iter()
@@ -384,12 +461,13 @@ pub fn run<D: Detect>(
         time_s: arrived_at.unwrap_or(time),
         final_distance_m: final_distance,
         min_distance_m: min_distance,
-        detected_fraction: detected as f32 / frames.max(1) as f32,
+        detected_fraction: log.detected as f32 / frames.max(1) as f32,
         collision,
         lost_events,
         events,
         frames,
-        stale_frames,
+        stale_frames: log.stale,
+        skipped_frames: log.skipped,
         mean_times: StageTimes {
             dehaze_ms: times.dehaze_ms / n,
             detect_ms: times.detect_ms / n,
