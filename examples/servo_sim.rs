@@ -6,7 +6,7 @@
 //!     [--dehaze none|dcp|gan|contrast] [--weights G] [--detector weights/yolov5s.safetensors]
 //!     [--start-range M] [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
 //!     [--drop-frames FRACTION] [--frozen-frames FRACTION] [--latency SECONDS|measured]
-//!     [--false-boxes PER_FRAME] [--thrust-left FRACTION]
+//!     [--distractor none|crossing|anchored] [--false-boxes PER_FRAME] [--thrust-left FRACTION]
 //!     [--thrust-right FRACTION] [--current MPS]
 //!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S]
 //! ```
@@ -27,7 +27,9 @@ use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot, top_view};
 use usv_vision::progress::sim_bar;
-use usv_vision::sim::{Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::sim::{
+    Distractor, Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, SimWeather, run,
+};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -84,6 +86,10 @@ struct Args {
     /// that arrive meanwhile are skipped.
     #[arg(long, default_value = "0")]
     latency: Latency,
+    /// Fault: a second, smaller dhow in the scene: none, crossing (the line of sight 30-150 m
+    /// ahead) or anchored (20-40 degrees off it).
+    #[arg(long, default_value = "none")]
+    distractor: Distractor,
     /// Fault: spurious `boat` boxes added to each frame's detections, on average (0.2: one in
     /// five frames).
     #[arg(long, default_value_t = 0.0)]
@@ -161,23 +167,30 @@ fn plot(outcome: &SimOutcome, title: &str) -> RgbImage {
         .iter()
         .map(|s| (s.target.x as f64, s.target.y as f64))
         .collect();
-    let top = top_view(
-        title,
-        &[
-            Series {
-                label: "USV",
-                color: Rgb([20, 90, 200]),
-                points: usv,
-            },
-            Series {
-                label: "target",
-                color: Rgb([200, 60, 30]),
-                points: target,
-            },
-        ],
-        560,
-        520,
-    );
+    let mut tracks = vec![
+        Series {
+            label: "USV",
+            color: Rgb([20, 90, 200]),
+            points: usv,
+        },
+        Series {
+            label: "target",
+            color: Rgb([200, 60, 30]),
+            points: target,
+        },
+    ];
+    let other: Vec<(f64, f64)> = tr
+        .iter()
+        .filter_map(|s| s.distractor.map(|d| (d.x as f64, d.y as f64)))
+        .collect();
+    if !other.is_empty() {
+        tracks.push(Series {
+            label: "other vessel",
+            color: Rgb([120, 120, 120]),
+            points: other,
+        });
+    }
+    let top = top_view(title, &tracks, 560, 520);
     let t = |f: &dyn Fn(&usv_vision::sim::TraceSample) -> Option<f32>| -> Vec<(f64, f64)> {
         tr.iter()
             .filter_map(|s| f(s).map(|v| (s.time_s as f64, v as f64)))
@@ -238,6 +251,7 @@ fn run_sim(args: &Args) -> Result<()> {
         drop_frames: args.drop_frames,
         frozen_frames: args.frozen_frames,
         latency: args.latency,
+        distractor: args.distractor,
         false_boxes: args.false_boxes,
         thrust_left: args.thrust_left,
         thrust_right: args.thrust_right,

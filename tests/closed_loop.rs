@@ -12,8 +12,8 @@ use usv_vision::Result;
 use usv_vision::dehaze::Dehazer;
 use usv_vision::device::select_device;
 use usv_vision::pipeline::{Detect, Pipeline};
-use usv_vision::servo::{Servo, ServoConfig, ServoEvent};
-use usv_vision::sim::{Faults, Latency, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::servo::{Arrival, Servo, ServoConfig, ServoEvent};
+use usv_vision::sim::{Distractor, Faults, Latency, ScenarioConfig, SimOutcome, SimWeather, run};
 use usv_vision::yolo::{Detection, Detector};
 
 use common::*;
@@ -276,6 +276,8 @@ fn a_detection_dropout_is_recovered_by_the_lost_target_policy() {
             ServoEvent::GaveUp { .. } => "gave up",
             ServoEvent::Reacquired { .. } => "reacquired",
             ServoEvent::Arrived { .. } => "arrived",
+            ServoEvent::ObstacleAhead { .. } => "obstacle",
+            ServoEvent::Clear { .. } => "clear",
         })
         .collect();
     assert_eq!(
@@ -440,4 +442,78 @@ fn servo_sweep_writes_its_runs_table_and_picture_and_resumes() {
     r["detected_fraction"] = serde_json::json!(0.123);
     std::fs::write(&run, serde_json::to_vec(&r).unwrap()).unwrap();
     assert!(sweep().contains("| 0.12 |"), "the kept run was not read");
+}
+
+/// A second dhow crossing the line of sight, or at anchor off it: the servo keeps its target
+/// (the track gate), and the LiDAR's safety layer keeps the hulls apart.
+#[test]
+fn a_second_vessel_is_never_followed_nor_hit() {
+    let mut pipeline = Pipeline::new(Dehazer::None, detector(), servo());
+    for (distractor, seed) in [
+        (Distractor::Crossing, 1),
+        (Distractor::Crossing, 2),
+        (Distractor::Anchored, 1),
+    ] {
+        let config = ScenarioConfig {
+            faults: Faults {
+                distractor,
+                ..Faults::NONE
+            },
+            ..ScenarioConfig::random(SimWeather::Clear, 1000.0, seed)
+        };
+        pipeline.servo.reset();
+        let o = run(&config, &mut pipeline, |_| Ok(())).unwrap();
+        let label = format!("{distractor:?} seed {seed}");
+        eprintln!(
+            "{label}: reached {} time {:.1} s clearance {:.1} m wrong {} events {:?}",
+            o.reached, o.time_s, o.min_clearance_m, o.wrong_target, o.events
+        );
+        check_reached(&label, &o);
+        assert!(!o.wrong_target, "{label}");
+        assert!(
+            o.min_clearance_m > 1.0,
+            "{label}: {:.2} m",
+            o.min_clearance_m
+        );
+        // The crossing one comes close enough for the safety layer to brake for it.
+        let braked = o
+            .events
+            .iter()
+            .any(|e| matches!(e, ServoEvent::ObstacleAhead { .. }));
+        assert!(braked || distractor != Distractor::Crossing, "{label}");
+    }
+}
+
+/// A servo told to close to 5 m would drive into a target that stops dead ahead: the safety
+/// layer stops it short, on the LiDAR alone.
+#[test]
+fn the_safety_layer_stops_short_of_a_vessel_dead_ahead() {
+    let config = ServoConfig {
+        arrival: Arrival::Range {
+            vessel_height_m: 15.0,
+            range_m: 5.0,
+        },
+        ..ServoConfig::default()
+    };
+    let mut pipeline = Pipeline::new(Dehazer::None, detector(), Servo::new(config).unwrap());
+    let scenario = ScenarioConfig {
+        target_speed_mps: 0.0,
+        bearing_deg: 0.0,
+        start_range_m: 60.0,
+        max_time_s: 60.0,
+        ..clear(60.0, 0.0, 90.0)
+    };
+    let o = run(&scenario, &mut pipeline, |_| Ok(())).unwrap();
+    eprintln!(
+        "clearance {:.1} m, final {:.1} m, events {:?}",
+        o.min_clearance_m, o.final_distance_m, o.events
+    );
+    assert!(!o.collision && o.min_clearance_m > 2.0, "{o:?}");
+    assert!(
+        o.events
+            .iter()
+            .any(|e| matches!(e, ServoEvent::ObstacleAhead { .. })),
+        "{:?}",
+        o.events
+    );
 }

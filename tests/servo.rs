@@ -236,8 +236,16 @@ fn target_selection_filters_class_then_follows_the_track_then_confidence() {
     // Tracking the left boat: continuity beats confidence.
     let last = Some([102.0, 201.0, 141.0, 239.0]);
     assert_eq!(sel.select(&all, last, 640.0), Some(&boat_a));
-    // The tracked one is gone: back to confidence.
-    assert_eq!(sel.select(&all[1..], last, 640.0), Some(&boat_b));
+    // The tracked one is gone: no other box continues the track, however confident.
+    assert_eq!(sel.select(&all[1..], last, 640.0), None);
+    // Nor does one in the right place with another vessel's size.
+    let nearer = det(8, 0.9, [90.0, 150.0, 170.0, 250.0]);
+    assert_eq!(sel.select(std::slice::from_ref(&nearer), last, 640.0), None);
+    let grown = det(8, 0.9, [98.0, 195.0, 148.0, 245.0]);
+    assert_eq!(
+        sel.select(std::slice::from_ref(&grown), last, 640.0),
+        Some(&grown)
+    );
     assert_eq!(sel.select(&all[2..3], None, 640.0), None);
 }
 

@@ -115,6 +115,14 @@ pub struct Report {
     pub detected_fraction: f32,
     pub collision: bool,
     pub lost_events: usize,
+    /// The servo steered on the distractor in some frame (false in runs made before there
+    /// was one).
+    #[serde(default)]
+    pub wrong_target: bool,
+    /// Smallest clearance between the USV's hull and any other, edge to edge, metres (absent
+    /// from runs made before it was measured).
+    #[serde(default)]
+    pub min_clearance_m: Option<f32>,
     pub weather: String,
     pub visibility_m: f32,
     pub dehaze: String,
@@ -144,6 +152,8 @@ impl Report {
             detected_fraction: outcome.detected_fraction,
             collision: outcome.collision,
             lost_events: outcome.lost_events,
+            wrong_target: outcome.wrong_target,
+            min_clearance_m: Some(outcome.min_clearance_m),
             weather: config.weather.name().into(),
             visibility_m: config.visibility_m,
             dehaze: method.name().into(),
@@ -160,7 +170,7 @@ impl Report {
     /// The one line `servo_sim` prints.
     pub fn line(&self) -> String {
         format!(
-            "weather={} visibility_m={} dehaze={} start_range_m={:.0} seed={} reached={} time_s={:.1} final_distance_m={:.1} min_distance_m={:.1} detected_fraction={:.2} collision={} lost_events={}",
+            "weather={} visibility_m={} dehaze={} start_range_m={:.0} seed={} reached={} time_s={:.1} final_distance_m={:.1} min_distance_m={:.1} detected_fraction={:.2} collision={} lost_events={} wrong_target={}",
             self.weather,
             self.visibility_m,
             self.dehaze,
@@ -172,7 +182,8 @@ impl Report {
             self.min_distance_m,
             self.detected_fraction,
             self.collision,
-            self.lost_events
+            self.lost_events,
+            self.wrong_target
         )
     }
 }

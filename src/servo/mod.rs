@@ -7,16 +7,20 @@
 //! Between camera frames the error is carried forward with the gyro (turning left by `dpsi`
 //! moves the target right by `f tan`), so a slow detector does not make the loop oscillate.
 //! It also does what the paper leaves out: forward speed that slows as the box grows, arrival
-//! at a box size or estimated range, target selection among several boxes, and a lost-target
-//! policy (hold heading, then turn towards where it was last seen, then stop) whose
-//! transitions are reported as [`ServoEvent`]s. Every command is finite and within the limits.
+//! at a box size or estimated range, target selection with a track gate against other
+//! vessels and false boxes, boxes of late frames placed with the yaw turned since their capture,
+//! a lost-target policy (hold heading, then turn towards where it was last seen, then stop),
+//! and a LiDAR safety layer that brakes for any hull ahead ([`safety`]); their transitions are
+//! reported as [`ServoEvent`]s. Every command is finite and within the limits.
 
 pub mod allocator;
 pub mod pid;
+pub mod safety;
 pub mod target;
 
 pub use allocator::{Thrust, ThrustAllocator};
 pub use pid::{Pid, PidConfig};
+pub use safety::{LidarScan, SafetyConfig};
 pub use target::{TargetSelector, iou};
 
 use std::collections::VecDeque;
@@ -26,6 +30,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::yolo::Detection;
 use pid::check_finite;
+use safety::{Avoidance, SafetyLayer};
 
 /// Units of the pixel error fed to the heading PID.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -111,6 +116,9 @@ pub struct ServoConfig {
     pub lost: LostPolicy,
     /// Thrusters.
     pub allocator: ThrustAllocator,
+    /// Collision avoidance on the LiDAR ([`Servo::observe_scan`]); idle until a scan comes.
+    #[serde(default)]
+    pub safety: SafetyConfig,
 }
 
 impl Default for ServoConfig {
@@ -138,6 +146,7 @@ impl Default for ServoConfig {
             selector: TargetSelector::default(),
             lost: LostPolicy::default(),
             allocator: ThrustAllocator::default(),
+            safety: SafetyConfig::default(),
         }
     }
 }
@@ -149,6 +158,7 @@ impl ServoConfig {
         self.yaw_rate.validate()?;
         self.surge.validate()?;
         self.allocator.validate()?;
+        self.safety.validate()?;
         let l = &self.lost;
         let nonneg = |v: f32| v.is_finite() && v >= 0.0;
         let arrival_ok = match self.arrival {
@@ -169,6 +179,8 @@ impl ServoConfig {
             && nonneg(self.approach_speed_mps)
             && self.slow_down_factor.is_finite()
             && self.slow_down_factor > 1.0
+            && self.selector.max_height_ratio.is_finite()
+            && self.selector.max_height_ratio >= 1.0
             && self.focal_px.is_finite()
             && self.focal_px > 0.0
             && arrival_ok
@@ -181,7 +193,7 @@ impl ServoConfig {
             Ok(())
         } else {
             Err(Error::InvalidConfig(format!(
-                "servo config: speeds, drags, times and rates must be finite and >= 0, the focal length and arrival > 0, the slow-down factor > 1 ({self:?})"
+                "servo config: speeds, drags, times and rates must be finite and >= 0, the focal length and arrival > 0, the slow-down factor > 1, the selector's height ratio >= 1 ({self:?})"
             )))
         }
     }
@@ -243,6 +255,20 @@ pub enum ServoEvent {
         /// The range estimate at arrival (with [`Arrival::Range`]), metres.
         range_estimate_m: Option<f32>,
     },
+    /// A hull within the stop distance ahead: the safety layer brakes and turns away.
+    ObstacleAhead {
+        /// Servo time, seconds.
+        time_s: f64,
+        /// The LiDAR's nearest return ahead, metres.
+        range_m: f32,
+        /// Its bearing off the bow, radians, left positive.
+        bearing_rad: f32,
+    },
+    /// Nothing within the clear distance ahead: the servo steers again.
+    Clear {
+        /// Servo time, seconds.
+        time_s: f64,
+    },
 }
 
 /// The vessel's own motion, from the IMU and GPS/odometry.
@@ -267,6 +293,8 @@ pub struct Command {
     pub state: TrackState,
     /// The current pixel error `cx - box centre` (carried forward with the gyro), pixels.
     pub pixel_error_px: Option<f32>,
+    /// The safety layer holds control: a hull ahead is too close ([`ServoEvent::ObstacleAhead`]).
+    pub avoiding: bool,
 }
 
 impl Command {
@@ -320,6 +348,7 @@ pub struct Servo {
     yaw_history: VecDeque<(f64, f64)>,
     frame: (f32, f32),
     closeness: f32,
+    safety: SafetyLayer,
     events: Vec<ServoEvent>,
 }
 
@@ -341,6 +370,7 @@ impl Servo {
             yaw_history: VecDeque::from([(0.0, 0.0)]),
             frame: (640.0, 480.0),
             closeness: 0.0,
+            safety: SafetyLayer::default(),
             events: Vec::new(),
         })
     }
@@ -417,11 +447,13 @@ impl Servo {
         }
         let (w, h) = (frame.0 as f32, frame.1 as f32);
         self.frame = (w, h);
-        let target = self
-            .config
-            .selector
-            .select(detections, self.last_box, w)
-            .cloned();
+        // The track is held until the servo gives up; its box is where the gyro says the
+        // target is now.
+        let track = match self.state {
+            TrackState::Acquiring | TrackState::Stopped => None,
+            _ => self.expected_box(w),
+        };
+        let target = self.config.selector.select(detections, track, w).cloned();
         let Some(t) = target else {
             if self.state == TrackState::Tracking {
                 self.state = TrackState::Holding;
@@ -485,6 +517,27 @@ impl Servo {
         })
     }
 
+    /// Feeds one LiDAR revolution to the safety layer; it counts for
+    /// [`SafetyConfig::max_scan_age_s`] of servo time.
+    pub fn observe_scan(&mut self, scan: &LidarScan) -> Result<()> {
+        let step_ok = scan.angle_increment_rad.is_finite() && scan.angle_min_rad.is_finite();
+        if !step_ok {
+            return Err(Error::InvalidInput(format!(
+                "LiDAR scan: angle_min {} and angle_increment {} must be finite",
+                scan.angle_min_rad, scan.angle_increment_rad
+            )));
+        }
+        self.safety.scan(scan, &self.config.safety);
+        Ok(())
+    }
+
+    /// The last box, moved sideways by the yaw turned since it was seen.
+    fn expected_box(&self, width: f32) -> Option<[f32; 4]> {
+        let b = self.last_box?;
+        let shift = width / 2.0 - self.pixel_error()? - (b[0] + b[2]) / 2.0;
+        Some([b[0] + shift, b[1], b[2] + shift, b[3]])
+    }
+
     /// The current pixel error, carried forward from the last sighting with the yaw turned.
     fn pixel_error(&self) -> Option<f32> {
         let (bearing, turned) = self.bearing?;
@@ -533,8 +586,23 @@ impl Servo {
             }
             _ => {}
         }
+        let (avoidance, change) = self.safety.step(dt, &self.config.safety);
+        match change {
+            Some(true) => {
+                let (bearing_rad, range_m) = self.safety.nearest().unwrap_or((0.0, 0.0));
+                self.push_event(ServoEvent::ObstacleAhead {
+                    time_s: self.time_s,
+                    range_m,
+                    bearing_rad,
+                });
+            }
+            Some(false) => self.push_event(ServoEvent::Clear {
+                time_s: self.time_s,
+            }),
+            None => {}
+        }
         let c = &self.config;
-        let (yaw_rate_cmd, speed_cmd, error) = match self.state {
+        let (yaw_rate_cmd, mut speed_cmd, error) = match self.state {
             TrackState::Tracking => {
                 let err = self.pixel_error().unwrap_or(0.0);
                 let measured = match c.units {
@@ -565,6 +633,11 @@ impl Servo {
             TrackState::Stopped => (0.0, 0.0, None),
             TrackState::Arrived => (0.0, 0.0, self.pixel_error()),
         };
+        let avoiding = matches!(avoidance, Avoidance::Avoid { .. });
+        if let Avoidance::Avoid { speed_mps } = avoidance {
+            // The speed loop brakes; the heading stays on the target.
+            speed_cmd = speed_mps;
+        }
         if self.state != TrackState::Tracking {
             self.heading.reset();
         }
@@ -586,6 +659,7 @@ impl Servo {
             speed_cmd,
             state: self.state,
             pixel_error_px: error,
+            avoiding,
         })
     }
 

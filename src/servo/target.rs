@@ -1,5 +1,6 @@
-//! Which box is the target: the class filter first, then continuity with the box followed so
-//! far (a detector's best box can jump to another vessel), then confidence.
+//! Which box is the target: the class filter first, then, while a track is held, only a box
+//! that continues it (a detector's best box can jump to another vessel, or to a false box), and
+//! confidence only to start a track.
 
 use crate::yolo::Detection;
 
@@ -12,8 +13,11 @@ pub struct TargetSelector {
     pub min_confidence: f32,
     /// A box continues the track when its IoU with the last one reaches this...
     pub continuity_iou: f32,
-    /// ...or its centre lies within this fraction of the frame width of the last centre.
+    /// ...or its centre lies within this fraction of the frame width of the last centre...
     pub continuity_distance: f32,
+    /// ...and its height is within this factor of the last one's (a nearer or farther vessel
+    /// crossing the track has another size).
+    pub max_height_ratio: f32,
 }
 
 impl Default for TargetSelector {
@@ -23,6 +27,7 @@ impl Default for TargetSelector {
             min_confidence: 0.25,
             continuity_iou: 0.1,
             continuity_distance: 0.15,
+            max_height_ratio: 1.5,
         }
     }
 }
@@ -51,7 +56,7 @@ pub fn is_valid_box(b: [f32; 4]) -> bool {
 
 impl TargetSelector {
     /// The target among `detections` in a frame `width` pixels wide, given the box followed
-    /// so far.
+    /// so far (where it is expected now): with one, only a box that continues it, or none.
     pub fn select<'a>(
         &self,
         detections: &'a [Detection],
@@ -74,20 +79,21 @@ impl TargetSelector {
             let (x, y) = centre(d.bbox);
             (x - lx).hypot(y - ly)
         };
-        let all: Vec<&Detection> = candidates.collect();
-        let continuing = all
-            .iter()
+        let height = |b: [f32; 4]| b[3] - b[1];
+        let ratio = |d: &Detection| {
+            let (a, b) = (height(d.bbox), height(last));
+            a.max(b) / a.min(b)
+        };
+        candidates
             .filter(|d| {
-                iou(d.bbox, last) >= self.continuity_iou
-                    || distance(d) <= self.continuity_distance * width
+                (iou(d.bbox, last) >= self.continuity_iou
+                    || distance(d) <= self.continuity_distance * width)
+                    && ratio(d) <= self.max_height_ratio
             })
             .max_by(|a, b| {
                 iou(a.bbox, last)
                     .total_cmp(&iou(b.bbox, last))
                     .then(distance(b).total_cmp(&distance(a)))
-            });
-        continuing
-            .copied()
-            .or_else(|| all.iter().copied().max_by(best))
+            })
     }
 }

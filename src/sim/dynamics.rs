@@ -109,22 +109,25 @@ pub fn wrap_angle(a: f32) -> f32 {
     if w > std::f32::consts::PI { w - tau } else { w }
 }
 
+fn axes(p: &Pose) -> [[f32; 2]; 2] {
+    let (s, c) = p.yaw.sin_cos();
+    [[c, s], [-s, c]]
+}
+
+/// A rectangle's corners, in order around it.
+fn corners(p: &Pose, size: [f32; 2]) -> [[f32; 2]; 4] {
+    let [ax, ay] = axes(p);
+    let (hl, hw) = (size[0] / 2.0, size[1] / 2.0);
+    [(1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)].map(|(i, j)| {
+        [
+            p.x + ax[0] * hl * i + ay[0] * hw * j,
+            p.y + ax[1] * hl * i + ay[1] * hw * j,
+        ]
+    })
+}
+
 /// Whether two rectangles (centre pose, full length and width) overlap: separating axes.
 pub fn rectangles_overlap(a: &Pose, a_size: [f32; 2], b: &Pose, b_size: [f32; 2]) -> bool {
-    let axes = |p: &Pose| {
-        let (s, c) = p.yaw.sin_cos();
-        [[c, s], [-s, c]]
-    };
-    let corners = |p: &Pose, size: [f32; 2]| {
-        let [ax, ay] = axes(p);
-        let (hl, hw) = (size[0] / 2.0, size[1] / 2.0);
-        [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)].map(|(i, j)| {
-            [
-                p.x + ax[0] * hl * i + ay[0] * hw * j,
-                p.y + ax[1] * hl * i + ay[1] * hw * j,
-            ]
-        })
-    };
     let (ca, cb) = (corners(a, a_size), corners(b, b_size));
     let separated = |axis: [f32; 2]| {
         let proj = |cs: &[[f32; 2]; 4]| {
@@ -138,6 +141,28 @@ pub fn rectangles_overlap(a: &Pose, a_size: [f32; 2], b: &Pose, b_size: [f32; 2]
         ahi < blo || bhi < alo
     };
     !axes(a).into_iter().chain(axes(b)).any(separated)
+}
+
+/// The clearance between two rectangles' edges, metres: 0 where they overlap.
+pub fn rectangles_gap(a: &Pose, a_size: [f32; 2], b: &Pose, b_size: [f32; 2]) -> f32 {
+    if rectangles_overlap(a, a_size, b, b_size) {
+        return 0.0;
+    }
+    let to_segment = |p: [f32; 2], s: [f32; 2], e: [f32; 2]| {
+        let (dx, dy) = (e[0] - s[0], e[1] - s[1]);
+        let t = (((p[0] - s[0]) * dx + (p[1] - s[1]) * dy) / (dx * dx + dy * dy).max(1e-12))
+            .clamp(0.0, 1.0);
+        (p[0] - s[0] - t * dx).hypot(p[1] - s[1] - t * dy)
+    };
+    // Apart, the nearest points include a corner of one of them.
+    let one_way = |from: &[[f32; 2]; 4], to: &[[f32; 2]; 4]| {
+        from.iter()
+            .flat_map(|&p| (0..4).map(move |i| (p, i)))
+            .map(|(p, i)| to_segment(p, to[i], to[(i + 1) % 4]))
+            .fold(f32::INFINITY, f32::min)
+    };
+    let (ca, cb) = (corners(a, a_size), corners(b, b_size));
+    one_way(&ca, &cb).min(one_way(&cb, &ca))
 }
 
 #[cfg(test)]
@@ -175,6 +200,25 @@ mod tests {
             );
         }
         assert!(s.r > 0.0 && s.pose.yaw > 0.0);
+    }
+
+    #[test]
+    fn the_gap_between_hulls_is_their_edge_distance() {
+        let a = Pose::default();
+        let b = |x: f32, y: f32, yaw: f32| Pose { x, y, yaw };
+        let gap = rectangles_gap(&a, [7.0, 3.3], &b(10.0, 0.0, 0.0), [10.0, 2.0]);
+        assert!((gap - 1.5).abs() < 1e-5, "{gap}");
+        // Corner to corner, diagonally.
+        let gap = rectangles_gap(&a, [2.0, 2.0], &b(5.0, 5.0, 0.0), [2.0, 2.0]);
+        assert!((gap - 18f32.sqrt()).abs() < 1e-5, "{gap}");
+        // A corner against a rotated edge.
+        let quarter = std::f32::consts::FRAC_PI_4;
+        let gap = rectangles_gap(&a, [2.0, 2.0], &b(4.0, 0.0, quarter), [2.0, 2.0]);
+        assert!((gap - (4.0 - 1.0 - 2f32.sqrt())).abs() < 1e-5, "{gap}");
+        assert_eq!(
+            rectangles_gap(&a, [7.0, 3.3], &b(8.0, 0.0, 0.0), [10.0, 2.0]),
+            0.0
+        );
     }
 
     #[test]

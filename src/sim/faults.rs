@@ -5,6 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::render::Pose;
 use crate::error::{Error, Result};
 use crate::rng::Rng;
 use crate::servo::{Thrust, ThrustAllocator};
@@ -74,6 +75,44 @@ impl Latency {
     }
 }
 
+/// A second vessel in the scene, which the servo must never follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Distractor {
+    /// The target alone.
+    #[default]
+    None,
+    /// A smaller dhow crossing the line of sight 30-150 m ahead at 1-2 m/s, timed to pass
+    /// about when the USV gets there.
+    Crossing,
+    /// A smaller dhow at anchor 60-120 m away, 20-40 degrees off the initial line of sight.
+    Anchored,
+}
+
+impl std::str::FromStr for Distractor {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "none" => Ok(Distractor::None),
+            "crossing" => Ok(Distractor::Crossing),
+            "anchored" => Ok(Distractor::Anchored),
+            _ => Err(Error::InvalidInput(format!(
+                "distractor `{s}`: expected none, crossing or anchored"
+            ))),
+        }
+    }
+}
+
+/// Where a run's distractor starts and how it moves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct DistractorTrack {
+    /// Its pose at the start (world frame: the USV at the origin, the target on +x).
+    pub(crate) start: Pose,
+    /// Its speed along its heading, m/s (0 at anchor).
+    pub(crate) speed_mps: f32,
+}
+
 /// The faults of one run, each with its severity.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Faults {
@@ -86,6 +125,9 @@ pub struct Faults {
     /// made before it existed: none).
     #[serde(default)]
     pub latency: Latency,
+    /// A second vessel in the scene (absent from runs made before it existed: none).
+    #[serde(default)]
+    pub distractor: Distractor,
     /// Spurious boxes of the target's class added to each frame's detections, on average
     /// (0.2: one in five frames), at random places and sizes.
     #[serde(default)]
@@ -116,6 +158,7 @@ impl Faults {
         drop_frames: 0.0,
         frozen_frames: 0.0,
         latency: Latency::Seconds(0.0),
+        distractor: Distractor::None,
         false_boxes: 0.0,
         thrust_left: 1.0,
         thrust_right: 1.0,
@@ -197,6 +240,45 @@ impl FaultDraws {
         FaultDraws {
             faults,
             rng: Rng::new(seed ^ 0xFA17_5EED),
+        }
+    }
+
+    /// The distractor's track, drawn once at the start of the run (`None` without one).
+    pub(crate) fn distractor(&mut self) -> Option<DistractorTrack> {
+        let side = |rng: &mut Rng| if rng.unit() < 0.5 { 1.0 } else { -1.0 };
+        match self.faults.distractor {
+            Distractor::None => None,
+            Distractor::Crossing => {
+                let ahead = self.rng.uniform(30.0, 150.0);
+                let course = side(&mut self.rng) * self.rng.uniform(70.0, 110.0).to_radians();
+                let speed = self.rng.uniform(1.0, 2.0);
+                // The USV cruises at about 2.3 m/s after acquiring.
+                let meet_s = (ahead / 2.3 + self.rng.uniform(-4.0, 2.0)).max(3.0);
+                let back = speed * meet_s;
+                Some(DistractorTrack {
+                    start: Pose {
+                        x: (ahead - back * course.cos()) as f32,
+                        y: (-back * course.sin()) as f32,
+                        yaw: course as f32,
+                    },
+                    speed_mps: speed as f32,
+                })
+            }
+            Distractor::Anchored => {
+                let range = self.rng.uniform(60.0, 120.0);
+                let angle = side(&mut self.rng) * self.rng.uniform(20.0, 40.0).to_radians();
+                Some(DistractorTrack {
+                    start: Pose {
+                        x: (range * angle.cos()) as f32,
+                        y: (range * angle.sin()) as f32,
+                        yaw: self
+                            .rng
+                            .uniform(-std::f64::consts::PI, std::f64::consts::PI)
+                            as f32,
+                    },
+                    speed_mps: 0.0,
+                })
+            }
         }
     }
 
@@ -349,6 +431,39 @@ mod tests {
         );
         let lost = (0..4000).filter(|_| draws.frame_lost()).count();
         assert!((1080..=1320).contains(&lost), "{lost} of 4000");
+    }
+
+    #[test]
+    fn a_crossing_distractor_crosses_the_line_of_sight_ahead_and_an_anchored_one_stays_aside() {
+        assert!(FaultDraws::new(Faults::NONE, 0).distractor().is_none());
+        for seed in 0..50 {
+            let faults = |distractor| Faults {
+                distractor,
+                ..Faults::NONE
+            };
+            let c = FaultDraws::new(faults(Distractor::Crossing), seed)
+                .distractor()
+                .unwrap();
+            // Where its course meets the line of sight (y = 0).
+            let (s, k) = c.start.yaw.sin_cos();
+            let t = -c.start.y / (c.speed_mps * s);
+            let x = c.start.x + c.speed_mps * k * t;
+            assert!(
+                t >= 3.0 && (29.9..=150.1).contains(&x),
+                "seed {seed}: {c:?}"
+            );
+            let a = FaultDraws::new(faults(Distractor::Anchored), seed)
+                .distractor()
+                .unwrap();
+            let (r, angle) = (a.start.x.hypot(a.start.y), a.start.y.atan2(a.start.x));
+            assert!(a.speed_mps == 0.0 && (60.0..=120.0).contains(&r), "{a:?}");
+            assert!((20.0..=40.0).contains(&angle.to_degrees().abs()), "{a:?}");
+        }
+        assert_eq!(
+            "crossing".parse::<Distractor>().unwrap(),
+            Distractor::Crossing
+        );
+        assert!("tanker".parse::<Distractor>().is_err());
     }
 
     #[test]

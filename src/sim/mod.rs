@@ -5,13 +5,15 @@
 pub mod camera;
 pub mod dynamics;
 pub mod faults;
+pub mod lidar;
 pub mod render;
 pub mod scenario;
 pub mod vessel;
 
 pub use camera::PinholeCamera;
 pub use dynamics::{UsvParams, UsvState};
-pub use faults::{Faults, Latency};
+pub use faults::{Distractor, Faults, Latency};
+pub use lidar::Lidar;
 pub use render::{CameraPose, Pose, RenderedFrame, Renderer};
 pub use scenario::{FrameRecord, ScenarioConfig, SimOutcome, SimWeather, TraceSample, run};
 pub use vessel::{Dhow, DhowConfig};

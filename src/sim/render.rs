@@ -44,6 +44,8 @@ pub struct RenderedFrame {
     /// The target's projected box `[x1, y1, x2, y2]` in pixels, clipped to the image, when
     /// it is in front of the camera and within the far clip.
     pub truth: Option<[f32; 4]>,
+    /// The same for each other vessel in the scene ([`Renderer::render_scene`]), in order.
+    pub others: Vec<Option<[f32; 4]>>,
 }
 
 /// Renders frames for one camera.
@@ -156,7 +158,7 @@ impl Renderer {
         })
     }
 
-    fn background(&self, basis: &Basis, dir: Vec3, wake: &Wake) -> (Vec3, f32) {
+    fn background(&self, basis: &Basis, dir: Vec3, wakes: &[Wake]) -> (Vec3, f32) {
         if dir[2] > 0.0 {
             let e = dir[2].asin();
             let mut c = mix(SKY_HORIZON, SKY_ZENITH, smoothstep(0.0, 0.9, e));
@@ -178,7 +180,8 @@ impl Renderer {
                 + 0.4 * value_noise(self.sky_seed + 10, px / 0.8, py / 0.5);
             let amp = 0.14 * (-t / 50.0).exp();
             let c = scale(mix(WATER, SKY_HORIZON, fresnel), 1.0 + amp * (ripple - 0.5));
-            let foam = wake.foam(px, py) * (0.4 + 0.6 * ripple);
+            let foam =
+                wakes.iter().map(|w| w.foam(px, py)).fold(0.0, f32::max) * (0.4 + 0.6 * ripple);
             (mix(c, FOAM, foam.clamp(0.0, 1.0)), t)
         }
     }
@@ -193,6 +196,23 @@ impl Renderer {
         haze: Option<&HazeConfig>,
         noise_seed: u64,
     ) -> Result<RenderedFrame> {
+        self.render_scene(camera_pose, &[(*target, dhow)], haze, noise_seed)
+    }
+
+    /// Renders several vessels, hiding one another where they overlap; the first is the
+    /// target ([`RenderedFrame::truth`]), the rest [`RenderedFrame::others`].
+    pub fn render_scene(
+        &self,
+        camera_pose: &CameraPose,
+        vessels: &[(Pose, &Dhow)],
+        haze: Option<&HazeConfig>,
+        noise_seed: u64,
+    ) -> Result<RenderedFrame> {
+        if vessels.is_empty() {
+            return Err(Error::InvalidInput(
+                "a scene needs at least the target vessel".to_string(),
+            ));
+        }
         self.camera.validate()?;
         if !(1..=4).contains(&self.supersample) {
             return Err(Error::InvalidConfig(format!(
@@ -208,7 +228,7 @@ impl Renderer {
         };
         let (w, h) = (cam.width as usize, cam.height as usize);
         let basis = Basis::new(camera_pose, cam.height_m);
-        let wake = Wake::new(target, dhow);
+        let wakes: Vec<Wake> = vessels.iter().map(|(p, d)| Wake::new(p, d)).collect();
         let mut color = vec![0f32; w * h * 3];
         let mut depth = vec![0f32; w * h];
         color
@@ -218,12 +238,17 @@ impl Renderer {
             .for_each(|(y, (crow, drow))| {
                 for x in 0..w {
                     let dir = basis.ray(&cam, x as f32 + 0.5, y as f32 + 0.5);
-                    let (c, d) = self.background(&basis, dir, &wake);
+                    let (c, d) = self.background(&basis, dir, &wakes);
                     crow[x * 3..x * 3 + 3].copy_from_slice(&c);
                     drow[x] = d;
                 }
             });
-        let truth = self.rasterize(&cam, &basis, target, dhow, &mut color, &mut depth);
+        let mut boxes = vessels.iter().map(|(pose, dhow)| {
+            self.rasterize(&cam, &basis, pose, dhow, &mut color, &mut depth)
+                .map(|b| b.map(|v| v / ss as f32))
+        });
+        let truth = boxes.next().flatten();
+        let others: Vec<_> = boxes.collect();
         let quantize = |v: &[f32]| -> Vec<u8> {
             v.iter()
                 .map(|c| (c * 255.0).round().clamp(0.0, 255.0) as u8)
@@ -247,7 +272,8 @@ impl Renderer {
         Ok(RenderedFrame {
             clear,
             image,
-            truth: truth.map(|b| b.map(|v| v / ss as f32)),
+            truth,
+            others,
         })
     }
 

@@ -5,15 +5,16 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use super::camera::PinholeCamera;
-use super::dynamics::{UsvParams, UsvState, rectangles_overlap};
+use super::dynamics::{UsvParams, UsvState, rectangles_gap, rectangles_overlap};
 use super::faults::{FaultDraws, Faults};
+use super::lidar::Lidar;
 use super::render::{CameraPose, Pose, RenderedFrame, Renderer};
 use super::vessel::{Dhow, DhowConfig};
 use crate::error::{Error, Result};
 use crate::haze::{HazeConfig, Weather};
 use crate::pipeline::{Detect, Perception, Pipeline, Sighting, StageTimes};
 use crate::rng::Rng;
-use crate::servo::{Odometry, ServoEvent, Thrust, TrackState};
+use crate::servo::{Odometry, ServoEvent, Thrust, TrackState, iou};
 
 /// The weather of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -90,8 +91,12 @@ pub struct ScenarioConfig {
     pub camera: PinholeCamera,
     /// The target.
     pub dhow: DhowConfig,
+    /// The second vessel, when [`Faults::distractor`] puts one in the scene.
+    pub distractor_dhow: DhowConfig,
     /// The USV.
     pub usv: UsvParams,
+    /// The USV's LiDAR, whose scans feed the servo's safety layer.
+    pub lidar: Lidar,
     /// What goes wrong at sea in this run ([`Faults::NONE`]: nothing).
     pub faults: Faults,
 }
@@ -117,7 +122,15 @@ impl ScenarioConfig {
             sea_motion_deg: 0.4,
             camera: PinholeCamera::default(),
             dhow: DhowConfig::default(),
+            distractor_dhow: DhowConfig {
+                length_m: 10.0,
+                beam_m: 3.4,
+                freeboard_m: 1.3,
+                sail_peak_m: 10.0,
+                ..DhowConfig::default()
+            },
             usv: UsvParams::default(),
+            lidar: Lidar::default(),
             faults: Faults::NONE,
         }
     }
@@ -161,6 +174,13 @@ impl ScenarioConfig {
         }
         self.camera.validate()?;
         self.faults.validate()?;
+        self.lidar.validate()?;
+        if self.lidar.rate_hz * self.physics_dt_s > 1.0 {
+            return Err(Error::InvalidConfig(format!(
+                "scenario: the LiDAR's {} Hz exceeds 1 / physics step",
+                self.lidar.rate_hz
+            )));
+        }
         self.usv.validate()
     }
 
@@ -186,6 +206,9 @@ pub struct TraceSample {
     pub usv: Pose,
     /// The target.
     pub target: Pose,
+    /// The second vessel, when there is one ([`Faults::distractor`]).
+    #[serde(default)]
+    pub distractor: Option<Pose>,
     /// The pixel error the servo steered on.
     pub pixel_error_px: Option<f32>,
     /// The thrust applied.
@@ -228,8 +251,13 @@ pub struct SimOutcome {
     pub min_distance_m: f32,
     /// Fraction of processed frames in which the servo found its target.
     pub detected_fraction: f32,
-    /// The hulls touched.
+    /// The USV's hull touched another.
     pub collision: bool,
+    /// The servo steered on the distractor ([`Faults::distractor`]) in some frame: the box it
+    /// chose overlapped the distractor's true box (IoU at least 0.3) more than the target's.
+    pub wrong_target: bool,
+    /// Smallest clearance between the USV's hull and any other, edge to edge, metres.
+    pub min_clearance_m: f32,
     /// How often the target was lost after being tracked.
     pub lost_events: usize,
     /// Every servo event, in order.
@@ -274,6 +302,16 @@ struct FrameLog {
     stale: usize,
     skipped: usize,
     times: StageTimes,
+    wrong_target: bool,
+}
+
+/// Whether `chosen` is the distractor's box rather than the target's.
+fn on_distractor(chosen: [f32; 4], target: Option<[f32; 4]>, distractor: Option<[f32; 4]>) -> bool {
+    let Some(other) = distractor else {
+        return false;
+    };
+    let with_other = iou(chosen, other);
+    with_other >= 0.3 && with_other > target.map_or(0.0, |t| iou(chosen, t))
 }
 
 impl FrameLog {
@@ -296,6 +334,10 @@ impl FrameLog {
         events.extend(perception.events.iter().cloned());
         self.frames += 1;
         self.detected += perception.observation.target.is_some() as usize;
+        if let Some(chosen) = &perception.observation.target {
+            let other = frame.others.first().copied().flatten();
+            self.wrong_target |= on_distractor(chosen.bbox, frame.truth, other);
+        }
         self.times.dehaze_ms += perception.times.dehaze_ms;
         self.times.detect_ms += perception.times.detect_ms;
         self.times.servo_ms += perception.times.servo_ms;
@@ -321,15 +363,20 @@ pub fn run<D: Detect>(
     config.validate()?;
     let renderer = Renderer::new(config.camera.clone())?;
     let dhow = Dhow::new(config.dhow.clone())?;
+    let distractor_dhow = Dhow::new(config.distractor_dhow.clone())?;
     let haze = config.haze();
     let dt = config.physics_dt_s;
     let control_every = (1.0 / (config.control_hz * dt)).round().max(1.0) as usize;
     let camera_every = (1.0 / (config.camera_hz * dt)).round().max(1.0) as usize;
+    let lidar_every = (1.0 / (config.lidar.rate_hz * dt)).round().max(1.0) as usize;
+    let mut lidar_rng = Rng::new(config.seed ^ 0x11DA_5CA7);
+    let hull = |c: &DhowConfig| [c.length_m, c.beam_m];
     let control_dt = control_every as f32 * dt;
     let mut rng = Rng::new(config.seed);
     let mut fault_draws = FaultDraws::new(config.faults, config.seed);
     let mut last_frame: Option<RenderedFrame> = None;
     let mut log = FrameLog::default();
+    let mut distractor = fault_draws.distractor();
     let phase = [rng.uniform(0.0, 6.3) as f32, rng.uniform(0.0, 6.3) as f32];
 
     // The USV at the origin; the target at the given bearing, crossing the line of sight.
@@ -351,6 +398,7 @@ pub fn run<D: Detect>(
     let mut min_distance = distance(&usv.pose, &target);
     let mut final_distance = min_distance;
     let mut collision = false;
+    let mut min_clearance = f32::INFINITY;
     let mut events = Vec::new();
     let mut trace = Vec::new();
     let mut command = pipeline.servo.step(Odometry::default(), control_dt)?;
@@ -374,7 +422,11 @@ pub fn run<D: Detect>(
             let noise_seed = config.seed.wrapping_mul(0x9E37_79B9).wrapping_add(k as u64);
             let frame = match last_frame.take() {
                 Some(last) if fault_draws.frame_frozen() => last,
-                _ => renderer.render(&camera_pose, &target, &dhow, haze.as_ref(), noise_seed)?,
+                _ => {
+                    let mut vessels = vec![(target, &dhow)];
+                    vessels.extend(distractor.map(|d| (d.start, &distractor_dhow)));
+                    renderer.render_scene(&camera_pose, &vessels, haze.as_ref(), noise_seed)?
+                }
             };
             let captured_at_s = pipeline.servo.time_s();
             let mut sighting = pipeline.sight(&frame.image)?;
@@ -404,6 +456,12 @@ pub fn run<D: Detect>(
             }
         }
         log.deliver(k, pipeline, last_frame.as_ref(), &mut events, &mut on_frame)?;
+        if k % lidar_every == 0 {
+            let mut hulls = vec![(target, hull(&config.dhow))];
+            hulls.extend(distractor.map(|d| (d.start, hull(&config.distractor_dhow))));
+            let scan = config.lidar.scan(&usv.pose, &hulls, &mut lidar_rng);
+            pipeline.servo.observe_scan(&scan)?;
+        }
         if k % control_every == 0 {
             let odometry = Odometry {
                 yaw_rate_rps: usv.r + gaussian(&mut rng, 0.002) + fault_draws.gyro_error_rps(),
@@ -415,6 +473,7 @@ pub fn run<D: Detect>(
                 time_s: time,
                 usv: usv.pose,
                 target,
+                distractor: distractor.map(|d| d.start),
                 pixel_error_px: command.pixel_error_px,
                 thrust: command.thrust,
                 state: command.state,
@@ -438,8 +497,21 @@ pub fn run<D: Detect>(
         target.y += config.target_speed_mps * s * dt;
         final_distance = distance(&usv.pose, &target);
         min_distance = min_distance.min(final_distance);
-        let target_size = [config.dhow.length_m, config.dhow.beam_m];
-        if rectangles_overlap(&usv.pose, config.usv.hull_m, &target, target_size) {
+        if let Some(d) = &mut distractor {
+            let (s, c) = d.start.yaw.sin_cos();
+            d.start.x += d.speed_mps * c * dt;
+            d.start.y += d.speed_mps * s * dt;
+        }
+        let mut hulls = vec![(target, hull(&config.dhow))];
+        hulls.extend(distractor.map(|d| (d.start, hull(&config.distractor_dhow))));
+        for (pose, size) in &hulls {
+            let gap = rectangles_gap(&usv.pose, config.usv.hull_m, pose, *size);
+            min_clearance = min_clearance.min(gap);
+        }
+        if hulls
+            .iter()
+            .any(|(pose, size)| rectangles_overlap(&usv.pose, config.usv.hull_m, pose, *size))
+        {
             collision = true;
             break;
         }
@@ -463,6 +535,8 @@ pub fn run<D: Detect>(
         min_distance_m: min_distance,
         detected_fraction: log.detected as f32 / frames.max(1) as f32,
         collision,
+        wrong_target: log.wrong_target,
+        min_clearance_m: min_clearance,
         lost_events,
         events,
         frames,
