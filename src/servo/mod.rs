@@ -322,6 +322,13 @@ pub struct Observation {
     pub range_estimate_m: Option<f32>,
 }
 
+/// An angle in (-pi, pi].
+pub fn wrap_angle(a: f32) -> f32 {
+    let tau = std::f32::consts::TAU;
+    let w = a.rem_euclid(tau);
+    if w > std::f32::consts::PI { w - tau } else { w }
+}
+
 /// Most events kept until [`Servo::take_events`] drains them.
 pub const MAX_PENDING_EVENTS: usize = 256;
 

@@ -7,6 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::wrap_angle;
 use crate::error::{Error, Result};
 
 /// One LiDAR revolution, as `sensor_msgs/LaserScan` carries it: ranges at evenly spaced
@@ -29,15 +30,9 @@ impl LidarScan {
             .iter()
             .enumerate()
             .map(|(i, &r)| (self.angle_min_rad + i as f32 * self.angle_increment_rad, r))
-            .filter(|&(b, r)| r.is_finite() && r >= 0.0 && wrap(b).abs() <= half_width_rad)
+            .filter(|&(b, r)| r.is_finite() && r >= 0.0 && wrap_angle(b).abs() <= half_width_rad)
             .min_by(|a, b| a.1.total_cmp(&b.1))
     }
-}
-
-fn wrap(a: f32) -> f32 {
-    let tau = std::f32::consts::TAU;
-    let w = a.rem_euclid(tau);
-    if w > std::f32::consts::PI { w - tau } else { w }
 }
 
 /// When the safety layer takes over and gives control back.

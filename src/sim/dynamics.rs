@@ -9,6 +9,8 @@ use super::render::Pose;
 use crate::error::{Error, Result};
 use crate::servo::{Thrust, ThrustAllocator};
 
+pub use crate::servo::wrap_angle;
+
 /// Mass, inertia, drag and thrusters.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct UsvParams {
@@ -100,13 +102,6 @@ impl UsvParams {
             r,
         }
     }
-}
-
-/// An angle in (-pi, pi].
-pub fn wrap_angle(a: f32) -> f32 {
-    let tau = std::f32::consts::TAU;
-    let w = a.rem_euclid(tau);
-    if w > std::f32::consts::PI { w - tau } else { w }
 }
 
 fn axes(p: &Pose) -> [[f32; 2]; 2] {
