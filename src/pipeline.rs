@@ -171,11 +171,7 @@ impl<D: Detect> Pipeline<D> {
         } = sighting;
         let t2 = Instant::now();
         let observation = if stale {
-            Observation {
-                target: None,
-                pixel_error_px: None,
-                range_estimate_m: None,
-            }
+            Observation::default()
         } else {
             let observation = self
                 .servo

@@ -255,7 +255,8 @@ pub enum ServoEvent {
         /// The range estimate at arrival (with [`Arrival::Range`]), metres.
         range_estimate_m: Option<f32>,
     },
-    /// A hull within the stop distance ahead: the safety layer brakes and turns away.
+    /// A hull within the stop distance ahead: the safety layer brakes (and backs off when
+    /// closer still), the heading staying on the target.
     ObstacleAhead {
         /// Servo time, seconds.
         time_s: f64,
@@ -264,7 +265,7 @@ pub enum ServoEvent {
         /// Its bearing off the bow, radians, left positive.
         bearing_rad: f32,
     },
-    /// Nothing within the clear distance ahead: the servo steers again.
+    /// Nothing within the clear distance ahead: the servo has the speed again.
     Clear {
         /// Servo time, seconds.
         time_s: f64,
@@ -311,8 +312,8 @@ impl Command {
     }
 }
 
-/// What one camera frame told the servo.
-#[derive(Debug, Clone, PartialEq)]
+/// What one camera frame told the servo ([`Default`]: no target).
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Observation {
     /// The box chosen as the target.
     pub target: Option<Detection>,
@@ -469,11 +470,7 @@ impl Servo {
                     time_s: self.time_s,
                 });
             }
-            return Ok(Observation {
-                target: None,
-                pixel_error_px: None,
-                range_estimate_m: None,
-            });
+            return Ok(Observation::default());
         };
         let b = t.bbox;
         let cx = (b[0] + b[2]) / 2.0;

@@ -107,7 +107,7 @@ pub(crate) enum Avoidance {
 pub(crate) struct SafetyLayer {
     nearest: Option<(f32, f32)>,
     scan_age_s: f32,
-    pub(crate) avoiding: bool,
+    avoiding: bool,
 }
 
 impl SafetyLayer {

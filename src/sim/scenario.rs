@@ -5,8 +5,8 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use super::camera::PinholeCamera;
-use super::dynamics::{UsvParams, UsvState, rectangles_gap, rectangles_overlap};
-use super::faults::{FaultDraws, Faults};
+use super::dynamics::{UsvParams, UsvState, rectangles_gap};
+use super::faults::{DistractorTrack, FaultDraws, Faults};
 use super::lidar::Lidar;
 use super::render::{CameraPose, Pose, RenderedFrame, Renderer};
 use super::vessel::{Dhow, DhowConfig};
@@ -370,7 +370,13 @@ pub fn run<D: Detect>(
     let camera_every = (1.0 / (config.camera_hz * dt)).round().max(1.0) as usize;
     let lidar_every = (1.0 / (config.lidar.rate_hz * dt)).round().max(1.0) as usize;
     let mut lidar_rng = Rng::new(config.seed ^ 0x11DA_5CA7);
-    let hull = |c: &DhowConfig| [c.length_m, c.beam_m];
+    // Every hull in the scene: the target, then the distractor.
+    let hulls = |target: Pose, distractor: Option<DistractorTrack>| {
+        let hull = |c: &DhowConfig| [c.length_m, c.beam_m];
+        let mut hulls = vec![(target, hull(&config.dhow))];
+        hulls.extend(distractor.map(|d| (d.start, hull(&config.distractor_dhow))));
+        hulls
+    };
     let control_dt = control_every as f32 * dt;
     let mut rng = Rng::new(config.seed);
     let mut fault_draws = FaultDraws::new(config.faults, config.seed);
@@ -430,12 +436,6 @@ pub fn run<D: Detect>(
             };
             let captured_at_s = pipeline.servo.time_s();
             let mut sighting = pipeline.sight(&frame.image)?;
-            if !sighting.stale {
-                let class = pipeline.servo.config().selector.classes.first();
-                let false_boxes =
-                    fault_draws.false_boxes(sighting.size, (*class.unwrap_or(&8), "boat"));
-                sighting.detections.extend(false_boxes);
-            }
             last_frame = Some(frame);
             if sighting.stale {
                 // Recognised at once: nothing ran on it.
@@ -443,6 +443,10 @@ pub fn run<D: Detect>(
                 events.extend(perception.events);
                 log.stale += 1;
             } else {
+                let class = pipeline.servo.config().selector.classes.first();
+                let false_boxes =
+                    fault_draws.false_boxes(sighting.size, (*class.unwrap_or(&8), "boat"));
+                sighting.detections.extend(false_boxes);
                 let t = &sighting.times;
                 let latency_s = config.faults.latency.seconds(t.dehaze_ms + t.detect_ms);
                 log.in_flight = Some(InFlight {
@@ -457,9 +461,9 @@ pub fn run<D: Detect>(
         }
         log.deliver(k, pipeline, last_frame.as_ref(), &mut events, &mut on_frame)?;
         if k % lidar_every == 0 {
-            let mut hulls = vec![(target, hull(&config.dhow))];
-            hulls.extend(distractor.map(|d| (d.start, hull(&config.distractor_dhow))));
-            let scan = config.lidar.scan(&usv.pose, &hulls, &mut lidar_rng);
+            let scan = config
+                .lidar
+                .scan(&usv.pose, &hulls(target, distractor), &mut lidar_rng);
             pipeline.servo.observe_scan(&scan)?;
         }
         if k % control_every == 0 {
@@ -502,16 +506,13 @@ pub fn run<D: Detect>(
             d.start.x += d.speed_mps * c * dt;
             d.start.y += d.speed_mps * s * dt;
         }
-        let mut hulls = vec![(target, hull(&config.dhow))];
-        hulls.extend(distractor.map(|d| (d.start, hull(&config.distractor_dhow))));
-        for (pose, size) in &hulls {
-            let gap = rectangles_gap(&usv.pose, config.usv.hull_m, pose, *size);
-            min_clearance = min_clearance.min(gap);
-        }
-        if hulls
-            .iter()
-            .any(|(pose, size)| rectangles_overlap(&usv.pose, config.usv.hull_m, pose, *size))
-        {
+        // A gap of 0 is an overlap (`rectangles_gap`).
+        let gaps = hulls(target, distractor)
+            .into_iter()
+            .map(|(pose, size)| rectangles_gap(&usv.pose, config.usv.hull_m, &pose, size));
+        let nearest = gaps.fold(f32::INFINITY, f32::min);
+        min_clearance = min_clearance.min(nearest);
+        if nearest == 0.0 {
             collision = true;
             break;
         }
