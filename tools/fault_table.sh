@@ -5,7 +5,8 @@
 # (a run already there is kept, so a stopped table resumes) and prints the markdown table
 # (arrived, collisions, wrong target, time to arrive, lost events, smallest clearance), also
 # saved as weights/eval/faults/table.md.
-# Usage: [CASES="clear 1000,fog 150"] [DEHAZE=dcp] bash tools/fault_table.sh [SEEDS (default "0 1 2 3 4")]
+# With GAN_MEASURED=1 (the default) it adds the shipped fog GAN at its measured latency in fog.
+# Usage: [CASES="clear 1000,fog 150"] [DEHAZE=dcp] [GAN_MEASURED=0|1] bash tools/fault_table.sh [SEEDS (default "0 1 2 3 4")]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seeds=${1:-"0 1 2 3 4"}
@@ -48,6 +49,15 @@ for case in "${cases[@]}"; do
     done
   done
 done
+# The GAN on this CPU takes seconds a frame: with its measured latency most frames are skipped,
+# and the loop must still arrive (fog only: the sand generator is not the shipped pipeline's yet).
+if [ "${GAN_MEASURED:-1}" = 1 ]; then
+  for seed in $seeds; do
+    f=$out/runs/fog-measured-gan-s$seed.json
+    [ -s "$f" ] || "$bin" --weather fog --visibility 150 --dehaze gan --seed "$seed" \
+      --latency measured --json "$f" >&2
+  done
+fi
 python3 - "$out/runs" "$seeds" <<'PY' | tee "$out/table.md"
 import glob, json, os, sys
 runs, seeds = sys.argv[1], sys.argv[2].split()
