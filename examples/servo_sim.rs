@@ -8,7 +8,7 @@
 //!     [--drop-frames FRACTION] [--frozen-frames FRACTION] [--latency SECONDS|measured]
 //!     [--distractor none|crossing|anchored] [--false-boxes PER_FRAME] [--thrust-left FRACTION]
 //!     [--thrust-right FRACTION] [--current MPS]
-//!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S]
+//!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S] [--cue DEG]
 //! ```
 //!
 //! With no arguments: fog at 150 m visibility, the Dark Channel Prior dehazing, seed 0.
@@ -28,7 +28,8 @@ use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot, top_view};
 use usv_vision::progress::sim_bar;
 use usv_vision::sim::{
-    Distractor, Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, SimWeather, run,
+    Distractor, Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, SimWeather, TargetCue,
+    run,
 };
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
@@ -110,6 +111,11 @@ struct Args {
     /// Fault: the gyro's extra white noise (one standard deviation), degrees per second.
     #[arg(long, default_value_t = 0.0)]
     gyro_noise: f32,
+    /// Half-width, degrees, of the window around the target's bearing that the mission
+    /// gives at the start (drawn within 3 degrees of the truth); 0: no cue, the servo takes
+    /// the first boat it sees.
+    #[arg(long, default_value_t = 10.0)]
+    cue: f32,
 }
 
 fn labelled(img: &RgbImage, label: &str) -> RgbImage {
@@ -258,6 +264,18 @@ fn run_sim(args: &Args) -> Result<()> {
         current_mps: args.current,
         gyro_bias_dps: args.gyro_bias,
         gyro_noise_dps: args.gyro_noise,
+    };
+    config.cue = match args.cue {
+        0.0 => None,
+        t if t > 0.0 && t < 90.0 => config.cue.map(|c| TargetCue {
+            tolerance_deg: t,
+            ..c
+        }),
+        t => {
+            return Err(Error::InvalidInput(format!(
+                "--cue {t}: the window's half-width must be 0 (no cue) or between 0 and 90 degrees"
+            )));
+        }
     };
     if let Some(range) = args.start_range {
         if !(range > 0.0 && range.is_finite()) {

@@ -4,8 +4,8 @@
 
 use usv_vision::Error;
 use usv_vision::servo::{
-    Arrival, Odometry, Pid, PidConfig, Servo, ServoConfig, ServoEvent, TargetSelector, Thrust,
-    ThrustAllocator, TrackState,
+    Arrival, Expected, Odometry, Pid, PidConfig, Servo, ServoConfig, ServoEvent, TargetSelector,
+    Thrust, ThrustAllocator, TrackState,
 };
 use usv_vision::yolo::Detection;
 
@@ -232,21 +232,52 @@ fn target_selection_filters_class_then_follows_the_track_then_confidence() {
         inverted,
     ];
     // No track yet: the most confident valid boat.
-    assert_eq!(sel.select(&all, None, 640.0), Some(&boat_b));
+    assert_eq!(sel.select(&all, Expected::Anywhere, 640.0), Some(&boat_b));
     // Tracking the left boat: continuity beats confidence.
-    let last = Some([102.0, 201.0, 141.0, 239.0]);
+    let last = Expected::Box([102.0, 201.0, 141.0, 239.0]);
     assert_eq!(sel.select(&all, last, 640.0), Some(&boat_a));
     // The tracked one is gone: no other box continues the track, however confident.
     assert_eq!(sel.select(&all[1..], last, 640.0), None);
     // Nor does one in the right place with another vessel's size.
     let nearer = det(8, 0.9, [90.0, 150.0, 170.0, 250.0]);
     assert_eq!(sel.select(std::slice::from_ref(&nearer), last, 640.0), None);
-    let grown = det(8, 0.9, [98.0, 195.0, 148.0, 245.0]);
+    let grown = det(8, 0.9, [99.0, 196.0, 147.0, 244.0]);
     assert_eq!(
         sel.select(std::slice::from_ref(&grown), last, 640.0),
         Some(&grown)
     );
-    assert_eq!(sel.select(&all[2..3], None, 640.0), None);
+    assert_eq!(sel.select(&all[2..3], Expected::Anywhere, 640.0), None);
+    // A bearing only: the most confident boat near it, none elsewhere.
+    let left = Expected::Column {
+        column_px: 130.0,
+        half_width_px: 60.0,
+    };
+    assert_eq!(sel.select(&all, left, 640.0), Some(&boat_a));
+    let between = Expected::Column {
+        column_px: 330.0,
+        half_width_px: 60.0,
+    };
+    assert_eq!(sel.select(&all, between, 640.0), None);
+}
+
+#[test]
+fn a_track_survives_the_detector_renaming_its_vessel_but_no_other_class_starts_one() {
+    // YOLOv5 calls a dhow whose sail fills the frame an airplane.
+    let sel = TargetSelector::default();
+    let held = [200.0, 100.0, 400.0, 380.0];
+    let renamed = det(4, 0.7, [205.0, 104.0, 402.0, 384.0]);
+    let beside = det(4, 0.9, [330.0, 100.0, 530.0, 380.0]);
+    let frame = [renamed.clone(), beside];
+    assert_eq!(
+        sel.select(&frame, Expected::Box(held), 640.0),
+        Some(&renamed)
+    );
+    assert_eq!(sel.select(&frame, Expected::Anywhere, 640.0), None);
+    let strict = TargetSelector {
+        any_class_iou: None,
+        ..TargetSelector::default()
+    };
+    assert_eq!(strict.select(&frame, Expected::Box(held), 640.0), None);
 }
 
 fn boat(cx: f32, height: f32) -> Detection {
@@ -489,4 +520,85 @@ fn the_yaw_history_is_bounded() {
     let span = 0.01 * 0.01 * (usv_vision::servo::YAW_HISTORY_STEPS as f32 - 1.0);
     let expected = -554.3 * span.tan();
     assert!((error - expected).abs() < 0.05, "{error} vs {expected}");
+}
+
+#[test]
+fn a_cued_servo_acquires_only_the_vessel_at_the_cued_bearing_and_turns_towards_it() {
+    let f = 554.3f32;
+    // Cued 10 degrees right, within 5: the boat at 10 right is the target, not the more
+    // confident one 25 degrees left.
+    let column = |deg: f32| 320.0 + f * deg.to_radians().tan();
+    let target = boat(column(10.0), 40.0);
+    let mut other = boat(column(-25.0), 40.0);
+    other.confidence = 0.95;
+    let mut servo = Servo::new(ServoConfig::default()).unwrap();
+    servo.cue((-10f32).to_radians(), 5f32.to_radians()).unwrap();
+    // Before any frame, acquiring turns the bow right, towards the cue.
+    let cmd = servo.step(STILL, 0.05).unwrap();
+    assert_eq!(cmd.state, TrackState::Acquiring);
+    assert!(cmd.yaw_rate_cmd < 0.0, "{cmd:?}");
+    let obs = servo
+        .observe(&[other.clone(), target.clone()], (640, 480))
+        .unwrap();
+    assert_eq!(obs.target, Some(target.clone()));
+    // The other boat alone is never acquired.
+    let mut alone = Servo::new(ServoConfig::default()).unwrap();
+    alone.cue((-10f32).to_radians(), 5f32.to_radians()).unwrap();
+    for _ in 0..100 {
+        let obs = alone
+            .observe(std::slice::from_ref(&other), (640, 480))
+            .unwrap();
+        assert_eq!(obs.target, None);
+        alone.step(STILL, 0.05).unwrap();
+    }
+    // The window widens while the target stays unseen: after 20 s without it, 10 degrees
+    // more at the default drift, a boat 18 degrees right is taken.
+    let mut late = Servo::new(ServoConfig::default()).unwrap();
+    late.cue((-10f32).to_radians(), 5f32.to_radians()).unwrap();
+    let drifted = boat(column(18.0), 40.0);
+    assert_eq!(
+        late.observe(std::slice::from_ref(&drifted), (640, 480))
+            .unwrap()
+            .target,
+        None
+    );
+    for _ in 0..400 {
+        late.step(STILL, 0.05).unwrap();
+    }
+    assert_eq!(
+        late.observe(std::slice::from_ref(&drifted), (640, 480))
+            .unwrap()
+            .target,
+        Some(drifted)
+    );
+    // Bad cues are refused.
+    assert!(servo.cue(f32::NAN, 0.1).is_err());
+    assert!(servo.cue(0.1, 0.0).is_err());
+    assert!(servo.cue(2.0, 0.1).is_err());
+}
+
+#[test]
+fn the_track_gate_expects_the_box_to_grow_as_the_usv_closes_in() {
+    // A 15 m vessel at 100 m: 83 px high. After running 30 m towards it unseen, it is
+    // expected at 70 m (119 px): that box continues the track, one of the old size does not.
+    let f = 554.3f32;
+    let h = |range: f32| f * 15.0 / range;
+    let run = |after: Detection| {
+        let mut servo = Servo::new(ServoConfig::default()).unwrap();
+        servo.observe(&[boat(320.0, h(100.0))], (640, 480)).unwrap();
+        servo.step(STILL, 0.05).unwrap();
+        servo.observe(&[], (640, 480)).unwrap();
+        let ahead = Odometry {
+            yaw_rate_rps: 0.0,
+            surge_mps: 2.0,
+        };
+        for _ in 0..(15.0 / 0.05) as usize {
+            servo.step(ahead, 0.05).unwrap();
+        }
+        assert_eq!(servo.state(), TrackState::Searching);
+        servo.observe(&[after], (640, 480)).unwrap().target
+    };
+    let nearer = boat(320.0, h(70.0));
+    assert_eq!(run(nearer.clone()), Some(nearer));
+    assert_eq!(run(boat(320.0, h(100.0))), None);
 }

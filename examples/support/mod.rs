@@ -139,6 +139,10 @@ pub struct Report {
     /// The faults applied (absent from runs made before they existed: none).
     #[serde(default)]
     pub faults: usv_vision::sim::Faults,
+    /// Half-width of the mission's window around the target's bearing, degrees (absent: no
+    /// cue, or a run made before there was one).
+    #[serde(default)]
+    pub cue_deg: Option<f32>,
 }
 
 impl Report {
@@ -164,6 +168,7 @@ impl Report {
             skipped_frames: outcome.skipped_frames,
             mean_stage_ms: outcome.mean_times,
             faults: config.faults,
+            cue_deg: config.cue.map(|c| c.tolerance_deg),
         }
     }
 

@@ -21,7 +21,7 @@ pub mod target;
 pub use allocator::{Thrust, ThrustAllocator};
 pub use pid::{Pid, PidConfig};
 pub use safety::{LidarScan, SafetyConfig};
-pub use target::{TargetSelector, iou};
+pub use target::{Expected, TargetSelector, iou};
 
 use std::collections::VecDeque;
 
@@ -70,6 +70,14 @@ pub struct LostPolicy {
     pub search_yaw_rate: f32,
     /// Forward speed while holding or searching, m/s.
     pub search_speed_mps: f32,
+    /// How fast the window around a cued bearing ([`Servo::cue`]) widens while the target
+    /// is unseen, rad/s: the target's own bearing rate plus the gyro's drift.
+    #[serde(default = "default_bearing_drift")]
+    pub bearing_drift_rps: f32,
+}
+
+fn default_bearing_drift() -> f32 {
+    0.5f32.to_radians()
 }
 
 impl Default for LostPolicy {
@@ -80,6 +88,7 @@ impl Default for LostPolicy {
             search_s: 12.0,
             search_yaw_rate: 0.15,
             search_speed_mps: 0.8,
+            bearing_drift_rps: default_bearing_drift(),
         }
     }
 }
@@ -181,6 +190,10 @@ impl ServoConfig {
             && self.slow_down_factor > 1.0
             && self.selector.max_height_ratio.is_finite()
             && self.selector.max_height_ratio >= 1.0
+            && self
+                .selector
+                .any_class_iou
+                .is_none_or(|t| t > 0.0 && t <= 1.0)
             && self.focal_px.is_finite()
             && self.focal_px > 0.0
             && arrival_ok
@@ -188,12 +201,13 @@ impl ServoConfig {
             && nonneg(l.hold_s)
             && nonneg(l.search_s)
             && nonneg(l.search_yaw_rate)
-            && nonneg(l.search_speed_mps);
+            && nonneg(l.search_speed_mps)
+            && nonneg(l.bearing_drift_rps);
         if ok {
             Ok(())
         } else {
             Err(Error::InvalidConfig(format!(
-                "servo config: speeds, drags, times and rates must be finite and >= 0, the focal length and arrival > 0, the slow-down factor > 1, the selector's height ratio >= 1 ({self:?})"
+                "servo config: speeds, drags, times and rates must be finite and >= 0, the focal length and arrival > 0, the slow-down factor > 1, the selector's height ratio >= 1 and its any-class IoU in (0, 1] ({self:?})"
             )))
         }
     }
@@ -349,9 +363,14 @@ pub struct Servo {
     last_seen_s: Option<f64>,
     lost_since_s: f64,
     last_box: Option<[f32; 4]>,
-    /// Bearing of the target to the right of the optical axis at its last sighting, and the
-    /// yaw turned since.
+    /// Bearing of the target to the right of the optical axis at its last sighting (or as
+    /// cued), and the yaw turned since.
     bearing: Option<(f32, f32)>,
+    /// The mission's cue: the half-width of the window around the bearing, radians, and the
+    /// servo time it was given.
+    cue: Option<(f32, f64)>,
+    /// Distance run towards the target since its last sighting, metres (from the log).
+    closed_m: f32,
     /// The gyro's yaw integrated over the steps, radians, with the servo time of each step.
     yaw_history: VecDeque<(f64, f64)>,
     frame: (f32, f32),
@@ -375,6 +394,8 @@ impl Servo {
             lost_since_s: 0.0,
             last_box: None,
             bearing: None,
+            cue: None,
+            closed_m: 0.0,
             yaw_history: VecDeque::from([(0.0, 0.0)]),
             frame: (640.0, 480.0),
             closeness: 0.0,
@@ -426,6 +447,53 @@ impl Servo {
         ((now - then) as f32).clamp(-10.0, 10.0)
     }
 
+    /// The mission's word on which vessel is the target: its bearing off the bow now,
+    /// radians, left positive, within `tolerance_rad`. From then on the servo takes no box
+    /// outside that window to start or restart a track (another vessel in view is never
+    /// acquired), the window widening by [`LostPolicy::bearing_drift_rps`] while the target
+    /// is unseen; acquiring turns the bow towards it instead of sweeping. A track held is
+    /// dropped: the servo acquires afresh.
+    pub fn cue(&mut self, bearing_rad: f32, tolerance_rad: f32) -> Result<()> {
+        let half_fov = 1.5;
+        if !(bearing_rad.is_finite() && bearing_rad.abs() < half_fov) {
+            return Err(Error::InvalidInput(format!(
+                "cued bearing {bearing_rad} rad: must be finite and within {half_fov} rad of the bow"
+            )));
+        }
+        if !(tolerance_rad.is_finite() && tolerance_rad > 0.0) {
+            return Err(Error::InvalidInput(format!(
+                "cue tolerance {tolerance_rad} rad: must be finite and positive"
+            )));
+        }
+        self.bearing = Some((-bearing_rad, 0.0));
+        self.cue = Some((tolerance_rad, self.time_s));
+        self.last_box = None;
+        self.last_seen_s = None;
+        if self.state != TrackState::Acquiring {
+            self.state = TrackState::Stopped;
+        }
+        Ok(())
+    }
+
+    /// Where the target should be in a frame `width` pixels wide: its box while a track is
+    /// held; once the servo has given up (or before the first sighting), the cue's window
+    /// around its bearing, or anywhere without a cue.
+    fn expected(&self, width: f32) -> Expected {
+        let cold = matches!(self.state, TrackState::Acquiring | TrackState::Stopped);
+        if let (false, Some(b)) = (cold, self.expected_box(width)) {
+            return Expected::Box(b);
+        }
+        let (Some((tolerance, cued_at)), Some(error)) = (self.cue, self.pixel_error()) else {
+            return Expected::Anywhere;
+        };
+        let unseen_s = (self.time_s - self.last_seen_s.unwrap_or(cued_at)).max(0.0) as f32;
+        let half = (tolerance + self.config.lost.bearing_drift_rps * unseen_s).min(1.5);
+        Expected::Column {
+            column_px: width / 2.0 - error,
+            half_width_px: self.config.focal_px * half.tan(),
+        }
+    }
+
     /// Feeds one camera frame's detections (`frame` is its `(width, height)`), as a frame
     /// captured now.
     pub fn observe(&mut self, detections: &[Detection], frame: (u32, u32)) -> Result<Observation> {
@@ -455,13 +523,12 @@ impl Servo {
         }
         let (w, h) = (frame.0 as f32, frame.1 as f32);
         self.frame = (w, h);
-        // The track is held until the servo gives up; its box is where the gyro says the
-        // target is now.
-        let track = match self.state {
-            TrackState::Acquiring | TrackState::Stopped => None,
-            _ => self.expected_box(w),
-        };
-        let target = self.config.selector.select(detections, track, w).cloned();
+        let expected = self.expected(w);
+        let target = self
+            .config
+            .selector
+            .select(detections, expected, w)
+            .cloned();
         let Some(t) = target else {
             if self.state == TrackState::Tracking {
                 self.state = TrackState::Holding;
@@ -478,6 +545,7 @@ impl Servo {
         let turned = self.yaw_turned_since(captured_at_s);
         self.bearing = Some((((cx - w / 2.0) / f).atan(), turned));
         self.last_box = Some(b);
+        self.closed_m = 0.0;
         let range = self.range_estimate(b);
         self.closeness = match (self.config.arrival, range) {
             (Arrival::Range { range_m, .. }, Some(r)) => {
@@ -535,11 +603,17 @@ impl Servo {
         Ok(())
     }
 
-    /// The last box, moved sideways by the yaw turned since it was seen.
+    /// The last box, moved sideways by the yaw turned since it was seen and grown by the
+    /// distance run towards it (with [`Arrival::Range`]'s range estimate).
     fn expected_box(&self, width: f32) -> Option<[f32; 4]> {
         let b = self.last_box?;
-        let shift = width / 2.0 - self.pixel_error()? - (b[0] + b[2]) / 2.0;
-        Some([b[0] + shift, b[1], b[2] + shift, b[3]])
+        let cx = width / 2.0 - self.pixel_error()?;
+        let grow = self
+            .range_estimate(b)
+            .map_or(1.0, |r| r / (r - self.closed_m).clamp(0.5 * r, 2.0 * r));
+        let (half_w, half_h) = ((b[2] - b[0]) / 2.0 * grow, (b[3] - b[1]) / 2.0 * grow);
+        let cy = (b[1] + b[3]) / 2.0;
+        Some([cx - half_w, cy - half_h, cx + half_w, cy + half_h])
     }
 
     /// The current pixel error, carried forward from the last sighting with the yaw turned.
@@ -558,8 +632,10 @@ impl Servo {
         // Bounded: a finite but absurd gyro reading times a long step would otherwise
         // overflow to infinity and then to NaN (found by fuzzing).
         let dpsi = (odometry.yaw_rate_rps * dt).clamp(-10.0, 10.0);
-        if let Some((_, turned)) = &mut self.bearing {
+        if let Some((bearing, turned)) = &mut self.bearing {
             *turned = (*turned + dpsi).clamp(-10.0, 10.0);
+            let towards = odometry.surge_mps * (*bearing + *turned).cos().max(0.0) * dt;
+            self.closed_m = (self.closed_m + towards).clamp(-1e4, 1e4);
         }
         let &(_, yaw) = self.yaw_history.back().expect("never empty");
         if self.yaw_history.len() >= YAW_HISTORY_STEPS {
@@ -619,6 +695,13 @@ impl Servo {
                 let v = c.cruise_speed_mps
                     + (c.approach_speed_mps - c.cruise_speed_mps) * self.closeness;
                 (r, v * (1.0 - 0.6 * off_axis), Some(err))
+            }
+            TrackState::Acquiring if self.cue.is_some() => {
+                // Bow towards the cued bearing (right of the axis: turn clockwise).
+                let (bearing, turned) = self.bearing.unwrap_or_default();
+                let r =
+                    (-(bearing + turned)).clamp(-policy.search_yaw_rate, policy.search_yaw_rate);
+                (r, policy.search_speed_mps, None)
             }
             TrackState::Acquiring => {
                 let phase = self.time_s as f32 / policy.acquire_s.max(1e-3);

@@ -1,6 +1,7 @@
-//! Which box is the target: the class filter first, then, while a track is held, only a box
-//! that continues it (a detector's best box can jump to another vessel, or to a false box), and
-//! confidence only to start a track.
+//! Which box is the target: the class filter first, then what is known of where it should be
+//! (a detector's best box can jump to another vessel, or to a false box): while a track is
+//! held, only a box that continues it; with only a bearing (a mission's cue, a track gone
+//! cold), only a box near that bearing; and confidence only among what is left.
 
 use crate::yolo::Detection;
 
@@ -11,13 +12,22 @@ pub struct TargetSelector {
     pub classes: Vec<usize>,
     /// Boxes below this confidence are ignored.
     pub min_confidence: f32,
-    /// A box continues the track when its IoU with the last one reaches this...
+    /// A box continues the track when its IoU with the expected one reaches this...
     pub continuity_iou: f32,
-    /// ...or its centre lies within this fraction of the frame width of the last centre...
+    /// ...or its centre lies within this fraction of the frame width of the expected centre...
     pub continuity_distance: f32,
-    /// ...and its height is within this factor of the last one's (a nearer or farther vessel
-    /// crossing the track has another size).
+    /// ...and its height is within this factor of the expected one's (a nearer or farther
+    /// vessel crossing the track has another size).
     pub max_height_ratio: f32,
+    /// A box of any class continues the track when its IoU with the expected box reaches
+    /// this (YOLOv5 calls a dhow whose sail fills the frame an airplane); `None`: only
+    /// [`TargetSelector::classes`] ever do.
+    #[serde(default = "default_any_class_iou")]
+    pub any_class_iou: Option<f32>,
+}
+
+fn default_any_class_iou() -> Option<f32> {
+    Some(0.5)
 }
 
 impl Default for TargetSelector {
@@ -27,9 +37,27 @@ impl Default for TargetSelector {
             min_confidence: 0.25,
             continuity_iou: 0.1,
             continuity_distance: 0.15,
-            max_height_ratio: 1.5,
+            max_height_ratio: 1.3,
+            any_class_iou: default_any_class_iou(),
         }
     }
+}
+
+/// What is known of where the target is in this frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Expected {
+    /// Nothing: the most confident box of a target class.
+    Anywhere,
+    /// Its bearing only: the most confident box whose centre column lies within
+    /// `half_width_px` of `column_px`.
+    Column {
+        /// Pixel column of the expected bearing.
+        column_px: f32,
+        /// Half-width of the window, pixels.
+        half_width_px: f32,
+    },
+    /// Its box, `[x1, y1, x2, y2]`: only a box that continues it.
+    Box([f32; 4]),
 }
 
 /// Intersection over union of two `[x1, y1, x2, y2]` boxes; 0 for empty or invalid ones.
@@ -55,25 +83,36 @@ pub fn is_valid_box(b: [f32; 4]) -> bool {
 }
 
 impl TargetSelector {
-    /// The target among `detections` in a frame `width` pixels wide, given the box followed
-    /// so far (where it is expected now): with one, only a box that continues it, or none.
+    /// The target among `detections` in a frame `width` pixels wide, given what is
+    /// `expected` of it; `None` when no box fits.
     pub fn select<'a>(
         &self,
         detections: &'a [Detection],
-        last: Option<[f32; 4]>,
+        expected: Expected,
         width: f32,
     ) -> Option<&'a Detection> {
-        let candidates = detections.iter().filter(|d| {
-            (self.classes.is_empty() || self.classes.contains(&d.class_id))
-                && d.confidence.is_finite()
-                && d.confidence >= self.min_confidence
-                && is_valid_box(d.bbox)
-        });
+        let usable = detections
+            .iter()
+            .filter(|d| d.confidence.is_finite() && d.confidence >= self.min_confidence)
+            .filter(|d| is_valid_box(d.bbox));
+        let of_class =
+            |d: &Detection| self.classes.is_empty() || self.classes.contains(&d.class_id);
         let best = |a: &&Detection, b: &&Detection| a.confidence.total_cmp(&b.confidence);
-        let Some(last) = last.filter(|b| is_valid_box(*b)) else {
-            return candidates.max_by(best);
-        };
         let centre = |b: [f32; 4]| ((b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0);
+        let last = match expected {
+            Expected::Box(b) if is_valid_box(b) => b,
+            Expected::Column {
+                column_px,
+                half_width_px,
+            } if column_px.is_finite() && half_width_px.is_finite() => {
+                return usable
+                    .filter(|d| {
+                        of_class(d) && (centre(d.bbox).0 - column_px).abs() <= half_width_px
+                    })
+                    .max_by(best);
+            }
+            _ => return usable.filter(|d| of_class(d)).max_by(best),
+        };
         let (lx, ly) = centre(last);
         let distance = |d: &Detection| {
             let (x, y) = centre(d.bbox);
@@ -84,10 +123,14 @@ impl TargetSelector {
             let (a, b) = (height(d.bbox), height(last));
             a.max(b) / a.min(b)
         };
-        candidates
+        let class_ok = |d: &Detection| {
+            of_class(d) || self.any_class_iou.is_some_and(|t| iou(d.bbox, last) >= t)
+        };
+        usable
             .filter(|d| {
-                (iou(d.bbox, last) >= self.continuity_iou
-                    || distance(d) <= self.continuity_distance * width)
+                class_ok(d)
+                    && (iou(d.bbox, last) >= self.continuity_iou
+                        || distance(d) <= self.continuity_distance * width)
                     && ratio(d) <= self.max_height_ratio
             })
             .max_by(|a, b| {

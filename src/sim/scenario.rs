@@ -53,6 +53,16 @@ impl SimWeather {
     }
 }
 
+/// The mission's designation of the target at the start ([`crate::servo::Servo::cue`]): in
+/// MBZIRC the operator names the vessel to reach, so the USV is told roughly where it lies.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TargetCue {
+    /// Error of the cued bearing, degrees, left positive (the mission's position is rough).
+    pub error_deg: f32,
+    /// Half-width of the window around the cued bearing, degrees.
+    pub tolerance_deg: f32,
+}
+
 /// Everything that defines a run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ScenarioConfig {
@@ -99,6 +109,8 @@ pub struct ScenarioConfig {
     pub lidar: Lidar,
     /// What goes wrong at sea in this run ([`Faults::NONE`]: nothing).
     pub faults: Faults,
+    /// Where the mission says the target is (`None`: the servo takes the first boat it sees).
+    pub cue: Option<TargetCue>,
 }
 
 impl ScenarioConfig {
@@ -132,18 +144,31 @@ impl ScenarioConfig {
             usv: UsvParams::default(),
             lidar: Lidar::default(),
             faults: Faults::NONE,
+            cue: Some(TargetCue {
+                error_deg: 0.0,
+                tolerance_deg: 10.0,
+            }),
         }
     }
 
     /// A run whose geometry is drawn from the seed: range 100-140 m, bearing within 30
-    /// degrees, the target crossing at 45-135 degrees to the line of sight.
+    /// degrees, the target crossing at 45-135 degrees to the line of sight, cued within 3
+    /// degrees.
     pub fn random(weather: SimWeather, visibility_m: f32, seed: u64) -> Self {
         let mut rng = Rng::new(seed ^ 0x5CE7_A210);
         let side = if rng.unit() < 0.5 { 1.0 } else { -1.0 };
+        let start_range_m = rng.uniform(100.0, 140.0) as f32;
+        let bearing_deg = rng.uniform(-30.0, 30.0) as f32;
+        let target_course_deg = side * rng.uniform(45.0, 135.0) as f32;
+        let cue = TargetCue {
+            error_deg: rng.uniform(-3.0, 3.0) as f32,
+            tolerance_deg: 10.0,
+        };
         ScenarioConfig {
-            start_range_m: rng.uniform(100.0, 140.0) as f32,
-            bearing_deg: rng.uniform(-30.0, 30.0) as f32,
-            target_course_deg: side * rng.uniform(45.0, 135.0) as f32,
+            start_range_m,
+            bearing_deg,
+            target_course_deg,
+            cue: Some(cue),
             ..ScenarioConfig::new(weather, visibility_m, seed)
         }
     }
@@ -166,10 +191,13 @@ impl ScenarioConfig {
             && self.give_up_s >= 0.0
             && pos(self.reach_distance_m)
             && fin(self.sea_motion_deg)
-            && (self.weather == SimWeather::Clear || pos(self.visibility_m));
+            && (self.weather == SimWeather::Clear || pos(self.visibility_m))
+            && self
+                .cue
+                .is_none_or(|c| fin(c.error_deg) && pos(c.tolerance_deg) && c.tolerance_deg < 90.0);
         if !ok {
             return Err(Error::InvalidConfig(format!(
-                "scenario: times, rates, ranges and visibility must be positive and finite, the run at most a day, rates at most 1 / physics step ({self:?})"
+                "scenario: times, rates, ranges and visibility must be positive and finite, the run at most a day, rates at most 1 / physics step, a cue's error finite and its tolerance in (0, 90) degrees ({self:?})"
             )));
         }
         self.camera.validate()?;
@@ -408,6 +436,12 @@ pub fn run<D: Detect>(
     let mut events = Vec::new();
     let mut trace = Vec::new();
     let mut command = pipeline.servo.step(Odometry::default(), control_dt)?;
+    if let Some(cue) = config.cue {
+        let bearing = (config.bearing_deg + cue.error_deg).to_radians();
+        pipeline
+            .servo
+            .cue(bearing, cue.tolerance_deg.to_radians())?;
+    }
     let mut arrived_at: Option<f32> = None;
     let mut gave_up_at: Option<f32> = None;
     let steps = (config.max_time_s / dt).ceil() as usize;
