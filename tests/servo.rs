@@ -241,6 +241,9 @@ fn target_selection_filters_class_then_follows_the_track_then_confidence() {
     // Nor does one in the right place with another vessel's size.
     let nearer = det(8, 0.9, [90.0, 150.0, 170.0, 250.0]);
     assert_eq!(sel.select(std::slice::from_ref(&nearer), last, 640.0), None);
+    // Nor one box round it and a vessel passing in front: as high, twice as wide.
+    let merged = det(8, 0.9, [100.0, 200.0, 180.0, 240.0]);
+    assert_eq!(sel.select(std::slice::from_ref(&merged), last, 640.0), None);
     let grown = det(8, 0.9, [99.0, 196.0, 147.0, 244.0]);
     assert_eq!(
         sel.select(std::slice::from_ref(&grown), last, 640.0),

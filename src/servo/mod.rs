@@ -190,6 +190,8 @@ impl ServoConfig {
             && self.slow_down_factor > 1.0
             && self.selector.max_height_ratio.is_finite()
             && self.selector.max_height_ratio >= 1.0
+            && self.selector.max_width_ratio.is_finite()
+            && self.selector.max_width_ratio >= 1.0
             && self
                 .selector
                 .any_class_iou
@@ -207,7 +209,7 @@ impl ServoConfig {
             Ok(())
         } else {
             Err(Error::InvalidConfig(format!(
-                "servo config: speeds, drags, times and rates must be finite and >= 0, the focal length and arrival > 0, the slow-down factor > 1, the selector's height ratio >= 1 and its any-class IoU in (0, 1] ({self:?})"
+                "servo config: speeds, drags, times and rates must be finite and >= 0, the focal length and arrival > 0, the slow-down factor > 1, the selector's height and width ratios >= 1 and its any-class IoU in (0, 1] ({self:?})"
             )))
         }
     }

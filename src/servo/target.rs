@@ -17,8 +17,12 @@ pub struct TargetSelector {
     /// ...or its centre lies within this fraction of the frame width of the expected centre...
     pub continuity_distance: f32,
     /// ...and its height is within this factor of the expected one's (a nearer or farther
-    /// vessel crossing the track has another size).
+    /// vessel crossing the track has another size)...
     pub max_height_ratio: f32,
+    /// ...and its width within this factor (one box round two vessels, where one passes in
+    /// front of the other, is as high as the target but much wider).
+    #[serde(default = "default_max_width_ratio")]
+    pub max_width_ratio: f32,
     /// A box of any class continues the track when its IoU with the expected box reaches
     /// this (YOLOv5 calls a dhow whose sail fills the frame an airplane); `None`: only
     /// [`TargetSelector::classes`] ever do.
@@ -30,6 +34,10 @@ fn default_any_class_iou() -> Option<f32> {
     Some(0.5)
 }
 
+fn default_max_width_ratio() -> f32 {
+    1.6
+}
+
 impl Default for TargetSelector {
     fn default() -> Self {
         TargetSelector {
@@ -38,6 +46,7 @@ impl Default for TargetSelector {
             continuity_iou: 0.1,
             continuity_distance: 0.15,
             max_height_ratio: 1.3,
+            max_width_ratio: default_max_width_ratio(),
             any_class_iou: default_any_class_iou(),
         }
     }
@@ -118,9 +127,9 @@ impl TargetSelector {
             let (x, y) = centre(d.bbox);
             (x - lx).hypot(y - ly)
         };
-        let height = |b: [f32; 4]| b[3] - b[1];
-        let ratio = |d: &Detection| {
-            let (a, b) = (height(d.bbox), height(last));
+        let ratio = |d: &Detection, axis: usize| {
+            let extent = |b: [f32; 4]| b[axis + 2] - b[axis];
+            let (a, b) = (extent(d.bbox), extent(last));
             a.max(b) / a.min(b)
         };
         let class_ok = |d: &Detection| {
@@ -131,7 +140,8 @@ impl TargetSelector {
                 class_ok(d)
                     && (iou(d.bbox, last) >= self.continuity_iou
                         || distance(d) <= self.continuity_distance * width)
-                    && ratio(d) <= self.max_height_ratio
+                    && ratio(d, 1) <= self.max_height_ratio
+                    && ratio(d, 0) <= self.max_width_ratio
             })
             .max_by(|a, b| {
                 iou(a.bbox, last)
