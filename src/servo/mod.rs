@@ -10,8 +10,9 @@
 //! at a box size or estimated range, target selection with a track gate against other
 //! vessels and false boxes, boxes of late frames placed with the yaw turned since their capture,
 //! a lost-target policy (hold heading, then turn towards where it was last seen, then stop),
-//! and a LiDAR safety layer that brakes for any hull ahead ([`safety`]); their transitions are
-//! reported as [`ServoEvent`]s. Every command is finite and within the limits.
+//! and a LiDAR safety layer that brakes for any hull ahead and runs clear of one on a
+//! collision course ([`safety`]); their transitions are reported as [`ServoEvent`]s. Every
+//! command is finite and within the limits.
 
 pub mod allocator;
 pub mod pid;
@@ -271,17 +272,19 @@ pub enum ServoEvent {
         /// The range estimate at arrival (with [`Arrival::Range`]), metres.
         range_estimate_m: Option<f32>,
     },
-    /// A hull within the stop distance ahead: the safety layer brakes (and backs off when
-    /// closer still), the heading staying on the target.
+    /// A hull within the stop distance ahead, or on a course to pass inside the keep-clear
+    /// distance: the safety layer takes the speed (brakes, backs off, or runs clear), the
+    /// heading staying on the target.
     ObstacleAhead {
         /// Servo time, seconds.
         time_s: f64,
-        /// The LiDAR's nearest return ahead, metres.
+        /// The LiDAR's nearest return ahead (at any bearing when none is ahead), metres.
         range_m: f32,
         /// Its bearing off the bow, radians, left positive.
         bearing_rad: f32,
     },
-    /// Nothing within the clear distance ahead: the servo has the speed again.
+    /// Nothing within the clear distance ahead nor on a course to pass close: the servo has
+    /// the speed again.
     Clear {
         /// Servo time, seconds.
         time_s: f64,
@@ -668,21 +671,6 @@ impl Servo {
             }
             _ => {}
         }
-        let (avoidance, change) = self.safety.step(dt, &self.config.safety);
-        match change {
-            Some(true) => {
-                let (bearing_rad, range_m) = self.safety.nearest().unwrap_or((0.0, 0.0));
-                self.push_event(ServoEvent::ObstacleAhead {
-                    time_s: self.time_s,
-                    range_m,
-                    bearing_rad,
-                });
-            }
-            Some(false) => self.push_event(ServoEvent::Clear {
-                time_s: self.time_s,
-            }),
-            None => {}
-        }
         let c = &self.config;
         let (yaw_rate_cmd, mut speed_cmd, error) = match self.state {
             TrackState::Tracking => {
@@ -722,6 +710,28 @@ impl Servo {
             TrackState::Stopped => (0.0, 0.0, None),
             TrackState::Arrived => (0.0, 0.0, self.pixel_error()),
         };
+        let (avoidance, change) = self.safety.step(
+            dt,
+            &self.config.safety,
+            speed_cmd,
+            odometry.surge_mps,
+            odometry.yaw_rate_rps,
+        );
+        match change {
+            Some(true) => {
+                let (bearing_rad, range_m) = self.safety.nearest().unwrap_or((0.0, 0.0));
+                self.push_event(ServoEvent::ObstacleAhead {
+                    time_s: self.time_s,
+                    range_m,
+                    bearing_rad,
+                });
+            }
+            Some(false) => self.push_event(ServoEvent::Clear {
+                time_s: self.time_s,
+            }),
+            None => {}
+        }
+        let c = &self.config;
         let avoiding = matches!(avoidance, Avoidance::Avoid { .. });
         if let Avoidance::Avoid { speed_mps } = avoidance {
             // The speed loop brakes; the heading stays on the target.
