@@ -445,7 +445,8 @@ fn servo_sweep_writes_its_runs_table_and_picture_and_resumes() {
 }
 
 /// A second dhow crossing the line of sight, or at anchor off it: the servo keeps its target
-/// (the track gate), and the LiDAR's safety layer keeps the hulls apart.
+/// (the mission's cue, then the track gate), and the LiDAR's safety layer keeps the hulls
+/// apart. In seed 4 the anchored dhow is the most confident boat of the first frame.
 #[test]
 fn a_second_vessel_is_never_followed_nor_hit() {
     let mut pipeline = Pipeline::new(Dehazer::None, detector(), servo());
@@ -453,6 +454,7 @@ fn a_second_vessel_is_never_followed_nor_hit() {
         (Distractor::Crossing, 1),
         (Distractor::Crossing, 2),
         (Distractor::Anchored, 1),
+        (Distractor::Anchored, 4),
     ] {
         let config = ScenarioConfig {
             faults: Faults {
@@ -471,7 +473,7 @@ fn a_second_vessel_is_never_followed_nor_hit() {
         check_reached(&label, &o);
         assert!(!o.wrong_target, "{label}");
         assert!(
-            o.min_clearance_m > 1.0,
+            o.min_clearance_m > 5.0,
             "{label}: {:.2} m",
             o.min_clearance_m
         );

@@ -7,8 +7,8 @@
 //! Between camera frames the error is carried forward with the gyro (turning left by `dpsi`
 //! moves the target right by `f tan`), so a slow detector does not make the loop oscillate.
 //! It also does what the paper leaves out: forward speed that slows as the box grows, arrival
-//! at a box size or estimated range, target selection with a track gate against other
-//! vessels and false boxes, boxes of late frames placed with the yaw turned since their capture,
+//! at a box size or estimated range, target selection with the mission's cue and a track
+//! gate against other vessels and false boxes, boxes of late frames placed with the yaw turned since their capture,
 //! a lost-target policy (hold heading, then turn towards where it was last seen, then stop),
 //! and a LiDAR safety layer that brakes for any hull ahead and runs clear of one on a
 //! collision course ([`safety`]); their transitions are reported as [`ServoEvent`]s. Every
@@ -457,7 +457,7 @@ impl Servo {
     /// outside that window to start or restart a track (another vessel in view is never
     /// acquired), the window widening by [`LostPolicy::bearing_drift_rps`] while the target
     /// is unseen; acquiring turns the bow towards it instead of sweeping. A track held is
-    /// dropped: the servo acquires afresh.
+    /// dropped: past acquisition, the servo stops until a box shows in the window.
     pub fn cue(&mut self, bearing_rad: f32, tolerance_rad: f32) -> Result<()> {
         let half_fov = 1.5;
         if !(bearing_rad.is_finite() && bearing_rad.abs() < half_fov) {
