@@ -114,7 +114,7 @@ struct Args {
     /// Half-width, degrees, of the window around the target's bearing that the mission
     /// gives at the start (drawn within 3 degrees of the truth); 0: no cue, the servo takes
     /// the first boat it sees.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = TargetCue::DEFAULT_TOLERANCE_DEG)]
     cue: f32,
 }
 

@@ -49,7 +49,7 @@ for case in "${cases[@]}"; do
     done
   done
 done
-# The GAN on this CPU takes about a second a frame: at its measured latency most frames are skipped,
+# The GAN on this CPU takes over a second a frame: at its measured latency most frames are skipped,
 # and the loop must still arrive (fog only: the sand generator is not the shipped pipeline's yet).
 if [ "${GAN_MEASURED:-1}" = 1 ]; then
   for seed in $seeds; do

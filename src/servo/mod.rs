@@ -8,8 +8,8 @@
 //! moves the target right by `f tan`), so a slow detector does not make the loop oscillate.
 //! It also does what the paper leaves out: forward speed that slows as the box grows, arrival
 //! at a box size or estimated range, target selection with the mission's cue and a track
-//! gate against other vessels and false boxes, boxes of late frames placed with the yaw turned since their capture,
-//! a lost-target policy (hold heading, then turn towards where it was last seen, then stop),
+//! gate against other vessels and false boxes, boxes of late frames placed with the yaw
+//! turned since their capture, a lost-target policy (hold heading, then turn towards where it was last seen, then stop),
 //! and a LiDAR safety layer that brakes for any hull ahead and runs clear of one on a
 //! collision course ([`safety`]); their transitions are reported as [`ServoEvent`]s. Every
 //! command is finite and within the limits.
@@ -352,6 +352,10 @@ pub fn wrap_angle(a: f32) -> f32 {
 /// Most events kept until [`Servo::take_events`] drains them.
 pub const MAX_PENDING_EVENTS: usize = 256;
 
+/// The widest bearing off the bow the servo steers on or cues, radians (beyond it `tan`
+/// blows up and the camera sees nothing).
+const MAX_BEARING_RAD: f32 = 1.5;
+
 /// Most control steps of gyro yaw kept to carry a late frame's box to the present
 /// ([`Servo::observe_captured`]): a minute at 60 Hz.
 pub const YAW_HISTORY_STEPS: usize = 3600;
@@ -459,10 +463,9 @@ impl Servo {
     /// is unseen; acquiring turns the bow towards it instead of sweeping. A track held is
     /// dropped: past acquisition, the servo stops until a box shows in the window.
     pub fn cue(&mut self, bearing_rad: f32, tolerance_rad: f32) -> Result<()> {
-        let half_fov = 1.5;
-        if !(bearing_rad.is_finite() && bearing_rad.abs() < half_fov) {
+        if !(bearing_rad.is_finite() && bearing_rad.abs() < MAX_BEARING_RAD) {
             return Err(Error::InvalidInput(format!(
-                "cued bearing {bearing_rad} rad: must be finite and within {half_fov} rad of the bow"
+                "cued bearing {bearing_rad} rad: must be finite and within {MAX_BEARING_RAD} rad of the bow"
             )));
         }
         if !(tolerance_rad.is_finite() && tolerance_rad > 0.0) {
@@ -492,7 +495,7 @@ impl Servo {
             return Expected::Anywhere;
         };
         let unseen_s = (self.time_s - self.last_seen_s.unwrap_or(cued_at)).max(0.0) as f32;
-        let half = (tolerance + self.config.lost.bearing_drift_rps * unseen_s).min(1.5);
+        let half = (tolerance + self.config.lost.bearing_drift_rps * unseen_s).min(MAX_BEARING_RAD);
         Expected::Column {
             column_px: width / 2.0 - error,
             half_width_px: self.config.focal_px * half.tan(),
@@ -621,10 +624,15 @@ impl Servo {
         Some([cx - half_w, cy - half_h, cx + half_w, cy + half_h])
     }
 
+    /// The target's bearing right of the optical axis now: at its last sighting (or as cued)
+    /// plus the yaw turned since.
+    fn bearing_now(&self) -> Option<f32> {
+        self.bearing.map(|(bearing, turned)| bearing + turned)
+    }
+
     /// The current pixel error, carried forward from the last sighting with the yaw turned.
     fn pixel_error(&self) -> Option<f32> {
-        let (bearing, turned) = self.bearing?;
-        let b = (bearing + turned).clamp(-1.5, 1.5);
+        let b = self.bearing_now()?.clamp(-MAX_BEARING_RAD, MAX_BEARING_RAD);
         Some(-self.config.focal_px * b.tan())
     }
 
@@ -637,9 +645,11 @@ impl Servo {
         // Bounded: a finite but absurd gyro reading times a long step would otherwise
         // overflow to infinity and then to NaN (found by fuzzing).
         let dpsi = (odometry.yaw_rate_rps * dt).clamp(-10.0, 10.0);
-        if let Some((bearing, turned)) = &mut self.bearing {
+        if let Some((_, turned)) = &mut self.bearing {
             *turned = (*turned + dpsi).clamp(-10.0, 10.0);
-            let towards = odometry.surge_mps * (*bearing + *turned).cos().max(0.0) * dt;
+        }
+        if let Some(b) = self.bearing_now() {
+            let towards = odometry.surge_mps * b.cos().max(0.0) * dt;
             self.closed_m = (self.closed_m + towards).clamp(-1e4, 1e4);
         }
         let &(_, yaw) = self.yaw_history.back().expect("never empty");
@@ -688,9 +698,8 @@ impl Servo {
             }
             TrackState::Acquiring if self.cue.is_some() => {
                 // Bow towards the cued bearing (right of the axis: turn clockwise).
-                let (bearing, turned) = self.bearing.unwrap_or_default();
-                let r =
-                    (-(bearing + turned)).clamp(-policy.search_yaw_rate, policy.search_yaw_rate);
+                let b = self.bearing_now().unwrap_or_default();
+                let r = (-b).clamp(-policy.search_yaw_rate, policy.search_yaw_rate);
                 (r, policy.search_speed_mps, None)
             }
             TrackState::Acquiring => {
@@ -773,6 +782,6 @@ impl Servo {
 
     /// Whether the target was last seen left of the bow (where to search).
     fn last_seen_left(&self) -> bool {
-        self.bearing.is_some_and(|(b, turned)| b + turned < 0.0)
+        self.bearing_now().is_some_and(|b| b < 0.0)
     }
 }

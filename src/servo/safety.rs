@@ -245,10 +245,9 @@ impl SafetyLayer {
         self.escaping = escape.is_some();
         self.avoiding = braking || self.escaping;
         let change = (self.avoiding != was).then_some(self.avoiding);
-        match (escape, braking) {
-            (Some(speed_mps), _) => (Avoidance::Avoid { speed_mps }, change),
-            (None, true) => (Avoidance::Avoid { speed_mps: planned }, change),
-            (None, false) => (Avoidance::Clear, change),
+        match escape.or(braking.then_some(planned)) {
+            Some(speed_mps) => (Avoidance::Avoid { speed_mps }, change),
+            None => (Avoidance::Clear, change),
         }
     }
 

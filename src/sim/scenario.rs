@@ -63,6 +63,11 @@ pub struct TargetCue {
     pub tolerance_deg: f32,
 }
 
+impl TargetCue {
+    /// The window's half-width unless told otherwise, degrees.
+    pub const DEFAULT_TOLERANCE_DEG: f32 = 10.0;
+}
+
 /// Everything that defines a run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ScenarioConfig {
@@ -146,7 +151,7 @@ impl ScenarioConfig {
             faults: Faults::NONE,
             cue: Some(TargetCue {
                 error_deg: 0.0,
-                tolerance_deg: 10.0,
+                tolerance_deg: TargetCue::DEFAULT_TOLERANCE_DEG,
             }),
         }
     }
@@ -162,7 +167,7 @@ impl ScenarioConfig {
         let target_course_deg = side * rng.uniform(45.0, 135.0) as f32;
         let cue = TargetCue {
             error_deg: rng.uniform(-3.0, 3.0) as f32,
-            tolerance_deg: 10.0,
+            tolerance_deg: TargetCue::DEFAULT_TOLERANCE_DEG,
         };
         ScenarioConfig {
             start_range_m,
