@@ -17,26 +17,29 @@ use std::time::Instant;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Distribution, Tensor};
-use clap::Parser;
+use clap::{Parser, ValueEnum};
 use usv_vision::dehaze::{DiscriminatorConfig, GeneratorConfig};
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::precision::{Precision, cast};
 use usv_vision::yolo::Yolov5Config;
 use usv_vision::{Error, Result};
 
 #[derive(Parser, Debug)]
-#[command(about = "Time a model on a backend: median and min over fresh random inputs")]
+#[command(
+    version,
+    about = "Time a model on a backend: median and min over fresh random inputs"
+)]
 struct Args {
-    /// yolov5n, yolov5s, generator or discriminator.
-    #[arg(long)]
-    model: String,
+    /// The model to time.
+    #[arg(long, value_enum)]
+    model: Model,
     /// Input size WxH (multiples of 32).
     #[arg(long)]
     size: String,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
     /// Timed runs (after 2 warm-ups).
     #[arg(long, default_value_t = 10)]
     runs: usize,
@@ -45,9 +48,32 @@ struct Args {
     /// crate's convolution core, `usv_vision::conv`).
     #[arg(long)]
     unfused: bool,
-    /// Float type: f32, or f16 (wgpu only).
-    #[arg(long, default_value = "f32")]
-    precision: String,
+    /// Float type (f16 on wgpu only).
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    precision: Precision,
+}
+
+/// The models `--model` times.
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum Model {
+    /// YOLOv5 nano.
+    Yolov5n,
+    /// YOLOv5 small, the pipeline's detector.
+    Yolov5s,
+    /// The dehazing generator.
+    Generator,
+    /// The GAN's discriminator.
+    Discriminator,
+}
+
+impl std::fmt::Display for Model {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(
+            self.to_possible_value()
+                .expect("no variant is skipped")
+                .get_name(),
+        )
+    }
 }
 
 /// Multiply-adds times two of a chain of convolutions on an `h x w` input.
@@ -91,22 +117,26 @@ fn build(
             .map_err(|e| Error::Readback(format!("{e:?}")))
     };
     let area = (h * w) as f64;
-    Ok(match args.model.as_str() {
-        "yolov5n" | "yolov5s" => {
-            let preset = &args.model[6..];
+    Ok(match args.model {
+        Model::Yolov5n | Model::Yolov5s => {
+            let preset = if args.model == Model::Yolov5n {
+                "n"
+            } else {
+                "s"
+            };
             let model = Yolov5Config::preset(preset)?.init(device)?;
             let model = cast(if args.unfused { model } else { model.fuse() }, p, device)?;
             let published = if preset == "n" { 4.5e9 } else { 16.5e9 };
             let f: Forward = Box::new(move |x| read(model.forward(p.apply(x))?.into_data()));
             (f, published * area / (640.0 * 640.0))
         }
-        "generator" => {
+        Model::Generator => {
             let g = GeneratorConfig::new().init(device);
             let g = cast(if args.unfused { g } else { g.for_inference() }, p, device)?;
             let f: Forward = Box::new(move |x| read(g.forward(p.apply(x))?.into_data()));
             (f, 77e9 * area / (512.0 * 384.0))
         }
-        "discriminator" => {
+        Model::Discriminator => {
             let d = DiscriminatorConfig::new().init(device)?;
             let mut convs: Vec<&Conv2d> = vec![&d.stem];
             convs.extend(d.blocks.iter().map(|b| &b.conv));
@@ -116,11 +146,6 @@ fn build(
             let d = cast(d, p, device)?;
             let f: Forward = Box::new(move |x| read(d.forward(p.apply(x))?.into_data()));
             (f, flops)
-        }
-        other => {
-            return Err(Error::InvalidInput(format!(
-                "unknown model `{other}`; expected yolov5n, yolov5s, generator or discriminator"
-            )));
         }
     })
 }
@@ -140,8 +165,8 @@ fn bench(args: &Args) -> Result<()> {
     if args.runs == 0 {
         return Err(Error::InvalidInput("--runs must be at least 1".into()));
     }
-    let device = select_device(&args.device)?;
-    let precision: Precision = args.precision.parse()?;
+    let device = args.device.device()?;
+    let precision = args.precision;
     let (forward, flops) = build(args, precision, &device, (h, w))?;
     // The generator and discriminator take [-1, 1], YOLOv5 [0, 1]; timing does not care.
     let input = || Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
@@ -182,7 +207,7 @@ fn bench(args: &Args) -> Result<()> {
         args.model,
         args.device,
         args.precision,
-        !args.unfused && args.model != "discriminator",
+        !args.unfused && args.model != Model::Discriminator,
         args.runs,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         flops / 1e9,

@@ -1,49 +1,40 @@
 //! Dehaze frames with the paper's GAN, the Dark Channel Prior or a local-contrast stretch.
 //!
 //! ```text
-//! cargo run --release --example dehaze -- --method gan|dcp|contrast [--weights W.safetensors] \
+//! cargo run --release --example dehaze -- --method gan|dcp|contrast|none [--weights W.safetensors] \
 //!     [--device cpu] [--resize-mode margin|reference|pad] [--side-by-side] --output DIR IMAGE...
 //! ```
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use usv_vision::annotate::hstack;
 use usv_vision::dehaze::{DehazeMethod, Dehazer, ResizeMode};
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{output_paths, write_png};
 use usv_vision::imageio::load_rgb;
 use usv_vision::progress::files_bar;
 use usv_vision::{Error, Result};
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum Method {
-    /// The paper's generator (needs --weights).
-    Gan,
-    /// Dark Channel Prior with guided-filter refinement (no weights).
-    Dcp,
-    /// Local-contrast stretch (no weights).
-    Contrast,
-}
-
 #[derive(Parser, Debug)]
-#[command(about = "Remove fog and sand haze from frames")]
+#[command(version, about = "Remove fog and sand haze from frames")]
 struct Args {
-    /// Dehazing method.
+    /// Dehazer: the paper's GAN (needs --weights), the Dark Channel Prior, a local-contrast
+    /// stretch, or none (the frames written unchanged).
     #[arg(long, value_enum)]
-    method: Method,
+    method: DehazeMethod,
     /// Generator weights (safetensors, PyTorch names) for --method gan.
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    /// How the GAN meets frame sizes and its own borders: margin, reference (the PyTorch
-    /// demo's resize) or pad.
-    #[arg(long, default_value = "margin")]
-    resize_mode: String,
+    /// Backend of the GAN (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
+    /// How the GAN meets frame sizes and its own borders (reference: the PyTorch demo's
+    /// resize).
+    #[arg(long, value_enum, default_value_t = ResizeMode::Margin)]
+    resize_mode: ResizeMode,
     /// Also write DIR/<stem>.compare.png (input | output).
     #[arg(long)]
     side_by_side: bool,
@@ -56,23 +47,18 @@ struct Args {
 }
 
 fn run(args: &Args) -> Result<()> {
-    let method = match args.method {
-        Method::Dcp => DehazeMethod::Dcp,
-        Method::Gan => DehazeMethod::Gan,
-        Method::Contrast => DehazeMethod::Contrast,
-    };
+    let method = args.method;
     if method == DehazeMethod::Gan && args.weights.is_none() {
         return Err(Error::InvalidInput(
             "--method gan needs --weights GENERATOR.safetensors".into(),
         ));
     }
-    let mode = args.resize_mode.parse::<ResizeMode>()?;
     let device = match method {
-        DehazeMethod::Gan => select_device(&args.device)?,
+        DehazeMethod::Gan => args.device.device()?,
         _ => burn::tensor::Device::flex(),
     };
     let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
-    dehazer.set_resize_mode(mode);
+    dehazer.set_resize_mode(args.resize_mode);
     let bar = files_bar(args.images.len());
     let outputs = output_paths(&args.output, &args.images, ".png")?;
     let compares = output_paths(&args.output, &args.images, ".compare.png")?;
@@ -82,7 +68,7 @@ fn run(args: &Args) -> Result<()> {
         // Everything is computed before anything is written: a failed frame leaves no file.
         let out = dehazer
             .apply(&frame)
-            .map(|o| o.expect("a method was chosen"))
+            .map(|o| o.unwrap_or_else(|| frame.clone()))
             .map_err(|e| match e {
                 Error::InvalidInput(reason) => Error::BadImage {
                     path: path.clone(),

@@ -12,7 +12,7 @@ use std::process::ExitCode;
 use clap::Parser;
 use serde::Serialize;
 use usv_vision::annotate::draw_detections;
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{output_paths, write_atomic, write_png};
 use usv_vision::imageio::load_rgb;
@@ -23,7 +23,10 @@ use usv_vision::{Error, Result};
 mod support;
 
 #[derive(Parser, Debug)]
-#[command(about = "Detect objects with YOLOv5 (exact to ultralytics detect.py)")]
+#[command(
+    version,
+    about = "Detect objects with YOLOv5 (exact to ultralytics detect.py)"
+)]
 struct Args {
     /// Converted checkpoint; weights/yolov5s.safetensors is fetched and converted on first use
     /// where it is missing (tools/fetch_yolov5s.sh).
@@ -38,9 +41,9 @@ struct Args {
     /// NMS IoU threshold.
     #[arg(long, default_value_t = 0.45)]
     iou: f32,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
     /// Write all detections to this JSON file.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -73,7 +76,7 @@ fn run(args: &Args) -> Result<()> {
         ));
     }
     support::ensure_yolov5s("detect", &args.weights)?;
-    let device = select_device(&args.device)?;
+    let device = args.device.device()?;
     let mut detector = Detector::load(&args.weights, &device)?;
     detector.config.letterbox = Letterbox::auto(args.img_size);
     detector.config.nms.conf_threshold = args.conf;

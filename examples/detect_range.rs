@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use clap::Parser;
 use usv_vision::Result;
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::haze::{HazeConfig, Weather};
 use usv_vision::sim::{CameraPose, Dhow, DhowConfig, Pose, Renderer, SimWeather};
@@ -19,53 +19,56 @@ use usv_vision::yolo::Detector;
 mod support;
 
 #[derive(Parser)]
+#[command(
+    version,
+    about = "How far YOLOv5 sees the simulator's dhow: the best boat confidence per range and aspect"
+)]
 struct Args {
     /// YOLOv5 weights [fetched and converted on first use where this default is missing].
     #[arg(long, default_value = support::YOLOV5S)]
     detector: PathBuf,
+    /// Ranges, metres.
     #[arg(
         long,
         value_delimiter = ',',
         default_value = "25,50,75,100,125,150,175,200"
     )]
     ranges: Vec<f32>,
+    /// The dhow's headings, degrees (0: along the line of sight, away from the camera).
     #[arg(long, value_delimiter = ',', default_value = "0,45,90,135,180")]
     aspects: Vec<f32>,
-    /// Weather: clear, fog or sand.
-    #[arg(long, default_value = "clear")]
-    weather: String,
+    /// Weather.
+    #[arg(long, value_enum, default_value_t = SimWeather::Clear)]
+    weather: SimWeather,
     /// Visibility, metres.
     #[arg(long, default_value_t = 300.0)]
     visibility: f32,
-    /// Dehazer: none, dcp, gan or contrast.
-    #[arg(long, default_value = "none")]
-    dehaze: String,
+    /// Dehazer before detection.
+    #[arg(long, value_enum, default_value_t = DehazeMethod::None)]
+    dehaze: DehazeMethod,
     /// Generator weights for --dehaze gan.
     #[arg(long)]
     weights: Option<PathBuf>,
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
+    /// Also write each rendered frame here.
     #[arg(long)]
     frames: Option<PathBuf>,
 }
 
 fn run(args: Args) -> Result<()> {
     support::ensure_yolov5s("detect_range", &args.detector)?;
-    let device = select_device(&args.device)?;
+    let device = args.device.device()?;
     let detector = Detector::load(&args.detector, &device)?;
     let boat = detector.class_id("boat");
     let renderer = Renderer::default();
-    let weather: SimWeather = args.weather.parse()?;
-    let haze = match weather {
+    let haze = match args.weather {
         SimWeather::Clear => None,
         SimWeather::Fog => Some(HazeConfig::new(Weather::Fog, args.visibility)),
         SimWeather::Sand => Some(HazeConfig::new(Weather::Sand, args.visibility)),
     };
-    let dehazer = Dehazer::load(
-        args.dehaze.parse::<DehazeMethod>()?,
-        args.weights.as_deref(),
-        &device,
-    )?;
+    let dehazer = Dehazer::load(args.dehaze, args.weights.as_deref(), &device)?;
     let dhow = Dhow::new(DhowConfig::default())?;
     print!("range_m");
     for a in &args.aspects {

@@ -11,12 +11,12 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use image::RgbImage;
 use serde::Serialize;
 use usv_vision::annotate::{draw_detections, draw_text};
 use usv_vision::dehaze::{DehazeMethod, Dehazer, ResizeMode};
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::metrics::{SsimWindow, border_seam, mse, psnr, ssim};
@@ -27,36 +27,27 @@ use usv_vision::{Error, Result};
 
 mod support;
 
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
-enum Method {
-    /// The hazy frame itself.
-    None,
-    /// Dark Channel Prior.
-    Dcp,
-    /// The GAN generator (needs --weights).
-    Gan,
-    /// Local-contrast stretch (no weights).
-    Contrast,
-}
-
 #[derive(Parser, Debug)]
-#[command(about = "Evaluate a dehazer on clear / hazy pairs (PSNR, SSIM, MSE, detection)")]
+#[command(
+    version,
+    about = "Evaluate a dehazer on clear / hazy pairs (PSNR, SSIM, MSE, detection)"
+)]
 struct Args {
     /// Directory with Clear/N_indoor_GT.jpg and Hazed/N_indoor_hazy.jpg (or .png).
     #[arg(long)]
     data: PathBuf,
-    /// Method to score.
+    /// Dehazer to score: none scores the hazy frame itself; gan needs --weights.
     #[arg(long, value_enum)]
-    method: Method,
+    method: DehazeMethod,
     /// Generator weights for --method gan.
     #[arg(long)]
     weights: Option<PathBuf>,
     /// YOLOv5 weights: also report how often a `boat` (confidence >= 0.25) is found.
     #[arg(long)]
     detector: Option<PathBuf>,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
     /// Only these frame numbers, e.g. 251-275 (the held-out block).
     #[arg(long)]
     frames: Option<String>,
@@ -66,10 +57,10 @@ struct Args {
     /// Write a strip of hazy frames at three distances, their outputs and detections.
     #[arg(long)]
     samples: Option<PathBuf>,
-    /// How the GAN meets frame sizes and its own borders: margin, reference (the PyTorch
-    /// demo's resize) or pad.
-    #[arg(long, default_value = "margin")]
-    resize_mode: String,
+    /// How the GAN meets frame sizes and its own borders (reference: the PyTorch demo's
+    /// resize).
+    #[arg(long, value_enum, default_value_t = ResizeMode::Margin)]
+    resize_mode: ResizeMode,
 }
 
 #[derive(Serialize)]
@@ -114,21 +105,15 @@ fn thumb(img: &RgbImage, width: u32) -> RgbImage {
 }
 
 fn run(args: &Args) -> Result<()> {
-    let device = select_device(&args.device)?;
+    let device = args.device.device()?;
     let frames = args.frames.as_deref().map(parse_range).transpose()?;
     let data = PairedDataset::open(&args.data, None, frames.as_ref())?;
-    let method = match args.method {
-        Method::None => DehazeMethod::None,
-        Method::Dcp => DehazeMethod::Dcp,
-        Method::Gan => DehazeMethod::Gan,
-        Method::Contrast => DehazeMethod::Contrast,
-    };
+    let method = args.method;
     if method == DehazeMethod::Gan && args.weights.is_none() {
         return Err(Error::InvalidInput("--method gan needs --weights".into()));
     }
-    let mode = args.resize_mode.parse::<ResizeMode>()?;
     let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
-    dehazer.set_resize_mode(mode);
+    dehazer.set_resize_mode(args.resize_mode);
     let detector = args
         .detector
         .as_ref()

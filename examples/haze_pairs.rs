@@ -25,7 +25,7 @@ use clap::Parser;
 use image::RgbImage;
 use image::codecs::jpeg::JpegEncoder;
 use usv_vision::annotate::{hstack, vstack};
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::fit::{FittedHaze, SeaCamera, fit, horizon_row, vessel_depth};
@@ -47,9 +47,9 @@ struct Args {
     /// Dataset folder with Clear/ and Hazed/ (USV_Dataset layout).
     #[arg(long)]
     data: PathBuf,
-    /// fog or sand.
-    #[arg(long)]
-    weather: String,
+    /// The dataset's condition.
+    #[arg(long, value_enum)]
+    weather: Weather,
     /// Output folder.
     #[arg(long)]
     out: PathBuf,
@@ -82,9 +82,9 @@ struct Args {
     /// Seed of the visibilities and the haze texture.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
 }
 
 /// One written pair and how it was made.
@@ -131,7 +131,7 @@ fn window((fw, fh): (u32, u32), (w, h): (u32, u32), bbox: [f32; 4], rng: &mut Rn
 }
 
 fn make(args: &Args) -> Result<()> {
-    let weather: Weather = args.weather.parse()?;
+    let weather = args.weather;
     if args.per_frame == 0 || !(args.spread >= 0.0 && args.spread.is_finite()) {
         return Err(Error::InvalidInput(
             "--per-frame must be at least 1 and --spread finite and not negative".into(),
@@ -177,7 +177,7 @@ fn make(args: &Args) -> Result<()> {
         fitted.rows_fitted,
         camera.horizon_row
     );
-    let device = select_device(&args.device)?;
+    let device = args.device.device()?;
     let detector = Detector::load(&args.detector, &device)?;
     let boat = detector.class_id("boat");
     for sub in ["Clear", "Hazed"] {

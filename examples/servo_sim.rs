@@ -21,7 +21,7 @@ use clap::Parser;
 use image::{Rgb, RgbImage};
 use usv_vision::annotate::{draw_detections, draw_text, hstack, vstack};
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::pipeline::Pipeline;
@@ -37,17 +37,20 @@ use usv_vision::{Error, Result};
 mod support;
 
 #[derive(Parser, Debug)]
-#[command(about = "Closed-loop visual servoing of a USV towards a dhow in fog or sand")]
+#[command(
+    version,
+    about = "Closed-loop visual servoing of a USV towards a dhow in fog or sand"
+)]
 struct Args {
-    /// Weather: clear, fog or sand.
-    #[arg(long, default_value = "fog")]
-    weather: String,
+    /// Weather.
+    #[arg(long, value_enum, default_value_t = SimWeather::Fog)]
+    weather: SimWeather,
     /// Meteorological visibility, metres.
     #[arg(long, default_value_t = 150.0)]
     visibility: f32,
-    /// Dehazer before detection: none, dcp, gan or contrast (a local-contrast stretch).
-    #[arg(long, default_value = "dcp")]
-    dehaze: String,
+    /// Dehazer before detection (contrast: a local-contrast stretch).
+    #[arg(long, value_enum, default_value_t = DehazeMethod::Dcp)]
+    dehaze: DehazeMethod,
     /// Generator weights for --dehaze gan [default: weights/dehaze-sand.safetensors in sand,
     /// weights/dehaze-fog.safetensors otherwise].
     #[arg(long)]
@@ -64,9 +67,9 @@ struct Args {
     /// Longest run, simulated seconds.
     #[arg(long, default_value_t = 150.0)]
     max_time: f32,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
     /// Write the outcome as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -87,9 +90,9 @@ struct Args {
     /// that arrive meanwhile are skipped.
     #[arg(long, default_value = "0")]
     latency: Latency,
-    /// Fault: a second, smaller dhow in the scene: none, crossing (the line of sight 30-150 m
-    /// ahead) or anchored (20-40 degrees off it).
-    #[arg(long, default_value = "none")]
+    /// Fault: a second, smaller dhow in the scene, crossing the line of sight 30-150 m ahead or
+    /// anchored 20-40 degrees off it.
+    #[arg(long, value_enum, default_value_t = Distractor::None)]
     distractor: Distractor,
     /// Fault: spurious `boat` boxes added to each frame's detections, on average (0.2: one in
     /// five frames).
@@ -235,8 +238,7 @@ fn plot(outcome: &SimOutcome, title: &str) -> RgbImage {
 }
 
 fn run_sim(args: &Args) -> Result<()> {
-    let weather: SimWeather = args.weather.parse()?;
-    let method: DehazeMethod = args.dehaze.parse()?;
+    let (weather, method) = (args.weather, args.dehaze);
     if !(args.max_time > 0.0 && args.max_time.is_finite()) {
         return Err(Error::InvalidInput(format!(
             "--max-time {} must be positive",
@@ -244,7 +246,7 @@ fn run_sim(args: &Args) -> Result<()> {
         )));
     }
     support::ensure_yolov5s("servo_sim", &args.detector)?;
-    let device = select_device(&args.device)?;
+    let device = args.device.device()?;
     let weights = args
         .weights
         .clone()

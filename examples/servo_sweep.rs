@@ -20,7 +20,7 @@ use clap::Parser;
 use image::{Rgb, RgbImage};
 use usv_vision::annotate::{draw_text, hstack};
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::pipeline::Pipeline;
@@ -42,18 +42,23 @@ struct Args {
     /// Output folder: runs/, sweep.json, table.md, sweep-WEATHER.png.
     #[arg(long)]
     out: PathBuf,
-    /// Weathers: fog, sand (or clear).
-    #[arg(long, value_delimiter = ',', default_value = "fog,sand")]
-    weather: Vec<String>,
+    /// Weathers.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "fog,sand")]
+    weather: Vec<SimWeather>,
     /// Meteorological visibilities, metres.
     #[arg(long, value_delimiter = ',', default_value = "100,120,150")]
     visibilities: Vec<f32>,
     /// Initial distances to the target, metres.
     #[arg(long, value_delimiter = ',', default_value = "60,90,120")]
     ranges: Vec<f32>,
-    /// Dehazers: none, dcp, gan, contrast.
-    #[arg(long, value_delimiter = ',', default_value = "none,dcp,gan")]
-    dehazers: Vec<String>,
+    /// Dehazers.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "none,dcp,gan"
+    )]
+    dehazers: Vec<DehazeMethod>,
     /// Seeds per cell (each draws the bearing, the target's course, noise and sea motion).
     #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
     seeds: Vec<u64>,
@@ -69,9 +74,9 @@ struct Args {
     /// Longest run, simulated seconds.
     #[arg(long, default_value_t = 150.0)]
     max_time: f32,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
 }
 
 /// One cell of the grid: its runs over the seeds, summed up.
@@ -210,16 +215,7 @@ fn table(cells: &[Cell]) -> String {
 }
 
 fn sweep(args: &Args) -> Result<()> {
-    let weathers = args
-        .weather
-        .iter()
-        .map(|w| w.parse::<SimWeather>())
-        .collect::<Result<Vec<_>>>()?;
-    let methods = args
-        .dehazers
-        .iter()
-        .map(|d| d.parse::<DehazeMethod>())
-        .collect::<Result<Vec<_>>>()?;
+    let (weathers, methods) = (&args.weather, &args.dehazers);
     let positive = |v: &f32| *v > 0.0 && v.is_finite();
     if args
         .visibilities
@@ -243,7 +239,7 @@ fn sweep(args: &Args) -> Result<()> {
         path: runs_dir.clone(),
         source: e,
     })?;
-    let device = select_device(&args.device)?;
+    let device = args.device.device()?;
     let detector = Detector::load(&args.detector, &device)?;
     let servo = support::servo_for(&PinholeCamera::default(), &detector)?;
     let mut pipeline = Pipeline::new(Dehazer::None, detector, servo);
@@ -254,8 +250,8 @@ fn sweep(args: &Args) -> Result<()> {
         * args.seeds.len();
     let bar = files_bar(total);
     let mut reports = Vec::with_capacity(total);
-    for &weather in &weathers {
-        for &method in &methods {
+    for &weather in weathers {
+        for &method in methods {
             let weights = match weather {
                 SimWeather::Sand => &args.sand_weights,
                 _ => &args.fog_weights,
@@ -307,7 +303,7 @@ fn sweep(args: &Args) -> Result<()> {
     let json = serde_json::json!({ "cells": cells, "runs": reports });
     let text = serde_json::to_string_pretty(&json).expect("plain data serialises");
     write_atomic(&args.out.join("sweep.json"), text.as_bytes())?;
-    for weather in &weathers {
+    for weather in weathers {
         let panels: Vec<RgbImage> = methods
             .iter()
             .map(|m| {

@@ -26,7 +26,10 @@ use usv_vision::sim::{CameraPose, Dhow, DhowConfig, PinholeCamera, Pose, Rendere
 use usv_vision::{Error, Result};
 
 #[derive(Parser, Debug)]
-#[command(about = "Render aligned clear / hazy pairs of the simulator's scene")]
+#[command(
+    version,
+    about = "Render aligned clear / hazy pairs of the simulator's scene"
+)]
 struct Args {
     /// Output directory (Clear/ and Hazed/ are created in it).
     #[arg(long)]
@@ -34,9 +37,9 @@ struct Args {
     /// How many pairs.
     #[arg(long, default_value_t = 400)]
     pairs: usize,
-    /// fog or sand.
-    #[arg(long, default_value = "fog")]
-    weather: String,
+    /// The haze.
+    #[arg(long, value_enum, default_value_t = Weather::Fog)]
+    weather: Weather,
     /// Visibility range LO-HI in metres, drawn log-uniformly.
     #[arg(long, default_value = "50-400")]
     visibility: String,
@@ -91,7 +94,7 @@ fn write_frame(stem: &Path, img: &RgbImage, png: bool) -> Result<()> {
 }
 
 fn generate(args: &Args) -> Result<()> {
-    let weather: Weather = args.weather.parse()?;
+    let weather = args.weather;
     let (lo, hi) = parse_band(&args.visibility, "--visibility")?;
     let (near, far) = parse_band(&args.range, "--range")?;
     let (w, h): (u32, u32) = parse_pair(&args.size, 'x', "--size")?;

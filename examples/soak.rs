@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use clap::Parser;
 use image::Rgb;
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::pipeline::Pipeline;
@@ -28,15 +28,16 @@ mod support;
 
 #[derive(Parser, Debug)]
 #[command(
+    version,
     about = "Run the pipeline over thousands of simulated frames and check memory stays flat"
 )]
 struct Args {
     /// Frames to process in all.
     #[arg(long, default_value_t = 3000)]
     frames: usize,
-    /// Dehazer: none, dcp, gan or contrast.
-    #[arg(long, default_value = "dcp")]
-    dehaze: String,
+    /// Dehazer before detection.
+    #[arg(long, value_enum, default_value_t = DehazeMethod::Dcp)]
+    dehaze: DehazeMethod,
     /// Generator weights for --dehaze gan.
     #[arg(long, default_value = "weights/dehaze-fog.safetensors")]
     weights: PathBuf,
@@ -46,9 +47,9 @@ struct Args {
     /// Camera size WxH (smaller is faster; 60 degrees either way).
     #[arg(long, default_value = "320x240")]
     size: String,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
     /// Write `frame,rss_mib` samples.
     #[arg(long)]
     csv: Option<PathBuf>,
@@ -76,8 +77,8 @@ fn soak(args: &Args) -> Result<()> {
         .and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)))
         .ok_or_else(|| Error::InvalidInput(format!("--size {} is not WxH", args.size)))?;
     support::ensure_yolov5s("soak", &args.detector)?;
-    let device = select_device(&args.device)?;
-    let method: DehazeMethod = args.dehaze.parse()?;
+    let device = args.device.device()?;
+    let method = args.dehaze;
     let mut detector = Detector::load(&args.detector, &device)?;
     detector.config.letterbox = Letterbox::auto(w.max(h).div_ceil(32) * 32);
     let camera = PinholeCamera {

@@ -18,11 +18,11 @@ use usv_vision::haze::{Depth, HazeConfig, Weather, synthesize};
 use usv_vision::imageio::load_rgb;
 
 #[derive(Parser, Debug)]
-#[command(about = "Synthesise fog or sandstorm haze over a flat sea")]
+#[command(version, about = "Synthesise fog or sandstorm haze over a flat sea")]
 struct Args {
-    /// fog or sand.
-    #[arg(long, default_value = "fog")]
-    weather: String,
+    /// The haze.
+    #[arg(long, value_enum, default_value_t = Weather::Fog)]
+    weather: Weather,
     /// Meteorological visibility in metres.
     #[arg(long)]
     visibility: f32,
@@ -47,7 +47,7 @@ struct Args {
 }
 
 fn run(args: &Args) -> Result<()> {
-    let weather: Weather = args.weather.parse()?;
+    let weather = args.weather;
     let outputs = output_paths(&args.output, &args.images, ".png")?;
     for (path, dest) in args.images.iter().zip(outputs) {
         let clear = load_rgb(path)?;

@@ -17,10 +17,10 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use usv_vision::dehaze::generator::Tail;
-use usv_vision::device::select_device;
+use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::train::data::{PairedDataset, parse_range};
@@ -31,29 +31,8 @@ use usv_vision::{Error, Result};
 
 mod support;
 
-/// The generator's tails that `--train-only` trains.
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum TailArg {
-    /// The decoder from its 1/4-resolution stage on.
-    Quarter,
-    /// The decoder from its 1/2-resolution stage on.
-    Half,
-    /// The two refinement layers alone.
-    Refinement,
-}
-
-impl From<TailArg> for Tail {
-    fn from(t: TailArg) -> Tail {
-        match t {
-            TailArg::Quarter => Tail::Quarter,
-            TailArg::Half => Tail::Half,
-            TailArg::Refinement => Tail::Refinement,
-        }
-    }
-}
-
 #[derive(Parser, Debug)]
-#[command(about = "Train the paper's dehazing GAN")]
+#[command(version, about = "Train the paper's dehazing GAN")]
 struct Args {
     /// Data directory with Clear/ and Hazed/ (repeatable).
     #[arg(long, required = true)]
@@ -64,9 +43,9 @@ struct Args {
     /// Training size WxH, multiples of 32 (the paper: 1024x1024).
     #[arg(long, default_value = "256x192")]
     size: String,
-    /// Backend: cpu (= flex), flex, ndarray or wgpu.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Backend (`cpu` is flex).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: Backend,
     /// Continue from this checkpoint.
     #[arg(long)]
     resume: Option<PathBuf>,
@@ -123,7 +102,7 @@ struct Args {
     /// inference form, for a fraction of a full step's cost (the discriminator trains only
     /// with --adv-weight above 0).
     #[arg(long, value_enum)]
-    train_only: Option<TailArg>,
+    train_only: Option<Tail>,
     /// Generator learning rate (Adam).
     #[arg(long, default_value_t = TrainConfig::default().lr_g)]
     lr_g: f64,
@@ -137,6 +116,10 @@ struct Args {
     /// Random crops of the training size instead of resizing whole frames.
     #[arg(long)]
     crop: bool,
+    /// With --crop: windows that hold the vessel's box, where the data set records it
+    /// (`boxes.csv`), so that the detector's terms see the vessel in each step.
+    #[arg(long, requires = "crop")]
+    crop_vessel: bool,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -173,7 +156,7 @@ fn weight_if(given: bool, weight: f32) -> f32 {
 }
 
 fn run(args: &Args) -> Result<()> {
-    let device = select_device(&args.device)?;
+    let device = args.device.device()?;
     let exclude = args.exclude.as_deref().map(parse_range).transpose()?;
     let mut data = PairedDataset { pairs: Vec::new() };
     for dir in &args.data {
@@ -200,6 +183,7 @@ fn run(args: &Args) -> Result<()> {
                 adv_weight: args.adv_weight,
                 perceptual_weight: weight_if(args.perceptual.is_some(), args.perceptual_weight),
                 crop: args.crop,
+                crop_vessel: args.crop_vessel,
                 rotate: !args.no_rotate,
                 seed: args.seed,
                 detection_weight: weight_if(args.detector.is_some(), args.detection_weight),
@@ -210,7 +194,7 @@ fn run(args: &Args) -> Result<()> {
                 identity_fraction: args.identity_fraction,
                 vessel_weight: args.vessel_weight,
                 refine_lr_scale: args.refine_lr_scale,
-                train_only: args.train_only.map(Tail::from),
+                train_only: args.train_only,
                 lr_g: args.lr_g,
                 lr_d: args.lr_d,
                 ..TrainConfig::default()

@@ -1,7 +1,6 @@
 //! One way to pick a backend: `--device flex|ndarray|wgpu|cpu` in every example.
 
 use std::fmt;
-use std::str::FromStr;
 
 use burn::tensor::Device;
 
@@ -20,26 +19,15 @@ pub enum Backend {
 }
 
 impl Backend {
-    /// Every backend, compiled in or not.
-    pub const ALL: [Backend; 3] = [Backend::Flex, Backend::NdArray, Backend::Wgpu];
-
     /// Every backend compiled in whose device can start here (a wgpu without an adapter is
     /// left out), with its device: what benchmarks sweep.
     pub fn available() -> Vec<(Backend, Device)> {
-        Backend::ALL
-            .into_iter()
+        Backend::VALUES
+            .iter()
+            .copied()
             .filter(|b| b.is_compiled())
             .filter_map(|b| Some((b, b.device().ok()?)))
             .collect()
-    }
-
-    /// The name used on command lines.
-    pub fn name(self) -> &'static str {
-        match self {
-            Backend::Flex => "flex",
-            Backend::NdArray => "ndarray",
-            Backend::Wgpu => "wgpu",
-        }
     }
 
     /// Whether this build carries the backend (its cargo feature is on).
@@ -62,27 +50,11 @@ impl Backend {
     }
 }
 
-impl fmt::Display for Backend {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for Backend {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "cpu" | "flex" => Ok(Backend::Flex),
-            "ndarray" => Ok(Backend::NdArray),
-            "wgpu" | "gpu" => Ok(Backend::Wgpu),
-            _ => Err(Error::Device {
-                name: s.to_string(),
-                reason: "unknown device; expected one of cpu, flex, ndarray, wgpu".into(),
-            }),
-        }
-    }
-}
+named_values!(Backend, "device", {
+    Flex => "flex" | "cpu",
+    NdArray => "ndarray",
+    Wgpu => "wgpu" | "gpu",
+});
 
 /// Whether `device` is one of the CPU backends' (burn-flex, burn-ndarray).
 pub fn is_cpu(device: &Device) -> bool {
@@ -264,7 +236,7 @@ mod tests {
     #[test]
     fn names_parse_and_round_trip() {
         assert_eq!("cpu".parse::<Backend>().unwrap(), Backend::Flex);
-        for b in Backend::ALL {
+        for &b in Backend::VALUES {
             assert_eq!(b.name().parse::<Backend>().unwrap(), b);
         }
         let err = "tpu".parse::<Backend>().unwrap_err().to_string();

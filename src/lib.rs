@@ -25,6 +25,9 @@
 
 #![warn(missing_docs)]
 
+#[macro_use]
+mod names;
+
 pub mod annotate;
 pub mod conv;
 pub mod dehaze;

@@ -3,9 +3,6 @@
 //! time. The CPU backends stay f32: this crate's convolution core computes in f32 and
 //! burn-ndarray has no f16.
 
-use std::fmt;
-use std::str::FromStr;
-
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{DType, Device, Tensor};
 
@@ -28,14 +25,6 @@ impl Precision {
         match self {
             Precision::F32 => DType::F32,
             Precision::F16 => DType::F16,
-        }
-    }
-
-    /// The name used on command lines.
-    pub fn name(self) -> &'static str {
-        match self {
-            Precision::F32 => "f32",
-            Precision::F16 => "f16",
         }
     }
 
@@ -75,25 +64,10 @@ impl Precision {
     }
 }
 
-impl fmt::Display for Precision {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for Precision {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "f32" | "float32" => Ok(Precision::F32),
-            "f16" | "float16" | "half" => Ok(Precision::F16),
-            _ => Err(Error::InvalidInput(format!(
-                "unknown precision `{s}`; expected f32 or f16"
-            ))),
-        }
-    }
-}
+named_values!(Precision, "precision", {
+    F32 => "f32" | "float32",
+    F16 => "f16" | "float16" | "half",
+});
 
 /// Casts every float tensor a module holds (weights, biases, BatchNorm statistics) to `dtype`,
 /// or to f32 where `f32_at` names its path (burn's field names, dot-joined).
@@ -206,7 +180,7 @@ mod tests {
                 .parse::<Precision>()
                 .unwrap_err()
                 .to_string()
-                .contains("f32 or f16")
+                .contains("f32, f16")
         );
         let cpu = Device::flex();
         assert!(Precision::F32.check(&cpu).is_ok());

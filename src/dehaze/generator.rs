@@ -39,6 +39,12 @@ pub enum Tail {
     Refinement,
 }
 
+named_values!(Tail, "tail", {
+    Quarter => "quarter",
+    Half => "half",
+    Refinement => "refinement",
+});
+
 impl Tail {
     /// PyTorch name prefixes of the tail's parameters.
     pub const fn layers(self) -> &'static [&'static str] {

@@ -51,31 +51,11 @@ pub enum ResizeMode {
 /// The least reflected margin [`ResizeMode::Margin`] puts around a frame, pixels.
 pub const MARGIN: usize = 32;
 
-impl ResizeMode {
-    /// The name `FromStr` reads.
-    pub fn name(self) -> &'static str {
-        match self {
-            ResizeMode::Margin => "margin",
-            ResizeMode::Reference => "reference",
-            ResizeMode::Pad => "pad",
-        }
-    }
-}
-
-impl std::str::FromStr for ResizeMode {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "margin" => Ok(ResizeMode::Margin),
-            "reference" => Ok(ResizeMode::Reference),
-            "pad" => Ok(ResizeMode::Pad),
-            _ => Err(Error::InvalidInput(format!(
-                "unknown resize mode `{s}`; expected margin, reference or pad"
-            ))),
-        }
-    }
-}
+named_values!(ResizeMode, "resize mode", {
+    Margin => "margin",
+    Reference => "reference",
+    Pad => "pad",
+});
 
 /// The generator applied to whole frames of any size.
 #[derive(Debug)]
@@ -300,33 +280,12 @@ pub enum DehazeMethod {
     Contrast,
 }
 
-impl std::str::FromStr for DehazeMethod {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "none" => Ok(DehazeMethod::None),
-            "dcp" => Ok(DehazeMethod::Dcp),
-            "gan" => Ok(DehazeMethod::Gan),
-            "contrast" => Ok(DehazeMethod::Contrast),
-            _ => Err(Error::InvalidInput(format!(
-                "unknown dehazer `{s}`; expected none, dcp, gan or contrast"
-            ))),
-        }
-    }
-}
-
-impl DehazeMethod {
-    /// `none`, `dcp`, `gan` or `contrast`.
-    pub fn name(self) -> &'static str {
-        match self {
-            DehazeMethod::None => "none",
-            DehazeMethod::Dcp => "dcp",
-            DehazeMethod::Gan => "gan",
-            DehazeMethod::Contrast => "contrast",
-        }
-    }
-}
+named_values!(DehazeMethod, "dehazer", {
+    None => "none",
+    Dcp => "dcp",
+    Gan => "gan",
+    Contrast => "contrast",
+});
 
 /// A dehazer chosen at run time.
 #[derive(Debug)]

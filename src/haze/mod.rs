@@ -26,29 +26,7 @@ pub enum Weather {
     Sand,
 }
 
-impl Weather {
-    /// The name used on command lines.
-    pub fn name(self) -> &'static str {
-        match self {
-            Weather::Fog => "fog",
-            Weather::Sand => "sand",
-        }
-    }
-}
-
-impl std::str::FromStr for Weather {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "fog" => Ok(Weather::Fog),
-            "sand" | "sandstorm" => Ok(Weather::Sand),
-            _ => Err(Error::InvalidInput(format!(
-                "unknown weather `{s}`; expected fog or sand"
-            ))),
-        }
-    }
-}
+named_values!(Weather, "weather", { Fog => "fog", Sand => "sand" | "sandstorm" });
 
 /// Where the distance along each pixel's ray comes from.
 #[derive(Debug, Clone, PartialEq)]

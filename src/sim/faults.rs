@@ -89,20 +89,11 @@ pub enum Distractor {
     Anchored,
 }
 
-impl std::str::FromStr for Distractor {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "none" => Ok(Distractor::None),
-            "crossing" => Ok(Distractor::Crossing),
-            "anchored" => Ok(Distractor::Anchored),
-            _ => Err(Error::InvalidInput(format!(
-                "distractor `{s}`: expected none, crossing or anchored"
-            ))),
-        }
-    }
-}
+named_values!(Distractor, "distractor", {
+    None => "none",
+    Crossing => "crossing",
+    Anchored => "anchored",
+});
 
 /// Where a run's distractor starts and how it moves.
 #[derive(Debug, Clone, Copy, PartialEq)]

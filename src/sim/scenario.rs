@@ -27,31 +27,11 @@ pub enum SimWeather {
     Sand,
 }
 
-impl std::str::FromStr for SimWeather {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "clear" => Ok(SimWeather::Clear),
-            "fog" => Ok(SimWeather::Fog),
-            "sand" | "sandstorm" => Ok(SimWeather::Sand),
-            _ => Err(Error::InvalidInput(format!(
-                "unknown weather `{s}`; expected clear, fog or sand"
-            ))),
-        }
-    }
-}
-
-impl SimWeather {
-    /// `clear`, `fog` or `sand`.
-    pub fn name(self) -> &'static str {
-        match self {
-            SimWeather::Clear => "clear",
-            SimWeather::Fog => "fog",
-            SimWeather::Sand => "sand",
-        }
-    }
-}
+named_values!(SimWeather, "weather", {
+    Clear => "clear",
+    Fog => "fog",
+    Sand => "sand" | "sandstorm",
+});
 
 /// The mission's designation of the target at the start ([`crate::servo::Servo::cue`]): in
 /// MBZIRC the operator names the vessel to reach, so the USV is told roughly where it lies.

@@ -64,6 +64,12 @@ pub struct TrainConfig {
     pub pool_size: usize,
     /// Crop a random window of `size` instead of resizing the whole frame to it.
     pub crop: bool,
+    /// With `crop`: draw the window among those that hold the vessel's box (or, for a box
+    /// larger than the window, its centre) where the pair records one. A far vessel is a few
+    /// hundred pixels of a frame, and a uniform window misses it most of the time, so the
+    /// detector's terms would mostly score empty sea.
+    #[serde(default)]
+    pub crop_vessel: bool,
     /// Joint random rotations by multiples of 90 degrees.
     pub rotate: bool,
     /// Seed of every random choice.
@@ -110,6 +116,41 @@ fn one() -> f64 {
     1.0
 }
 
+/// A box `[x1, y1, x2, y2]` of a `size` frame after `image`'s clockwise rotation by `k`
+/// quarter turns.
+fn rotate_box([x1, y1, x2, y2]: [f32; 4], k: usize, (w, h): (f32, f32)) -> [f32; 4] {
+    match k % 4 {
+        1 => [h - y2, x1, h - y1, x2],
+        2 => [w - x2, h - y2, w - x1, h - y1],
+        3 => [y1, w - x2, y2, w - x1],
+        _ => [x1, y1, x2, y2],
+    }
+}
+
+/// The first pixel of a random `window` of a `frame` along one axis: uniform over the frame, or,
+/// given a span `(lo, hi)`, uniform over the starts whose window holds the span (its centre, if
+/// the span is wider than the window). One draw either way, so a run's stream is the same.
+fn window_start(rng: &mut Rng, frame: usize, window: usize, span: Option<(f32, f32)>) -> usize {
+    let last = frame - window;
+    let (first, last) = match span {
+        Some((lo, hi)) => {
+            let (lo, hi) = if hi - lo > window as f32 {
+                let c = 0.5 * (lo + hi);
+                (c, c)
+            } else {
+                (lo, hi)
+            };
+            let first = (hi - window as f32).ceil().clamp(0.0, last as f32) as usize;
+            (
+                first,
+                (lo.floor().clamp(0.0, last as f32) as usize).max(first),
+            )
+        }
+        None => (0, last),
+    };
+    first + rng.below(last - first + 1)
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
@@ -123,6 +164,7 @@ impl Default for TrainConfig {
             lr_d: 0.8e-4,
             pool_size: 10,
             crop: false,
+            crop_vessel: false,
             rotate: true,
             seed: 0,
             detection_weight: 0.0,
@@ -519,8 +561,10 @@ impl Trainer {
             .into_iter()
             .chain(mask)
             .collect::<Vec<_>>();
+        let mut vessel = pair.vessel;
         if self.config.rotate {
             let k = rng.below(4);
+            vessel = vessel.map(|b| rotate_box(b, k, (fw as f32, fh as f32)));
             for img in &mut images {
                 *img = match k {
                     1 => image::imageops::rotate90(img),
@@ -532,7 +576,10 @@ impl Trainer {
         }
         let (fw, fh) = (images[0].width() as usize, images[0].height() as usize);
         let mut out: Vec<Vec<f32>> = if self.config.crop && fw >= w && fh >= h {
-            let (x0, y0) = (rng.below(fw - w + 1) as u32, rng.below(fh - h + 1) as u32);
+            let held = vessel.filter(|_| self.config.crop_vessel);
+            let x0 = window_start(rng, fw, w, held.map(|b| (b[0], b[2])));
+            let y0 = window_start(rng, fh, h, held.map(|b| (b[1], b[3])));
+            let (x0, y0) = (x0 as u32, y0 as u32);
             images
                 .iter()
                 .map(|img| {
@@ -729,5 +776,59 @@ impl Trainer {
             900,
             420,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_box_turns_with_its_frame() {
+        // A 40x30 frame: turning it by a quarter four times brings a box back; each turn keeps
+        // it inside the turned frame's bounds.
+        let b = [2.0, 5.0, 12.0, 9.0];
+        let mut turned = b;
+        let mut size = (40.0, 30.0);
+        for _ in 0..4 {
+            turned = rotate_box(turned, 1, size);
+            size = (size.1, size.0);
+            assert!(
+                turned[0] >= 0.0 && turned[2] <= size.0 && turned[1] >= 0.0 && turned[3] <= size.1
+            );
+        }
+        assert_eq!(turned, b);
+        // Clockwise: the top-left corner goes to the top-right.
+        assert_eq!(
+            rotate_box([0.0, 0.0, 1.0, 1.0], 1, (40.0, 30.0)),
+            [29.0, 0.0, 30.0, 1.0]
+        );
+        assert_eq!(rotate_box(b, 2, (40.0, 30.0)), [28.0, 21.0, 38.0, 25.0]);
+        assert_eq!(rotate_box(b, 3, (40.0, 30.0)), [5.0, 28.0, 9.0, 38.0]);
+    }
+
+    #[test]
+    fn a_vessel_window_always_holds_the_vessel() {
+        let mut rng = Rng::new(3);
+        for _ in 0..500 {
+            let x0 = window_start(&mut rng, 640, 256, Some((500.0, 530.0)));
+            assert!(x0 as f32 <= 500.0 && x0 as f32 + 256.0 >= 530.0, "{x0}");
+            // Wider than the window: its centre is held.
+            let x0 = window_start(&mut rng, 640, 256, Some((10.0, 600.0)));
+            assert!(x0 as f32 <= 305.0 && x0 as f32 + 256.0 >= 305.0, "{x0}");
+            // At the frame's edge the window stays inside the frame.
+            let x0 = window_start(&mut rng, 640, 256, Some((630.0, 640.0)));
+            assert_eq!(x0, 384);
+        }
+        // Without a span: every start is drawn, as a uniform crop draws it.
+        let (mut a, mut b) = (Rng::new(9), Rng::new(9));
+        let starts: std::collections::BTreeSet<_> = (0..2000)
+            .map(|_| window_start(&mut a, 40, 32, None))
+            .collect();
+        assert_eq!(starts, (0..=8).collect());
+        for _ in 0..2000 {
+            b.below(9);
+        }
+        assert_eq!(a.next_u64(), b.next_u64());
     }
 }

@@ -80,7 +80,7 @@ pub fn skip_wgpu(what: &str, why: &str) {
 /// (CI) makes that a failure.
 pub fn backends() -> Vec<(Backend, Device)> {
     let mut out = Vec::new();
-    for b in Backend::ALL.into_iter().filter(|b| b.is_compiled()) {
+    for b in Backend::VALUES.iter().copied().filter(|b| b.is_compiled()) {
         match b.device() {
             Ok(d) => {
                 if let Some(adapter) = usv_vision::device::adapter(&d) {

@@ -20,22 +20,9 @@ cd "$(dirname "$0")/../.."
 epochs=$1 runs=${RUNS:-runs}
 dir=$runs/sand-g
 j1=weights/candidates/dehaze-sand-j1.safetensors
-# BIN=DIR runs prebuilt examples from DIR (a copy, so that rebuilding the crate meanwhile cannot
-# change them mid-run); otherwise cargo builds them with the test command's features.
-run() {
-  if [ -n "${BIN:-}" ]; then "$BIN/$1" "${@:3}"; else cargo run --release --features ndarray,wgpu --example "$@"; fi
-}
-sim() {
-  [ -d "data/$1" ] || run sim_dataset -- --out "data/$1" --pairs "$2" --weather sand \
-    --visibility "$3" --range "$4" --size 640x480 --seed "$5" --png
-}
-# far: the sand sweep's failing cells (100-150 m of visibility from 80-120 m) and a margin
-sim sim-sand-far640-png 90 95-160 75-130 61
-sim sim-sand-near640-png 45 120-300 40-100 63
-sim sim-sand-far640-val 30 95-160 75-130 71
-sim sim-sand-near640-val 30 120-300 40-100 73
-[ -d data/sand-crops640 ] || run haze_pairs -- --data ../shared/data/usv_dataset_train/Sand_Storm \
-  --weather sand --out data/sand-crops640 --exclude 251-275 --crop 640x480 --per-frame 2 --seed 5
+# BIN=DIR: prebuilt examples (common.sh).
+. weights/train/common.sh
+sand_sets
 ckpt=$dir/dehaze-sand.ckpt.safetensors
 train=(run train_dehazer -- --data data/sim-sand-far640-png --data data/sim-sand-near640-png
   --data data/sand-crops640 --epochs "$epochs" --detector weights/yolov5s.safetensors

@@ -15,15 +15,11 @@ cd "$(dirname "$0")/../.."
 epochs=$1 runs=${RUNS:-runs}
 dir=$runs/fog-t
 r1=weights/candidates/dehaze-fog-r1.safetensors
-run() { cargo run --release --example "$@"; }
-sim() {
-  [ -d "data/$1" ] || run sim_dataset -- --out "data/$1" --pairs "$2" --weather fog \
-    --visibility "$3" --range "$4" --size 640x480 --seed "$5" --png
-}
-sim sim-fog-far640-png 300 95-130 90-140 41
-sim sim-fog-near640-png 150 120-250 40-100 43
-sim sim-fog-far640-val 30 95-130 90-140 51
-sim sim-fog-near640-val 30 120-250 40-100 53
+. weights/train/common.sh
+sim fog sim-fog-far640-png 300 95-130 90-140 41
+sim fog sim-fog-near640-png 150 120-250 40-100 43
+sim fog sim-fog-far640-val 30 95-130 90-140 51
+sim fog sim-fog-near640-val 30 120-250 40-100 53
 [ -d data/fog-crops640 ] || run haze_pairs -- --data ../shared/data/usv_dataset_train/Foggy \
   --weather fog --out data/fog-crops640 --exclude 251-275 --crop 640x480 --per-frame 2 --seed 5
 for set in far near; do
