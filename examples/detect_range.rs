@@ -13,7 +13,7 @@ use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::haze::{HazeConfig, Weather};
-use usv_vision::sim::{CameraPose, Dhow, DhowConfig, Pose, Renderer, SimWeather};
+use usv_vision::sim::{CameraPose, Dhow, DhowConfig, Pose, Renderer};
 use usv_vision::yolo::Detector;
 
 mod support;
@@ -38,8 +38,8 @@ struct Args {
     #[arg(long, value_delimiter = ',', default_value = "0,45,90,135,180")]
     aspects: Vec<f32>,
     /// Weather.
-    #[arg(long, value_enum, default_value_t = SimWeather::Clear)]
-    weather: SimWeather,
+    #[arg(long, value_enum, default_value_t = Weather::Clear)]
+    weather: Weather,
     /// Visibility, metres.
     #[arg(long, default_value_t = 300.0)]
     visibility: f32,
@@ -63,11 +63,8 @@ fn run(args: Args) -> Result<()> {
     let detector = Detector::load(&args.detector, &device)?;
     let boat = detector.class_id("boat");
     let renderer = Renderer::default();
-    let haze = match args.weather {
-        SimWeather::Clear => None,
-        SimWeather::Fog => Some(HazeConfig::new(Weather::Fog, args.visibility)),
-        SimWeather::Sand => Some(HazeConfig::new(Weather::Sand, args.visibility)),
-    };
+    let haze =
+        (args.weather != Weather::Clear).then(|| HazeConfig::new(args.weather, args.visibility));
     let dehazer = Dehazer::load(args.dehaze, args.weights.as_deref(), &device)?;
     let dhow = Dhow::new(DhowConfig::default())?;
     print!("range_m");

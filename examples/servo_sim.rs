@@ -24,12 +24,12 @@ use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
+use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot, top_view};
 use usv_vision::progress::sim_bar;
 use usv_vision::sim::{
-    Distractor, Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, SimWeather, TargetCue,
-    run,
+    Distractor, Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, TargetCue, run,
 };
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
@@ -43,8 +43,8 @@ mod support;
 )]
 struct Args {
     /// Weather.
-    #[arg(long, value_enum, default_value_t = SimWeather::Fog)]
-    weather: SimWeather,
+    #[arg(long, value_enum, default_value_t = Weather::Fog)]
+    weather: Weather,
     /// Meteorological visibility, metres.
     #[arg(long, default_value_t = 150.0)]
     visibility: f32,

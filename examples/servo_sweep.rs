@@ -23,9 +23,10 @@ use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
+use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
 use usv_vision::progress::files_bar;
-use usv_vision::sim::{PinholeCamera, ScenarioConfig, SimWeather, run};
+use usv_vision::sim::{PinholeCamera, ScenarioConfig, run};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -44,7 +45,7 @@ struct Args {
     out: PathBuf,
     /// Weathers.
     #[arg(long, value_enum, value_delimiter = ',', default_value = "fog,sand")]
-    weather: Vec<SimWeather>,
+    weather: Vec<Weather>,
     /// Meteorological visibilities, metres.
     #[arg(long, value_delimiter = ',', default_value = "100,120,150")]
     visibilities: Vec<f32>,
@@ -253,7 +254,7 @@ fn sweep(args: &Args) -> Result<()> {
     for &weather in weathers {
         for &method in methods {
             let weights = match weather {
-                SimWeather::Sand => &args.sand_weights,
+                Weather::Sand => &args.sand_weights,
                 _ => &args.fog_weights,
             };
             pipeline.dehazer = Dehazer::load(method, Some(weights), &device)?;

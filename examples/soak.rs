@@ -16,11 +16,12 @@ use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
 use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
+use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot};
 use usv_vision::progress::files_bar;
 use usv_vision::servo::{Servo, ServoConfig};
-use usv_vision::sim::{PinholeCamera, ScenarioConfig, SimWeather, run};
+use usv_vision::sim::{PinholeCamera, ScenarioConfig, run};
 use usv_vision::yolo::{Detector, Letterbox};
 use usv_vision::{Error, Result};
 
@@ -101,8 +102,7 @@ fn soak(args: &Args) -> Result<()> {
     // Warm-up: the first scenario fills the allocator's pools and the backend's caches.
     let mut baseline: Option<(usize, f64)> = None;
     while frames < args.frames {
-        let weather =
-            [SimWeather::Clear, SimWeather::Fog, SimWeather::Sand][scenarios as usize % 3];
+        let weather = [Weather::Clear, Weather::Fog, Weather::Sand][scenarios as usize % 3];
         let mut config = ScenarioConfig {
             camera: camera.clone(),
             ..ScenarioConfig::random(weather, 250.0, scenarios)

@@ -11,9 +11,10 @@ use image::RgbImage;
 use usv_vision::Result;
 use usv_vision::dehaze::Dehazer;
 use usv_vision::device::select_device;
+use usv_vision::haze::Weather;
 use usv_vision::pipeline::{Detect, Pipeline};
 use usv_vision::servo::{Arrival, Servo, ServoConfig, ServoEvent};
-use usv_vision::sim::{Distractor, Faults, Latency, ScenarioConfig, SimOutcome, SimWeather, run};
+use usv_vision::sim::{Distractor, Faults, Latency, ScenarioConfig, SimOutcome, run};
 use usv_vision::yolo::{Detection, Detector};
 
 use common::*;
@@ -35,7 +36,7 @@ fn clear(range: f32, bearing: f32, course: f32) -> ScenarioConfig {
         target_course_deg: course,
         camera_hz: 1.0,
         max_time_s: 120.0,
-        ..ScenarioConfig::new(SimWeather::Clear, 1000.0, 3)
+        ..ScenarioConfig::new(Weather::Clear, 1000.0, 3)
     }
 }
 
@@ -291,7 +292,7 @@ fn a_run_is_deterministic_for_a_seed_and_differs_across_seeds() {
     let mut pipeline = Pipeline::new(Dehazer::None, detector(), servo());
     let short = |seed| ScenarioConfig {
         max_time_s: 4.0,
-        ..ScenarioConfig::random(SimWeather::Sand, 300.0, seed)
+        ..ScenarioConfig::random(Weather::Sand, 300.0, seed)
     };
     let mut frames = Vec::new();
     let a = run(&short(5), &mut pipeline, |r| {
@@ -461,7 +462,7 @@ fn a_second_vessel_is_never_followed_nor_hit() {
                 distractor,
                 ..Faults::NONE
             },
-            ..ScenarioConfig::random(SimWeather::Clear, 1000.0, seed)
+            ..ScenarioConfig::random(Weather::Clear, 1000.0, seed)
         };
         pipeline.servo.reset();
         let o = run(&config, &mut pipeline, |_| Ok(())).unwrap();

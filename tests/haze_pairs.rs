@@ -103,6 +103,7 @@ fn haze_fitted_to_the_papers_frames_has_their_colour_and_hazes_the_vessel_at_its
             // Grey fog; brown dust (red over green over blue).
             Weather::Fog => assert!((top[0] - top[2]).abs() < 0.05, "{top:?}"),
             Weather::Sand => assert!(top[0] > top[1] && top[1] > top[2], "{top:?}"),
+            Weather::Clear => unreachable!("the dataset's conditions are fog and sand"),
         }
         let boat = detector.class_id("boat");
         let vessel = clear

@@ -6,9 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use usv_vision::dehaze::DehazeMethod;
+use usv_vision::haze::Weather;
 use usv_vision::pipeline::StageTimes;
 use usv_vision::servo::{Servo, ServoConfig};
-use usv_vision::sim::{PinholeCamera, ScenarioConfig, SimOutcome, SimWeather};
+use usv_vision::sim::{PinholeCamera, ScenarioConfig, SimOutcome};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
 
@@ -84,9 +85,9 @@ pub fn parse_size(flag: &str, s: &str) -> Result<(u32, u32)> {
 }
 
 /// The generator the closed loop uses for `weather` unless told otherwise.
-pub fn default_generator(weather: SimWeather) -> PathBuf {
+pub fn default_generator(weather: Weather) -> PathBuf {
     PathBuf::from(match weather {
-        SimWeather::Sand => "weights/dehaze-sand.safetensors",
+        Weather::Sand => "weights/dehaze-sand.safetensors",
         _ => "weights/dehaze-fog.safetensors",
     })
 }

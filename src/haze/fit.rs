@@ -211,6 +211,11 @@ pub fn fit(
     hazy: &[RgbImage],
     camera: SeaCamera,
 ) -> Result<FittedHaze> {
+    if weather == Weather::Clear {
+        return Err(Error::InvalidInput(
+            "clear weather has no haze to fit: give fog or sand".into(),
+        ));
+    }
     let Some(first) = clear.first() else {
         return Err(Error::InvalidInput("no clear frames to fit haze on".into()));
     };
@@ -370,6 +375,8 @@ mod tests {
         // Frames that are not hazy at all fit nothing, and say why.
         let err = fit(Weather::Fog, &clear, &clear, camera).unwrap_err();
         assert!(err.to_string().contains("transmission"), "{err}");
+        let err = fit(Weather::Clear, &clear, &hazy, camera).unwrap_err();
+        assert!(err.to_string().contains("no haze to fit"), "{err}");
     }
 
     #[test]

@@ -16,17 +16,23 @@ use crate::rng::hash01;
 /// Koschmieder's constant: contrast falls to 2 % at the visibility distance.
 pub const KOSCHMIEDER: f32 = 3.912;
 
-/// The weather to synthesise.
+/// The weather over the sea: what the simulator renders and haze synthesis adds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Weather {
+    /// No haze: [`synthesize`] returns the frame as it is, with a transmission of 1.
+    Clear,
     /// Grey fog.
     Fog,
     /// Brown dust with fine texture.
     Sand,
 }
 
-named_values!(Weather, "weather", { Fog => "fog", Sand => "sand" | "sandstorm" });
+named_values!(Weather, "weather", {
+    Clear => "clear",
+    Fog => "fog",
+    Sand => "sand" | "sandstorm",
+});
 
 /// Where the distance along each pixel's ray comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -76,7 +82,8 @@ impl HazeConfig {
 
     fn airlight_ramp(&self) -> [[f32; 3]; 2] {
         self.airlight.unwrap_or(match self.weather {
-            Weather::Fog => [[253.0 / 255.0; 3], [172.0 / 255.0; 3]],
+            // Clear weather has no airlight; fog's stands in where the caller gave none.
+            Weather::Clear | Weather::Fog => [[253.0 / 255.0; 3], [172.0 / 255.0; 3]],
             Weather::Sand => [
                 [165.0 / 255.0, 110.0 / 255.0, 68.0 / 255.0],
                 [70.0 / 255.0, 47.0 / 255.0, 29.0 / 255.0],
@@ -164,10 +171,16 @@ pub fn synthesize(clear: &RgbImage, depth: &Depth, cfg: &HazeConfig) -> Result<H
             "depth {bad} is not a distance"
         )));
     }
+    if cfg.weather == Weather::Clear {
+        return Ok(Hazed {
+            image: clear.clone(),
+            transmission: vec![1.0; d.len()],
+        });
+    }
     let beta = KOSCHMIEDER / cfg.visibility_m;
     let [top, bottom] = cfg.airlight_ramp();
     let amp = cfg.texture.unwrap_or(match cfg.weather {
-        Weather::Fog => 0.0,
+        Weather::Clear | Weather::Fog => 0.0,
         Weather::Sand => 0.06,
     });
     // Fine grain: lattice cells of a few pixels.
@@ -232,5 +245,9 @@ mod tests {
         assert_eq!(a.image, b.image);
         assert_eq!(a.transmission[0], 0.0);
         assert!(synthesize(&clear, &depth, &HazeConfig::new(Weather::Fog, 0.0)).is_err());
+        // Clear weather adds nothing.
+        let same = synthesize(&clear, &depth, &HazeConfig::new(Weather::Clear, 100.0)).unwrap();
+        assert_eq!(same.image, clear);
+        assert!(same.transmission.iter().all(|&t| t == 1.0));
     }
 }

@@ -15,7 +15,5 @@ pub use dynamics::{UsvParams, UsvState};
 pub use faults::{Distractor, Faults, Latency};
 pub use lidar::Lidar;
 pub use render::{CameraPose, Pose, RenderedFrame, Renderer};
-pub use scenario::{
-    FrameRecord, ScenarioConfig, SimOutcome, SimWeather, TargetCue, TraceSample, run,
-};
+pub use scenario::{FrameRecord, ScenarioConfig, SimOutcome, TargetCue, TraceSample, run};
 pub use vessel::{Dhow, DhowConfig};

@@ -16,23 +16,6 @@ use crate::pipeline::{Detect, Perception, Pipeline, Sighting, StageTimes};
 use crate::rng::Rng;
 use crate::servo::{Odometry, ServoEvent, Thrust, TrackState, iou};
 
-/// The weather of a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum SimWeather {
-    /// No haze.
-    Clear,
-    /// Grey fog.
-    Fog,
-    /// A brown dust storm.
-    Sand,
-}
-
-named_values!(SimWeather, "weather", {
-    Clear => "clear",
-    Fog => "fog",
-    Sand => "sand" | "sandstorm",
-});
-
 /// The mission's designation of the target at the start ([`crate::servo::Servo::cue`]): in
 /// MBZIRC the operator names the vessel to reach, so the USV is told roughly where it lies.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -52,7 +35,7 @@ impl TargetCue {
 #[derive(Debug, Clone, PartialEq)]
 pub struct ScenarioConfig {
     /// Weather.
-    pub weather: SimWeather,
+    pub weather: Weather,
     /// Meteorological visibility, metres (ignored in clear weather).
     pub visibility_m: f32,
     /// Initial distance between the vessels' centres, metres.
@@ -100,7 +83,7 @@ pub struct ScenarioConfig {
 
 impl ScenarioConfig {
     /// A run in this weather: the target 120 m away, 15 degrees off the bow, crossing.
-    pub fn new(weather: SimWeather, visibility_m: f32, seed: u64) -> Self {
+    pub fn new(weather: Weather, visibility_m: f32, seed: u64) -> Self {
         ScenarioConfig {
             weather,
             visibility_m,
@@ -139,7 +122,7 @@ impl ScenarioConfig {
     /// A run whose geometry is drawn from the seed: range 100-140 m, bearing within 30
     /// degrees, the target crossing at 45-135 degrees to the line of sight, cued within 3
     /// degrees.
-    pub fn random(weather: SimWeather, visibility_m: f32, seed: u64) -> Self {
+    pub fn random(weather: Weather, visibility_m: f32, seed: u64) -> Self {
         let mut rng = Rng::new(seed ^ 0x5CE7_A210);
         let side = if rng.unit() < 0.5 { 1.0 } else { -1.0 };
         let start_range_m = rng.uniform(100.0, 140.0) as f32;
@@ -176,7 +159,7 @@ impl ScenarioConfig {
             && self.give_up_s >= 0.0
             && pos(self.reach_distance_m)
             && fin(self.sea_motion_deg)
-            && (self.weather == SimWeather::Clear || pos(self.visibility_m))
+            && (self.weather == Weather::Clear || pos(self.visibility_m))
             && self
                 .cue
                 .is_none_or(|c| fin(c.error_deg) && pos(c.tolerance_deg) && c.tolerance_deg < 90.0);
@@ -198,14 +181,9 @@ impl ScenarioConfig {
     }
 
     fn haze(&self) -> Option<HazeConfig> {
-        let weather = match self.weather {
-            SimWeather::Clear => return None,
-            SimWeather::Fog => Weather::Fog,
-            SimWeather::Sand => Weather::Sand,
-        };
-        Some(HazeConfig {
+        (self.weather != Weather::Clear).then(|| HazeConfig {
             seed: self.seed,
-            ..HazeConfig::new(weather, self.visibility_m)
+            ..HazeConfig::new(self.weather, self.visibility_m)
         })
     }
 }
