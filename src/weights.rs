@@ -21,6 +21,76 @@ pub const META_CONFIG: &str = "usv_vision.config";
 /// Metadata key holding the class names as a JSON list.
 pub const META_NAMES: &str = "usv_vision.names";
 
+/// The models a weights file of this crate can hold, each tagged by [`META_MODEL`], so that a
+/// file given for the wrong model is refused with what it holds rather than with the first
+/// tensor it lacks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Family {
+    /// An ultralytics YOLOv5 detector.
+    Yolov5,
+    /// The dehazing GAN's generator.
+    Generator,
+    /// The dehazing GAN's discriminator.
+    Discriminator,
+    /// A training checkpoint of `train_dehazer` (both networks and their optimisers).
+    Checkpoint,
+}
+
+impl Family {
+    const ALL: [Family; 4] = [
+        Family::Yolov5,
+        Family::Generator,
+        Family::Discriminator,
+        Family::Checkpoint,
+    ];
+
+    /// The [`META_MODEL`] tag.
+    pub const fn tag(self) -> &'static str {
+        match self {
+            Family::Yolov5 => "yolov5",
+            Family::Generator => "dehaze-generator",
+            Family::Discriminator => "dehaze-discriminator",
+            Family::Checkpoint => "dehaze-gan-checkpoint",
+        }
+    }
+
+    /// What a message calls it.
+    fn description(self) -> &'static str {
+        match self {
+            Family::Yolov5 => "a YOLOv5 detector",
+            Family::Generator => "a dehazing generator",
+            Family::Discriminator => "a dehazing discriminator",
+            Family::Checkpoint => "a training checkpoint of train_dehazer",
+        }
+    }
+
+    /// A tensor that every file of the family holds under its PyTorch names and no other
+    /// family's does: what tells an untagged file (one converted from PyTorch) apart.
+    fn signature(self) -> Option<&'static str> {
+        match self {
+            Family::Yolov5 => Some("model.0.conv.weight"),
+            Family::Generator => Some("conv0.weight"),
+            Family::Discriminator => Some("main.0.weight"),
+            Family::Checkpoint => None,
+        }
+    }
+
+    /// Why a file holds none of the family's tensors.
+    fn missing(self, file: &WeightsFile) -> String {
+        match self {
+            Family::Yolov5 if file.shape("model.0.conv.conv.weight").is_some() => {
+                "it looks like a v5.0-era model with a Focus stem; only v6.0+ P5 models are \
+                 supported"
+                    .into()
+            }
+            Family::Yolov5 => "it has no `model.0.conv.weight`, so it is not an ultralytics \
+                               YOLOv5 state_dict"
+                .into(),
+            _ => format!("holds none of the tensors of {}", self.description()),
+        }
+    }
+}
+
 /// The `enter_module` / `exit_module` pair of a burn visitor or mapper that keeps the module
 /// path in a `path: Vec<String>` field (how PyTorch names are found).
 macro_rules! track_path {
@@ -148,6 +218,41 @@ impl WeightsFile {
             .values()
             .map(|info| info.shape.iter().map(|&d| d as u64).product::<u64>())
             .sum()
+    }
+
+    /// Refuses a file that holds another family's model, saying what it holds instead: what
+    /// its tag says, or for an untagged file what its tensor names look like.
+    pub fn require(&self, family: Family) -> Result<()> {
+        let wrong = |reason: String| Error::WrongModel {
+            path: self.path.clone(),
+            reason,
+        };
+        let holds = |f: Family| f.signature().is_some_and(|t| self.shape(t).is_some());
+        let found = match self.metadata(META_MODEL) {
+            Some(tag) => match Family::ALL.into_iter().find(|f| f.tag() == tag) {
+                Some(f) => Ok(f),
+                None => Err(format!("a `{tag}` model")),
+            },
+            None => Family::ALL
+                .into_iter()
+                .find(|&f| holds(f))
+                .ok_or_else(|| family.missing(self)),
+        };
+        match found {
+            Ok(f) if f == family && (family.signature().is_none() || holds(family)) => Ok(()),
+            Ok(f) if f == family => Err(wrong(family.missing(self))),
+            Ok(f) => Err(wrong(format!(
+                "holds {} (`{}`), not {}",
+                f.description(),
+                f.tag(),
+                family.description()
+            ))),
+            Err(other) if self.metadata(META_MODEL).is_some() => Err(wrong(format!(
+                "holds {other}, not {}",
+                family.description()
+            ))),
+            Err(missing) => Err(wrong(missing)),
+        }
     }
 
     /// The shape of a tensor, if the file has it.

@@ -6,11 +6,11 @@ use std::process::Command;
 
 use common::*;
 use usv_vision::Error;
-use usv_vision::dehaze::discriminator::{DISCRIMINATOR_FAMILY, DiscriminatorNames};
-use usv_vision::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames};
+use usv_vision::dehaze::discriminator::DiscriminatorNames;
+use usv_vision::dehaze::generator::GeneratorNames;
 use usv_vision::dehaze::{Dehaze, DiscriminatorConfig, GanDehazer, Generator, GeneratorConfig};
 use usv_vision::device::select_device;
-use usv_vision::weights::{WeightsFile, seeded, write_safetensors};
+use usv_vision::weights::{Family, WeightsFile, seeded, write_safetensors};
 
 #[test]
 fn a_yolov5_file_is_not_a_generator() {
@@ -33,7 +33,7 @@ fn a_discriminator_file_is_not_a_generator() {
         let meta = if tagged {
             [(
                 "usv_vision.model".to_string(),
-                DISCRIMINATOR_FAMILY.to_string(),
+                Family::Discriminator.tag().to_string(),
             )]
             .into()
         } else {
@@ -58,7 +58,11 @@ fn a_wrong_shape_names_the_tensor() {
     assert_eq!(t.1, [387, 64, 1, 1]);
     t.1 = vec![64, 387, 1, 1];
     let path = dir.join("bad.safetensors");
-    let meta = [("usv_vision.model".to_string(), GENERATOR_FAMILY.to_string())].into();
+    let meta = [(
+        "usv_vision.model".to_string(),
+        Family::Generator.tag().to_string(),
+    )]
+    .into();
     write_safetensors(&path, &tensors, meta, true).unwrap();
     let e = Generator::load(&path, &device).unwrap_err();
     assert!(matches!(e, Error::ShapeMismatch { .. }), "{e}");
@@ -79,7 +83,7 @@ fn frames_smaller_than_32_pixels_are_errors() {
     write_seeded(
         &GeneratorConfig::new().init(&device),
         &GeneratorNames,
-        GENERATOR_FAMILY,
+        Family::Generator.tag(),
         &path,
     );
     let gan = GanDehazer::load(&path, &device).unwrap();
@@ -136,7 +140,10 @@ fn a_torch_state_dict_converts_under_its_names() {
         String::from_utf8_lossy(&result.stderr)
     );
     let file = WeightsFile::open(&out).unwrap();
-    assert_eq!(file.metadata("usv_vision.model"), Some(GENERATOR_FAMILY));
+    assert_eq!(
+        file.metadata("usv_vision.model"),
+        Some(Family::Generator.tag())
+    );
     for name in [
         "conv0.weight",
         "dense_block1.denselayer1.norm1.running_var",

@@ -7,14 +7,15 @@ use std::path::PathBuf;
 use std::sync::OnceLock;
 
 use common::*;
-use usv_vision::dehaze::discriminator::{DISCRIMINATOR_FAMILY, DiscriminatorNames};
-use usv_vision::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames};
+use usv_vision::dehaze::discriminator::DiscriminatorNames;
+use usv_vision::dehaze::generator::GeneratorNames;
 use usv_vision::dehaze::{
     Dehaze, Discriminator, DiscriminatorConfig, DiscriminatorHead, GanDehazer, Generator,
     GeneratorConfig, MARGIN, ResizeMode,
 };
 use usv_vision::device::select_device;
 use usv_vision::imageio::load_rgb;
+use usv_vision::weights::Family;
 
 /// The seeded generator as a safetensors file, written once per test process.
 pub fn seeded_generator() -> PathBuf {
@@ -25,7 +26,7 @@ pub fn seeded_generator() -> PathBuf {
         write_seeded(
             &GeneratorConfig::new().init(&device),
             &GeneratorNames,
-            GENERATOR_FAMILY,
+            Family::Generator.tag(),
             &path,
         );
         path
@@ -72,7 +73,7 @@ fn discriminators_match_pytorch_on_every_backend() {
         write_seeded(
             &config.init(&cpu).unwrap(),
             &DiscriminatorNames,
-            DISCRIMINATOR_FAMILY,
+            Family::Discriminator.tag(),
             &path,
         );
         for (backend, device) in backends() {

@@ -10,12 +10,8 @@ use burn::tensor::activation::{leaky_relu, sigmoid};
 use burn::tensor::{Device, Distribution, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::check_dehaze_family;
 use crate::error::{Error, Result};
-use crate::weights::{TorchNames, WeightsFile};
-
-/// Model family tag in a discriminator file's metadata.
-pub const DISCRIMINATOR_FAMILY: &str = "dehaze-discriminator";
+use crate::weights::{Family, TorchNames, WeightsFile};
 
 const SLOPE: f64 = 0.2;
 const WIDTHS: [usize; 5] = [36, 72, 144, 288, 288];
@@ -192,7 +188,7 @@ impl Discriminator {
         config: &DiscriminatorConfig,
         device: &Device,
     ) -> Result<Self> {
-        check_dehaze_family(file, DISCRIMINATOR_FAMILY)?;
+        file.require(Family::Discriminator)?;
         file.load_into(config.init(device)?, &DiscriminatorNames, device)
     }
 }

@@ -12,7 +12,6 @@ use burn::tensor::activation::{leaky_relu, relu, tanh};
 use burn::tensor::{Device, Tensor};
 
 use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
-use super::check_dehaze_family;
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
 use crate::conv::{
     Activation, CoreConv, Cores, PackedConv, Winograd, on_core, pack_all, share_weight,
@@ -20,11 +19,8 @@ use crate::conv::{
 use crate::error::Result;
 use crate::ops::{avg_pool, check_image_batch, leaky_relu_inference, max_pool, tanh_inference};
 use crate::precision::{self, Precision};
-use crate::weights::{TorchNames, WeightsFile};
+use crate::weights::{Family, TorchNames, WeightsFile};
 use serde::{Deserialize, Serialize};
-
-/// Model family tag in a generator file's metadata.
-pub const GENERATOR_FAMILY: &str = "dehaze-generator";
 
 /// The generator's last layers, from one of three points on: what a partly frozen fine-tune
 /// trains ([`crate::train::TrainConfig::train_only`]). Each tail sees the input frame through
@@ -450,7 +446,7 @@ impl Generator {
 
     /// Fills a new generator from an opened file.
     pub fn load_file(file: &WeightsFile, device: &Device) -> Result<Generator> {
-        check_dehaze_family(file, GENERATOR_FAMILY)?;
+        file.require(Family::Generator)?;
         file.load_into(GeneratorConfig::new().init(device), &GeneratorNames, device)
     }
 

@@ -21,7 +21,6 @@ pub use generator::{Generator, GeneratorConfig};
 use crate::error::{Error, Result};
 use crate::precision::Precision;
 use crate::resize::resize_bicubic_f32;
-use crate::weights::{META_MODEL, WeightsFile};
 
 /// Smallest frame side the generator accepts: its encoder downsamples by 32.
 pub const MIN_SIDE: u32 = 32;
@@ -66,38 +65,6 @@ pub struct GanDehazer {
     pub mode: ResizeMode,
     /// Largest frame accepted, pixels ([`crate::limits::MAX_GAN_PIXELS`] by default).
     pub max_pixels: u64,
-}
-
-/// Refuses files of another family with a message that says what the file is.
-pub(crate) fn check_dehaze_family(file: &WeightsFile, family: &str) -> Result<()> {
-    let wrong = |reason: String| Error::WrongModel {
-        path: file.path().to_path_buf(),
-        reason,
-    };
-    let describe = |tag: &str| match tag {
-        crate::yolo::weights::FAMILY => "a YOLOv5 detector".to_string(),
-        generator::GENERATOR_FAMILY => "a dehazing generator".to_string(),
-        discriminator::DISCRIMINATOR_FAMILY => "a dehazing discriminator".to_string(),
-        other => format!("a `{other}` model"),
-    };
-    let expected = describe(family);
-    // What the file is: its tag, or else what its tensor names look like.
-    let found = match file.metadata(META_MODEL) {
-        Some(tag) => Some(describe(tag)),
-        None if file.shape("model.0.conv.weight").is_some() => {
-            Some(describe(crate::yolo::weights::FAMILY))
-        }
-        None if file.shape("conv0.weight").is_some() => Some(describe(generator::GENERATOR_FAMILY)),
-        None if file.shape("main.0.weight").is_some() => {
-            Some(describe(discriminator::DISCRIMINATOR_FAMILY))
-        }
-        None => None,
-    };
-    match found {
-        Some(kind) if kind == expected => Ok(()),
-        Some(kind) => Err(wrong(format!("holds {kind}, not {expected}"))),
-        None => Err(wrong(format!("holds none of the tensors of {expected}"))),
-    }
 }
 
 /// 8-bit RGB to an interleaved f32 frame in [-1, 1]: `(v / 255 - 0.5) / 0.5`.

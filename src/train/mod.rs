@@ -27,15 +27,15 @@ use burn::tensor::{Device, Tensor, TensorData};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::dehaze::discriminator::{DISCRIMINATOR_FAMILY, DiscriminatorNames};
-use crate::dehaze::generator::{GENERATOR_FAMILY, GeneratorNames, Tail};
+use crate::dehaze::discriminator::DiscriminatorNames;
+use crate::dehaze::generator::{GeneratorNames, Tail};
 use crate::dehaze::{
     Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, to_unit_range,
 };
 use crate::error::{Error, Result};
 use crate::resize::resize_bicubic_f32;
 pub use crate::rng::Rng;
-use crate::weights::{META_MODEL, Prefixed, WeightsFile, state_dict, write_safetensors};
+use crate::weights::{Family, META_MODEL, Prefixed, WeightsFile, state_dict, write_safetensors};
 use adam::{Adam, AdamConfig};
 use data::{Pair, PairedDataset};
 use detection::DetectionLoss;
@@ -342,7 +342,6 @@ struct CheckpointMeta {
 }
 
 const META_TRAIN: &str = "usv_vision.train";
-const CHECKPOINT_FAMILY: &str = "dehaze-gan-checkpoint";
 
 impl Trainer {
     /// A fresh GAN on `device` (its autodiff form is used).
@@ -393,7 +392,7 @@ impl Trainer {
     /// Starts the generator from trained weights (fine-tuning) instead of its random init.
     pub fn init_generator(&mut self, path: &Path) -> Result<()> {
         let file = WeightsFile::open(path)?;
-        crate::dehaze::check_dehaze_family(&file, GENERATOR_FAMILY)?;
+        file.require(Family::Generator)?;
         // `train()` re-applies gradient tracking to the loaded tensors: without it the
         // generator would never move.
         self.generator = file
@@ -405,12 +404,7 @@ impl Trainer {
     /// Resumes from a checkpoint written by [`Trainer::save_checkpoint`].
     pub fn resume(path: &Path, perceptual: Option<Perceptual>, device: &Device) -> Result<Self> {
         let file = WeightsFile::open(path)?;
-        if file.metadata(META_MODEL) != Some(CHECKPOINT_FAMILY) {
-            return Err(Error::WrongModel {
-                path: path.to_path_buf(),
-                reason: "not a training checkpoint of train_dehazer".into(),
-            });
-        }
+        file.require(Family::Checkpoint)?;
         let meta: CheckpointMeta = serde_json::from_str(file.metadata(META_TRAIN).unwrap_or(""))
             .map_err(|e| Error::WrongModel {
                 path: path.to_path_buf(),
@@ -495,7 +489,7 @@ impl Trainer {
             history: self.history.clone(),
         };
         let mut metadata = HashMap::new();
-        metadata.insert(META_MODEL.to_string(), CHECKPOINT_FAMILY.to_string());
+        metadata.insert(META_MODEL.to_string(), Family::Checkpoint.tag().to_string());
         metadata.insert(
             META_TRAIN.to_string(),
             serde_json::to_string(&meta).expect("serialisable"),
@@ -521,7 +515,7 @@ impl Trainer {
             .collect();
         tensors.extend(counters);
         let mut metadata = HashMap::new();
-        metadata.insert(META_MODEL.to_string(), GENERATOR_FAMILY.to_string());
+        metadata.insert(META_MODEL.to_string(), Family::Generator.tag().to_string());
         metadata.insert(
             "usv_vision.train".to_string(),
             serde_json::json!({"epochs": self.epoch, "config": self.config}).to_string(),
@@ -532,7 +526,11 @@ impl Trainer {
     /// Also the discriminator, for completeness.
     pub fn save_discriminator(&self, path: &Path) -> Result<()> {
         let tensors = state_dict(&self.discriminator.valid(), &DiscriminatorNames)?;
-        let metadata = [(META_MODEL.to_string(), DISCRIMINATOR_FAMILY.to_string())].into();
+        let metadata = [(
+            META_MODEL.to_string(),
+            Family::Discriminator.tag().to_string(),
+        )]
+        .into();
         write_safetensors(path, &tensors, metadata, false)
     }
 

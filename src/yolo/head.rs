@@ -1,5 +1,5 @@
-//! The YOLOv5 `Detect` head: per level a 1x1 conv to `3 * (nc + 5)` channels, and the decode
-//! of those maps into boxes in input pixels.
+//! The YOLOv5 detection head (ultralytics' `Detect`): per level a 1x1 conv to `3 * (nc + 5)`
+//! channels, and the decode of those maps into boxes in input pixels.
 
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -15,9 +15,10 @@ use super::config::{STRIDES, Yolov5Config};
 /// Anchors per level.
 pub const NUM_ANCHORS: usize = 3;
 
-/// `model.24`: the detection head.
+/// `model.24`: the detection head, ultralytics' `Detect` (named apart from
+/// [`crate::pipeline::Detect`], the trait that any detector of the closed loop implements).
 #[derive(Module, Debug)]
-pub struct Detect {
+pub struct DetectHead {
     /// `model.24.m.{0,1,2}`: one 1x1 prediction conv per level.
     pub m: Vec<Conv2d>,
     /// `model.24.anchors`: `[3 levels, 3 anchors, (w, h)]` in stride units, as ultralytics
@@ -25,12 +26,12 @@ pub struct Detect {
     pub anchors: Param<Tensor<3>>,
     /// Classes predicted.
     pub num_classes: usize,
-    /// The prediction convs packed for the CPU core (see [`Detect::fuse`]).
+    /// The prediction convs packed for the CPU core (see [`DetectHead::fuse`]).
     #[module(skip)]
     pub core: Cores<3>,
 }
 
-impl Detect {
+impl DetectHead {
     /// Builds the head for input maps of `channels` (P3, P4, P5).
     pub fn init(cfg: &Yolov5Config, channels: [usize; 3], device: &Device) -> Self {
         let out = NUM_ANCHORS * cfg.outputs_per_anchor();
@@ -40,7 +41,7 @@ impl Detect {
             .zip(STRIDES)
             .flat_map(|(level, s)| level.iter().map(move |a| a / s as f32))
             .collect();
-        Detect {
+        DetectHead {
             m: channels
                 .iter()
                 .map(|&c| Conv2dConfig::new([c, out], [1, 1]).init(device))
@@ -227,7 +228,7 @@ mod tests {
     fn the_host_decode_equals_burn_operations() {
         let device = Device::flex();
         let cfg = Yolov5Config::new().with_num_classes(3);
-        let head = Detect::init(&cfg, [8, 16, 32], &device);
+        let head = DetectHead::init(&cfg, [8, 16, 32], &device);
         let c = NUM_ANCHORS * cfg.outputs_per_anchor();
         let raw = [[9, 13], [5, 7], [3, 4]].map(|[h, w]| {
             Tensor::<4>::random([2, c, h, w], Distribution::Uniform(-4.0, 4.0), &device)

@@ -5,7 +5,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::backbone::Backbone;
 use super::config::Yolov5Config;
-use super::head::Detect;
+use super::head::DetectHead;
 use super::neck::Neck;
 use crate::error::Result;
 use crate::ops::check_image_batch;
@@ -18,7 +18,7 @@ pub struct Yolov5 {
     /// Layers 10-23.
     pub neck: Neck,
     /// Layer 24.
-    pub head: Detect,
+    pub head: DetectHead,
 }
 
 impl Yolov5Config {
@@ -30,7 +30,7 @@ impl Yolov5Config {
         Ok(Yolov5 {
             backbone: Backbone::init(self, device),
             neck: Neck::init(self, device),
-            head: Detect::init(self, channels, device),
+            head: DetectHead::init(self, channels, device),
         })
     }
 }

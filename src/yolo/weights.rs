@@ -8,10 +8,7 @@ use burn::tensor::Device;
 use super::config::{CheckpointConfig, Yolov5Config};
 use super::model::Yolov5;
 use crate::error::{Error, Result};
-use crate::weights::{META_CONFIG, META_MODEL, META_NAMES, TorchNames, WeightsFile};
-
-/// Model family tag written by `tools/convert_yolov5.py`.
-pub const FAMILY: &str = "yolov5";
+use crate::weights::{Family, META_CONFIG, META_NAMES, TorchNames, WeightsFile};
 
 /// Burn field path of each yaml layer that has weights.
 const LAYERS: [(&str, usize); 19] = [
@@ -89,7 +86,7 @@ impl Yolov5 {
         config: &Yolov5Config,
         device: &Device,
     ) -> Result<Yolov5> {
-        check_family(file)?;
+        file.require(Family::Yolov5)?;
         // Every parameter must come from the file: a config several times larger than the file
         // holds (a corrupt or hostile header) is refused before its model is allocated.
         let holds = file.total_elements() as f64;
@@ -107,33 +104,9 @@ impl Yolov5 {
     }
 }
 
-fn check_family(file: &WeightsFile) -> Result<()> {
-    let wrong = |reason: String| Error::WrongModel {
-        path: file.path().to_path_buf(),
-        reason,
-    };
-    match file.metadata(META_MODEL) {
-        Some(FAMILY) | None => {}
-        Some(other) => {
-            return Err(wrong(format!(
-                "holds a `{other}` model, not a YOLOv5 detector"
-            )));
-        }
-    }
-    if file.shape("model.0.conv.weight").is_none() {
-        let hint = if file.shape("model.0.conv.conv.weight").is_some() {
-            "it looks like a v5.0-era model with a Focus stem; only v6.0+ P5 models are supported"
-        } else {
-            "it has no `model.0.conv.weight`, so it is not an ultralytics YOLOv5 state_dict"
-        };
-        return Err(wrong(hint.to_string()));
-    }
-    Ok(())
-}
-
 /// The config and names from the metadata, or inferred from the tensors.
 pub fn read_config(file: &WeightsFile) -> Result<(Yolov5Config, Vec<String>)> {
-    check_family(file)?;
+    file.require(Family::Yolov5)?;
     let bad = |what: &str, e: serde_json::Error| Error::WrongModel {
         path: file.path().to_path_buf(),
         reason: format!("metadata `{what}` is not valid: {e}"),
