@@ -3,7 +3,7 @@
 use font8x8::UnicodeFonts;
 use image::{Rgb, RgbImage};
 
-use crate::yolo::Detection;
+use crate::detection::Detection;
 
 /// A distinct colour per class (ultralytics-like palette).
 pub fn class_color(class_id: usize) -> Rgb<u8> {

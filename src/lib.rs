@@ -31,6 +31,7 @@ mod names;
 pub mod annotate;
 pub mod conv;
 pub mod dehaze;
+pub mod detection;
 pub mod device;
 pub mod error;
 pub mod fsutil;

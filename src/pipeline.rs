@@ -28,9 +28,10 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::dehaze::Dehazer;
+use crate::detection::Detection;
 use crate::error::Result;
 use crate::servo::{Command, Observation, Odometry, Servo, ServoEvent};
-use crate::yolo::{Detection, Detector};
+use crate::yolo::Detector;
 
 /// Anything that finds boxes in a frame: the YOLOv5 [`Detector`], or a stand-in in tests.
 pub trait Detect {

@@ -28,8 +28,8 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
+use crate::detection::Detection;
 use crate::error::{Error, Result};
-use crate::yolo::Detection;
 use pid::check_finite;
 use safety::{Avoidance, SafetyLayer};
 

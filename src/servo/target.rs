@@ -3,7 +3,7 @@
 //! held, only a box that continues it; with only a bearing (a mission's cue, a track gone
 //! cold), only a box near that bearing; and confidence only among what is left.
 
-use crate::yolo::Detection;
+use crate::detection::Detection;
 
 /// Selection rules.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]

@@ -6,10 +6,10 @@
 use serde::{Deserialize, Serialize};
 
 use super::render::Pose;
+use crate::detection::Detection;
 use crate::error::{Error, Result};
 use crate::rng::Rng;
 use crate::servo::{Thrust, ThrustAllocator};
-use crate::yolo::Detection;
 
 /// How long a camera frame takes to become a measurement: its detections act on the servo
 /// this long after the frame was captured, and frames that arrive while one is still being

@@ -4,30 +4,15 @@ use std::path::Path;
 
 use burn::tensor::Device;
 use image::RgbImage;
-use serde::{Deserialize, Serialize};
 
 use super::letterbox::{Letterbox, LetterboxInfo, image_to_tensor, scale_boxes};
 use super::model::Yolov5;
 use super::nms::{NmsConfig, non_max_suppression};
 use super::weights::LoadedYolov5;
+use crate::detection::Detection;
 use crate::error::{Error, Result};
 use crate::limits::check_pixels;
 use crate::precision::{self, Precision};
-
-/// One detected object, in original-image pixels.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Detection {
-    /// Class index.
-    pub class_id: usize,
-    /// Class name from the checkpoint.
-    #[serde(rename = "class")]
-    pub class_name: String,
-    /// `objectness * class probability`.
-    pub confidence: f32,
-    /// `[x1, y1, x2, y2]`, clipped to the image.
-    #[serde(rename = "box")]
-    pub bbox: [f32; 4],
-}
 
 /// Pre- and post-processing settings.
 #[derive(Debug, Clone, PartialEq)]

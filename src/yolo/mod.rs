@@ -12,8 +12,9 @@ pub mod neck;
 pub mod nms;
 pub mod weights;
 
+pub use crate::detection::Detection;
 pub use config::{COCO_ANCHORS, STRIDES, Yolov5Config};
-pub use detector::{Detection, Detector, DetectorConfig};
+pub use detector::{Detector, DetectorConfig};
 pub use letterbox::{Letterbox, LetterboxInfo};
 pub use model::Yolov5;
 pub use nms::{NmsConfig, non_max_suppression};
