@@ -20,10 +20,11 @@ use burn::tensor::{Device, Distribution, Tensor};
 use clap::{Parser, ValueEnum};
 use usv_vision::dehaze::{DiscriminatorConfig, GeneratorConfig};
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
 use usv_vision::precision::{Precision, cast};
 use usv_vision::yolo::Yolov5Config;
 use usv_vision::{Error, Result};
+
+mod support;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -219,5 +220,5 @@ fn bench(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    exit_with("bench", bench(&Args::parse()))
+    support::exit_with("bench", bench(&Args::parse()))
 }

@@ -12,11 +12,11 @@ use clap::Parser;
 use usv_vision::annotate::hstack;
 use usv_vision::dehaze::{DehazeMethod, Dehazer, ResizeMode};
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
-use usv_vision::fsutil::{output_paths, write_png};
+use usv_vision::fsutil::write_png;
 use usv_vision::imageio::load_rgb;
-use usv_vision::progress::files_bar;
 use usv_vision::{Error, Result};
+
+mod support;
 
 #[derive(Parser, Debug)]
 #[command(version, about = "Remove fog and sand haze from frames")]
@@ -59,9 +59,9 @@ fn run(args: &Args) -> Result<()> {
     };
     let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
     dehazer.set_resize_mode(args.resize_mode);
-    let bar = files_bar(args.images.len());
-    let outputs = output_paths(&args.output, &args.images, ".png")?;
-    let compares = output_paths(&args.output, &args.images, ".compare.png")?;
+    let bar = support::files_bar(args.images.len());
+    let outputs = support::output_paths(&args.output, &args.images, ".png")?;
+    let compares = support::output_paths(&args.output, &args.images, ".compare.png")?;
     for ((path, dest), compare_dest) in args.images.iter().zip(outputs).zip(compares) {
         bar.set_message(path.display().to_string());
         let frame = load_rgb(path)?;
@@ -89,5 +89,5 @@ fn run(args: &Args) -> Result<()> {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    exit_with("dehaze", run(&args))
+    support::exit_with("dehaze", run(&args))
 }

@@ -13,10 +13,8 @@ use clap::Parser;
 use serde::Serialize;
 use usv_vision::annotate::draw_detections;
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
-use usv_vision::fsutil::{output_paths, write_atomic, write_png};
+use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::imageio::load_rgb;
-use usv_vision::progress::files_bar;
 use usv_vision::yolo::{Detection, Detector, Letterbox};
 use usv_vision::{Error, Result};
 
@@ -82,9 +80,9 @@ fn run(args: &Args) -> Result<()> {
     detector.config.nms.conf_threshold = args.conf;
     detector.config.nms.iou_threshold = args.iou;
 
-    let bar = files_bar(args.images.len());
+    let bar = support::files_bar(args.images.len());
     let annotations = match &args.annotate {
-        Some(dir) => output_paths(dir, &args.images, ".png")?
+        Some(dir) => support::output_paths(dir, &args.images, ".png")?
             .into_iter()
             .map(Some)
             .collect(),
@@ -142,5 +140,5 @@ fn path_str(p: &Path) -> &str {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    exit_with("detect", run(&args))
+    support::exit_with("detect", run(&args))
 }

@@ -11,7 +11,6 @@ use clap::Parser;
 use usv_vision::Result;
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
 use usv_vision::haze::{HazeConfig, Weather};
 use usv_vision::sim::{CameraPose, Dhow, DhowConfig, Pose, Renderer};
 use usv_vision::yolo::Detector;
@@ -118,5 +117,5 @@ fn run(args: Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    exit_with("detect_range", run(Args::parse()))
+    support::exit_with("detect_range", run(Args::parse()))
 }

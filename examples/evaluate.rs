@@ -17,10 +17,8 @@ use serde::Serialize;
 use usv_vision::annotate::{draw_detections, draw_text};
 use usv_vision::dehaze::{DehazeMethod, Dehazer, ResizeMode};
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::metrics::{SsimWindow, border_seam, mse, psnr, ssim};
-use usv_vision::progress::files_bar;
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::yolo::{Detection, Detector};
 use usv_vision::{Error, Result};
@@ -127,7 +125,7 @@ fn run(args: &Args) -> Result<()> {
     let sample_at = [0, n / 2, n - 1];
     let mut samples = Vec::new();
     let mut rows = Vec::new();
-    let bar = files_bar(n);
+    let bar = support::files_bar(n);
     for (i, pair) in data.pairs.iter().enumerate() {
         bar.set_message(pair.hazy_path.display().to_string());
         let output = dehazer
@@ -247,5 +245,5 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    exit_with("evaluate", run(&Args::parse()))
+    support::exit_with("evaluate", run(&Args::parse()))
 }

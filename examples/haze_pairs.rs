@@ -26,11 +26,9 @@ use image::RgbImage;
 use image::codecs::jpeg::JpegEncoder;
 use usv_vision::annotate::{hstack, vstack};
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::fit::{FittedHaze, SeaCamera, fit, horizon_row, vessel_depth};
 use usv_vision::haze::{Depth, HazeConfig, Weather, synthesize};
-use usv_vision::progress::files_bar;
 use usv_vision::train::Rng;
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::yolo::Detector;
@@ -188,7 +186,7 @@ fn make(args: &Args) -> Result<()> {
         })?;
     }
     let mut rng = Rng::new(args.seed);
-    let bar = files_bar(clear.len());
+    let bar = support::files_bar(clear.len());
     let (mut made, mut skipped) = (Vec::new(), Vec::new());
     let mut samples: Vec<RgbImage> = Vec::new();
     for (i, frame) in clear.iter().enumerate() {
@@ -289,5 +287,5 @@ fn make(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    exit_with("haze_pairs", make(&Args::parse()))
+    support::exit_with("haze_pairs", make(&Args::parse()))
 }

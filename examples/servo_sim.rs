@@ -22,12 +22,10 @@ use image::{Rgb, RgbImage};
 use usv_vision::annotate::{draw_detections, draw_text, hstack, vstack};
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot, top_view};
-use usv_vision::progress::sim_bar;
 use usv_vision::sim::{
     Distractor, Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, TargetCue, run,
 };
@@ -295,7 +293,7 @@ fn run_sim(args: &Args) -> Result<()> {
             source: e,
         })?;
     }
-    let bar = sim_bar(config.max_time_s);
+    let bar = support::sim_bar(config.max_time_s);
     let outcome = run(&config, &mut pipeline, |rec| {
         bar.set_position(rec.time_s as u64);
         bar.set_message(format!(
@@ -343,5 +341,5 @@ fn run_sim(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    exit_with("servo_sim", run_sim(&Args::parse()))
+    support::exit_with("servo_sim", run_sim(&Args::parse()))
 }

@@ -21,11 +21,9 @@ use image::{Rgb, RgbImage};
 use usv_vision::annotate::{draw_text, hstack};
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
-use usv_vision::progress::files_bar;
 use usv_vision::sim::{PinholeCamera, ScenarioConfig, run};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
@@ -249,7 +247,7 @@ fn sweep(args: &Args) -> Result<()> {
         * args.visibilities.len()
         * args.ranges.len()
         * args.seeds.len();
-    let bar = files_bar(total);
+    let bar = support::files_bar(total);
     let mut reports = Vec::with_capacity(total);
     for &weather in weathers {
         for &method in methods {
@@ -324,5 +322,5 @@ fn sweep(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    exit_with("servo_sweep", sweep(&Args::parse()))
+    support::exit_with("servo_sweep", sweep(&Args::parse()))
 }

@@ -17,13 +17,13 @@ use std::f64::consts::PI;
 
 use clap::Parser;
 use image::RgbImage;
-use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::{HazeConfig, Weather};
-use usv_vision::progress::files_bar;
 use usv_vision::rng::Rng;
 use usv_vision::sim::{CameraPose, Dhow, DhowConfig, PinholeCamera, Pose, Renderer};
 use usv_vision::{Error, Result};
+
+mod support;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -112,7 +112,7 @@ fn generate(args: &Args) -> Result<()> {
         std::fs::create_dir_all(&d).map_err(|e| Error::Io { path: d, source: e })?;
     }
     let mut rng = Rng::new(args.seed);
-    let bar = files_bar(args.pairs);
+    let bar = support::files_bar(args.pairs);
     let mut boxes = String::from("n,x1,y1,x2,y2\n");
     for n in 1..=args.pairs {
         // The vessel anywhere in view, in the range band, at any aspect; the sky's clouds and
@@ -164,5 +164,5 @@ fn generate(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    exit_with("sim_dataset", generate(&Args::parse()))
+    support::exit_with("sim_dataset", generate(&Args::parse()))
 }

@@ -14,12 +14,10 @@ use clap::Parser;
 use image::Rgb;
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Series, line_plot};
-use usv_vision::progress::files_bar;
 use usv_vision::servo::{Servo, ServoConfig};
 use usv_vision::sim::{PinholeCamera, ScenarioConfig, run};
 use usv_vision::yolo::{Detector, Letterbox};
@@ -96,7 +94,7 @@ fn soak(args: &Args) -> Result<()> {
         detector,
         servo,
     );
-    let bar = files_bar(args.frames);
+    let bar = support::files_bar(args.frames);
     let mut samples: Vec<(usize, f64)> = Vec::new();
     let (mut frames, mut scenarios) = (0usize, 0u64);
     // Warm-up: the first scenario fills the allocator's pools and the backend's caches.
@@ -172,5 +170,5 @@ fn soak(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    exit_with("soak", soak(&Args::parse()))
+    support::exit_with("soak", soak(&Args::parse()))
 }

@@ -12,10 +12,11 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use usv_vision::Result;
-use usv_vision::error::exit_with;
-use usv_vision::fsutil::{output_paths, write_png};
+use usv_vision::fsutil::write_png;
 use usv_vision::haze::{Depth, HazeConfig, Weather, synthesize};
 use usv_vision::imageio::load_rgb;
+
+mod support;
 
 #[derive(Parser, Debug)]
 #[command(version, about = "Synthesise fog or sandstorm haze over a flat sea")]
@@ -48,7 +49,7 @@ struct Args {
 
 fn run(args: &Args) -> Result<()> {
     let weather = args.weather;
-    let outputs = output_paths(&args.output, &args.images, ".png")?;
+    let outputs = support::output_paths(&args.output, &args.images, ".png")?;
     for (path, dest) in args.images.iter().zip(outputs) {
         let clear = load_rgb(path)?;
         let depth = Depth::FlatSea {
@@ -68,5 +69,5 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    exit_with("synth_haze", run(&Args::parse()))
+    support::exit_with("synth_haze", run(&Args::parse()))
 }

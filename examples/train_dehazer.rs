@@ -21,7 +21,6 @@ use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use usv_vision::dehaze::generator::Tail;
 use usv_vision::device::Backend;
-use usv_vision::error::exit_with;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::train::detection::DetectionLoss;
@@ -274,5 +273,5 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    exit_with("train_dehazer", run(&Args::parse()))
+    support::exit_with("train_dehazer", run(&Args::parse()))
 }

@@ -153,14 +153,3 @@ impl Error {
         }
     }
 }
-
-/// Ends a command-line tool: success, or the error on stderr after the tool's name, exit 1.
-pub fn exit_with(tool: &str, result: Result<()>) -> std::process::ExitCode {
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("{tool}: {e}");
-            std::process::ExitCode::FAILURE
-        }
-    }
-}

@@ -44,7 +44,6 @@ pub mod ops;
 pub mod pipeline;
 pub mod plot;
 pub mod precision;
-pub mod progress;
 pub mod resize;
 pub mod rng;
 pub mod servo;

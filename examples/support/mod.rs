@@ -1,9 +1,12 @@
-//! What the examples share beyond the library: the set-up step they run on their own, a
-//! `WxH` parser, and the servo and report of a closed-loop run (`servo_sim`, `servo_sweep`).
+//! What the examples share beyond the library: how a tool ends (`exit_with`), progress bars,
+//! output paths, the set-up step they run on their own, a `WxH` parser, and the servo and
+//! report of a closed-loop run (`servo_sim`, `servo_sweep`).
 #![allow(dead_code)] // each example uses its own part
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::{Command, ExitCode, Stdio};
+
+use indicatif::{ProgressBar, ProgressStyle};
 
 use usv_vision::dehaze::DehazeMethod;
 use usv_vision::haze::Weather;
@@ -12,6 +15,63 @@ use usv_vision::servo::{Servo, ServoConfig};
 use usv_vision::sim::{PinholeCamera, ScenarioConfig, SimOutcome};
 use usv_vision::yolo::Detector;
 use usv_vision::{Error, Result};
+
+/// Ends a command-line tool: success, or the error on stderr after the tool's name, exit 1.
+pub fn exit_with(tool: &str, result: Result<()>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{tool}: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// A bar over `n` files, hidden for a single file (nothing to watch).
+pub fn files_bar(n: usize) -> ProgressBar {
+    if n <= 1 {
+        return ProgressBar::hidden();
+    }
+    ProgressBar::new(n as u64).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} {per_sec} eta {eta} {msg}")
+            .expect("valid template"),
+    )
+}
+
+/// A bar over simulated seconds, with the run's state in its message.
+pub fn sim_bar(max_s: f32) -> ProgressBar {
+    ProgressBar::new(max_s.ceil().max(1.0) as u64).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} sim s, {elapsed} elapsed {msg}")
+            .expect("valid template"),
+    )
+}
+
+/// `DIR/<stem><suffix>` for each input, refusing inputs whose stems collide (one output would
+/// silently overwrite another).
+pub fn output_paths(dir: &Path, inputs: &[PathBuf], suffix: &str) -> Result<Vec<PathBuf>> {
+    let mut seen = std::collections::HashMap::new();
+    inputs
+        .iter()
+        .map(|input| {
+            let stem = input
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .filter(|s| !s.is_empty())
+                .ok_or_else(|| {
+                    Error::InvalidInput(format!("{} has no file name", input.display()))
+                })?;
+            if let Some(first) = seen.insert(stem.clone(), input) {
+                return Err(Error::InvalidInput(format!(
+                    "{} and {} would both write {}",
+                    first.display(),
+                    input.display(),
+                    dir.join(format!("{stem}{suffix}")).display()
+                )));
+            }
+            Ok(dir.join(format!("{stem}{suffix}")))
+        })
+        .collect()
+}
 
 /// Where the README's set-up puts YOLOv5s, relative to the repository root.
 pub const YOLOV5S: &str = "weights/yolov5s.safetensors";
