@@ -119,6 +119,10 @@ struct Args {
     /// (`boxes.csv`), so that the detector's terms see the vessel in each step.
     #[arg(long, requires = "crop")]
     crop_vessel: bool,
+    /// Reflect-pad each input by 32 px on every side, as the margin resize does when the
+    /// generator runs, and score only the frame inside: no band learned along the frame's edges.
+    #[arg(long)]
+    margin: bool,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -183,6 +187,7 @@ fn run(args: &Args) -> Result<()> {
                 perceptual_weight: weight_if(args.perceptual.is_some(), args.perceptual_weight),
                 crop: args.crop,
                 crop_vessel: args.crop_vessel,
+                margin: args.margin,
                 rotate: !args.no_rotate,
                 seed: args.seed,
                 detection_weight: weight_if(args.detector.is_some(), args.detection_weight),

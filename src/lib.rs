@@ -35,6 +35,7 @@ pub mod detection;
 pub mod device;
 pub mod error;
 pub mod fsutil;
+#[cfg(feature = "fuzzing")]
 pub mod fuzz;
 pub mod haze;
 pub mod imageio;

@@ -446,7 +446,9 @@ pub fn trainable_param_count<M: Module>(module: &M) -> usize {
 /// splitmix64 over `fnv1a(name) + i * 0x9E3779B97F4A7C15`, top 24 bits as `u` in [0, 1); then
 /// `running_var` and 1-D `weight`s are `0.5 + u`, `running_mean` is `0.2 (2u - 1)`, other 1-D
 /// tensors `0.1 (2u - 1)`, and weights `(2u - 1) sqrt(3 / fan_in)` with
-/// `fan_in = shape[1] * shape[2] * ...`, all computed in f64 and rounded to f32.
+/// `fan_in = shape[1] * shape[2] * ...`, all computed in f64 and rounded to f32. Behind the
+/// `test-support` feature (the crate's own tests turn it on).
+#[cfg(any(test, feature = "test-support"))]
 pub mod seeded {
     use super::*;
 

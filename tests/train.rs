@@ -268,6 +268,34 @@ fn a_partly_frozen_generator_trains_its_tail_alone_and_resumes_exactly() {
 }
 
 #[test]
+fn a_margin_run_pads_the_input_scores_the_frame_and_resumes_exactly() {
+    let (dir, data, device) = tiny_training_set("train-margin");
+    let run = |margin| {
+        let config = TrainConfig { margin, ..config() };
+        let mut t = Trainer::new(config, None, &device).unwrap();
+        t.epoch(&data, |_| {}).unwrap();
+        t
+    };
+    let (bare, padded) = (run(false), run(true));
+    assert!(
+        padded
+            .history
+            .iter()
+            .all(|l| l.g.is_finite() && l.l1.is_finite())
+    );
+    // The same seed and frames: only the margin differs, so the generator saw other inputs.
+    assert_ne!(bare.history, padded.history, "the margin changed nothing");
+    let ckpt = dir.join("margin.ckpt.safetensors");
+    padded.save_checkpoint(&ckpt).unwrap();
+    let mut straight = padded;
+    straight.epoch(&data, |_| {}).unwrap();
+    let mut resumed = Trainer::resume(&ckpt, None, &device).unwrap();
+    assert!(resumed.config.margin);
+    resumed.epoch(&data, |_| {}).unwrap();
+    assert_eq!(resumed.history, straight.history);
+}
+
+#[test]
 fn bad_training_data_is_reported_by_name() {
     let dir = scratch("train-bad");
     tiny_dataset(&dir);

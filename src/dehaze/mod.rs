@@ -113,7 +113,7 @@ fn tensor_to_hwc(t: Tensor<4>) -> Result<Vec<f32>> {
 /// Reflect-pads an interleaved 3-channel `w x h` frame into `nw x nh`
 /// with its top-left corner at `(left, top)` (no edge repeat, numpy's `reflect`, repeated where
 /// a margin is wider than the frame).
-fn reflect_pad(
+pub(crate) fn reflect_pad(
     data: &[f32],
     (w, h): (usize, usize),
     (nw, nh): (usize, usize),

@@ -32,6 +32,7 @@ use crate::dehaze::generator::{GeneratorNames, Tail};
 use crate::dehaze::{
     Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, to_unit_range,
 };
+use crate::dehaze::{MARGIN, reflect_pad};
 use crate::error::{Error, Result};
 use crate::resize::resize_bicubic_f32;
 pub use crate::rng::Rng;
@@ -70,6 +71,15 @@ pub struct TrainConfig {
     /// detector's terms would mostly score empty sea.
     #[serde(default)]
     pub crop_vessel: bool,
+    /// Reflect-pad each input by [`MARGIN`] px on every side, as [`ResizeMode::Margin`] does
+    /// when the generator runs, and score only the frame inside. Trained on bare frames, the
+    /// generator learns behaviour keyed to its own zero-padded border (in whole frames, always
+    /// the same sky and sea), which it then paints as a band along a real frame's edges; with
+    /// the margin its border lies outside the frame in training as in use.
+    ///
+    /// [`ResizeMode::Margin`]: crate::dehaze::ResizeMode::Margin
+    #[serde(default)]
+    pub margin: bool,
     /// Joint random rotations by multiples of 90 degrees.
     pub rotate: bool,
     /// Seed of every random choice.
@@ -165,6 +175,7 @@ impl Default for TrainConfig {
             pool_size: 10,
             crop: false,
             crop_vessel: false,
+            margin: false,
             rotate: true,
             seed: 0,
             detection_weight: 0.0,
@@ -599,8 +610,8 @@ impl Trainer {
         out.try_into().expect("clear, hazy and mask")
     }
 
-    fn batch(&self, frames: &[Vec<f32>]) -> Tensor<4> {
-        let (w, h) = self.config.size;
+    /// HWC frames of `(w, h)` as an NCHW batch.
+    fn batch(&self, frames: &[Vec<f32>], (w, h): (usize, usize)) -> Tensor<4> {
         let mut chw: Vec<f32> = Vec::with_capacity(frames.len() * 3 * w * h);
         for f in frames {
             for c in 0..3 {
@@ -619,7 +630,17 @@ impl Trainer {
             hazy.push(h);
             masks.push(m);
         }
-        let (y, x) = (self.batch(&clear), self.batch(&hazy));
+        let size = self.config.size;
+        let (y, x) = if self.config.margin {
+            let padded = (size.0 + 2 * MARGIN, size.1 + 2 * MARGIN);
+            let hazy: Vec<_> = hazy
+                .iter()
+                .map(|f| reflect_pad(f, size, padded, (MARGIN, MARGIN)))
+                .collect();
+            (self.batch(&clear, size), self.batch(&hazy, padded))
+        } else {
+            (self.batch(&clear, size), self.batch(&hazy, size))
+        };
         let fake = match self.config.train_only {
             Some(tail) => {
                 // The weights it is made from never change in this mode, a resumed run's included.
@@ -631,6 +652,17 @@ impl Trainer {
                     .forward_tail(tail, Tensor::from_inner(features), x)?
             }
             None => self.generator.forward(x)?,
+        };
+        let fake = if self.config.margin {
+            let [b, ch, _, _] = fake.dims();
+            fake.slice([
+                0..b,
+                0..ch,
+                MARGIN..MARGIN + size.1,
+                MARGIN..MARGIN + size.0,
+            ])
+        } else {
+            fake
         };
         let c = &self.config;
 
@@ -655,7 +687,7 @@ impl Trainer {
         let (l1, mse) = (diff.clone().abs(), diff.powi_scalar(2));
         let (l1, mse) = if c.vessel_weight > 0.0 {
             let weight = self
-                .batch(&masks)
+                .batch(&masks, size)
                 .mul_scalar(c.vessel_weight)
                 .add_scalar(1.0);
             ((l1 * weight.clone()).mean(), (mse * weight).mean())

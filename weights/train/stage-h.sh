@@ -8,14 +8,15 @@
 # G). Fog starts from candidates/dehaze-fog-r1 (fog-r's sets: the first 90 far and 45 near
 # frames), sand from candidates/dehaze-sand-g2 (stage G's sets, 90 far and 45 near). Seeded;
 # resumes exactly from its checkpoint where one is there.
-# Usage: [RUNS=DIR] [BIN=DIR] bash weights/train/stage-h.sh fog|sand EPOCHS
+# Usage: [RUNS=DIR] [BIN=DIR] [INIT=W NAME=RUN SEED=S] [MARGIN=1] bash weights/train/stage-h.sh fog|sand EPOCHS
 #   makes the simulator sets, the start's outputs on them (data/sim-COND-{far,near}640-TAG, TAG
 #   r1 or g2), their first-90 / first-45 subsets and data/COND-crops640 where missing, and
-#   writes DIR/COND-t/ (DIR defaults to runs), one generator per epoch.
+#   writes DIR/COND-t/ (DIR defaults to runs; DIR/RUN with NAME), one generator per epoch.
+#   INIT starts the training from other weights (a stage H' generator), the simulator
+#   targets staying the start's outputs; MARGIN=1 trains with the inference margin (--margin).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 cond=$1 epochs=$2 runs=${RUNS:-runs}
-dir=$runs/$cond-t
 . weights/train/common.sh
 case $cond in
   fog)
@@ -34,6 +35,9 @@ case $cond in
   *) echo "stage-h: fog or sand, not $cond" >&2; exit 2 ;;
 esac
 tag=${start##*-} tag=${tag%.safetensors}
+dir=$runs/${NAME:-$cond-t} init=${INIT:-$start} seed=${SEED:-$seed}
+extra=()
+[ -n "${MARGIN:-}" ] && extra=(--margin)
 for set in far near; do
   src=data/sim-$cond-${set}640-png dst=data/sim-$cond-${set}640-$tag base=$dir/base-$set
   [ -f "$dst/done" ] && continue
@@ -68,7 +72,7 @@ train=(run train_dehazer -- --data "data/sim-$cond-far640-$tag-first90"
 if [ -s "$ckpt" ]; then
   "${train[@]}" --resume "$ckpt"
 else
-  "${train[@]}" --init "$start" --size 640x480 --no-rotate --train-only quarter --adv-weight 0 \
+  "${train[@]}" --init "$init" --size 640x480 --no-rotate --train-only quarter --adv-weight 0 \
     --mse-weight 1 --l1-weight 1 --vessel-weight 20 --lr-g 2e-5 --seed "$seed" \
-    --detection-weight 0 --detection-head-weight 1
+    --detection-weight 0 --detection-head-weight 1 "${extra[@]}"
 fi
