@@ -254,8 +254,8 @@ fn pool_row(
 /// `affine` is given, `max(0, scale * x + shift)` per channel is applied to the input first
 /// (a BatchNorm and ReLU before the pool; a NaN there becomes 0, as in the convolution core's
 /// prologue). `None` off the CPU backend or where the window does
-/// not fit the input. burn-flex's pools visit one element of a window at a time: this was 5 ms of
-/// the generator's max pool alone at 512x384, against well under 1 here.
+/// not fit the input. burn-flex's pools visit one element of a window at a time, which made
+/// the generator's max pool a visible part of its forward.
 fn pool_host(
     x: &Tensor<4>,
     win: Window,
@@ -362,8 +362,8 @@ fn exp_poly(x: f32) -> f32 {
 
 /// SiLU, `x * sigmoid(x)`, for inference. On the CPU backend (burn-flex) it runs in place on
 /// the host buffer with a vectorised exponential, split over threads: flex's generic unary
-/// path computes `exp` one scalar at a time and makes three passes, which a profile of
-/// yolov5s@640 showed as 40 % of the forward. Elsewhere (GPU, autodiff) it is burn's `silu`.
+/// path computes `exp` one scalar at a time and makes three passes, which made it a large part
+/// of yolov5s's forward in a profile. Elsewhere (GPU, autodiff) it is burn's `silu`.
 pub fn silu_inference<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     map_in_place(x, silu_in_place, burn::tensor::activation::silu)
 }

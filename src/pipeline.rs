@@ -48,7 +48,7 @@ impl Detect for Detector {
 /// Wall-clock time of each stage of one frame, milliseconds.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct StageTimes {
-    /// Dehazing.
+    /// Dehazing, milliseconds.
     pub dehaze_ms: f64,
     /// Detection (letterbox, network, NMS).
     pub detect_ms: f64,

@@ -6,7 +6,7 @@
 pub struct Rng(u64);
 
 impl Rng {
-    /// Seeded.
+    /// The generator for `seed`: the same seed gives the same stream on every machine.
     pub fn new(seed: u64) -> Self {
         Rng(seed ^ 0x853C_49E6_748F_EA9B)
     }

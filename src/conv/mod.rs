@@ -3,8 +3,8 @@
 //! chosen at run time (plain Rust elsewhere), bias and activation fused into the tile that
 //! has just been computed, and the work split over threads by pixel blocks and channel groups.
 //! 3x3 stride-1 layers can also run Winograd's F(4x4, 3x3) (`winograd`, [`Winograd`]) on the
-//! same micro-kernels: 4x fewer multiply-adds, 1.7-3x faster on maps of 16 tiles and more,
-//! with its weights transformed at load time or, to hold no more memory, at each call.
+//! same micro-kernels: 4x fewer multiply-adds, which pays on maps of 16 tiles and more
+//! (BENCHMARKS.md), with its weights transformed at load time or, to hold no more memory, at each call.
 //! 1x1 stride-1 layers with few output channels read their input in place, unpacked.
 //!
 //! The models call it through [`conv2d`] on the CPU backend (burn-flex, f32), where it replaces
@@ -64,7 +64,7 @@ impl Isa {
 /// The activation fused after the bias.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {
-    /// None.
+    /// No activation: the bias alone.
     Identity,
     /// `max(0, x)`.
     Relu,
@@ -456,8 +456,8 @@ impl PackedConv {
         // A 1x1, stride-1 convolution's pixel panels are rows of its input already: the
         // kernel can read full ones in place (a prologue still needs the packing pass). Those
         // rows lie a plane apart, often a multiple of 4 KiB, so they share a few L1 sets: that
-        // pays only for a few weight panels per pixel panel (measured: 64 -> 32 channels 1.5x
-        // faster, 160 -> 128 1.3x slower).
+        // pays only for a few weight panels per pixel panel (measured on yolov5s's layers: a
+        // gain at 32 output channels, a loss at 128).
         let in_place = g.kh * g.kw == 1
             && g.stride == 1
             && g.pad == 0
@@ -749,7 +749,7 @@ impl PackedConv {
         let g = self.checked(x, h, w, prologue, n)?;
         let (oh, ow) = (g.oh(), g.ow());
         let (in_len, out_len) = (self.c_in * h * w, self.c_out * oh * ow);
-        // Not zeroed: `compute` writes every value (zeroing was 3-5 % of a yolov5s forward).
+        // Not zeroed: `compute` writes every value, and zeroing would be a whole extra pass.
         let mut out = Vec::<f32>::with_capacity(n * out_len);
         for i in 0..n {
             // SAFETY: image i of the checked input, into its part of the capacity.

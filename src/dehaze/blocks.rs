@@ -75,7 +75,7 @@ impl BottleneckBlock {
         self
     }
 
-    /// See the type.
+    /// `cat(x, conv2(relu(conv1(relu(x)))))`, on the CPU core where it was packed.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
             return Tensor::cat(vec![x.clone(), chain(core, x)], 1);
@@ -148,7 +148,7 @@ impl TransitionBlock {
         self
     }
 
-    /// See the type.
+    /// `nearest_upsample_x2(conv1(relu(x)))`, on the CPU core where it was packed.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
             return upsample2(chain(core, x));
@@ -186,7 +186,7 @@ impl BasicResBlock {
         self
     }
 
-    /// See the type.
+    /// `relu(x + conv2(relu(conv1(x))))`, on the CPU core where it was packed.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
             return add_relu_inference(&x, chain(core, x.clone()));

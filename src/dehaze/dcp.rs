@@ -45,7 +45,8 @@ impl Default for DcpConfig {
 /// The Dark Channel Prior dehazer.
 #[derive(Debug, Clone, Default)]
 pub struct DarkChannelPrior {
-    /// Settings.
+    /// The dark channel's patch, the haze kept (omega), the transmission floor, the airlight's
+    /// pixels and the guided filter.
     pub config: DcpConfig,
 }
 

@@ -185,7 +185,7 @@ impl DenseBlock {
 /// A DenseNet transition: BN-ReLU-Conv1x1 then 2x2 average pooling.
 #[derive(Module, Debug)]
 pub struct DenseTransition {
-    /// BatchNorm.
+    /// The BatchNorm before the ReLU and the 1x1 convolution (`norm`).
     pub norm: BatchNorm,
     /// 1x1 conv halving the channels.
     pub conv: Conv2d,

@@ -382,12 +382,12 @@ impl Generator {
     ///
     /// The 3x3 convolutions at 1/8 of the input's resolution and finer, and the encoder's
     /// (whose weights are small), run Winograd's F(4x4, 3x3) only: 4x fewer multiply-adds on
-    /// 59 % of the network's arithmetic, for 4x those weights' memory (79 MB). The wide decoder
-    /// layers at 1/16 and 1/32 (res3x, res4x, dense_block4/5: 80 % of the 3x3 weights, 22 % of
-    /// the arithmetic) keep their direct weights only, transformed for Winograd at each call
-    /// on maps of 16 tiles and more ([`Winograd::Lazy`]): at 512x384 those maps are one panel
-    /// of tiles, which reads each weight once anyway, and transformed weights held there would
-    /// cost 235 MB. Where the packed copy holds a convolution's weights exactly, its burn
+    /// most of the network's arithmetic, for 4x those weights' memory. The wide decoder layers
+    /// at 1/16 and 1/32 (res3x, res4x, dense_block4/5: most of the 3x3 weights, a small part of
+    /// the arithmetic) keep their direct weights only, transformed for Winograd at each call on
+    /// maps of 16 tiles and more ([`Winograd::Lazy`]): at the frame sizes the crate serves those
+    /// maps are about one panel of tiles, which reads each weight once anyway, and transformed
+    /// weights held there would cost several times the file's size (BENCHMARKS.md). Where the packed copy holds a convolution's weights exactly, its burn
     /// weight is rebuilt from it when read, so the form holds those weights once.
     pub fn for_inference(mut self) -> Self {
         let core = (|| {

@@ -124,7 +124,7 @@ pub struct ServoConfig {
     pub selector: TargetSelector,
     /// Lost-target behaviour.
     pub lost: LostPolicy,
-    /// Thrusters.
+    /// How a surge and yaw command becomes the two thrusters' commands.
     pub allocator: ThrustAllocator,
     /// Collision avoidance on the LiDAR ([`Servo::observe_scan`]); idle until a scan comes.
     #[serde(default)]

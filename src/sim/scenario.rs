@@ -34,7 +34,7 @@ impl TargetCue {
 /// Everything that defines a run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ScenarioConfig {
-    /// Weather.
+    /// The weather the camera sees the scene through.
     pub weather: Weather,
     /// Meteorological visibility, metres (ignored in clear weather).
     pub visibility_m: f32,

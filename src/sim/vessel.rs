@@ -6,7 +6,7 @@ use crate::error::{Error, Result};
 /// One flat-shaded triangle: corners in body metres and a linear RGB colour in [0, 1].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Triangle {
-    /// Corners.
+    /// The three corners, metres in the hull's frame.
     pub v: [[f32; 3]; 3],
     /// Base colour before lighting.
     pub color: [f32; 3],

@@ -43,7 +43,7 @@ impl AdamConfig {
 /// Adam's state: step count and per-parameter moments (host-side f32).
 #[derive(Debug, Clone)]
 pub struct Adam {
-    /// Settings.
+    /// Learning rate, betas, epsilon, and the layers stepped at a scaled rate.
     pub config: AdamConfig,
     /// Steps taken.
     pub step: u64,

@@ -322,7 +322,7 @@ fn scalar(t: &Tensor<1>) -> Result<f32> {
 
 /// The GAN being trained, its optimisers and its history.
 pub struct Trainer {
-    /// Settings.
+    /// What this run trains and how (kept in its checkpoints).
     pub config: TrainConfig,
     /// The generator (on the autodiff device).
     pub generator: Generator,

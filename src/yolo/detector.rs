@@ -19,7 +19,7 @@ use crate::precision::{self, Precision};
 pub struct DetectorConfig {
     /// How frames are scaled and padded.
     pub letterbox: Letterbox,
-    /// Thresholds.
+    /// Confidence and IoU thresholds of the non-maximum suppression.
     pub nms: NmsConfig,
     /// Largest frame accepted, pixels ([`crate::limits::MAX_IMAGE_PIXELS`] by default).
     pub max_pixels: u64,

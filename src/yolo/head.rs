@@ -103,9 +103,9 @@ impl DetectHead {
     }
 
     /// [`Self::decode`] in one pass on the host buffers of the CPU backend, the same arithmetic
-    /// in the same order: burn's permute, slices and concatenations copied the maps about seven
-    /// times (6.5 ms of a yolov5s@640 forward, against 0.5 now). `None` where a map does not
-    /// have the head's shape or its values are not contiguous.
+    /// in the same order: burn's permute, slices and concatenations copy the maps about seven
+    /// times (BENCHMARKS.md has the cost). `None` where a map does not have the head's shape or
+    /// its values are not contiguous.
     fn decode_host(&self, raw: &[Tensor<4>; 3]) -> Option<Tensor<3>> {
         use rayon::prelude::*;
         /// Pixels a task decodes: its `no` rows of the transposed output stay in the L1 cache.
@@ -121,7 +121,7 @@ impl DetectHead {
             }
             rows += na * ny * nx;
         }
-        // Not zeroed: every value is written below (a zeroing pass was 0.5 ms at 640).
+        // Not zeroed: every value is written below, and a zeroing pass is a whole extra write.
         let mut out = Vec::<f32>::with_capacity(b * rows * no);
         let dst = &mut out.spare_capacity_mut()[..b * rows * no];
         let mut first = 0;
