@@ -251,7 +251,7 @@ fn pool_row(
 
 /// Pools every plane of a `[n, c, h, w]` tensor of the CPU backend on its host buffer: each
 /// output row combines its window's input rows into one row, then that row's windows. Where
-/// `affine` is given, `max(0, scale * x + shift)` per channel is applied to the input first
+/// `prologue` is given, `max(0, scale * x + shift)` per channel is applied to the input first
 /// (a BatchNorm and ReLU before the pool; a NaN there becomes 0, as in the convolution core's
 /// prologue). `None` off the CPU backend or where the window does
 /// not fit the input. burn-flex's pools visit one element of a window at a time, which made
@@ -260,14 +260,14 @@ fn pool_host(
     x: &Tensor<4>,
     win: Window,
     reduce: Reduce,
-    affine: Option<(&[f32], &[f32])>,
+    prologue: Option<(&[f32], &[f32])>,
 ) -> Option<Tensor<4>> {
     use rayon::prelude::*;
     let [n, c, h, w] = x.dims();
     let [oh, ow] = win.output(h, w)?;
     if !crate::conv::on_core(x)
         || h * w == 0
-        || affine.is_some_and(|(s, t)| s.len() != c || t.len() != c)
+        || prologue.is_some_and(|(s, t)| s.len() != c || t.len() != c)
     {
         return None;
     }
@@ -281,7 +281,7 @@ fn pool_host(
                 |acc, (row, dst)| {
                     let (plane, oy) = (row / oh, row % oh);
                     let src = &v[plane * h * w..][..h * w];
-                    let act = affine.map(|(s, t)| (s[plane % c], t[plane % c]));
+                    let act = prologue.map(|(s, t)| (s[plane % c], t[plane % c]));
                     pool_row(src, (h, w), win, reduce, act, oy, acc, dst);
                 },
             );
@@ -305,23 +305,23 @@ pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
 /// `pool.forward(x)`, on the CPU backend's host buffer where the pool's settings allow (see
 /// [`pool_host`]: floor mode, symmetric padding).
 pub fn avg_pool(pool: &AvgPool2d, x: Tensor<4>) -> Tensor<4> {
-    avg_pool_after(pool, &x, None).unwrap_or_else(|| pool.forward(x))
+    avg_pool_with_prologue(pool, &x, None).unwrap_or_else(|| pool.forward(x))
 }
 
 /// `pool.forward(relu(scale * x + shift))` per channel on the CPU backend's host buffer (a
-/// BatchNorm and ReLU, then the pool, in one pass), `pool.forward(x)` without `affine`; `None`
+/// BatchNorm and ReLU, then the pool, in one pass), `pool.forward(x)` without a `prologue`; `None`
 /// off it or for settings [`avg_pool`] would hand to burn.
-pub fn avg_pool_after(
+pub fn avg_pool_with_prologue(
     pool: &AvgPool2d,
     x: &Tensor<4>,
-    affine: Option<(&[f32], &[f32])>,
+    prologue: Option<(&[f32], &[f32])>,
 ) -> Option<Tensor<4>> {
     let reduce = Reduce::Mean {
         count_include_pad: pool.count_include_pad,
     };
     let win =
         Window::of(pool.kernel_size, pool.stride, &pool.padding).filter(|_| !pool.ceil_mode)?;
-    pool_host(x, win, reduce, affine)
+    pool_host(x, win, reduce, prologue)
 }
 
 /// Checks a model input is `[B, 3, H, W]` with H and W positive multiples of 32, the
@@ -605,7 +605,7 @@ mod tests {
         let offset = Tensor::<1>::from_floats(shift.as_slice(), &device).reshape([1, 3, 1, 1]);
         let finite = Tensor::<4>::random([2, 3, 11, 9], Distribution::Default, &device);
         let expected = pool.forward(relu(finite.clone() * affine + offset));
-        let ours = avg_pool_after(&pool, &finite, Some((&scale, &shift))).unwrap();
+        let ours = avg_pool_with_prologue(&pool, &finite, Some((&scale, &shift))).unwrap();
         close(ours, expected, "avg after affine");
         // Off the host path's settings, burn's pool itself.
         let dilated = MaxPool2dConfig::new([3, 3]).with_dilation([2, 2]).init();

@@ -257,7 +257,7 @@ impl PackedConv {
         self
     }
 
-    /// The weights in PyTorch's layout (`[c_out][c_in][kh][kw]`, any folded affine included),
+    /// The weights in PyTorch's layout (`[c_out][c_in][kh][kw]`, any folded BatchNorm included),
     /// exactly as packed, from the direct form; `None` when only the Winograd form is kept.
     pub fn direct_weights(&self) -> Option<Vec<f32>> {
         if self.weights.is_empty() {
@@ -363,7 +363,8 @@ impl PackedConv {
         self.forward_image_with(x, h, w, None, out)
     }
 
-    /// [`Self::forward_image`] with a per-channel affine + ReLU applied to the input first.
+    /// [`Self::forward_image`] with a prologue (a per-channel `max(0, scale * x + shift)`)
+    /// applied to the input first.
     pub(crate) fn forward_image_with(
         &self,
         x: &[f32],
@@ -410,7 +411,7 @@ impl PackedConv {
             && (p.scale.len() != self.c_in || p.shift.len() != self.c_in)
         {
             return Err(Error::InvalidInput(
-                "an input affine needs one scale and shift per input channel".into(),
+                "a prologue needs one scale and shift per input channel".into(),
             ));
         }
         Ok(g)
@@ -773,15 +774,15 @@ impl PackedConv {
     /// runs; `None` where the core does not apply: weights not f32 on burn-flex, groups,
     /// dilation, or unequal strides or paddings (those stay on burn's path).
     pub fn from_conv2d(conv: &burn::nn::conv::Conv2d, activation: Activation) -> Option<Self> {
-        Self::from_conv2d_then(conv, None, activation)
+        Self::from_conv2d_folded(conv, None, activation)
     }
 
-    /// [`Self::from_conv2d`] with a per-output-channel affine `(scale, shift)` between the
-    /// convolution and the activation folded into the weights and bias: an inference-mode
-    /// BatchNorm after the convolution.
-    pub fn from_conv2d_then(
+    /// [`Self::from_conv2d`] with a per-output-channel `(scale, shift)` between the convolution
+    /// and the activation folded into the weights and bias: an inference-mode BatchNorm after
+    /// the convolution (an input one is a [`CoreConv`]'s prologue).
+    pub fn from_conv2d_folded(
         conv: &burn::nn::conv::Conv2d,
-        affine: Option<(&[f32], &[f32])>,
+        folded: Option<(&[f32], &[f32])>,
         activation: Activation,
     ) -> Option<Self> {
         use burn::nn::PaddingConfig2d;
@@ -801,22 +802,22 @@ impl PackedConv {
             Some(b) => Some(host_values(b.val())?),
             None => None,
         };
-        Self::new_then(&weight, shape, bias.as_deref(), affine, sy, pad, activation)
+        Self::new_folded(&weight, shape, bias.as_deref(), folded, sy, pad, activation)
     }
 
-    /// [`Self::new`] for the best kernel of this CPU, with an output affine folded in (see
-    /// [`Self::from_conv2d_then`]); `None` when the shapes do not agree.
-    pub fn new_then(
+    /// [`Self::new`] for the best kernel of this CPU, with an output BatchNorm folded in (see
+    /// [`Self::from_conv2d_folded`]); `None` when the shapes do not agree.
+    pub fn new_folded(
         weight: &[f32],
         shape: [usize; 4],
         bias: Option<&[f32]>,
-        affine: Option<(&[f32], &[f32])>,
+        folded: Option<(&[f32], &[f32])>,
         stride: usize,
         pad: usize,
         activation: Activation,
     ) -> Option<Self> {
         let c_out = shape[0];
-        let Some((scale, shift)) = affine else {
+        let Some((scale, shift)) = folded else {
             return Self::new(weight, shape, bias, stride, pad, activation, Isa::detect()).ok();
         };
         if scale.len() != c_out
@@ -857,7 +858,8 @@ pub fn batch_norm_affine(bn: &burn::nn::BatchNorm) -> Option<(Vec<f32>, Vec<f32>
     Some((host_values(scale)?, host_values(shift)?))
 }
 
-/// A packed convolution with an optional per-input-channel affine + ReLU in front: the unit
+/// A packed convolution with an optional prologue, a per-input-channel `max(0, scale * x +
+/// shift)` in front (an input BatchNorm and ReLU): the unit
 /// the inference forms of the models are made of.
 #[derive(Clone, Debug)]
 pub struct CoreConv {
@@ -876,7 +878,7 @@ impl CoreConv {
 
     /// `max(0, scale * x + shift)` per input channel before the convolution (BatchNorm then
     /// ReLU, or a plain ReLU with scale 1 and shift 0); `None` when the lengths are wrong.
-    pub fn after(self, scale: Vec<f32>, shift: Vec<f32>) -> Option<Self> {
+    pub fn with_prologue(self, scale: Vec<f32>, shift: Vec<f32>) -> Option<Self> {
         (scale.len() == self.conv.c_in && shift.len() == self.conv.c_in).then_some(CoreConv {
             prologue: Some((scale, shift)),
             ..self
@@ -884,9 +886,9 @@ impl CoreConv {
     }
 
     /// A ReLU on the input before the convolution.
-    pub fn after_relu(self) -> Option<Self> {
+    pub fn with_relu_prologue(self) -> Option<Self> {
         let c = self.conv.c_in;
-        self.after(vec![1.0; c], vec![0.0; c])
+        self.with_prologue(vec![1.0; c], vec![0.0; c])
     }
 
     /// Input channels.
@@ -938,11 +940,11 @@ impl CoreConv {
         if !commutes || x.dims()[1] != c.c_in {
             return None;
         }
-        let affine = self
+        let prologue = self
             .prologue
             .as_ref()
             .map(|(s, t)| (s.as_slice(), t.as_slice()));
-        let pooled = crate::ops::avg_pool_after(pool, x, affine)?;
+        let pooled = crate::ops::avg_pool_with_prologue(pool, x, prologue)?;
         Some(conv2d_with(pooled, c, None))
     }
 }
@@ -993,7 +995,7 @@ impl<const N: usize> PackedSource for [CoreConv; N] {
 /// when it is read (by a forward off the CPU core, or a record): an inference form then holds
 /// its weights once, not twice. Left as it is without a packed copy, where the copy cannot give
 /// the weight back exactly (the Winograd-only form), or does not hold the same shape. Only for
-/// convolutions whose weight is what was packed (no affine folded in at packing).
+/// convolutions whose weight is what was packed (no BatchNorm folded in at packing).
 pub fn share_weight<S: PackedSource>(
     conv: &mut burn::nn::conv::Conv2d,
     owner: Option<&std::sync::Arc<S>>,

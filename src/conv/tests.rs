@@ -166,7 +166,7 @@ fn an_input_prologue_is_batch_norm_then_relu_before_the_padding() {
             )
             .unwrap();
             let core = CoreConv::new(conv)
-                .after(scale.clone(), shift.clone())
+                .with_prologue(scale.clone(), shift.clone())
                 .unwrap();
             let xt = Tensor::<4>::from_data(
                 TensorData::new(x.clone(), [1, c_in, h, w]),
@@ -276,7 +276,7 @@ fn winograd_matches_a_direct_convolution_on_every_kernel() {
                 let with_pre = act == Activation::Relu;
                 let core = CoreConv::new(conv.clone());
                 let core = if with_pre {
-                    core.after(pre.0.clone(), pre.1.clone()).unwrap()
+                    core.with_prologue(pre.0.clone(), pre.1.clone()).unwrap()
                 } else {
                     core
                 };
@@ -507,7 +507,7 @@ fn pooling_first_equals_pooling_the_output() {
     for act in [Activation::Identity, Activation::Relu] {
         let conv = PackedConv::new(&wt, [c_out, c_in, 1, 1], Some(&b), 1, 0, act, Isa::detect());
         let core = CoreConv::new(conv.unwrap())
-            .after(scale.clone(), shift.clone())
+            .with_prologue(scale.clone(), shift.clone())
             .unwrap();
         let first = core.forward_pooled_first(&pool, &x);
         if act != Activation::Identity {

@@ -34,7 +34,7 @@ fn relu_pair(
     };
     let first = pack(conv1, Activation::Relu)?;
     let first = if relu_input {
-        first.after_relu()?
+        first.with_relu_prologue()?
     } else {
         first
     };
@@ -142,8 +142,8 @@ impl TransitionBlock {
             }
             let shape = w.dims();
             let w = w.into_data().try_into_vec::<f32>().ok()?;
-            let conv = PackedConv::new_then(&w, shape, None, None, 1, 0, Activation::Identity)?;
-            pack_all([CoreConv::new(conv).after_relu()])
+            let conv = PackedConv::new_folded(&w, shape, None, None, 1, 0, Activation::Identity)?;
+            pack_all([CoreConv::new(conv).with_relu_prologue()])
         })();
         self
     }

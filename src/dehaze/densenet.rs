@@ -62,10 +62,10 @@ impl DenseLayer {
             let (s1, t1) = batch_norm_affine(&self.norm1)?;
             let (s2, t2) = batch_norm_affine(&self.norm2)?;
             let conv1 =
-                PackedConv::from_conv2d_then(&self.conv1, Some((&s2, &t2)), Activation::Relu)?;
+                PackedConv::from_conv2d_folded(&self.conv1, Some((&s2, &t2)), Activation::Relu)?;
             let conv2 = PackedConv::from_conv2d(&self.conv2, Activation::Identity)?;
             pack_all([
-                CoreConv::new(conv1).after(s1, t1),
+                CoreConv::new(conv1).with_prologue(s1, t1),
                 Some(CoreConv::new(conv2.with_winograd(winograd))),
             ])
         })();
@@ -214,7 +214,7 @@ impl DenseTransition {
         self.core = (|| {
             let (s, t) = batch_norm_affine(&self.norm)?;
             let conv = PackedConv::from_conv2d(&self.conv, Activation::Identity)?;
-            pack_all([CoreConv::new(conv).after(s, t)])
+            pack_all([CoreConv::new(conv).with_prologue(s, t)])
         })();
         share_weight(&mut self.conv, self.core.as_ref(), 0);
         self
