@@ -21,3 +21,18 @@ sand_sets() {
   [ -d data/sand-crops640 ] || run haze_pairs -- --data ../shared/data/usv_dataset_train/Sand_Storm \
     --weather sand --out data/sand-crops640 --exclude 251-275 --crop 640x480 --per-frame 2 --seed 5
 }
+# train_stage OUT -- ARGS... -- START_ARGS...: train_dehazer writing OUT and each epoch's
+# generator beside it, resumed exactly from OUT's checkpoint where one is there, else started
+# with START_ARGS too (the settings a checkpoint records).
+train_stage() {
+  local out=$1 args=()
+  shift 2
+  while [ "$1" != -- ]; do args+=("$1"); shift; done
+  shift
+  local ckpt=${out%.safetensors}.ckpt.safetensors
+  if [ -s "$ckpt" ]; then
+    run train_dehazer -- "${args[@]}" --out "$out" --keep-epochs --resume "$ckpt"
+  else
+    run train_dehazer -- "${args[@]}" --out "$out" --keep-epochs "$@"
+  fi
+}

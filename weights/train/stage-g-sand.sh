@@ -23,14 +23,9 @@ j1=weights/candidates/dehaze-sand-j1.safetensors
 # BIN=DIR: prebuilt examples (common.sh).
 . weights/train/common.sh
 sand_sets
-ckpt=$dir/dehaze-sand.ckpt.safetensors
-train=(run train_dehazer -- --data data/sim-sand-far640-png --data data/sim-sand-near640-png
-  --data data/sand-crops640 --epochs "$epochs" --detector weights/yolov5s.safetensors
-  --out "$dir/dehaze-sand.safetensors" --keep-epochs)
-if [ -s "$ckpt" ]; then
-  "${train[@]}" --resume "$ckpt"
-else
-  "${train[@]}" --init "$j1" --size 640x480 --no-rotate --train-only quarter --adv-weight 0 \
-    --mse-weight 1 --l1-weight 1 --vessel-weight 20 --lr-g 1e-4 --seed 16 \
-    --detection-weight 0 --detection-head-weight 1
-fi
+train_stage "$dir/dehaze-sand.safetensors" -- --data data/sim-sand-far640-png \
+  --data data/sim-sand-near640-png --data data/sand-crops640 --epochs "$epochs" \
+  --detector weights/yolov5s.safetensors -- \
+  --init "$j1" --size 640x480 --no-rotate --train-only quarter --adv-weight 0 \
+  --mse-weight 1 --l1-weight 1 --vessel-weight 20 --lr-g 1e-4 --seed 16 \
+  --detection-weight 0 --detection-head-weight 1

@@ -65,14 +65,9 @@ for set in far:90 near:45; do
   done
   awk -F, -v k="$k" 'NR == 1 || $1 <= k' "$src/boxes.csv" > "$dst/boxes.csv"
 done
-ckpt=$dir/dehaze-$cond.ckpt.safetensors
-train=(run train_dehazer -- --data "data/sim-$cond-far640-$tag-first90"
-  --data "data/sim-$cond-near640-$tag-first45" --data "data/$cond-crops640" --epochs "$epochs"
-  --detector weights/yolov5s.safetensors --out "$dir/dehaze-$cond.safetensors" --keep-epochs)
-if [ -s "$ckpt" ]; then
-  "${train[@]}" --resume "$ckpt"
-else
-  "${train[@]}" --init "$init" --size 640x480 --no-rotate --train-only quarter --adv-weight 0 \
-    --mse-weight 1 --l1-weight 1 --vessel-weight 20 --lr-g 2e-5 --seed "$seed" \
-    --detection-weight 0 --detection-head-weight 1 "${extra[@]}"
-fi
+train_stage "$dir/dehaze-$cond.safetensors" -- --data "data/sim-$cond-far640-$tag-first90" \
+  --data "data/sim-$cond-near640-$tag-first45" --data "data/$cond-crops640" --epochs "$epochs" \
+  --detector weights/yolov5s.safetensors -- \
+  --init "$init" --size 640x480 --no-rotate --train-only quarter --adv-weight 0 \
+  --mse-weight 1 --l1-weight 1 --vessel-weight 20 --lr-g 2e-5 --seed "$seed" \
+  --detection-weight 0 --detection-head-weight 1 "${extra[@]}"

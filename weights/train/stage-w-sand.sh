@@ -18,14 +18,9 @@ dir=$runs/sand-w
 g2=weights/candidates/dehaze-sand-g2.safetensors
 . weights/train/common.sh
 sand_sets
-ckpt=$dir/dehaze-sand.ckpt.safetensors
-train=(run train_dehazer -- --data data/sim-sand-far640-png --data data/sim-sand-near640-png
-  --data data/sand-crops640 --epochs "$epochs" --detector weights/yolov5s.safetensors
-  --out "$dir/dehaze-sand.safetensors" --keep-epochs)
-if [ -s "$ckpt" ]; then
-  "${train[@]}" --resume "$ckpt"
-else
-  "${train[@]}" --init "$g2" --size 256x192 --crop --crop-vessel --no-rotate --adv-weight 0 \
-    --mse-weight 1 --l1-weight 1 --vessel-weight 20 --lr-g 2e-5 --seed 17 \
-    --detection-weight 0 --detection-head-weight 1
-fi
+train_stage "$dir/dehaze-sand.safetensors" -- --data data/sim-sand-far640-png \
+  --data data/sim-sand-near640-png --data data/sand-crops640 --epochs "$epochs" \
+  --detector weights/yolov5s.safetensors -- \
+  --init "$g2" --size 256x192 --crop --crop-vessel --no-rotate --adv-weight 0 \
+  --mse-weight 1 --l1-weight 1 --vessel-weight 20 --lr-g 2e-5 --seed 17 \
+  --detection-weight 0 --detection-head-weight 1
