@@ -4,7 +4,7 @@
 //! ```text
 //! cargo run --release --example servo_sim -- [--weather clear|fog|sand] [--visibility M]
 //!     [--dehaze none|dcp|gan|contrast] [--weights G] [--detector weights/yolov5s.safetensors]
-//!     [--start-range M] [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png]
+//!     [--start-range M] [--seed S] [--max-time T] [--device cpu] [--json OUT.json] [--frames DIR] [--plot OUT.png|OUT.svg]
 //!     [--drop-frames FRACTION] [--frozen-frames FRACTION] [--latency SECONDS|measured]
 //!     [--distractor none|crossing|anchored] [--false-boxes PER_FRAME] [--thrust-left FRACTION]
 //!     [--thrust-right FRACTION] [--current MPS]
@@ -19,13 +19,13 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use image::{Rgb, RgbImage};
-use usv_vision::annotate::{draw_detections, draw_text, hstack, vstack};
+use usv_vision::annotate::{draw_detections, draw_text, hstack};
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
-use usv_vision::plot::{Series, line_plot, top_view};
+use usv_vision::plot::{Chart, Figure, Series};
 use usv_vision::sim::{
     Distractor, Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, TargetCue, run,
 };
@@ -74,7 +74,8 @@ struct Args {
     /// Write DIR/frame_NNNN.png per processed frame: hazy | dehazed | boxes.
     #[arg(long)]
     frames: Option<PathBuf>,
-    /// Write a plot: top view of both tracks, pixel error and thrusts over time.
+    /// Write a figure: the top view of the tracks to scale, the pixel error and the thrusts
+    /// over time (SVG where the name ends in .svg, else PNG).
     #[arg(long)]
     plot: Option<PathBuf>,
     /// Fault: fraction of camera frames lost before perception.
@@ -164,26 +165,26 @@ fn frame_panel(rec: &FrameRecord, dehaze: &str) -> RgbImage {
     ])
 }
 
-fn plot(outcome: &SimOutcome, title: &str) -> RgbImage {
+/// The run's figure: the top view of the tracks to scale, beside the pixel error and the
+/// thrusts over time.
+fn plot<'a>(outcome: &SimOutcome, title: &'a str) -> Figure<'a> {
     let tr = &outcome.trace;
-    let usv = tr
-        .iter()
-        .map(|s| (s.usv.x as f64, s.usv.y as f64))
-        .collect();
-    let target = tr
-        .iter()
-        .map(|s| (s.target.x as f64, s.target.y as f64))
-        .collect();
     let mut tracks = vec![
         Series {
             label: "USV",
             color: Rgb([20, 90, 200]),
-            points: usv,
+            points: tr
+                .iter()
+                .map(|s| (s.usv.x as f64, s.usv.y as f64))
+                .collect(),
         },
         Series {
             label: "target",
             color: Rgb([200, 60, 30]),
-            points: target,
+            points: tr
+                .iter()
+                .map(|s| (s.target.x as f64, s.target.y as f64))
+                .collect(),
         },
     ];
     let other: Vec<(f64, f64)> = tr
@@ -197,27 +198,34 @@ fn plot(outcome: &SimOutcome, title: &str) -> RgbImage {
             points: other,
         });
     }
-    let top = top_view(title, &tracks, 560, 520);
     let t = |f: &dyn Fn(&usv_vision::sim::TraceSample) -> Option<f32>| -> Vec<(f64, f64)> {
         tr.iter()
             .filter_map(|s| f(s).map(|v| (s.time_s as f64, v as f64)))
             .collect()
     };
-    let error = line_plot(
-        "pixel error (px)",
-        "time (s)",
-        &[Series {
-            label: "cx - box",
+    let top = Chart {
+        title,
+        x_label: "east (m)",
+        y_label: "north (m)",
+        series: tracks,
+        equal_axes: true,
+    };
+    let error = Chart {
+        title: "pixel error",
+        x_label: "time (s)",
+        y_label: "image centre - box centre (px)",
+        series: vec![Series {
+            label: "error",
             color: Rgb([120, 40, 160]),
             points: t(&|s| s.pixel_error_px),
         }],
-        620,
-        260,
-    );
-    let thrust = line_plot(
-        "thrust (N)",
-        "time (s)",
-        &[
+        equal_axes: false,
+    };
+    let thrust = Chart {
+        title: "thrust",
+        x_label: "time (s)",
+        y_label: "thrust (N)",
+        series: vec![
             Series {
                 label: "left",
                 color: Rgb([30, 140, 60]),
@@ -229,10 +237,12 @@ fn plot(outcome: &SimOutcome, title: &str) -> RgbImage {
                 points: t(&|s| Some(s.thrust.right_n)),
             },
         ],
-        620,
-        260,
-    );
-    hstack(&[&top, &vstack(&[&error, &thrust])])
+        equal_axes: false,
+    };
+    Figure {
+        size: (1240, 560),
+        columns: vec![vec![top], vec![error, thrust]],
+    }
 }
 
 fn run_sim(args: &Args) -> Result<()> {
@@ -335,7 +345,7 @@ fn run_sim(args: &Args) -> Result<()> {
                 "not reached"
             }
         );
-        write_png(path, &plot(&outcome, &title))?;
+        plot(&outcome, &title).save(path)?;
     }
     Ok(())
 }

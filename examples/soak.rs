@@ -5,7 +5,7 @@
 //! ```text
 //! cargo run --release --example soak -- [--frames 3000] [--dehaze none|dcp|gan|contrast] [--weights G]
 //!     [--detector weights/yolov5s.safetensors] [--size 320x240] [--device cpu]
-//!     [--csv OUT.csv] [--plot OUT.png]
+//!     [--csv OUT.csv] [--plot OUT.png|OUT.svg]
 //! ```
 
 use std::path::PathBuf;
@@ -14,10 +14,10 @@ use clap::Parser;
 use image::Rgb;
 use usv_vision::dehaze::{DehazeMethod, Dehazer};
 use usv_vision::device::Backend;
-use usv_vision::fsutil::{write_atomic, write_png};
+use usv_vision::fsutil::write_atomic;
 use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
-use usv_vision::plot::{Series, line_plot};
+use usv_vision::plot::{Chart, Figure, Series};
 use usv_vision::servo::{Servo, ServoConfig};
 use usv_vision::sim::{PinholeCamera, ScenarioConfig, run};
 use usv_vision::yolo::{Detector, Letterbox};
@@ -52,7 +52,7 @@ struct Args {
     /// Write `frame,rss_mib` samples.
     #[arg(long)]
     csv: Option<PathBuf>,
-    /// Plot resident memory over frames.
+    /// Plot resident memory over frames (SVG where the name ends in .svg, else PNG).
     #[arg(long)]
     plot: Option<PathBuf>,
 }
@@ -150,15 +150,18 @@ fn soak(args: &Args) -> Result<()> {
     }
     if let Some(path) = &args.plot {
         let points = samples.iter().map(|&(f, m)| (f as f64, m)).collect();
-        let series = [Series {
-            label: "RSS (MiB)",
-            color: Rgb([30, 90, 200]),
-            points,
-        }];
-        write_png(
-            path,
-            &line_plot("resident memory", "frames", &series, 800, 400),
-        )?;
+        let chart = Chart {
+            title: "resident memory",
+            x_label: "frames",
+            y_label: "RSS (MiB)",
+            series: vec![Series {
+                label: "RSS",
+                color: Rgb([30, 90, 200]),
+                points,
+            }],
+            equal_axes: false,
+        };
+        Figure::single(chart, (800, 400)).save(path)?;
     }
     if flat {
         Ok(())

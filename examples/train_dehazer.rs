@@ -21,7 +21,7 @@ use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use usv_vision::dehaze::generator::Tail;
 use usv_vision::device::Backend;
-use usv_vision::fsutil::{write_atomic, write_png};
+use usv_vision::fsutil::write_atomic;
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::train::detection::DetectionLoss;
 use usv_vision::train::perceptual::Perceptual;
@@ -119,7 +119,12 @@ struct Args {
     /// (`boxes.csv`), so that the detector's terms see the vessel in each step.
     #[arg(long, requires = "crop")]
     crop_vessel: bool,
-    /// Reflect-pad each input by 32 px on every side, as the margin resize does when the
+    /// Weight of the seam term: the mean step of the generator's change along the frame's
+    /// outermost 48 lines on each side, against its trend from the lines inward (what
+    /// `evaluate` reports as the border seam). Needs frames of 64 px a side.
+    #[arg(long, default_value_t = 0.0)]
+    seam_weight: f32,
+    /// Reflect-pad each input by 64 px on every side, as the margin resize does when the
     /// generator runs, and score only the frame inside: no band learned along the frame's edges.
     #[arg(long)]
     margin: bool,
@@ -150,7 +155,9 @@ fn export(trainer: &Trainer, args: &Args) -> Result<()> {
         &sibling(&args.out, ".losses.csv"),
         trainer.history_csv().as_bytes(),
     )?;
-    write_png(&sibling(&args.out, ".losses.png"), &trainer.loss_plot())
+    trainer
+        .loss_figure()
+        .save(&sibling(&args.out, ".losses.png"))
 }
 
 /// A term's weight where the weights it needs were given, else 0 (the term is off).
@@ -199,6 +206,7 @@ fn run(args: &Args) -> Result<()> {
                 vessel_weight: args.vessel_weight,
                 refine_lr_scale: args.refine_lr_scale,
                 train_only: args.train_only,
+                seam_weight: args.seam_weight,
                 lr_g: args.lr_g,
                 lr_d: args.lr_d,
                 ..TrainConfig::default()
@@ -243,9 +251,9 @@ fn run(args: &Args) -> Result<()> {
         trainer.epoch(&data, |l| {
             let rate = bar.position() as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let msg = format!(
-                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3} det {:.3} head {:.3}) D {:.3} \
-                 {rate:.2} steps/s",
-                args.epochs, l.step, l.g, l.l1, l.det, l.det_head, l.d
+                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3} det {:.3} head {:.3} seam {:.4}) \
+                 D {:.3} {rate:.2} steps/s",
+                args.epochs, l.step, l.g, l.l1, l.det, l.det_head, l.seam, l.d
             );
             if log_lines && l.step % 25 == 0 {
                 eprintln!("{msg}");

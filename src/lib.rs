@@ -30,6 +30,7 @@ mod names;
 
 pub mod annotate;
 pub mod conv;
+pub mod cpu;
 pub mod dehaze;
 pub mod detection;
 pub mod device;
@@ -41,6 +42,7 @@ pub mod haze;
 pub mod imageio;
 pub mod limits;
 pub mod metrics;
+pub mod nn;
 pub mod ops;
 pub mod pipeline;
 pub mod plot;

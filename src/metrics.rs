@@ -145,7 +145,16 @@ pub fn ssim(a: &RgbImage, b: &RgbImage, kind: SsimWindow) -> Result<f64> {
 pub const SEAM_LINES: usize = 48;
 
 /// Lines inward of each inspected line that [`border_seam`] extrapolates it from.
-const SEAM_FIT: usize = 16;
+pub const SEAM_FIT: usize = 16;
+
+/// The least-squares line through the values at offsets `1..=SEAM_FIT`, read at offset 0, as
+/// weights on those values: how [`border_seam`] predicts a line's change from the lines inward.
+pub fn seam_fit_weights() -> [f64; SEAM_FIT] {
+    let n = SEAM_FIT as f64;
+    let mean = (n + 1.0) / 2.0;
+    let spread: f64 = (1..=SEAM_FIT).map(|k| (k as f64 - mean).powi(2)).sum();
+    std::array::from_fn(|i| 1.0 / n - mean * ((i + 1) as f64 - mean) / spread)
+}
 
 /// The band a dehazer leaves along the frame's edges, in 8-bit levels. For each pixel of one of
 /// the [`SEAM_LINES`] outermost lines (columns or rows) of a side, the change `output - input`
@@ -177,13 +186,7 @@ pub fn border_seam(output: &RgbImage, input: &RgbImage) -> Result<f64> {
         let k = (y * w + x) * 3 + c;
         o[k] as f64 - i[k] as f64
     };
-    // The least-squares line through offsets 1..=SEAM_FIT, read at offset 0, as weights.
-    let n = SEAM_FIT as f64;
-    let mean = (n + 1.0) / 2.0;
-    let spread: f64 = (1..=SEAM_FIT).map(|k| (k as f64 - mean).powi(2)).sum();
-    let weights: Vec<f64> = (1..=SEAM_FIT)
-        .map(|k| 1.0 / n - mean * (k as f64 - mean) / spread)
-        .collect();
+    let weights = seam_fit_weights();
     let mut worst = 0f64;
     for side in 0..4 {
         let along = if side < 2 { h } else { w };

@@ -68,7 +68,7 @@ fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
     let csv = resumed.history_csv();
     assert_eq!(csv.lines().count(), 5);
     assert!(csv.starts_with("epoch,step,g_loss,d_loss"));
-    let plot = resumed.loss_plot();
+    let plot = resumed.loss_figure().to_image().unwrap();
     assert!(
         plot.pixels().any(|p| p.0 == [220, 50, 47]),
         "generator curve drawn"

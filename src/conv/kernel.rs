@@ -87,7 +87,7 @@ pub unsafe fn run(
     }
 }
 
-/// `exp(x)` on 16 lanes: the same reduction and polynomial as `ops::exp_poly`.
+/// `exp(x)` on 16 lanes: the same reduction and polynomial as `cpu::exp_poly`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn exp512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {

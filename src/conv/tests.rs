@@ -4,6 +4,7 @@
 
 use super::*;
 use crate::rng::Rng;
+use burn::tensor::{Device, Tensor, TensorData};
 
 /// `act(bias + conv(pre(x)))` computed the obvious way.
 #[allow(clippy::too_many_arguments)]

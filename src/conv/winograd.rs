@@ -83,7 +83,7 @@ fn g3<T: Lanes>(d: [T; 3]) -> [T; ALPHA] {
 pub fn transform_weight_panel(panel: &[f32], mr: usize, (k0, kc): (usize, usize), out: &mut [f32]) {
     assert!(panel.len() >= (k0 + kc) * 9 * mr && out.len() >= POINTS * kc * mr);
     // Compiled for the widest vectors the CPU has (8 or 4 lanes of a channel's taps at once).
-    crate::ops::multiversion(|| match mr {
+    crate::cpu::multiversion(|| match mr {
         8 => weight_panel::<8>(panel, k0, kc, out),
         4 => weight_panel::<4>(panel, k0, kc, out),
         _ => unreachable!("the micro-kernels are 4 or 8 rows tall"),

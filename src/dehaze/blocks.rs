@@ -9,8 +9,9 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
 
 use crate::conv::{
-    Activation, CoreConv, Cores, PackedConv, Winograd, chain, on_core, pack_all, share_weight,
+    Activation, CoreConv, Cores, PackedConv, Winograd, chain, pack_all, share_weight,
 };
+use crate::cpu::on_core;
 use crate::ops::{add_relu_inference, upsample2};
 
 fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {

@@ -10,9 +10,10 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use crate::conv::{
-    Activation, CoreConv, Cores, PackedConv, Winograd, batch_norm_affine, chain, on_core, pack_all,
+    Activation, CoreConv, Cores, PackedConv, Winograd, batch_norm_affine, chain, pack_all,
     share_weight,
 };
+use crate::cpu::on_core;
 use crate::ops::avg_pool;
 
 /// DenseNet-121's growth rate: channels each dense layer adds.
@@ -159,7 +160,7 @@ impl DenseBlock {
         let total = c + GROWTH * cores.len();
         let mid_channels = cores.first().map_or(0, |[c1, _]| c1.c_out());
         let mut out = vec![0f32; n * total * hw];
-        crate::conv::with_host_values(x, |v| {
+        crate::cpu::with_host_values(x, |v| {
             for (dst, src) in out.chunks_exact_mut(total * hw).zip(v.chunks_exact(c * hw)) {
                 dst[..c * hw].copy_from_slice(src);
             }

@@ -13,11 +13,11 @@ use burn::tensor::{Device, Tensor};
 
 use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
-use crate::conv::{
-    Activation, CoreConv, Cores, PackedConv, Winograd, on_core, pack_all, share_weight,
-};
+use crate::conv::{Activation, CoreConv, Cores, PackedConv, Winograd, pack_all, share_weight};
+use crate::cpu::on_core;
 use crate::error::Result;
-use crate::ops::{avg_pool, check_image_batch, leaky_relu_inference, max_pool, tanh_inference};
+use crate::nn::check_image_batch;
+use crate::ops::{avg_pool, leaky_relu_inference, max_pool, tanh_inference};
 use crate::precision::{self, Precision};
 use crate::weights::{Family, TorchNames, WeightsFile};
 use serde::{Deserialize, Serialize};

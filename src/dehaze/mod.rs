@@ -37,7 +37,7 @@ pub enum ResizeMode {
     /// Reflect-pad all four sides by at least [`MARGIN`] px, up to the next multiple of 32, run,
     /// crop the middle: every pixel kept, and the generator's own border (the zero padding of
     /// its convolutions, which trained weights answer with a seam a few pixels wide, reaching
-    /// as far in as its coarsest maps' 32 px cells) falls outside the frame.
+    /// as far in as its coarsest maps' two outermost 32 px cells) falls outside the frame.
     #[default]
     Margin,
     /// The reference demo: bicubic resize to the nearest lower multiple of 32, run, bicubic
@@ -47,8 +47,10 @@ pub enum ResizeMode {
     Pad,
 }
 
-/// The least reflected margin [`ResizeMode::Margin`] puts around a frame, pixels.
-pub const MARGIN: usize = 32;
+/// The least reflected margin [`ResizeMode::Margin`] puts around a frame, pixels: two of the
+/// coarsest maps' cells, since a generator's answer to its zero padding can darken both (one
+/// cell let a 6-level seam through, weights/README.md, stage H' for sand).
+pub const MARGIN: usize = 64;
 
 named_values!(ResizeMode, "resize mode", {
     Margin => "margin",

@@ -18,6 +18,7 @@ pub mod adam;
 pub mod data;
 pub mod detection;
 pub mod perceptual;
+pub mod seam;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -113,6 +114,11 @@ pub struct TrainConfig {
     /// only while `adv_weight` is above 0.
     #[serde(default)]
     pub train_only: Option<Tail>,
+    /// Weight of the seam term ([`seam::seam_loss`]): the mean step of the generator's change
+    /// along the frame's outermost lines, in the generator's [-1, 1] (a level is 2 / 255).
+    /// Frames need 64 px a side.
+    #[serde(default)]
+    pub seam_weight: f32,
 }
 
 /// The generator's refinement layers (PyTorch name prefixes), see
@@ -184,6 +190,7 @@ impl Default for TrainConfig {
             vessel_weight: 0.0,
             refine_lr_scale: 1.0,
             train_only: None,
+            seam_weight: 0.0,
         }
     }
 }
@@ -211,15 +218,23 @@ impl TrainConfig {
         if !((0.0..=1.0).contains(&self.identity_fraction)
             && weight(self.detection_weight)
             && weight(self.detection_head_weight)
-            && weight(self.vessel_weight))
+            && weight(self.vessel_weight)
+            && weight(self.seam_weight))
         {
             return Err(Error::InvalidConfig(format!(
-                "identity fraction {} must lie in [0, 1] and detection weights {} and {} and \
-                 vessel weight {} be finite and not negative",
+                "identity fraction {} must lie in [0, 1] and detection weights {} and {}, \
+                 vessel weight {} and seam weight {} be finite and not negative",
                 self.identity_fraction,
                 self.detection_weight,
                 self.detection_head_weight,
-                self.vessel_weight
+                self.vessel_weight,
+                self.seam_weight
+            )));
+        }
+        let span = crate::metrics::SEAM_LINES + crate::metrics::SEAM_FIT;
+        if self.seam_weight > 0.0 && (w < span || h < span) {
+            return Err(Error::InvalidConfig(format!(
+                "the seam term reads {span} px from each edge: training size {w}x{h} is too small"
             )));
         }
         Ok(())
@@ -263,6 +278,9 @@ pub struct StepLosses {
     /// Head term through the frozen detector (0 without it).
     #[serde(default)]
     pub det_head: f32,
+    /// Seam term (0 without it).
+    #[serde(default)]
+    pub seam: f32,
 }
 
 /// pix2pix's image pool: once full, half the time the discriminator sees an older fake.
@@ -631,15 +649,17 @@ impl Trainer {
             masks.push(m);
         }
         let size = self.config.size;
-        let (y, x) = if self.config.margin {
+        let y = self.batch(&clear, size);
+        let frame = self.batch(&hazy, size);
+        let x = if self.config.margin {
             let padded = (size.0 + 2 * MARGIN, size.1 + 2 * MARGIN);
             let hazy: Vec<_> = hazy
                 .iter()
                 .map(|f| reflect_pad(f, size, padded, (MARGIN, MARGIN)))
                 .collect();
-            (self.batch(&clear, size), self.batch(&hazy, padded))
+            self.batch(&hazy, padded)
         } else {
-            (self.batch(&clear, size), self.batch(&hazy, size))
+            frame.clone()
         };
         let fake = match self.config.train_only {
             Some(tail) => {
@@ -707,6 +727,13 @@ impl Trainer {
                 + p.loss(fake.clone(), y.clone())
                     .mul_scalar(c.perceptual_weight);
         }
+        let seam = if c.seam_weight > 0.0 {
+            let seam = seam::seam_loss(fake.clone(), frame);
+            g_loss = g_loss + seam.clone().mul_scalar(c.seam_weight);
+            scalar(&seam)?
+        } else {
+            0.0
+        };
         let (mut det, mut det_head) = (0.0, 0.0);
         if let (Some(d), true) = (&self.detection, c.uses_detector()) {
             let terms = d.terms(fake, y, c.detection_head_weight > 0.0)?;
@@ -731,6 +758,7 @@ impl Trainer {
             adv: scalar(&adv)?,
             det,
             det_head,
+            seam,
         };
         if !(losses.g.is_finite() && losses.d.is_finite()) {
             return Err(Error::InvalidInput(format!(
@@ -762,20 +790,21 @@ impl Trainer {
         Ok(())
     }
 
-    /// The losses as CSV (`epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head`).
+    /// The losses as CSV (`epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam`).
     pub fn history_csv(&self) -> String {
-        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head\n");
+        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam\n");
         for h in &self.history {
             s.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{}\n",
-                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv, h.det, h.det_head
+                "{},{},{},{},{},{},{},{},{},{}\n",
+                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv, h.det, h.det_head, h.seam
             ));
         }
         s
     }
 
     /// The paper's loss figure: generator and discriminator loss per step (smoothed).
-    pub fn loss_plot(&self) -> RgbImage {
+    pub fn loss_figure(&self) -> crate::plot::Figure<'static> {
+        use crate::plot::{Chart, Figure, Series};
         let smooth = |f: fn(&StepLosses) -> f32| -> Vec<(f64, f64)> {
             let k = (self.history.len() / 100).max(1);
             self.history
@@ -788,24 +817,25 @@ impl Trainer {
                 })
                 .collect()
         };
-        crate::plot::line_plot(
-            "GAN training losses",
-            "step",
-            &[
-                crate::plot::Series {
+        let chart = Chart {
+            title: "GAN training losses",
+            x_label: "step",
+            y_label: "loss (smoothed)",
+            series: vec![
+                Series {
                     label: "generator",
                     color: image::Rgb([220, 50, 47]),
                     points: smooth(|h| h.g),
                 },
-                crate::plot::Series {
+                Series {
                     label: "discriminator",
                     color: image::Rgb([38, 139, 210]),
                     points: smooth(|h| h.d),
                 },
             ],
-            900,
-            420,
-        )
+            equal_axes: false,
+        };
+        Figure::single(chart, (900, 420))
     }
 }
 

@@ -2,9 +2,10 @@
 //! with the field names of the ultralytics modules so weights load under their PyTorch names.
 
 use crate::conv::{
-    Activation, PackedConv, Winograd, batch_norm_scale_shift, conv2d, on_core, share_weight,
+    Activation, PackedConv, Winograd, batch_norm_scale_shift, conv2d, share_weight,
     share_weight_rows,
 };
+use crate::cpu::on_core;
 use crate::ops::silu_inference;
 use burn::config::Config;
 use burn::module::{Module, Param};
@@ -277,7 +278,7 @@ impl C3 {
             .collect::<Option<_>>()?;
         let [n, _, h, w] = x.dims();
         let (mut both, h, w) =
-            crate::conv::with_host_values(x, |v| pair.forward(v, n, h, w)).and_then(|r| r.ok())?;
+            crate::cpu::with_host_values(x, |v| pair.forward(v, n, h, w)).and_then(|r| r.ok())?;
         let hidden = pair.c_out() / 2;
         for image in both.chunks_exact_mut(2 * hidden * h * w) {
             let main = &mut image[..hidden * h * w];
@@ -286,7 +287,7 @@ impl C3 {
                 let (mid, _, _) = c1.forward(main, 1, h, w).ok()?;
                 if *add {
                     let (y, _, _) = c2.forward(&mid, 1, h, w).ok()?;
-                    crate::ops::add_in_place(main, &y);
+                    crate::cpu::add_in_place(main, &y);
                 } else {
                     c2.forward_image(&mid, h, w, main).ok()?;
                 }

@@ -5,9 +5,8 @@ use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::conv::{
-    Activation, CoreConv, Cores, PackedConv, chain, on_core, pack_all, share_weight,
-};
+use crate::conv::{Activation, CoreConv, Cores, PackedConv, chain, pack_all, share_weight};
+use crate::cpu::on_core;
 use crate::ops::sigmoid_inference;
 
 use super::config::{STRIDES, Yolov5Config};
@@ -129,7 +128,7 @@ impl DetectHead {
             let [_, _, ny, nx] = x.dims();
             let hw = ny * nx;
             let stride = STRIDES[level] as f32;
-            crate::conv::with_host_values(x, |v| {
+            crate::cpu::with_host_values(x, |v| {
                 // Per image and anchor, `hw` rows of `no` values, in blocks of pixels.
                 let regions = dst
                     .chunks_exact_mut(rows * no)
@@ -151,7 +150,7 @@ impl DetectHead {
                     for j in 0..no {
                         let s = &mut s[..len];
                         s.copy_from_slice(&maps[j * hw + p0..][..len]);
-                        crate::ops::sigmoid_in_place(s);
+                        crate::cpu::sigmoid_in_place(s);
                         for (q, &s) in s.iter().enumerate() {
                             let p = p0 + q;
                             // As the burn path: `(2 s + grid) * stride`, the grid holding

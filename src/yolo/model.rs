@@ -8,7 +8,7 @@ use super::config::Yolov5Config;
 use super::head::DetectHead;
 use super::neck::Neck;
 use crate::error::Result;
-use crate::ops::check_image_batch;
+use crate::nn::check_image_batch;
 
 /// A YOLOv5 v6.0+ P5 detection model.
 #[derive(Module, Debug)]

@@ -1,0 +1,312 @@
+//! The burn side of the core: packed convolutions made from burn's `Conv2d` and `BatchNorm`,
+//! run on burn-flex tensors, and burn weights rebuilt from packed ones (held once).
+
+use burn::nn::PaddingConfig2d;
+use burn::nn::pool::AvgPool2d;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use super::pack::Prologue;
+use super::*;
+use crate::cpu::{host_values, on_core, with_host_values};
+
+impl PackedConv {
+    /// The packed form of a burn `Conv2d` followed by `activation`, for the best kernel this CPU
+    /// runs; `None` where the core does not apply: weights not f32 on burn-flex, groups,
+    /// dilation, or unequal strides or paddings (those stay on burn's path).
+    pub fn from_conv2d(conv: &burn::nn::conv::Conv2d, activation: Activation) -> Option<Self> {
+        Self::from_conv2d_folded(conv, None, activation)
+    }
+
+    /// [`Self::from_conv2d`] with a per-output-channel `(scale, shift)` between the convolution
+    /// and the activation folded into the weights and bias: an inference-mode BatchNorm after
+    /// the convolution (an input one is a [`CoreConv`]'s prologue).
+    pub fn from_conv2d_folded(
+        conv: &burn::nn::conv::Conv2d,
+        folded: Option<(&[f32], &[f32])>,
+        activation: Activation,
+    ) -> Option<Self> {
+        use burn::nn::PaddingConfig2d;
+        let weight = conv.weight.val();
+        let pad = match conv.padding {
+            PaddingConfig2d::Valid => 0,
+            PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => t,
+            _ => return None,
+        };
+        let [sy, sx] = conv.stride;
+        if !on_core(&weight) || conv.groups != 1 || conv.dilation != [1, 1] || sy != sx {
+            return None;
+        }
+        let shape = weight.dims();
+        let weight = host_values(weight)?;
+        let bias = match &conv.bias {
+            Some(b) => Some(host_values(b.val())?),
+            None => None,
+        };
+        Self::new_folded(&weight, shape, bias.as_deref(), folded, sy, pad, activation)
+    }
+
+    /// [`Self::new`] for the best kernel of this CPU, with an output BatchNorm folded in (see
+    /// [`Self::from_conv2d_folded`]); `None` when the shapes do not agree.
+    pub fn new_folded(
+        weight: &[f32],
+        shape: [usize; 4],
+        bias: Option<&[f32]>,
+        folded: Option<(&[f32], &[f32])>,
+        stride: usize,
+        pad: usize,
+        activation: Activation,
+    ) -> Option<Self> {
+        let c_out = shape[0];
+        let Some((scale, shift)) = folded else {
+            return Self::new(weight, shape, bias, stride, pad, activation, Isa::detect()).ok();
+        };
+        if scale.len() != c_out
+            || shift.len() != c_out
+            || !weight.len().is_multiple_of(c_out.max(1))
+        {
+            return None;
+        }
+        let k = weight.len() / c_out;
+        let mut w = weight.to_vec();
+        for (row, s) in w.chunks_exact_mut(k).zip(scale) {
+            row.iter_mut().for_each(|v| *v *= s);
+        }
+        let b: Vec<f32> = (0..c_out)
+            .map(|c| bias.map_or(0.0, |b| b[c]) * scale[c] + shift[c])
+            .collect();
+        Self::new(&w, shape, Some(&b), stride, pad, activation, Isa::detect()).ok()
+    }
+}
+
+/// The per-channel `(scale, shift)` an inference-mode BatchNorm applies, `gamma / sqrt(var +
+/// eps)` and `beta - mean * scale`, on its own device: what folding it into a neighbouring
+/// convolution multiplies and adds.
+pub fn batch_norm_scale_shift(bn: &burn::nn::BatchNorm) -> (Tensor<1>, Tensor<1>) {
+    let scale = bn.gamma.val() / (bn.running_var.value() + bn.epsilon).sqrt();
+    let shift = bn.beta.val() - bn.running_mean.value() * scale.clone();
+    (scale, shift)
+}
+
+/// [`batch_norm_scale_shift`] on the host, for the packed convolutions.
+pub fn batch_norm_affine(bn: &burn::nn::BatchNorm) -> Option<(Vec<f32>, Vec<f32>)> {
+    let (scale, shift) = batch_norm_scale_shift(bn);
+    Some((host_values(scale)?, host_values(shift)?))
+}
+
+/// A packed convolution with an optional prologue, a per-input-channel `max(0, scale * x +
+/// shift)` in front (an input BatchNorm and ReLU): the unit
+/// the inference forms of the models are made of.
+#[derive(Clone, Debug)]
+pub struct CoreConv {
+    pub(super) conv: PackedConv,
+    prologue: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl CoreConv {
+    /// The convolution alone.
+    pub fn new(conv: PackedConv) -> Self {
+        CoreConv {
+            conv,
+            prologue: None,
+        }
+    }
+
+    /// `max(0, scale * x + shift)` per input channel before the convolution (BatchNorm then
+    /// ReLU, or a plain ReLU with scale 1 and shift 0); `None` when the lengths are wrong.
+    pub fn with_prologue(self, scale: Vec<f32>, shift: Vec<f32>) -> Option<Self> {
+        (scale.len() == self.conv.c_in && shift.len() == self.conv.c_in).then_some(CoreConv {
+            prologue: Some((scale, shift)),
+            ..self
+        })
+    }
+
+    /// A ReLU on the input before the convolution.
+    pub fn with_relu_prologue(self) -> Option<Self> {
+        let c = self.conv.c_in;
+        self.with_prologue(vec![1.0; c], vec![0.0; c])
+    }
+
+    /// Input channels.
+    pub fn c_in(&self) -> usize {
+        self.conv.c_in
+    }
+
+    /// Output channels.
+    pub fn c_out(&self) -> usize {
+        self.conv.c_out
+    }
+
+    pub(super) fn prologue(&self) -> Option<Prologue<'_>> {
+        self.prologue
+            .as_ref()
+            .map(|(scale, shift)| Prologue { scale, shift })
+    }
+
+    /// Convolves one image `[c_in][h][w]` into `out` (`[c_out][oh][ow]`), both on the host:
+    /// for blocks that keep their activations in one buffer.
+    pub fn forward_image(&self, x: &[f32], h: usize, w: usize, out: &mut [f32]) -> Result<()> {
+        self.conv.forward_image_with(x, h, w, self.prologue(), out)
+    }
+
+    /// Runs it on a tensor of the CPU backend (see [`on_core`]).
+    pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
+        conv2d_with(x, &self.conv, self.prologue())
+    }
+
+    /// `pool.forward(self.forward(x))` with the pool moved in front of the convolution, where
+    /// that changes nothing but rounding: a 1x1, stride-1 convolution without activation is a
+    /// linear map per pixel (plus its bias), which an unpadded average pool commutes with. A 2x2
+    /// pool then leaves the convolution a quarter of its arithmetic. `None` where this does not
+    /// hold or `x` is not on the CPU backend.
+    pub fn forward_pooled_first(
+        &self,
+        pool: &AvgPool2d,
+        x: &Tensor<4>,
+    ) -> Option<Result<Tensor<4>>> {
+        let c = &self.conv;
+        let commutes = c.kernel == [1, 1]
+            && c.stride == 1
+            && c.pad == 0
+            && c.activation == Activation::Identity
+            && matches!(
+                pool.padding,
+                PaddingConfig2d::Valid | PaddingConfig2d::Explicit(0, 0, 0, 0)
+            );
+        if !commutes || x.dims()[1] != c.c_in {
+            return None;
+        }
+        let prologue = self
+            .prologue
+            .as_ref()
+            .map(|(s, t)| (s.as_slice(), t.as_slice()));
+        let pooled = crate::ops::avg_pool_with_prologue(pool, x, prologue)?;
+        Some(conv2d_with(pooled, c, None))
+    }
+}
+
+/// Runs packed convolutions one after the other, for a block's inference form. The block's
+/// shapes were checked when its model was built and its input at the model's entry, so a
+/// mismatch here is a bug in the block, as it would be in burn's own convolution.
+pub fn chain(convs: &[CoreConv], x: Tensor<4>) -> Tensor<4> {
+    convs.iter().fold(x, |x, c| {
+        c.forward(x)
+            .expect("a packed convolution fits the block it was packed from")
+    })
+}
+
+/// The packed forms of a block's convolutions, all or none (see [`pack_all`]).
+pub type Cores<const N: usize> = Option<std::sync::Arc<[CoreConv; N]>>;
+
+/// Every convolution of a block packed, or `None` if any cannot be.
+pub fn pack_all<const N: usize>(parts: [Option<CoreConv>; N]) -> Cores<N> {
+    if parts.iter().any(Option::is_none) {
+        return None;
+    }
+    Some(std::sync::Arc::new(
+        parts.map(|p| p.expect("checked above")),
+    ))
+}
+
+/// What holds packed convolutions a burn weight can be rebuilt from ([`share_weight`]): one
+/// [`PackedConv`], or a block's [`CoreConv`]s by position.
+pub trait PackedSource: Send + Sync + 'static {
+    /// The packed convolution at `index`.
+    fn packed(&self, index: usize) -> &PackedConv;
+}
+
+impl PackedSource for PackedConv {
+    fn packed(&self, _index: usize) -> &PackedConv {
+        self
+    }
+}
+
+impl<const N: usize> PackedSource for [CoreConv; N] {
+    fn packed(&self, index: usize) -> &PackedConv {
+        &self[index].conv
+    }
+}
+
+/// Makes `conv`'s weight a lazy parameter rebuilt from the packed copy `owner.packed(index)`
+/// when it is read (by a forward off the CPU core, or a record): an inference form then holds
+/// its weights once, not twice. Left as it is without a packed copy, where the copy cannot give
+/// the weight back exactly (the Winograd-only form), or does not hold the same shape. Only for
+/// convolutions whose weight is what was packed (no BatchNorm folded in at packing).
+pub fn share_weight<S: PackedSource>(
+    conv: &mut burn::nn::conv::Conv2d,
+    owner: Option<&std::sync::Arc<S>>,
+    index: usize,
+) {
+    share_weight_rows(conv, owner, index, 0);
+}
+
+/// [`share_weight`] from the output channels `first..` of the packed copy: for a convolution
+/// packed together with others ([`PackedConv::stacked`]).
+pub fn share_weight_rows<S: PackedSource>(
+    conv: &mut burn::nn::conv::Conv2d,
+    owner: Option<&std::sync::Arc<S>>,
+    index: usize,
+    first: usize,
+) {
+    let Some(owner) = owner else {
+        return;
+    };
+    let packed = owner.packed(index);
+    let dims = conv.weight.lazy_shape().dims::<4>();
+    let fits = dims[1..] == [packed.c_in, packed.kernel[0], packed.kernel[1]]
+        && first + dims[0] <= packed.c_out;
+    if packed.weights.is_empty() || !fits {
+        return;
+    }
+    let owner = std::sync::Arc::clone(owner);
+    let rebuild = move |device: &Device, require_grad: bool| {
+        let mut weight = owner
+            .packed(index)
+            .direct_weights()
+            .expect("the direct form is kept (checked when shared)");
+        let k = dims[1] * dims[2] * dims[3];
+        weight.truncate((first + dims[0]) * k);
+        weight.drain(..first * k);
+        let t = Tensor::<4>::from_data(TensorData::new(weight, dims), device);
+        if require_grad { t.require_grad() } else { t }
+    };
+    let device = conv.weight.lazy_device();
+    let require_grad = conv.weight.is_require_grad();
+    conv.weight = burn::module::Param::uninitialized(
+        conv.weight.id,
+        rebuild,
+        device,
+        require_grad,
+        dims.into(),
+    );
+}
+
+/// Runs `conv` on a `[n, c_in, h, w]` tensor of the CPU backend (see [`on_core`]).
+pub fn conv2d(x: Tensor<4>, conv: &PackedConv) -> Result<Tensor<4>> {
+    conv2d_with(x, conv, None)
+}
+
+fn conv2d_with(x: Tensor<4>, conv: &PackedConv, prologue: Option<Prologue>) -> Result<Tensor<4>> {
+    let device = x.device();
+    let [n, c, h, w] = x.dims();
+    if c != conv.c_in {
+        return Err(Error::InvalidInput(format!(
+            "a convolution of {} input channels got {c}",
+            conv.c_in
+        )));
+    }
+    let run = |values: &[f32]| conv.forward_with(values, n, h, w, prologue);
+    let (out, oh, ow) = match with_host_values(&x, run) {
+        Some(result) => result?,
+        None => {
+            let data = x.into_data();
+            let values = data
+                .as_slice::<f32>()
+                .map_err(|e| Error::InvalidInput(format!("convolution input: {e:?}")))?;
+            run(values)?
+        }
+    };
+    Ok(Tensor::from_data(
+        TensorData::new(out, [n, conv.c_out, oh, ow]),
+        &device,
+    ))
+}

@@ -1,0 +1,450 @@
+//! The packed convolution run on host slices: input pixels packed per block, the direct and
+//! Winograd paths, and the threads they split over. No burn type appears here.
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use super::pack::{Prologue, pack_pixels};
+use super::*;
+
+/// Input channels of one block of a Winograd reduction: the block's transformed input, 36
+/// points x 128 channels x one panel of tiles (884 KiB with 48 tiles), stays in the L2 cache.
+const WINOGRAD_KC: usize = 128;
+/// Output channels, in panels, of one Winograd task: its transformed outputs (as large as the
+/// input block with 8-channel panels) share the L2 cache with that block.
+const WINOGRAD_GROUP_PANELS: usize = 16;
+
+thread_local! {
+    /// Each thread's packed pixel panels, reused from call to call.
+    static PANELS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// Each thread's Winograd buffers (transformed input, transformed output, one panel of
+    /// weights transformed at use).
+    static WINOGRAD: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
+}
+
+/// A raw pointer to the output that tasks writing disjoint tiles share.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: every task writes its own rows x columns of the output, never another's.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// Through a method, so closures capture the whole (Sync) wrapper, not its raw field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+impl PackedConv {
+    /// Convolves one image `x` (`[c_in][h][w]`) into `out` (`[c_out][oh][ow]`).
+    pub fn forward_image(&self, x: &[f32], h: usize, w: usize, out: &mut [f32]) -> Result<()> {
+        self.forward_image_with(x, h, w, None, out)
+    }
+
+    /// [`Self::forward_image`] with a prologue (a per-channel `max(0, scale * x + shift)`)
+    /// applied to the input first.
+    pub(crate) fn forward_image_with(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        prologue: Option<Prologue>,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let g = self.checked(x, h, w, prologue, 1)?;
+        if out.len() != self.c_out * g.oh() * g.ow() {
+            return Err(Error::InvalidInput(format!(
+                "convolution into {}x{}x{}: got {} output values",
+                self.c_out,
+                g.oh(),
+                g.ow(),
+                out.len()
+            )));
+        }
+        // SAFETY: `out` holds the whole output (checked above), `x` the input (checked).
+        unsafe { self.compute(x, &g, prologue, out.as_mut_ptr()) };
+        Ok(())
+    }
+
+    /// The geometry over a batch of `n` images `x`, after checking the input's length and the
+    /// prologue's.
+    fn checked(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        prologue: Option<Prologue>,
+        n: usize,
+    ) -> Result<Geometry> {
+        let g = self.geometry(h, w)?;
+        if x.len() != n * self.c_in * h * w {
+            return Err(Error::InvalidInput(format!(
+                "a batch of {n} {}x{h}x{w} images holds {} values, got {}",
+                self.c_in,
+                n * self.c_in * h * w,
+                x.len()
+            )));
+        }
+        if let Some(p) = prologue
+            && (p.scale.len() != self.c_in || p.shift.len() != self.c_in)
+        {
+            return Err(Error::InvalidInput(
+                "a prologue needs one scale and shift per input channel".into(),
+            ));
+        }
+        Ok(g)
+    }
+
+    /// Convolves one checked image into `out`, writing every one of its `c_out * oh * ow`
+    /// values (it never reads one it has not written, so `out` may be uninitialised).
+    ///
+    /// # Safety
+    /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output.
+    unsafe fn compute(&self, x: &[f32], g: &Geometry, prologue: Option<Prologue>, out: *mut f32) {
+        if self.takes_winograd(g.h, g.w) {
+            // SAFETY: the caller's contract, forwarded.
+            unsafe { self.compute_winograd(x, g, prologue, out, self.winograd.as_deref()) };
+            return;
+        }
+        let (oh, ow) = (g.oh(), g.ow());
+        let g = g.flattened();
+        let (mr, nr) = kernel::tile(self.isa);
+        let k = g.k();
+        // Reduction blocks as even as the L1 budget allows (288 = 3 x 96, not 128 + 128 + 32):
+        // a short last block would reload and store the output tile for little arithmetic.
+        let kc_budget = (PANEL_BYTES / (4 * nr)).max(1);
+        let kc_max = k.div_ceil(k.div_ceil(kc_budget));
+        let pixels = oh * ow;
+        // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
+        // tasks a thread on small maps, groups of output channels (each group packs its
+        // pixels again, but the weights, the larger stream there, are read once per block).
+        let threads = rayon::current_num_threads();
+        let want = 2 * threads;
+        let panels = pixels.div_ceil(nr);
+        // Few blocks (small maps): as many per thread, or one thread waits on the last.
+        let mut n_blocks = panels.div_ceil(PANELS_PER_BLOCK);
+        if n_blocks < 8 * threads {
+            n_blocks = n_blocks.next_multiple_of(threads).min(panels);
+        }
+        let per_block = panels.div_ceil(n_blocks).max(1);
+        let block = per_block * nr;
+        let blocks = pixels.div_ceil(block);
+        let co_panels = self.c_out.div_ceil(mr);
+        let groups = want.div_ceil(blocks).clamp(1, co_panels);
+        let per_group = co_panels.div_ceil(groups);
+        // A 1x1, stride-1 convolution's pixel panels are rows of its input already: the
+        // kernel can read full ones in place (a prologue still needs the packing pass). Those
+        // rows lie a plane apart, often a multiple of 4 KiB, so they share a few L1 sets: that
+        // pays only for a few weight panels per pixel panel (measured on yolov5s's layers: a
+        // gain at 32 output channels, a loss at 128).
+        let in_place = g.kh * g.kw == 1
+            && g.stride == 1
+            && g.pad == 0
+            && prologue.is_none()
+            && per_group <= IN_PLACE_PANELS;
+        let out_ptr = OutPtr(out);
+        (0..blocks * groups).into_par_iter().for_each(|task| {
+            // Blocks vary fastest: each thread's half of the tasks holds every block, the
+            // short last one included, once per group.
+            let (blk, grp) = (task % blocks, task / blocks);
+            let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+            let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
+            PANELS.with_borrow_mut(|buf| {
+                let n_panels = (p_end - p_start).div_ceil(nr);
+                buf.resize(kc_max * nr * n_panels, 0.0);
+                let mut k0 = 0;
+                while k0 < k {
+                    let kc = kc_max.min(k - k0);
+                    for (j, panel) in buf.chunks_exact_mut(kc_max * nr).take(n_panels).enumerate() {
+                        let p0 = p_start + j * nr;
+                        if in_place && p_end - p0 >= nr {
+                            continue;
+                        }
+                        pack_pixels(
+                            x,
+                            &g,
+                            p0,
+                            nr.min(p_end - p0),
+                            k0,
+                            kc,
+                            nr,
+                            block,
+                            self.isa,
+                            prologue,
+                            panel,
+                        );
+                    }
+                    let last = k0 + kc == k;
+                    for (j, panel) in buf.chunks_exact(kc_max * nr).take(n_panels).enumerate() {
+                        let p0 = p_start + j * nr;
+                        let cols = nr.min(p_end - p0);
+                        let b = if in_place && cols == nr {
+                            (&x[k0 * pixels + p0..], pixels)
+                        } else {
+                            (&panel[..kc * nr], nr)
+                        };
+                        for i in i0..i1 {
+                            let a = &self.weights[i * k * mr + k0 * mr..][..kc * mr];
+                            let rows = mr.min(self.c_out - i * mr);
+                            let start = if k0 == 0 {
+                                kernel::Start::Bias(&self.bias[i * mr..][..mr])
+                            } else {
+                                kernel::Start::Accumulate
+                            };
+                            let act = if last {
+                                self.activation
+                            } else {
+                                Activation::Identity
+                            };
+                            // SAFETY: tile (i, p0) lies inside `out` when full; partial tiles
+                            // go through a local buffer. Tasks own disjoint tiles.
+                            unsafe {
+                                let c = out_ptr.get().add(i * mr * pixels + p0);
+                                self.tile(kc, a, b, c, pixels, rows, cols, start, act);
+                            }
+                        }
+                    }
+                    k0 += kc;
+                }
+            });
+        });
+    }
+
+    /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u` (`None`:
+    /// transformed here from the direct ones, a panel at a time): tasks of one panel of tiles x
+    /// a group of output channels; per block of input channels, the block's tiles are
+    /// transformed, then the 36 point GEMMs accumulate into the group's transformed outputs,
+    /// which the last step transforms into the image with bias and activation.
+    ///
+    /// # Safety
+    /// As for [`Self::compute`].
+    unsafe fn compute_winograd(
+        &self,
+        x: &[f32],
+        g: &Geometry,
+        prologue: Option<Prologue>,
+        out: *mut f32,
+        u: Option<&[f32]>,
+    ) {
+        use winograd::POINTS;
+        const ZERO: [f32; 8] = [0.0; 8];
+        let (h, w) = (g.h, g.w);
+        let (mr, nr) = kernel::tile(self.isa);
+        let (th, tw) = winograd::tiles(h, w);
+        let n_tiles = th * tw;
+        let c_in = self.c_in;
+        let kc_max = c_in.div_ceil(c_in.div_ceil(WINOGRAD_KC));
+        let panels = n_tiles.div_ceil(nr);
+        let co_panels = self.c_out.div_ceil(mr);
+        let want = 2 * rayon::current_num_threads();
+        let groups = want
+            .div_ceil(panels)
+            .max(co_panels.div_ceil(WINOGRAD_GROUP_PANELS))
+            .clamp(1, co_panels);
+        let per_group = co_panels.div_ceil(groups);
+        let groups = co_panels.div_ceil(per_group);
+        let out_ptr = OutPtr(out);
+        (0..panels * groups).into_par_iter().for_each(|task| {
+            let (pn, grp) = (task / groups, task % groups);
+            let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+            let t0 = pn * nr;
+            // A last, partial panel's GEMMs run only the vectors its tiles fill.
+            let tiles = nr.min(n_tiles - t0);
+            let mut runs = [winograd::Run::default(); 64];
+            let mut n_runs = 0;
+            for run in winograd::runs(tw, t0, tiles) {
+                runs[n_runs] = run;
+                n_runs += 1;
+            }
+            let runs = &runs[..n_runs];
+            let m_rows = (i1 - i0) * mr;
+            WINOGRAD.with_borrow_mut(|[v, m, panel_u]| {
+                // Lanes of no tile (a last, partial panel) hold whatever an earlier call left:
+                // finite, lane-independent in the GEMMs, and never transformed back.
+                v.resize(v.len().max(POINTS * kc_max * nr), 0.0);
+                m.resize(m.len().max(POINTS * m_rows * nr + 16), 0.0);
+                let mut k0 = 0;
+                while k0 < c_in {
+                    let kc = kc_max.min(c_in - k0);
+                    winograd::transform_input(
+                        x,
+                        (h, w),
+                        runs,
+                        (k0, kc, kc_max),
+                        nr,
+                        self.isa,
+                        prologue,
+                        v,
+                    );
+                    let start = if k0 == 0 {
+                        kernel::Start::Bias(&ZERO[..mr])
+                    } else {
+                        kernel::Start::Accumulate
+                    };
+                    let mut gemm = |point: usize, i: usize, a: &[f32]| {
+                        let b = &v[point * kc_max * nr..][..kc * nr];
+                        let at = (point * m_rows + (i - i0) * mr) * nr;
+                        // SAFETY: the tile lies inside `m` (sized above); the ISA was checked
+                        // when the weights were packed.
+                        unsafe {
+                            let c = m.as_mut_ptr().add(at);
+                            kernel::run(
+                                self.isa,
+                                kc,
+                                a,
+                                (b, nr),
+                                (c, nr),
+                                tiles,
+                                start,
+                                Activation::Identity,
+                            );
+                        }
+                    };
+                    match u {
+                        // Each point's block of inputs stays in L1 while the weights stream.
+                        Some(u) => {
+                            for point in 0..POINTS {
+                                for i in i0..i1 {
+                                    let a = &u[((i * POINTS + point) * c_in + k0) * mr..];
+                                    gemm(point, i, &a[..kc * mr]);
+                                }
+                            }
+                        }
+                        // A panel's weights, transformed, stay in L2 for its 36 GEMMs.
+                        None => {
+                            let k = 9 * c_in;
+                            panel_u.resize(POINTS * kc_max * mr, 0.0);
+                            for i in i0..i1 {
+                                winograd::transform_weight_panel(
+                                    &self.weights[i * k * mr..][..k * mr],
+                                    mr,
+                                    (k0, kc),
+                                    panel_u,
+                                );
+                                for point in 0..POINTS {
+                                    gemm(point, i, &panel_u[point * kc * mr..][..kc * mr]);
+                                }
+                            }
+                        }
+                    }
+                    k0 += kc;
+                }
+                let co0 = i0 * mr;
+                let rows = (i1 * mr).min(self.c_out) - co0;
+                let image = winograd::OutImage {
+                    ptr: out_ptr.get(),
+                    h,
+                    w,
+                };
+                // SAFETY: `out` holds the whole output (the caller's contract); this task owns
+                // its tiles of channels co0 .. co0 + rows.
+                unsafe {
+                    winograd::transform_output(
+                        m,
+                        m_rows,
+                        nr,
+                        runs,
+                        (co0, rows),
+                        &self.bias[co0..],
+                        self.activation,
+                        self.isa,
+                        image,
+                    )
+                };
+            });
+        });
+    }
+
+    /// One tile of `rows x cols` outputs at `c` (rows `ldc` apart), through a local buffer
+    /// when it is smaller than the kernel's tile.
+    ///
+    /// # Safety
+    /// `c` must address `rows` rows of `cols` floats, `ldc` apart.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile(
+        &self,
+        kc: usize,
+        a: &[f32],
+        b: (&[f32], usize),
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        cols: usize,
+        start: kernel::Start,
+        act: Activation,
+    ) {
+        let (mr, nr) = kernel::tile(self.isa);
+        // SAFETY: the caller's contract; the ISA was checked at construction.
+        unsafe {
+            if rows == mr && cols == nr {
+                kernel::run(self.isa, kc, a, b, (c, ldc), nr, start, act);
+                return;
+            }
+            let mut local = [0f32; 8 * 48];
+            if let kernel::Start::Accumulate = start {
+                for r in 0..rows {
+                    std::ptr::copy_nonoverlapping(
+                        c.add(r * ldc),
+                        local.as_mut_ptr().add(r * nr),
+                        cols,
+                    );
+                }
+            }
+            kernel::run(
+                self.isa,
+                kc,
+                a,
+                b,
+                (local.as_mut_ptr(), nr),
+                cols,
+                start,
+                act,
+            );
+            for r in 0..rows {
+                std::ptr::copy_nonoverlapping(local.as_ptr().add(r * nr), c.add(r * ldc), cols);
+            }
+        }
+    }
+
+    /// Convolves a batch `[n][c_in][h][w]`, returning `[n][c_out][oh][ow]` and `(oh, ow)`.
+    pub fn forward(
+        &self,
+        x: &[f32],
+        n: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<(Vec<f32>, usize, usize)> {
+        self.forward_with(x, n, h, w, None)
+    }
+
+    pub(super) fn forward_with(
+        &self,
+        x: &[f32],
+        n: usize,
+        h: usize,
+        w: usize,
+        prologue: Option<Prologue>,
+    ) -> Result<(Vec<f32>, usize, usize)> {
+        let g = self.checked(x, h, w, prologue, n)?;
+        let (oh, ow) = (g.oh(), g.ow());
+        let (in_len, out_len) = (self.c_in * h * w, self.c_out * oh * ow);
+        // Not zeroed: `compute` writes every value, and zeroing would be a whole extra pass.
+        let mut out = Vec::<f32>::with_capacity(n * out_len);
+        for i in 0..n {
+            // SAFETY: image i of the checked input, into its part of the capacity.
+            unsafe {
+                self.compute(
+                    &x[i * in_len..][..in_len],
+                    &g,
+                    prologue,
+                    out.as_mut_ptr().add(i * out_len),
+                )
+            };
+        }
+        // SAFETY: every image's output values were written above.
+        unsafe { out.set_len(n * out_len) };
+        Ok((out, oh, ow))
+    }
+}

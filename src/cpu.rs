@@ -1,0 +1,131 @@
+//! The bottom layer: CPU primitives that the convolution core, the tensor operations and the
+//! models' inference forms share. Code compiled for the CPU's widest vectors
+//! ([`multiversion`]), the vectorised exponential and the elementwise kernels built on it, and
+//! access to the host buffers of burn-flex tensors.
+
+use burn::tensor::{DType, Device, Tensor};
+
+/// `exp(x)` for f32 in straight-line arithmetic the compiler vectorises: `2^n * p(r)` with
+/// `x = n ln 2 + r`, `|r| <= ln 2 / 2`, and a degree-6 polynomial (relative error about 2e-7,
+/// flushed to 0 / saturated outside [-87, 88]).
+#[inline(always)]
+pub(crate) fn exp_poly(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest by adding and subtracting 1.5 * 2^23: plain float arithmetic, where
+    // `f32::round` is a libm call on baseline x86-64 and stops the loop from vectorising. The
+    // sum's low mantissa bits are then `n` itself, so `2^n` is built with integer arithmetic
+    // on the bits, not with a (saturating, scalar) float-to-int cast.
+    const SHIFT: f32 = 12_582_912.0;
+    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = t - SHIFT;
+    // ln 2 split in two for an exact reduction.
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (0.166_666_67 + r * (0.041_666_41 + r * (0.008_333_5 + r * 0.001_392_9)))));
+    let n_bits = t.to_bits().wrapping_sub(SHIFT.to_bits());
+    p * f32::from_bits(n_bits.wrapping_add(127) << 23)
+}
+/// `tanh` over a slice, in place (see [`tanh_inference`]).
+pub fn tanh_in_place(values: &mut [f32]) {
+    #[inline(always)]
+    fn tanh(values: &mut [f32]) {
+        for x in values {
+            *x = 1.0 - 2.0 / (1.0 + exp_poly(2.0 * *x));
+        }
+    }
+    multiversion(|| tanh(values))
+}
+
+/// Values an elementwise task takes at a time (64 KiB): enough that handing tasks to threads
+/// costs little beside the work.
+pub(crate) const CHUNK: usize = 16 * 1024;
+
+/// `a += b` elementwise, split over threads: a residual added on the host.
+pub fn add_in_place(a: &mut [f32], b: &[f32]) {
+    zip_in_place(a, b, |a, b| a + b)
+}
+
+/// `a[i] = f(a[i], b[i])`, split over threads in chunks, each compiled for the CPU's widest
+/// vectors ([`multiversion`]).
+pub(crate) fn zip_in_place(a: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy + Sync) {
+    use rayon::prelude::*;
+    a.par_chunks_mut(CHUNK)
+        .zip(b.par_chunks(CHUNK))
+        .for_each(|(a, b)| multiversion(|| a.iter_mut().zip(b).for_each(|(a, &b)| *a = f(*a, b))));
+}
+
+/// SiLU over a slice, in place, with the vectorised exponential (see [`silu_inference`]).
+pub fn silu_in_place(values: &mut [f32]) {
+    #[inline(always)]
+    fn silu(values: &mut [f32]) {
+        for x in values {
+            *x /= 1.0 + exp_poly(-*x);
+        }
+    }
+    multiversion(|| silu(values))
+}
+
+/// The logistic sigmoid over a slice, in place (see [`sigmoid_inference`]).
+pub fn sigmoid_in_place(values: &mut [f32]) {
+    #[inline(always)]
+    fn sigmoid(values: &mut [f32]) {
+        for x in values {
+            *x = 1.0 / (1.0 + exp_poly(-*x));
+        }
+    }
+    multiversion(|| sigmoid(values))
+}
+
+/// Runs `body` compiled for AVX-512 or AVX2 where the CPU has them: the crate itself targets
+/// baseline x86-64, whose SSE2 code runs a loop at a quarter of the width. `body` is a closure
+/// (inlined, with the generic code it calls), not a pointer, so each copy compiles it for its
+/// own instruction set.
+#[inline(always)]
+pub(crate) fn multiversion<R>(body: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn avx512<R>(body: impl FnOnce() -> R) -> R {
+            body()
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<R>(body: impl FnOnce() -> R) -> R {
+            body()
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the feature, just checked.
+            return unsafe { avx512(body) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { avx2(body) };
+        }
+    }
+    body()
+}
+
+/// Whether a tensor can take the CPU core: f32 on burn-flex, outside autodiff (burn's device
+/// equality ignores autodiff, and the core's host buffers would cut the graph: a tensor that
+/// needs gradients takes burn's operations).
+pub fn on_core<const D: usize>(x: &Tensor<D>) -> bool {
+    let device = x.device();
+    device == Device::flex() && !device.is_autodiff() && x.dtype() == DType::F32
+}
+
+/// Calls `f` with the values of a contiguous f32 tensor of burn-flex, borrowed: a tensor
+/// whose buffer is shared (a residual branch keeps it) would otherwise be copied whole.
+pub(crate) fn with_host_values<const D: usize, R>(
+    x: &Tensor<D>,
+    f: impl FnOnce(&[f32]) -> R,
+) -> Option<R> {
+    let t = x.clone().try_into_primitive::<burn_flex::Flex>().ok()?;
+    t.as_slice::<f32>().map(f)
+}
+
+/// The values of a tensor as f32 on the host.
+pub(crate) fn host_values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
+    t.into_data().try_into_vec::<f32>().ok()
+}
