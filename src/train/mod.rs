@@ -15,10 +15,18 @@
 //! config, the epoch and the loss history: training resumes exactly where it stopped.
 
 pub mod adam;
+mod config;
 pub mod data;
 pub mod detection;
+mod history;
 pub mod perceptual;
+mod pool;
 pub mod seam;
+mod window;
+
+pub use config::{REFINE_LAYERS, TrainConfig};
+pub use pool::ImagePool;
+use window::{rotate_box, window_start};
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -29,7 +37,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::dehaze::discriminator::DiscriminatorNames;
-use crate::dehaze::generator::{GeneratorNames, Tail};
+use crate::dehaze::generator::GeneratorNames;
 use crate::dehaze::{
     Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, to_unit_range,
 };
@@ -43,218 +51,8 @@ use data::{Pair, PairedDataset};
 use detection::DetectionLoss;
 use perceptual::Perceptual;
 
-/// What training does; the defaults are the paper's (text form of the loss).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrainConfig {
-    /// Training frame size `(width, height)`, multiples of 32.
-    pub size: (usize, usize),
-    /// Frames per step.
-    pub batch_size: usize,
-    /// Weight of the L1 term.
-    pub l1_weight: f32,
-    /// Weight of the pixel MSE term.
-    pub mse_weight: f32,
-    /// Weight of the adversarial BCE term.
-    pub adv_weight: f32,
-    /// Weight of the VGG-16 relu3_1 perceptual term (needs feature weights).
-    pub perceptual_weight: f32,
-    /// Generator learning rate.
-    pub lr_g: f64,
-    /// Discriminator learning rate.
-    pub lr_d: f64,
-    /// Past fakes kept for the discriminator.
-    pub pool_size: usize,
-    /// Crop a random window of `size` instead of resizing the whole frame to it.
-    pub crop: bool,
-    /// With `crop`: draw the window among those that hold the vessel's box (or, for a box
-    /// larger than the window, its centre) where the pair records one. A far vessel is a few
-    /// hundred pixels of a frame, and a uniform window misses it most of the time, so the
-    /// detector's terms would mostly score empty sea.
-    #[serde(default)]
-    pub crop_vessel: bool,
-    /// Reflect-pad each input by [`MARGIN`] px on every side, as [`ResizeMode::Margin`] does
-    /// when the generator runs, and score only the frame inside. Trained on bare frames, the
-    /// generator learns behaviour keyed to its own zero-padded border (in whole frames, always
-    /// the same sky and sea), which it then paints as a band along a real frame's edges; with
-    /// the margin its border lies outside the frame in training as in use.
-    ///
-    /// [`ResizeMode::Margin`]: crate::dehaze::ResizeMode::Margin
-    #[serde(default)]
-    pub margin: bool,
-    /// Joint random rotations by multiples of 90 degrees.
-    pub rotate: bool,
-    /// Seed of every random choice.
-    pub seed: u64,
-    /// Weight of the term through the frozen detector (needs [`Trainer::with_detection`]).
-    #[serde(default)]
-    pub detection_weight: f32,
-    /// Fraction of the samples whose input is the clear frame itself (identity pairs).
-    #[serde(default)]
-    pub identity_fraction: f32,
-    /// Weight of the detector's head term (objectness and boat class against the clear
-    /// frame's; needs [`Trainer::with_detection`]).
-    #[serde(default)]
-    pub detection_head_weight: f32,
-    /// Extra weight of the pixel terms (L1 and MSE) inside the vessel's box, where a pair
-    /// records one ([`data::Pair::vessel`]): a pixel there counts `1 + vessel_weight` times. The
-    /// vessel is a few hundred pixels of a frame, so the unweighted terms hardly notice it
-    /// fading into the haze.
-    #[serde(default)]
-    pub vessel_weight: f32,
-    /// Learning-rate multiplier of the generator's last two convolutions ([`REFINE_LAYERS`]),
-    /// the only layers that see the input frame at full resolution: sharpening the faint detail
-    /// of a far vessel means growing their input weights several times over, which Adam's
-    /// steps of about `lr_g` each would take thousands of steps to do.
-    #[serde(default = "one")]
-    pub refine_lr_scale: f64,
-    /// Train this tail of the generator alone, the rest frozen. The frozen trunk then runs in
-    /// its inference form, outside autodiff, so a step costs a small fraction of a full one and
-    /// the tail can take the thousands of steps that a new gain asks of it. The trunk's
-    /// BatchNorms use their running statistics, as at inference. The discriminator is trained
-    /// only while `adv_weight` is above 0.
-    #[serde(default)]
-    pub train_only: Option<Tail>,
-    /// Weight of the seam term ([`seam::seam_loss`]): the mean step of the generator's change
-    /// along the frame's outermost lines, in the generator's [-1, 1] (a level is 2 / 255).
-    /// Frames need 64 px a side.
-    #[serde(default)]
-    pub seam_weight: f32,
-}
-
-/// The generator's refinement layers (PyTorch name prefixes), see
-/// [`TrainConfig::refine_lr_scale`].
-pub const REFINE_LAYERS: &[&str] = Tail::Refinement.layers();
-
 /// Held while a trainer seeds the backend's (global) generator and draws its initial weights.
 static SEEDED_INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one() -> f64 {
-    1.0
-}
-
-/// A box `[x1, y1, x2, y2]` of a `size` frame after `image`'s clockwise rotation by `k`
-/// quarter turns.
-fn rotate_box([x1, y1, x2, y2]: [f32; 4], k: usize, (w, h): (f32, f32)) -> [f32; 4] {
-    match k % 4 {
-        1 => [h - y2, x1, h - y1, x2],
-        2 => [w - x2, h - y2, w - x1, h - y1],
-        3 => [y1, w - x2, y2, w - x1],
-        _ => [x1, y1, x2, y2],
-    }
-}
-
-/// The first pixel of a random `window` of a `frame` along one axis: uniform over the frame, or,
-/// given a span `(lo, hi)`, uniform over the starts whose window holds the span (its centre, if
-/// the span is wider than the window). One draw either way, so a run's stream is the same.
-fn window_start(rng: &mut Rng, frame: usize, window: usize, span: Option<(f32, f32)>) -> usize {
-    let last = frame - window;
-    let (first, last) = match span {
-        Some((lo, hi)) => {
-            let (lo, hi) = if hi - lo > window as f32 {
-                let c = 0.5 * (lo + hi);
-                (c, c)
-            } else {
-                (lo, hi)
-            };
-            let first = (hi - window as f32).ceil().clamp(0.0, last as f32) as usize;
-            (
-                first,
-                (lo.floor().clamp(0.0, last as f32) as usize).max(first),
-            )
-        }
-        None => (0, last),
-    };
-    first + rng.below(last - first + 1)
-}
-
-impl Default for TrainConfig {
-    fn default() -> Self {
-        TrainConfig {
-            size: (256, 192),
-            batch_size: 1,
-            l1_weight: 1.0,
-            mse_weight: 1.0,
-            adv_weight: 1.0,
-            perceptual_weight: 0.0,
-            lr_g: 1e-4,
-            lr_d: 0.8e-4,
-            pool_size: 10,
-            crop: false,
-            crop_vessel: false,
-            margin: false,
-            rotate: true,
-            seed: 0,
-            detection_weight: 0.0,
-            identity_fraction: 0.0,
-            detection_head_weight: 0.0,
-            vessel_weight: 0.0,
-            refine_lr_scale: 1.0,
-            train_only: None,
-            seam_weight: 0.0,
-        }
-    }
-}
-
-impl TrainConfig {
-    /// Checks the settings.
-    pub fn validate(&self) -> Result<()> {
-        let (w, h) = self.size;
-        if w < 96 || h < 96 || w % 32 != 0 || h % 32 != 0 {
-            return Err(Error::InvalidConfig(format!(
-                "training size {w}x{h} must be multiples of 32, at least 96 (the PatchGAN's minimum)"
-            )));
-        }
-        if self.batch_size == 0
-            || !(self.lr_g > 0.0 && self.lr_d > 0.0)
-            || !(self.refine_lr_scale > 0.0 && self.refine_lr_scale.is_finite())
-        {
-            return Err(Error::InvalidConfig(format!(
-                "batch size {}, learning rates {} and {} and the refinement layers' scale {} \
-                 must be positive",
-                self.batch_size, self.lr_g, self.lr_d, self.refine_lr_scale
-            )));
-        }
-        let weight = |w: f32| w >= 0.0 && w.is_finite();
-        if !((0.0..=1.0).contains(&self.identity_fraction)
-            && weight(self.detection_weight)
-            && weight(self.detection_head_weight)
-            && weight(self.vessel_weight)
-            && weight(self.seam_weight))
-        {
-            return Err(Error::InvalidConfig(format!(
-                "identity fraction {} must lie in [0, 1] and detection weights {} and {}, \
-                 vessel weight {} and seam weight {} be finite and not negative",
-                self.identity_fraction,
-                self.detection_weight,
-                self.detection_head_weight,
-                self.vessel_weight,
-                self.seam_weight
-            )));
-        }
-        let span = crate::metrics::SEAM_LINES + crate::metrics::SEAM_FIT;
-        if self.seam_weight > 0.0 && (w < span || h < span) {
-            return Err(Error::InvalidConfig(format!(
-                "the seam term reads {span} px from each edge: training size {w}x{h} is too small"
-            )));
-        }
-        Ok(())
-    }
-
-    /// The generator's optimiser settings.
-    fn adam_g(&self) -> AdamConfig {
-        AdamConfig {
-            scaled: REFINE_LAYERS,
-            scale: self.refine_lr_scale,
-            ..AdamConfig::new(self.lr_g)
-        }
-    }
-
-    /// Whether a term through the frozen detector is on (its feature or its head term).
-    pub fn uses_detector(&self) -> bool {
-        self.detection_weight > 0.0 || self.detection_head_weight > 0.0
-    }
-}
-
 /// Losses of one step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StepLosses {
@@ -281,42 +79,6 @@ pub struct StepLosses {
     /// Seam term (0 without it).
     #[serde(default)]
     pub seam: f32,
-}
-
-/// pix2pix's image pool: once full, half the time the discriminator sees an older fake.
-#[derive(Debug)]
-pub struct ImagePool {
-    capacity: usize,
-    images: Vec<Tensor<4>>,
-}
-
-impl ImagePool {
-    /// A pool of `capacity` fakes (0 disables it).
-    pub fn new(capacity: usize) -> Self {
-        ImagePool {
-            capacity,
-            images: Vec::new(),
-        }
-    }
-
-    /// Stores `fake` (detached) and returns it or, with probability 0.5 once full, an older
-    /// one it replaces.
-    pub fn query(&mut self, fake: Tensor<4>, rng: &mut Rng) -> Tensor<4> {
-        let fake = fake.detach();
-        if self.capacity == 0 {
-            return fake;
-        }
-        if self.images.len() < self.capacity {
-            self.images.push(fake.clone());
-            return fake;
-        }
-        if rng.unit() > 0.5 {
-            let i = rng.below(self.capacity);
-            std::mem::replace(&mut self.images[i], fake)
-        } else {
-            fake
-        }
-    }
 }
 
 fn bce(p: Tensor<4>, target: f32) -> Tensor<1> {
@@ -788,107 +550,5 @@ impl Trainer {
         }
         self.epoch += 1;
         Ok(())
-    }
-
-    /// The losses as CSV (`epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam`).
-    pub fn history_csv(&self) -> String {
-        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam\n");
-        for h in &self.history {
-            s.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{}\n",
-                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv, h.det, h.det_head, h.seam
-            ));
-        }
-        s
-    }
-
-    /// The paper's loss figure: generator and discriminator loss per step (smoothed).
-    pub fn loss_figure(&self) -> crate::plot::Figure<'static> {
-        use crate::plot::{Chart, Figure, Series};
-        let smooth = |f: fn(&StepLosses) -> f32| -> Vec<(f64, f64)> {
-            let k = (self.history.len() / 100).max(1);
-            self.history
-                .chunks(k)
-                .map(|c| {
-                    (
-                        c[c.len() - 1].step as f64,
-                        c.iter().map(|h| f(h) as f64).sum::<f64>() / c.len() as f64,
-                    )
-                })
-                .collect()
-        };
-        let chart = Chart {
-            title: "GAN training losses",
-            x_label: "step",
-            y_label: "loss (smoothed)",
-            series: vec![
-                Series {
-                    label: "generator",
-                    color: image::Rgb([220, 50, 47]),
-                    points: smooth(|h| h.g),
-                },
-                Series {
-                    label: "discriminator",
-                    color: image::Rgb([38, 139, 210]),
-                    points: smooth(|h| h.d),
-                },
-            ],
-            equal_axes: false,
-        };
-        Figure::single(chart, (900, 420))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_box_turns_with_its_frame() {
-        // A 40x30 frame: turning it by a quarter four times brings a box back; each turn keeps
-        // it inside the turned frame's bounds.
-        let b = [2.0, 5.0, 12.0, 9.0];
-        let mut turned = b;
-        let mut size = (40.0, 30.0);
-        for _ in 0..4 {
-            turned = rotate_box(turned, 1, size);
-            size = (size.1, size.0);
-            assert!(
-                turned[0] >= 0.0 && turned[2] <= size.0 && turned[1] >= 0.0 && turned[3] <= size.1
-            );
-        }
-        assert_eq!(turned, b);
-        // Clockwise: the top-left corner goes to the top-right.
-        assert_eq!(
-            rotate_box([0.0, 0.0, 1.0, 1.0], 1, (40.0, 30.0)),
-            [29.0, 0.0, 30.0, 1.0]
-        );
-        assert_eq!(rotate_box(b, 2, (40.0, 30.0)), [28.0, 21.0, 38.0, 25.0]);
-        assert_eq!(rotate_box(b, 3, (40.0, 30.0)), [5.0, 28.0, 9.0, 38.0]);
-    }
-
-    #[test]
-    fn a_vessel_window_always_holds_the_vessel() {
-        let mut rng = Rng::new(3);
-        for _ in 0..500 {
-            let x0 = window_start(&mut rng, 640, 256, Some((500.0, 530.0)));
-            assert!(x0 as f32 <= 500.0 && x0 as f32 + 256.0 >= 530.0, "{x0}");
-            // Wider than the window: its centre is held.
-            let x0 = window_start(&mut rng, 640, 256, Some((10.0, 600.0)));
-            assert!(x0 as f32 <= 305.0 && x0 as f32 + 256.0 >= 305.0, "{x0}");
-            // At the frame's edge the window stays inside the frame.
-            let x0 = window_start(&mut rng, 640, 256, Some((630.0, 640.0)));
-            assert_eq!(x0, 384);
-        }
-        // Without a span: every start is drawn, as a uniform crop draws it.
-        let (mut a, mut b) = (Rng::new(9), Rng::new(9));
-        let starts: std::collections::BTreeSet<_> = (0..2000)
-            .map(|_| window_start(&mut a, 40, 32, None))
-            .collect();
-        assert_eq!(starts, (0..=8).collect());
-        for _ in 0..2000 {
-            b.below(9);
-        }
-        assert_eq!(a.next_u64(), b.next_u64());
     }
 }
