@@ -184,14 +184,18 @@ impl CoreConv {
     }
 }
 
+/// What a core error inside a block's inference form means: its shapes were checked when the
+/// block was built, so it is a bug in the block (as it would be in burn's own convolution),
+/// never a reason to take burn's path instead.
+pub(crate) const PACKED_FITS: &str = "a packed convolution fits the block it was packed from";
+
 /// Runs packed convolutions one after the other, for a block's inference form. The block's
 /// shapes were checked when its model was built and its input at the model's entry, so a
 /// mismatch here is a bug in the block, as it would be in burn's own convolution.
 pub fn chain(convs: &[CoreConv], x: Tensor<4>) -> Tensor<4> {
-    convs.iter().fold(x, |x, c| {
-        c.forward(x)
-            .expect("a packed convolution fits the block it was packed from")
-    })
+    convs
+        .iter()
+        .fold(x, |x, c| c.forward(x).expect(PACKED_FITS))
 }
 
 /// The packed forms of a block's convolutions, all or none (see [`pack_all`]).

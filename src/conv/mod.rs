@@ -23,6 +23,7 @@ mod packed;
 mod run;
 mod winograd;
 
+pub(crate) use adapter::PACKED_FITS;
 pub use adapter::{
     CoreConv, Cores, PackedSource, batch_norm_affine, batch_norm_scale_shift, chain, conv2d,
     pack_all, share_weight, share_weight_rows,

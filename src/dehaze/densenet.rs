@@ -148,7 +148,8 @@ impl DenseBlock {
     /// The block on the CPU core with its activations in one buffer: the output's channels
     /// are allocated once and each layer writes its 32 new channels in place after the ones it
     /// read (NCHW keeps an image's leading channels contiguous), so the growing concatenation
-    /// is never copied. `None` when a layer is not packed.
+    /// is never copied. `None` when a layer is not packed or the input is not contiguous; a core
+    /// error panics (a bug in the block, as in burn's own convolution).
     fn forward_in_place(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
         let cores: Vec<&[CoreConv; 2]> = self
             .layers
@@ -166,13 +167,14 @@ impl DenseBlock {
             }
         })?;
         let mut mid = vec![0f32; mid_channels * hw];
+        let fits = crate::conv::PACKED_FITS;
         for image in out.chunks_exact_mut(total * hw) {
             for (i, [c1, c2]) in cores.iter().enumerate() {
                 let seen = c + i * GROWTH;
                 let (features, rest) = image.split_at_mut(seen * hw);
-                c1.forward_image(features, h, w, &mut mid).ok()?;
+                c1.forward_image(features, h, w, &mut mid).expect(fits);
                 c2.forward_image(&mid, h, w, &mut rest[..GROWTH * hw])
-                    .ok()?;
+                    .expect(fits);
             }
         }
         let device = x.device();

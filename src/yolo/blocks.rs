@@ -75,8 +75,7 @@ impl Conv {
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
             // The shapes were checked when the network was built (see `conv::chain`).
-            return conv2d(x, core)
-                .expect("a packed convolution fits the block it was packed from");
+            return conv2d(x, core).expect(crate::conv::PACKED_FITS);
         }
         let y = self.conv.forward(x);
         silu_inference(if self.fused { y } else { self.bn.forward(y) })
@@ -267,7 +266,8 @@ impl C3 {
     /// input once, as one convolution whose output is the concatenation cv3 reads, and each
     /// bottleneck writes its result back over cv1's channels (NCHW keeps an image's leading
     /// channels contiguous), so nothing is concatenated. `None` when a convolution is not
-    /// packed.
+    /// packed or the input is not contiguous; a core error panics (a bug in the block, as in
+    /// burn's own convolution).
     fn forward_in_place(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
         let pair = self.pair.as_deref()?;
         let cv3 = self.cv3.core.as_deref()?;
@@ -277,23 +277,24 @@ impl C3 {
             .map(|b| Some((b.cv1.core.as_deref()?, b.cv2.core.as_deref()?, b.add)))
             .collect::<Option<_>>()?;
         let [n, _, h, w] = x.dims();
+        let fits = crate::conv::PACKED_FITS;
         let (mut both, h, w) =
-            crate::cpu::with_host_values(x, |v| pair.forward(v, n, h, w)).and_then(|r| r.ok())?;
+            crate::cpu::with_host_values(x, |v| pair.forward(v, n, h, w))?.expect(fits);
         let hidden = pair.c_out() / 2;
         for image in both.chunks_exact_mut(2 * hidden * h * w) {
             let main = &mut image[..hidden * h * w];
             for (c1, c2, add) in &m {
                 // Fresh buffers, not zeroed ones: the core writes every value.
-                let (mid, _, _) = c1.forward(main, 1, h, w).ok()?;
+                let (mid, _, _) = c1.forward(main, 1, h, w).expect(fits);
                 if *add {
-                    let (y, _, _) = c2.forward(&mid, 1, h, w).ok()?;
+                    let (y, _, _) = c2.forward(&mid, 1, h, w).expect(fits);
                     crate::cpu::add_in_place(main, &y);
                 } else {
-                    c2.forward_image(&mid, h, w, main).ok()?;
+                    c2.forward_image(&mid, h, w, main).expect(fits);
                 }
             }
         }
-        let (out, oh, ow) = cv3.forward(&both, n, h, w).ok()?;
+        let (out, oh, ow) = cv3.forward(&both, n, h, w).expect(fits);
         Some(Tensor::from_data(
             burn::tensor::TensorData::new(out, [n, cv3.c_out(), oh, ow]),
             &x.device(),
