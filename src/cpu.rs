@@ -1,6 +1,6 @@
 //! The bottom layer: CPU primitives that the convolution core, the tensor operations and the
 //! models' inference forms share. Code compiled for the CPU's widest vectors
-//! ([`multiversion`]), the vectorised exponential and the elementwise kernels built on it, and
+//! (`multiversion`), the vectorised exponential and the elementwise kernels built on it, and
 //! access to the host buffers of burn-flex tensors.
 
 use burn::tensor::{DType, Device, Tensor};
@@ -27,7 +27,7 @@ pub(crate) fn exp_poly(x: f32) -> f32 {
     let n_bits = t.to_bits().wrapping_sub(SHIFT.to_bits());
     p * f32::from_bits(n_bits.wrapping_add(127) << 23)
 }
-/// `tanh` over a slice, in place (see [`tanh_inference`]).
+/// `tanh` over a slice, in place (see [`tanh_inference`](crate::ops::tanh_inference)).
 pub fn tanh_in_place(values: &mut [f32]) {
     #[inline(always)]
     fn tanh(values: &mut [f32]) {
@@ -48,7 +48,7 @@ pub fn add_in_place(a: &mut [f32], b: &[f32]) {
 }
 
 /// `a[i] = f(a[i], b[i])`, split over threads in chunks, each compiled for the CPU's widest
-/// vectors ([`multiversion`]).
+/// vectors (`multiversion`).
 pub(crate) fn zip_in_place(a: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Copy + Sync) {
     use rayon::prelude::*;
     a.par_chunks_mut(CHUNK)
@@ -56,7 +56,7 @@ pub(crate) fn zip_in_place(a: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32
         .for_each(|(a, b)| multiversion(|| a.iter_mut().zip(b).for_each(|(a, &b)| *a = f(*a, b))));
 }
 
-/// SiLU over a slice, in place, with the vectorised exponential (see [`silu_inference`]).
+/// SiLU over a slice, in place, with the vectorised exponential (see [`silu_inference`](crate::ops::silu_inference)).
 pub fn silu_in_place(values: &mut [f32]) {
     #[inline(always)]
     fn silu(values: &mut [f32]) {
@@ -67,7 +67,7 @@ pub fn silu_in_place(values: &mut [f32]) {
     multiversion(|| silu(values))
 }
 
-/// The logistic sigmoid over a slice, in place (see [`sigmoid_inference`]).
+/// The logistic sigmoid over a slice, in place (see [`sigmoid_inference`](crate::ops::sigmoid_inference)).
 pub fn sigmoid_in_place(values: &mut [f32]) {
     #[inline(always)]
     fn sigmoid(values: &mut [f32]) {

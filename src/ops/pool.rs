@@ -7,7 +7,7 @@ use burn::tensor::{Tensor, TensorData};
 
 /// `cat([x, p(x), p(p(x)), ...], 1)` with `p` a `kernel x kernel`, stride-1 max pool padded to
 /// keep the size (YOLOv5's SPPF), `times` pools; on the CPU backend only (`None` elsewhere):
-/// [`pool_row`]'s separable maxima written straight into the concatenation, where burn-flex's
+/// `pool_row`'s separable maxima written straight into the concatenation, where burn-flex's
 /// pool compares one element at a time. NaN propagates, as in PyTorch.
 pub fn pooled_concat(x: &Tensor<4>, kernel: usize, times: usize) -> Option<Tensor<4>> {
     use rayon::prelude::*;
@@ -208,7 +208,7 @@ fn pool_host(
 }
 
 /// `pool.forward(x)`, on the CPU backend's host buffer where the pool's settings allow (see
-/// [`pool_host`]: dilation 1, floor mode, symmetric padding).
+/// `pool_host`: dilation 1, floor mode, symmetric padding).
 pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
     Window::of(pool.kernel_size, pool.stride, &pool.padding)
         .filter(|_| pool.dilation == [1, 1] && !pool.ceil_mode)
@@ -217,7 +217,7 @@ pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
 }
 
 /// `pool.forward(x)`, on the CPU backend's host buffer where the pool's settings allow (see
-/// [`pool_host`]: floor mode, symmetric padding).
+/// `pool_host`: floor mode, symmetric padding).
 pub fn avg_pool(pool: &AvgPool2d, x: Tensor<4>) -> Tensor<4> {
     avg_pool_with_prologue(pool, &x, None).unwrap_or_else(|| pool.forward(x))
 }

@@ -47,7 +47,7 @@ pub struct LostPolicy {
     pub search_yaw_rate: f32,
     /// Forward speed while holding or searching, m/s.
     pub search_speed_mps: f32,
-    /// How fast the window around a cued bearing ([`Servo::cue`]) widens while the target
+    /// How fast the window around a cued bearing ([`Servo::cue`](super::Servo::cue)) widens while the target
     /// is unseen, rad/s: the target's own bearing rate plus the gyro's drift.
     #[serde(default = "default_bearing_drift")]
     pub bearing_drift_rps: f32,
@@ -102,7 +102,7 @@ pub struct ServoConfig {
     pub lost: LostPolicy,
     /// How a surge and yaw command becomes the two thrusters' commands.
     pub allocator: ThrustAllocator,
-    /// Collision avoidance on the LiDAR ([`Servo::observe_scan`]); idle until a scan comes.
+    /// Collision avoidance on the LiDAR ([`Servo::observe_scan`](super::Servo::observe_scan)); idle until a scan comes.
     #[serde(default)]
     pub safety: SafetyConfig,
 }

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 /// What the servo is doing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum TrackState {
-    /// Not seen yet: sweeping the bow left and right for [`LostPolicy::acquire_s`].
+    /// Not seen yet: sweeping the bow left and right for [`LostPolicy::acquire_s`](super::LostPolicy::acquire_s).
     Acquiring,
     /// Steering on the target.
     Tracking,
@@ -55,7 +55,7 @@ pub enum ServoEvent {
     Arrived {
         /// Servo time, seconds.
         time_s: f64,
-        /// The range estimate at arrival (with [`Arrival::Range`]), metres.
+        /// The range estimate at arrival (with [`Arrival::Range`](super::Arrival::Range)), metres.
         range_estimate_m: Option<f32>,
     },
     /// A hull within the stop distance ahead, or on a course to pass inside the keep-clear

@@ -36,7 +36,7 @@ pub struct TrainConfig {
     /// detector's terms would mostly score empty sea.
     #[serde(default)]
     pub crop_vessel: bool,
-    /// Reflect-pad each input by [`MARGIN`] px on every side, as [`ResizeMode::Margin`] does
+    /// Reflect-pad each input by [`MARGIN`](crate::dehaze::MARGIN) px on every side, as [`ResizeMode::Margin`] does
     /// when the generator runs, and score only the frame inside. Trained on bare frames, the
     /// generator learns behaviour keyed to its own zero-padded border (in whole frames, always
     /// the same sky and sea), which it then paints as a band along a real frame's edges; with
@@ -49,18 +49,18 @@ pub struct TrainConfig {
     pub rotate: bool,
     /// Seed of every random choice.
     pub seed: u64,
-    /// Weight of the term through the frozen detector (needs [`Trainer::with_detection`]).
+    /// Weight of the term through the frozen detector (needs [`Trainer::with_detection`](super::Trainer::with_detection)).
     #[serde(default)]
     pub detection_weight: f32,
     /// Fraction of the samples whose input is the clear frame itself (identity pairs).
     #[serde(default)]
     pub identity_fraction: f32,
     /// Weight of the detector's head term (objectness and boat class against the clear
-    /// frame's; needs [`Trainer::with_detection`]).
+    /// frame's; needs [`Trainer::with_detection`](super::Trainer::with_detection)).
     #[serde(default)]
     pub detection_head_weight: f32,
     /// Extra weight of the pixel terms (L1 and MSE) inside the vessel's box, where a pair
-    /// records one ([`data::Pair::vessel`]): a pixel there counts `1 + vessel_weight` times. The
+    /// records one ([`data::Pair::vessel`](super::data::Pair::vessel)): a pixel there counts `1 + vessel_weight` times. The
     /// vessel is a few hundred pixels of a frame, so the unweighted terms hardly notice it
     /// fading into the haze.
     #[serde(default)]
@@ -78,7 +78,7 @@ pub struct TrainConfig {
     /// only while `adv_weight` is above 0.
     #[serde(default)]
     pub train_only: Option<Tail>,
-    /// Weight of the seam term ([`seam::seam_loss`]): the mean step of the generator's change
+    /// Weight of the seam term ([`seam::seam_loss`](super::seam::seam_loss)): the mean step of the generator's change
     /// along the frame's outermost lines, in the generator's [-1, 1] (a level is 2 / 255).
     /// Frames need 64 px a side.
     #[serde(default)]
