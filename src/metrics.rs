@@ -147,6 +147,10 @@ pub const SEAM_LINES: usize = 48;
 /// Lines inward of each inspected line that [`border_seam`] extrapolates it from.
 pub const SEAM_FIT: usize = 16;
 
+/// Lines from each edge that [`border_seam`] reads: the inspected ones and those they are
+/// predicted from. A frame needs this many pixels a side.
+pub const SEAM_SPAN: usize = SEAM_LINES + SEAM_FIT;
+
 /// The least-squares line through the values at offsets `1..=SEAM_FIT`, read at offset 0, as
 /// weights on those values: how [`border_seam`] predicts a line's change from the lines inward.
 pub fn seam_fit_weights() -> [f64; SEAM_FIT] {
@@ -167,7 +171,7 @@ pub fn seam_fit_weights() -> [f64; SEAM_FIT] {
 pub fn border_seam(output: &RgbImage, input: &RgbImage) -> Result<f64> {
     check_pair(output, input)?;
     let (w, h) = (output.width() as usize, output.height() as usize);
-    let span = SEAM_LINES + SEAM_FIT;
+    let span = SEAM_SPAN;
     if w < span || h < span {
         return Err(Error::InvalidInput(format!(
             "border_seam needs {span} px a side, the frame is {w}x{h}"

@@ -157,7 +157,7 @@ impl TrainConfig {
                 self.seam_weight
             )));
         }
-        let span = crate::metrics::SEAM_LINES + crate::metrics::SEAM_FIT;
+        let span = crate::metrics::SEAM_SPAN;
         if self.seam_weight > 0.0 && (w < span || h < span) {
             return Err(Error::InvalidConfig(format!(
                 "the seam term reads {span} px from each edge: training size {w}x{h} is too small"

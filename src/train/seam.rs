@@ -5,15 +5,12 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::metrics::{SEAM_FIT, SEAM_LINES, seam_fit_weights};
-
-/// Lines from each edge the term reads: the inspected ones and those they are predicted from.
-const SPAN: usize = SEAM_LINES + SEAM_FIT;
+use crate::metrics::{SEAM_LINES, SEAM_SPAN as SPAN, seam_fit_weights};
 
 /// The mean absolute step of `output - input` along each of the outermost [`SEAM_LINES`] lines of
 /// the four sides, per image and channel: a line's mean change against the change extrapolated
 /// from the lines inward of it, as `border_seam` measures it with a median. Zero for a change that
-/// varies linearly towards the edges. Frames need `SPAN` (64) px a side.
+/// varies linearly towards the edges. Frames need [`SEAM_SPAN`](crate::metrics::SEAM_SPAN) (64) px a side.
 pub fn seam_loss(output: Tensor<4>, input: Tensor<4>) -> Tensor<1> {
     let [b, c, h, w] = output.dims();
     let change = output - input;
