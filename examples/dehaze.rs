@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! cargo run --release --example dehaze -- --method gan|dcp|contrast|none [--weights W.safetensors] \
-//!     [--device cpu] [--resize-mode margin|reference|pad] [--side-by-side] --output DIR IMAGE...
+//!     [--device cpu] [--resize-mode margin|reference|pad] [--flatten-seam LINES] [--side-by-side] \
+//!     --output DIR IMAGE...
 //! ```
 
 use std::path::PathBuf;
@@ -14,6 +15,7 @@ use usv_vision::dehaze::{DehazeMethod, Dehazer, ResizeMode};
 use usv_vision::device::Backend;
 use usv_vision::fsutil::write_png;
 use usv_vision::imageio::load_rgb;
+use usv_vision::metrics::flatten_seam;
 use usv_vision::{Error, Result};
 
 mod support;
@@ -35,6 +37,10 @@ struct Args {
     /// resize).
     #[arg(long, value_enum, default_value_t = ResizeMode::Margin)]
     resize_mode: ResizeMode,
+    /// Take the band along the edges out of each output's LINES outermost lines a side
+    /// (`metrics::flatten_seam`): for training targets made by a generator that leaves one.
+    #[arg(long, value_name = "LINES")]
+    flatten_seam: Option<usize>,
     /// Also write DIR/<stem>.compare.png (input | output).
     #[arg(long)]
     side_by_side: bool,
@@ -69,6 +75,10 @@ fn run(args: &Args) -> Result<()> {
         let out = dehazer
             .apply(&frame)
             .map(|o| o.unwrap_or_else(|| frame.clone()))
+            .and_then(|o| match args.flatten_seam {
+                Some(lines) => flatten_seam(&o, &frame, lines),
+                None => Ok(o),
+            })
             .map_err(|e| match e {
                 Error::InvalidInput(reason) => Error::BadImage {
                     path: path.clone(),

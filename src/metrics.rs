@@ -160,6 +160,80 @@ pub fn seam_fit_weights() -> [f64; SEAM_FIT] {
     std::array::from_fn(|i| 1.0 / n - mean * ((i + 1) as f64 - mean) / spread)
 }
 
+/// The pixel at depth `l` from side `side` (left, right, top, bottom), at position `p` along
+/// it: columns for the left and right sides, rows for the top and bottom.
+fn edge_pixel(w: usize, h: usize, side: usize, l: usize, p: usize) -> usize {
+    let (x, y) = match side {
+        0 => (l, p),
+        1 => (w - 1 - l, p),
+        2 => (p, l),
+        _ => (p, h - 1 - l),
+    };
+    y * w + x
+}
+
+/// How many pixels a line of side `side` holds.
+fn edge_length(w: usize, h: usize, side: usize) -> usize {
+    if side < 2 { h } else { w }
+}
+
+/// `output` with the band [`border_seam`] measures taken out of its `lines` outermost lines a
+/// side: there its change from `input` becomes the mean change of the [`SEAM_FIT`] lines just
+/// inward, at that position along the edge, plus the side's depth trend (the median over the
+/// positions of their least-squares slope over those lines). For training targets made by a
+/// generator that leaves a band: a target with one teaches it. Frames need `lines +
+/// SEAM_FIT` px a side.
+pub fn flatten_seam(output: &RgbImage, input: &RgbImage, lines: usize) -> Result<RgbImage> {
+    check_pair(output, input)?;
+    let (w, h) = (output.width() as usize, output.height() as usize);
+    let span = lines + SEAM_FIT;
+    if w < span || h < span {
+        return Err(Error::InvalidInput(format!(
+            "flatten_seam over {lines} lines needs {span} px a side, the frame is {w}x{h}"
+        )));
+    }
+    let i = input.as_raw();
+    let mut flat = output.clone();
+    let centre = lines as f64 + (SEAM_FIT as f64 - 1.0) / 2.0;
+    let spread: f64 = (0..SEAM_FIT)
+        .map(|k| (k as f64 - (SEAM_FIT as f64 - 1.0) / 2.0).powi(2))
+        .sum();
+    for side in 0..4 {
+        let along = edge_length(w, h, side);
+        for c in 0..3 {
+            // Read from the frame as flattened so far: a corner another side has set stays
+            // consistent with it.
+            let o = flat.as_raw();
+            let change = |l: usize, p: usize| {
+                let k = edge_pixel(w, h, side, l, p) * 3 + c;
+                o[k] as f64 - i[k] as f64
+            };
+            let means: Vec<f64> = (0..along)
+                .map(|p| (lines..span).map(|l| change(l, p)).sum::<f64>() / SEAM_FIT as f64)
+                .collect();
+            let mut slopes: Vec<f64> = (0..along)
+                .map(|p| {
+                    (lines..span)
+                        .map(|l| (l as f64 - centre) * (change(l, p) - means[p]))
+                        .sum::<f64>()
+                        / spread
+                })
+                .collect();
+            let mid = slopes.len() / 2;
+            let slope = *slopes.select_nth_unstable_by(mid, f64::total_cmp).1;
+            let raw: &mut [u8] = &mut flat;
+            for (p, mean) in means.iter().enumerate() {
+                for l in 0..lines {
+                    let k = edge_pixel(w, h, side, l, p) * 3 + c;
+                    let value = i[k] as f64 + mean + slope * (l as f64 - centre);
+                    raw[k] = value.round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+    }
+    Ok(flat)
+}
+
 /// The band a dehazer leaves along the frame's edges, in 8-bit levels. For each pixel of one of
 /// the [`SEAM_LINES`] outermost lines (columns or rows) of a side, the change `output - input`
 /// is compared with that pixel's change extrapolated (a least-squares line) from the 16 pixels
@@ -178,22 +252,14 @@ pub fn border_seam(output: &RgbImage, input: &RgbImage) -> Result<f64> {
         )));
     }
     let (o, i) = (output.as_raw(), input.as_raw());
-    // The change of channel `c` at depth `l` from one side, at position `p` along it: columns
-    // for the left and right sides, rows for the top and bottom.
     let change = |side: usize, l: usize, p: usize, c: usize| {
-        let (x, y) = match side {
-            0 => (l, p),
-            1 => (w - 1 - l, p),
-            2 => (p, l),
-            _ => (p, h - 1 - l),
-        };
-        let k = (y * w + x) * 3 + c;
+        let k = edge_pixel(w, h, side, l, p) * 3 + c;
         o[k] as f64 - i[k] as f64
     };
     let weights = seam_fit_weights();
     let mut worst = 0f64;
     for side in 0..4 {
-        let along = if side < 2 { h } else { w };
+        let along = edge_length(w, h, side);
         for c in 0..3 {
             for l in 0..SEAM_LINES {
                 let mut steps: Vec<f64> = (0..along)
@@ -279,5 +345,35 @@ mod tests {
         }
         let b = border_seam(&hull, &input).unwrap();
         assert!(b < 1.5, "a hull at the edge scored {b}");
+    }
+
+    #[test]
+    fn flattening_takes_out_a_band_and_keeps_the_trend_and_the_interior() {
+        let input = RgbImage::from_fn(160, 120, |x, y| {
+            image::Rgb([(x + 40) as u8, (y + 60) as u8, ((x * y) % 97) as u8])
+        });
+        // A change that grows towards the bottom, plus a 12-row band 9 levels dark there.
+        let trend = |y: u32| (y as f64 / 10.0).round() as u8;
+        let banded = RgbImage::from_fn(160, 120, |x, y| {
+            let p = input.get_pixel(x, y).0.map(|v| v.saturating_add(trend(y)));
+            image::Rgb(if y >= 108 {
+                p.map(|v| v.saturating_sub(9))
+            } else {
+                p
+            })
+        });
+        assert!(border_seam(&banded, &input).unwrap() > 7.0);
+        let flat = flatten_seam(&banded, &input, 16).unwrap();
+        let s = border_seam(&flat, &input).unwrap();
+        assert!(s < 1.5, "flattened frame scored {s}");
+        // The bottom rows carry the trend on: about 11-12 levels brighter than the input.
+        let lift = flat.get_pixel(80, 119).0[0] as i32 - input.get_pixel(80, 119).0[0] as i32;
+        assert!((11..=13).contains(&lift), "bottom row lifted {lift}");
+        for y in 16..104 {
+            for x in 16..144 {
+                assert_eq!(flat.get_pixel(x, y), banded.get_pixel(x, y));
+            }
+        }
+        assert!(flatten_seam(&banded, &input, 110).is_err());
     }
 }

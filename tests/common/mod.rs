@@ -308,3 +308,118 @@ pub fn succeeded(out: std::process::Output) -> std::process::Output {
     );
     out
 }
+
+/// A file of detect.py goldens (`tools/make_yolo_goldens.py`, `tools/make_jpeg_goldens.py`).
+#[derive(Deserialize)]
+pub struct DetectGoldens {
+    pub images: Vec<DetectGolden>,
+}
+
+/// One image's goldens: cv2.imread's pixels and the letterboxed input (hashes), detect.py's
+/// detections.
+#[derive(Deserialize)]
+pub struct DetectGolden {
+    pub image: String,
+    pub width: u32,
+    pub height: u32,
+    pub rgb_sha256: String,
+    pub input_shape: [u32; 2],
+    pub input_sha256: String,
+    pub detections: Vec<GoldenDetection>,
+}
+
+/// One of detect.py's detections, boxes in original-image pixels.
+#[derive(Deserialize, Debug)]
+pub struct GoldenDetection {
+    pub class_id: usize,
+    pub confidence: f32,
+    #[serde(rename = "box")]
+    pub bbox: [f32; 4],
+}
+
+/// Hex SHA-256, as the golden scripts write it.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Checks every image of a goldens file, read from `images` (its `image` names relative to
+/// it), against detect.py: cv2's pixels bit for bit, the letterboxed input bit for bit, the
+/// same number of detections, each matched at IoU >= 0.99 and within 1e-3 of its confidence.
+/// Returns how many detections were matched.
+pub fn check_detections(
+    detector: &usv_vision::yolo::Detector,
+    goldens: &Path,
+    images: &Path,
+) -> usize {
+    use usv_vision::imageio::load_rgb;
+    use usv_vision::yolo::Letterbox;
+    let golden: DetectGoldens =
+        serde_json::from_str(&std::fs::read_to_string(goldens).unwrap()).unwrap();
+    let mut matched = 0;
+    for g in &golden.images {
+        let image = load_rgb(images.join(&g.image)).unwrap();
+        assert_eq!(
+            (image.width(), image.height()),
+            (g.width, g.height),
+            "{}",
+            g.image
+        );
+        assert_eq!(
+            sha256_hex(image.as_raw()),
+            g.rgb_sha256,
+            "{}: pixels differ from cv2.imread's",
+            g.image
+        );
+        let (boxed, _) = Letterbox::default().apply(&image).unwrap();
+        assert_eq!(
+            [boxed.height(), boxed.width()],
+            g.input_shape,
+            "{}: letterbox shape",
+            g.image
+        );
+        assert_eq!(
+            sha256_hex(boxed.as_raw()),
+            g.input_sha256,
+            "{}: letterboxed pixels differ",
+            g.image
+        );
+        let ours = detector.detect(&image).unwrap();
+        assert_eq!(
+            ours.len(),
+            g.detections.len(),
+            "{}: {} detections, reference has {}:\nours {ours:#?}\nreference {:#?}",
+            g.image,
+            ours.len(),
+            g.detections.len(),
+            g.detections
+        );
+        for want in &g.detections {
+            let best = ours
+                .iter()
+                .filter(|d| d.class_id == want.class_id)
+                .max_by(|a, b| iou(&a.bbox, &want.bbox).total_cmp(&iou(&b.bbox, &want.bbox)))
+                .unwrap_or_else(|| panic!("{}: no detection of class {}", g.image, want.class_id));
+            let overlap = iou(&best.bbox, &want.bbox);
+            assert!(
+                overlap >= 0.99,
+                "{}: {want:?} best IoU {overlap}: {best:?}",
+                g.image
+            );
+            assert!(
+                (best.confidence - want.confidence).abs() <= 1e-3,
+                "{}: confidence {} vs {}",
+                g.image,
+                best.confidence,
+                want.confidence
+            );
+            matched += 1;
+        }
+        // Sorted by confidence, best first.
+        assert!(ours.windows(2).all(|w| w[0].confidence >= w[1].confidence));
+    }
+    matched
+}

@@ -1,5 +1,9 @@
 //! Reading images as the reference does (`cv2.imread`): any format and depth the `image`
-//! crate decodes becomes 8-bit RGB.
+//! crate decodes becomes 8-bit RGB, and JPEG is decoded by libjpeg-turbo as cv2 decodes it
+//! (feature `jpeg-turbo`, on by default).
+
+#[cfg(feature = "jpeg-turbo")]
+mod jpeg;
 
 use std::path::Path;
 
@@ -66,6 +70,12 @@ pub fn decode_rgb(bytes: &[u8], max_pixels: u64) -> Result<RgbImage> {
     let bad = |reason: String| Error::InvalidInput(reason);
     if bytes.is_empty() {
         return Err(bad("the file is empty".into()));
+    }
+    #[cfg(feature = "jpeg-turbo")]
+    if jpeg::is_jpeg(bytes) {
+        if let Some(rgb) = jpeg::decode(bytes, max_pixels)? {
+            return Ok(rgb);
+        }
     }
     let reader = || {
         image::ImageReader::new(std::io::Cursor::new(bytes))
