@@ -4,9 +4,10 @@
 //! ```text
 //! cargo run --release --example evaluate -- --data DIR --method none|dcp|gan|contrast [--weights W] \
 //!     [--detector weights/yolov5s.safetensors] [--device cpu] [--json OUT.json] [--samples OUT.png]
-//!     [--resize-mode margin|reference|pad]
+//!     [--resize-mode margin|reference|pad] [--edge-shift]
 //! ```
-//! Each output is also scored for a band along its edges (`metrics::border_seam`).
+//! Each output is also scored for a band along its edges (`metrics::border_seam`), and with
+//! `--edge-shift` for how much it depends on where the frame ends (`metrics::edge_shift`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -18,7 +19,9 @@ use usv_vision::annotate::{draw_detections, draw_text};
 use usv_vision::dehaze::{DehazeMethod, Dehazer, ResizeMode};
 use usv_vision::device::Backend;
 use usv_vision::fsutil::{write_atomic, write_png};
-use usv_vision::metrics::{SsimWindow, border_seam, mse, psnr, ssim};
+use usv_vision::metrics::{
+    SEAM_SPAN, Side, SsimWindow, border_seam, cut_side, edge_shift, mse, psnr, ssim,
+};
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::yolo::{Detection, Detector};
 use usv_vision::{Error, Result};
@@ -59,6 +62,10 @@ struct Args {
     /// resize).
     #[arg(long, value_enum, default_value_t = ResizeMode::Margin)]
     resize_mode: ResizeMode,
+    /// Also measure how much each output depends on where the frame ends: each side cut by
+    /// 64 px in turn and dehazed again (four more runs a frame; `metrics::edge_shift`).
+    #[arg(long)]
+    edge_shift: bool,
 }
 
 #[derive(Serialize)]
@@ -72,6 +79,9 @@ struct Summary<'a> {
     detect_output: Option<f64>,
     /// The largest band along the output's edges, levels (`metrics::border_seam`).
     border_seam: f64,
+    /// With --edge-shift: the largest shift of the output at a cut edge, levels
+    /// (`metrics::edge_shift`, the worst side and frame).
+    edge_shift: Option<f64>,
     /// The GAN's resize mode (`margin`, `reference` or `pad`; `-` for the other methods).
     resize_mode: &'a str,
     /// Per frame, for checking a subset later.
@@ -85,6 +95,7 @@ struct Row {
     ssim: f64,
     mse: f64,
     border_seam: f64,
+    edge_shift: Option<f64>,
     found: Option<[bool; 3]>,
 }
 
@@ -151,12 +162,25 @@ fn run(args: &Args) -> Result<()> {
                 None
             }
         };
+        let shift = if args.edge_shift {
+            let cut = SEAM_SPAN as u32;
+            let mut worst = 0f64;
+            for side in Side::ALL {
+                let frame = cut_side(&pair.hazy, side, cut)?;
+                let out = dehazer.apply(&frame)?.unwrap_or(frame);
+                worst = worst.max(edge_shift(&out, &output, side, cut)?);
+            }
+            Some(worst)
+        } else {
+            None
+        };
         rows.push(Row {
             index: pair.index,
             psnr: psnr(&output, &pair.clear)?,
             ssim: ssim(&output, &pair.clear, SsimWindow::Uniform7)?,
             mse: mse(&output, &pair.clear)?,
             border_seam: border_seam(&output, &pair.hazy)?,
+            edge_shift: shift,
             found,
         });
         bar.inc(1);
@@ -178,6 +202,10 @@ fn run(args: &Args) -> Result<()> {
         detect_hazy: frac(1),
         detect_output: frac(2),
         border_seam: rows.iter().map(|r| r.border_seam).fold(0.0, f64::max),
+        edge_shift: rows
+            .iter()
+            .map(|r| r.edge_shift)
+            .try_fold(0f64, |m, e| e.map(|e| m.max(e))),
         resize_mode: dehazer.resize_mode().map_or("-", ResizeMode::name),
         frames: &rows,
     };
@@ -189,11 +217,11 @@ fn run(args: &Args) -> Result<()> {
         args.data.display()
     );
     println!(
-        "| method | n | PSNR (dB) | SSIM | MSE | boat found: clear | hazy | output | border seam (levels) |"
+        "| method | n | PSNR (dB) | SSIM | MSE | boat found: clear | hazy | output | border seam (levels) | edge shift (levels) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     println!(
-        "| {:?} | {} | {:.2} | {:.4} | {:.2} | {} | {} | {} | {:.1} |",
+        "| {:?} | {} | {:.2} | {:.4} | {:.2} | {} | {} | {} | {:.1} | {} |",
         args.method,
         summary.n,
         summary.psnr,
@@ -202,7 +230,10 @@ fn run(args: &Args) -> Result<()> {
         pct(summary.detect_clear),
         pct(summary.detect_hazy),
         pct(summary.detect_output),
-        summary.border_seam
+        summary.border_seam,
+        summary
+            .edge_shift
+            .map_or("-".to_string(), |e| format!("{e:.1}"))
     );
     if let Some(json) = &args.json {
         write_atomic(

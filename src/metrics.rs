@@ -177,6 +177,84 @@ fn edge_length(w: usize, h: usize, side: usize) -> usize {
     if side < 2 { h } else { w }
 }
 
+/// A side of a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// The first column.
+    Left,
+    /// The last column.
+    Right,
+    /// The first row.
+    Top,
+    /// The last row.
+    Bottom,
+}
+
+impl Side {
+    /// The four, in the order the seam measures walk them.
+    pub const ALL: [Side; 4] = [Side::Left, Side::Right, Side::Top, Side::Bottom];
+
+    fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// `frame` less `cut` px on `side`: a frame whose edge lies over content, for [`edge_shift`].
+pub fn cut_side(frame: &RgbImage, side: Side, cut: u32) -> Result<RgbImage> {
+    let (w, h) = frame.dimensions();
+    let across = if matches!(side, Side::Left | Side::Right) {
+        w
+    } else {
+        h
+    };
+    if cut == 0 || across < cut + SEAM_LINES as u32 {
+        return Err(Error::InvalidInput(format!(
+            "cutting {cut} px off the {side:?} side of a {w}x{h} frame leaves under {SEAM_LINES} px"
+        )));
+    }
+    let (x, y, cw, ch) = match side {
+        Side::Left => (cut, 0, w - cut, h),
+        Side::Right => (0, 0, w - cut, h),
+        Side::Top => (0, cut, w, h - cut),
+        Side::Bottom => (0, 0, w, h - cut),
+    };
+    Ok(image::imageops::crop_imm(frame, x, y, cw, ch).to_image())
+}
+
+/// How much a dehazer's output depends on where the frame ends, in 8-bit levels: `cut_output`
+/// is its output on [`cut_side`]`(frame, side, cut)`, `whole_output` its output on the whole
+/// frame. For each of the [`SEAM_LINES`] lines nearest the cut, the median along it of the two
+/// outputs' difference; the result is the largest magnitude over those lines and the channels.
+/// A dehazer that answers only the scene scores 0 wherever the frame is cut; one that paints
+/// along its edges scores what it paints, a step or a gradual shift alike, which
+/// [`border_seam`] (steps only, and also the scene's own) cannot tell apart.
+pub fn edge_shift(
+    cut_output: &RgbImage,
+    whole_output: &RgbImage,
+    side: Side,
+    cut: u32,
+) -> Result<f64> {
+    let whole_cut = cut_side(whole_output, side, cut)?;
+    check_pair(cut_output, &whole_cut)?;
+    let (w, h) = (cut_output.width() as usize, cut_output.height() as usize);
+    let (a, b) = (cut_output.as_raw(), whole_cut.as_raw());
+    let along = edge_length(w, h, side.index());
+    let mut worst = 0f64;
+    for c in 0..3 {
+        for l in 0..SEAM_LINES {
+            let mut diffs: Vec<f64> = (0..along)
+                .map(|p| {
+                    let k = edge_pixel(w, h, side.index(), l, p) * 3 + c;
+                    a[k] as f64 - b[k] as f64
+                })
+                .collect();
+            let mid = diffs.len() / 2;
+            worst = worst.max(diffs.select_nth_unstable_by(mid, f64::total_cmp).1.abs());
+        }
+    }
+    Ok(worst)
+}
+
 /// `output` with the band [`border_seam`] measures taken out of its `lines` outermost lines a
 /// side: there its change from `input` becomes the mean change of the [`SEAM_FIT`] lines just
 /// inward, at that position along the edge, plus the side's depth trend (the median over the
@@ -345,6 +423,44 @@ mod tests {
         }
         let b = border_seam(&hull, &input).unwrap();
         assert!(b < 1.5, "a hull at the edge scored {b}");
+    }
+
+    #[test]
+    fn edge_shift_is_zero_for_a_pointwise_dehazer_and_finds_a_painted_edge() {
+        let frame = RgbImage::from_fn(160, 120, |x, y| {
+            image::Rgb([(x + 40) as u8, (y + 60) as u8, ((x * y) % 97) as u8])
+        });
+        // Answers each pixel alone: no edge.
+        let pointwise = |f: &RgbImage| {
+            RgbImage::from_fn(f.width(), f.height(), |x, y| {
+                image::Rgb(f.get_pixel(x, y).0.map(|v| v / 2 + 60))
+            })
+        };
+        // Darkens the 10 rows and columns along its own frame's edges by 6 levels, the two
+        // rows nearest by 12.
+        let painter = |f: &RgbImage| {
+            let (w, h) = f.dimensions();
+            RgbImage::from_fn(w, h, |x, y| {
+                let d = x.min(y).min(w - 1 - x).min(h - 1 - y);
+                let dark = if d < 2 {
+                    12
+                } else if d < 10 {
+                    6
+                } else {
+                    0
+                };
+                image::Rgb(f.get_pixel(x, y).0.map(|v| v.saturating_sub(dark)))
+            })
+        };
+        for side in Side::ALL {
+            let cut = cut_side(&frame, side, 30).unwrap();
+            let e = edge_shift(&pointwise(&cut), &pointwise(&frame), side, 30).unwrap();
+            assert_eq!(e, 0.0, "{side:?}");
+            let e = edge_shift(&painter(&cut), &painter(&frame), side, 30).unwrap();
+            assert_eq!(e, 12.0, "{side:?}");
+        }
+        assert!(cut_side(&frame, Side::Left, 120).is_err());
+        assert!(edge_shift(&frame, &frame, Side::Top, 30).is_err());
     }
 
     #[test]

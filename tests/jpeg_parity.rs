@@ -56,3 +56,42 @@ fn a_broken_jpeg_is_an_error_naming_the_file() {
     std::fs::write(&path, &good[..good.len() * 2 / 3]).unwrap();
     assert_eq!(load_rgb(&path).unwrap().dimensions(), (387, 291));
 }
+
+#[test]
+fn mutated_jpeg_files_never_panic() {
+    let dir = scratch("mutated-jpeg");
+    let good = std::fs::read(fixture("jpeg/images/dog_progressive.jpg")).unwrap();
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let (mut decoded, mut refused) = (0, 0);
+    for i in 0..300 {
+        let mut bytes = good.clone();
+        // A few bytes set anywhere, the header more often, sometimes a cut.
+        for _ in 0..1 + next() % 6 {
+            let span = if next() % 2 == 0 { 700 } else { bytes.len() };
+            let at = (next() as usize) % span.min(bytes.len());
+            bytes[at] = next() as u8;
+        }
+        if next() % 4 == 0 {
+            bytes.truncate(2 + (next() as usize) % bytes.len());
+        }
+        let path = dir.join(format!("m{i}.jpg"));
+        std::fs::write(&path, &bytes).unwrap();
+        match load_rgb(&path) {
+            Ok(_) => decoded += 1,
+            Err(e) => {
+                assert!(e.to_string().contains(&format!("m{i}.jpg")), "{e}");
+                refused += 1;
+            }
+        }
+    }
+    assert!(
+        decoded > 0 && refused > 0,
+        "{decoded} decoded, {refused} refused"
+    );
+}
