@@ -72,10 +72,10 @@ pub fn decode_rgb(bytes: &[u8], max_pixels: u64) -> Result<RgbImage> {
         return Err(bad("the file is empty".into()));
     }
     #[cfg(feature = "jpeg-turbo")]
-    if jpeg::is_jpeg(bytes) {
-        if let Some(rgb) = jpeg::decode(bytes, max_pixels)? {
-            return Ok(rgb);
-        }
+    if jpeg::is_jpeg(bytes)
+        && let Some(rgb) = jpeg::decode(bytes, max_pixels)?
+    {
+        return Ok(rgb);
     }
     let reader = || {
         image::ImageReader::new(std::io::Cursor::new(bytes))
