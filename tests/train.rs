@@ -83,7 +83,7 @@ fn lossless_pairs_are_read_and_a_frame_in_both_formats_is_an_error() {
     // Frame 2 as PNGs: read back pixel for pixel, beside the JPEG pairs.
     for (sub, stem) in [("Clear", "2_indoor_GT"), ("Hazed", "2_indoor_hazy")] {
         let jpg = dir.join(format!("{sub}/{stem}.jpg"));
-        image::open(&jpg)
+        load_rgb(&jpg)
             .unwrap()
             .save(dir.join(format!("{sub}/{stem}.png")))
             .unwrap();
