@@ -11,6 +11,15 @@ use usv_vision::imageio::load_rgb;
 use usv_vision::train::data::PairedDataset;
 use usv_vision::train::{TrainConfig, Trainer};
 
+/// burn's random generator is global to the process and training steps draw from it: tests
+/// that compare runs step for step must not share it with other trainers. Each test of this
+/// file holds this while it trains.
+static ONE_TRAINER: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_trainer() -> std::sync::MutexGuard<'static, ()> {
+    ONE_TRAINER.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn config() -> TrainConfig {
     TrainConfig {
         size: (96, 96),
@@ -21,6 +30,7 @@ fn config() -> TrainConfig {
 
 #[test]
 fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
+    let _one = one_trainer();
     let dir = scratch("train");
     tiny_dataset(&dir.join("data"));
     let data = PairedDataset::open(&dir.join("data"), Some(&(3..=3)), None).unwrap();
@@ -108,6 +118,7 @@ fn lossless_pairs_are_read_and_a_frame_in_both_formats_is_an_error() {
 
 #[test]
 fn vessel_boxes_are_read_and_weight_the_pixel_terms_inside_them_alone() {
+    let _one = one_trainer();
     let dir = scratch("train-boxes");
     tiny_dataset(&dir);
     let device = select_device("cpu").unwrap();
@@ -157,6 +168,7 @@ fn vessel_boxes_are_read_and_weight_the_pixel_terms_inside_them_alone() {
 
 #[test]
 fn the_refinement_layers_step_at_their_own_learning_rate() {
+    let _one = one_trainer();
     use burn::module::Module;
     use usv_vision::dehaze::generator::GeneratorNames;
     use usv_vision::train::REFINE_LAYERS;
@@ -209,6 +221,7 @@ fn the_refinement_layers_step_at_their_own_learning_rate() {
 
 #[test]
 fn a_partly_frozen_generator_trains_its_tail_alone_and_resumes_exactly() {
+    let _one = one_trainer();
     use burn::module::Module;
     use usv_vision::dehaze::discriminator::DiscriminatorNames;
     use usv_vision::dehaze::generator::{GeneratorNames, Tail};
@@ -269,6 +282,7 @@ fn a_partly_frozen_generator_trains_its_tail_alone_and_resumes_exactly() {
 
 #[test]
 fn a_margin_run_pads_the_input_scores_the_frame_and_resumes_exactly() {
+    let _one = one_trainer();
     let (dir, data, device) = tiny_training_set("train-margin");
     let run = |margin| {
         let config = TrainConfig { margin, ..config() };
