@@ -172,6 +172,13 @@ fn edge_pixel(w: usize, h: usize, side: usize, l: usize, p: usize) -> usize {
     y * w + x
 }
 
+/// The upper median of a non-empty line of values (reordered in place): what the seam measures
+/// read along an edge, so that an object the edge cuts does not count.
+fn median(values: &mut [f64]) -> f64 {
+    let mid = values.len() / 2;
+    *values.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
 /// How many pixels a line of side `side` holds.
 fn edge_length(w: usize, h: usize, side: usize) -> usize {
     if side < 2 { h } else { w }
@@ -248,8 +255,7 @@ pub fn edge_shift(
                     a[k] as f64 - b[k] as f64
                 })
                 .collect();
-            let mid = diffs.len() / 2;
-            worst = worst.max(diffs.select_nth_unstable_by(mid, f64::total_cmp).1.abs());
+            worst = worst.max(median(&mut diffs).abs());
         }
     }
     Ok(worst)
@@ -297,8 +303,7 @@ pub fn flatten_seam(output: &RgbImage, input: &RgbImage, lines: usize) -> Result
                         / spread
                 })
                 .collect();
-            let mid = slopes.len() / 2;
-            let slope = *slopes.select_nth_unstable_by(mid, f64::total_cmp).1;
+            let slope = median(&mut slopes);
             let raw: &mut [u8] = &mut flat;
             for (p, mean) in means.iter().enumerate() {
                 for l in 0..lines {
@@ -350,8 +355,7 @@ pub fn border_seam(output: &RgbImage, input: &RgbImage) -> Result<f64> {
                         change(side, l, p, c) - predicted
                     })
                     .collect();
-                let mid = steps.len() / 2;
-                worst = worst.max(steps.select_nth_unstable_by(mid, f64::total_cmp).1.abs());
+                worst = worst.max(median(&mut steps).abs());
             }
         }
     }
