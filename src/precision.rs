@@ -194,7 +194,7 @@ mod tests {
         let g = crate::dehaze::GeneratorConfig::new()
             .init(&device)
             .for_inference();
-        let lazy = |g: &crate::dehaze::Generator| !g.res41.conv1.weight.is_initialized();
+        let lazy = |g: &crate::dehaze::Generator| !g.res41.conv1.conv.weight.is_initialized();
         assert!(
             lazy(&g),
             "the inference form shares this weight with its packed copy"

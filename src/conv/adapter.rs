@@ -136,6 +136,27 @@ impl CoreConv {
         self.conv.c_out
     }
 
+    /// Whether it applies a prologue to its input.
+    pub fn has_prologue(&self) -> bool {
+        self.prologue.is_some()
+    }
+
+    /// The packed convolution itself (without the prologue).
+    pub fn packed(&self) -> &PackedConv {
+        &self.conv
+    }
+
+    /// Convolves `n` images `[c_in][h][w]` on the host: the output values and their size.
+    pub fn forward_host(
+        &self,
+        x: &[f32],
+        n: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<(Vec<f32>, usize, usize)> {
+        self.conv.forward_with(x, n, h, w, self.prologue())
+    }
+
     pub(super) fn prologue(&self) -> Option<Prologue<'_>> {
         self.prologue
             .as_ref()
@@ -189,48 +210,25 @@ impl CoreConv {
 /// never a reason to take burn's path instead.
 pub(crate) const PACKED_FITS: &str = "a packed convolution fits the block it was packed from";
 
-/// Runs packed convolutions one after the other, for a block's inference form. The block's
-/// shapes were checked when its model was built and its input at the model's entry, so a
-/// mismatch here is a bug in the block, as it would be in burn's own convolution.
-pub fn chain(convs: &[CoreConv], x: Tensor<4>) -> Tensor<4> {
-    convs
-        .iter()
-        .fold(x, |x, c| c.forward(x).expect(PACKED_FITS))
-}
-
-/// The packed forms of a block's convolutions, all or none (see [`pack_all`]).
-pub type Cores<const N: usize> = Option<std::sync::Arc<[CoreConv; N]>>;
-
-/// Every convolution of a block packed, or `None` if any cannot be.
-pub fn pack_all<const N: usize>(parts: [Option<CoreConv>; N]) -> Cores<N> {
-    if parts.iter().any(Option::is_none) {
-        return None;
-    }
-    Some(std::sync::Arc::new(
-        parts.map(|p| p.expect("checked above")),
-    ))
-}
-
-/// What holds packed convolutions a burn weight can be rebuilt from ([`share_weight`]): one
-/// [`PackedConv`], or a block's [`CoreConv`]s by position.
+/// What holds a packed convolution a burn weight can be rebuilt from ([`share_weight`]).
 pub trait PackedSource: Send + Sync + 'static {
-    /// The packed convolution at `index`.
-    fn packed(&self, index: usize) -> &PackedConv;
+    /// The packed convolution.
+    fn packed(&self) -> &PackedConv;
 }
 
 impl PackedSource for PackedConv {
-    fn packed(&self, _index: usize) -> &PackedConv {
+    fn packed(&self) -> &PackedConv {
         self
     }
 }
 
-impl<const N: usize> PackedSource for [CoreConv; N] {
-    fn packed(&self, index: usize) -> &PackedConv {
-        &self[index].conv
+impl PackedSource for CoreConv {
+    fn packed(&self) -> &PackedConv {
+        &self.conv
     }
 }
 
-/// Makes `conv`'s weight a lazy parameter rebuilt from the packed copy `owner.packed(index)`
+/// Makes `conv`'s weight a lazy parameter rebuilt from the packed copy `owner.packed()`
 /// when it is read (by a forward off the CPU core, or a record): an inference form then holds
 /// its weights once, not twice. Left as it is without a packed copy, where the copy cannot give
 /// the weight back exactly (the Winograd-only form), or does not hold the same shape. Only for
@@ -238,9 +236,8 @@ impl<const N: usize> PackedSource for [CoreConv; N] {
 pub fn share_weight<S: PackedSource>(
     conv: &mut burn::nn::conv::Conv2d,
     owner: Option<&std::sync::Arc<S>>,
-    index: usize,
 ) {
-    share_weight_rows(conv, owner, index, 0);
+    share_weight_rows(conv, owner, 0);
 }
 
 /// [`share_weight`] from the output channels `first..` of the packed copy: for a convolution
@@ -248,13 +245,12 @@ pub fn share_weight<S: PackedSource>(
 pub fn share_weight_rows<S: PackedSource>(
     conv: &mut burn::nn::conv::Conv2d,
     owner: Option<&std::sync::Arc<S>>,
-    index: usize,
     first: usize,
 ) {
     let Some(owner) = owner else {
         return;
     };
-    let packed = owner.packed(index);
+    let packed = owner.packed();
     let dims = conv.weight.lazy_shape().dims::<4>();
     let fits = dims[1..] == [packed.c_in, packed.kernel[0], packed.kernel[1]]
         && first + dims[0] <= packed.c_out;
@@ -264,7 +260,7 @@ pub fn share_weight_rows<S: PackedSource>(
     let owner = std::sync::Arc::clone(owner);
     let rebuild = move |device: &Device, require_grad: bool| {
         let mut weight = owner
-            .packed(index)
+            .packed()
             .direct_weights()
             .expect("the direct form is kept (checked when shared)");
         let k = dims[1] * dims[2] * dims[3];

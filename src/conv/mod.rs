@@ -7,8 +7,9 @@
 //! (BENCHMARKS.md), with its weights transformed at load time or, to hold no more memory, at each call.
 //! 1x1 stride-1 layers with few output channels read their input in place, unpacked.
 //!
-//! The models call it through [`conv2d`] on the CPU backend (burn-flex, f32), where it replaces
-//! burn's `conv2d` + bias + activation; on any other backend they keep burn's operations.
+//! The models reach it through [`crate::nn::FusedConv`], which runs it on the CPU backend
+//! (burn-flex, f32) in place of burn's `conv2d` + bias + activation and keeps burn's operations
+//! on any other backend.
 
 //!
 //! The files, bottom up: `kernel` (micro-kernels), `pack` (weight and pixel panels),
@@ -25,8 +26,8 @@ mod winograd;
 
 pub(crate) use adapter::PACKED_FITS;
 pub use adapter::{
-    CoreConv, Cores, PackedSource, batch_norm_affine, batch_norm_scale_shift, chain, conv2d,
-    pack_all, share_weight, share_weight_rows,
+    CoreConv, PackedSource, batch_norm_affine, batch_norm_scale_shift, conv2d, share_weight,
+    share_weight_rows,
 };
 pub use pack::Geometry;
 

@@ -345,8 +345,7 @@ fn a_shared_weight_is_rebuilt_exactly_from_the_packed_copy() {
         let packed = PackedConv::from_conv2d(&conv, Activation::Identity)
             .unwrap()
             .with_winograd(winograd);
-        let cores = pack_all([Some(CoreConv::new(packed))]);
-        share_weight(&mut conv, cores.as_ref(), 0);
+        share_weight(&mut conv, Some(&std::sync::Arc::new(CoreConv::new(packed))));
         assert_eq!(!conv.weight.is_initialized(), shared, "{winograd:?}");
         assert_eq!(conv.weight.lazy_shape().dims::<4>(), [11, 5, 3, 3]);
         let rebuilt = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
@@ -445,7 +444,7 @@ fn stacked_convolutions_are_their_outputs_one_after_the_other() {
         assert_eq!(got, want, "{isa:?}");
         // The rows of the stack give each part's weights back.
         let mut conv = burn::nn::conv::Conv2dConfig::new([c_in, 13], [3, 3]).init(&Device::flex());
-        share_weight_rows(&mut conv, Some(&std::sync::Arc::new(stacked)), 0, 5);
+        share_weight_rows(&mut conv, Some(&std::sync::Arc::new(stacked)), 5);
         assert!(!conv.weight.is_initialized());
         let rebuilt = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
         assert_eq!(Some(rebuilt), parts[1].direct_weights(), "{isa:?}");

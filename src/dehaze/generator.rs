@@ -6,17 +6,15 @@ use std::path::Path;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
-use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::conv::Conv2dConfig;
 use burn::nn::pool::{AvgPool2d, AvgPool2dConfig, MaxPool2d, MaxPool2dConfig};
-use burn::tensor::activation::{leaky_relu, relu, tanh};
 use burn::tensor::{Device, Tensor};
 
 use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
-use crate::conv::{Activation, CoreConv, Cores, PackedConv, Winograd, pack_all, share_weight};
-use crate::cpu::on_core;
+use crate::conv::{Activation, Winograd};
 use crate::error::Result;
-use crate::nn::check_image_batch;
+use crate::nn::{FusedConv, Prologue, check_image_batch};
 use crate::ops::{avg_pool, leaky_relu_inference, max_pool, tanh_inference};
 use crate::precision::{self, Precision};
 use crate::weights::{Family, TorchNames, WeightsFile};
@@ -104,7 +102,7 @@ pub struct GeneratorConfig {
 #[derive(Module, Debug)]
 pub struct Generator {
     /// DenseNet `conv0`: 7x7, stride 2, no bias (no BatchNorm follows in this model).
-    pub conv0: Conv2d,
+    pub conv0: FusedConv,
     /// DenseNet `pool0`: 3x3 max, stride 2.
     pub pool0: MaxPool2d,
     /// DenseNet `denseblock1` (6 layers).
@@ -160,27 +158,24 @@ pub struct Generator {
     /// 67 -> 16, to full size.
     pub trans_block8: TransitionBlock,
     /// 3x3, 19 -> 20, with bias.
-    pub conv_refin: Conv2d,
+    pub conv_refin: FusedConv,
     /// 3x3, 20 -> 3, with bias.
-    pub refout: Conv2d,
+    pub refout: FusedConv,
     /// Input pools for the skips: 2, 4, 8, 16.
     pub input_pools: [AvgPool2d; 4],
     /// LeakyReLU slope after `conv_refin`.
     pub refine_slope: f64,
-    /// `conv0` (+ ReLU), `conv_refin` and `refout` packed for the CPU core
-    /// ([`Generator::for_inference`]).
-    #[module(skip)]
-    pub core: Cores<3>,
     /// Whether this is the f16 form ([`Generator::with_precision`]): [`F16_LAYERS`] in f16,
     /// the rest in f32. Otherwise every layer computes in the input's float type.
     #[module(skip)]
     pub mixed_f16: bool,
 }
 
-fn conv3x3_bias(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
-    Conv2dConfig::new([c_in, c_out], [3, 3])
+fn conv3x3_bias(c_in: usize, c_out: usize, device: &Device) -> FusedConv {
+    let conv = Conv2dConfig::new([c_in, c_out], [3, 3])
         .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-        .init(device)
+        .init(device);
+    FusedConv::new(conv, Activation::Identity)
 }
 
 impl GeneratorConfig {
@@ -190,11 +185,14 @@ impl GeneratorConfig {
         let res = |c| BasicResBlock::new(c, device);
         let pool = |k: usize| AvgPool2dConfig::new([k, k]).init();
         Generator {
-            conv0: Conv2dConfig::new([3, 64], [7, 7])
-                .with_stride([2, 2])
-                .with_padding(PaddingConfig2d::Explicit(3, 3, 3, 3))
-                .with_bias(false)
-                .init(device),
+            conv0: FusedConv::new(
+                Conv2dConfig::new([3, 64], [7, 7])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(3, 3, 3, 3))
+                    .with_bias(false)
+                    .init(device),
+                Activation::Relu,
+            ),
             pool0: MaxPool2dConfig::new([3, 3])
                 .with_strides([2, 2])
                 .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
@@ -229,7 +227,6 @@ impl GeneratorConfig {
             refout: conv3x3_bias(20, 3, device),
             input_pools: [pool(2), pool(4), pool(8), pool(16)],
             refine_slope: self.refine_slope,
-            core: None,
             mixed_f16: false,
         }
     }
@@ -269,12 +266,7 @@ impl Generator {
     pub(crate) fn trunk(&self, x: Tensor<4>, tail: Tail) -> Result<Tensor<4>> {
         check_image_batch(&x, "the generator")?;
         let x = self.entering(Precision::F32, x);
-        let core = self.core.as_deref().filter(|_| on_core(&x));
-        let x0 = match core {
-            Some([c0, ..]) => c0.forward(x.clone())?,
-            None => relu(self.conv0.forward(x.clone())),
-        };
-        let x0 = max_pool(&self.pool0, x0);
+        let x0 = max_pool(&self.pool0, self.conv0.forward(x.clone()));
         let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
         let x2 = self.trans_block2.forward(
             self.dense_block2
@@ -312,18 +304,9 @@ impl Generator {
     ) -> Result<Tensor<4>> {
         let x = self.entering(Precision::F32, x);
         let refin = self.decoder_stages(tail, Tail::Refinement, features, &x);
-        let core = self.core.as_deref().filter(|_| on_core(&x));
-        let refin = Tensor::cat(vec![refin, x], 1);
-        let refin = match core {
-            Some([_, c, _]) => c.forward(refin)?,
-            None => self.conv_refin.forward(refin),
-        };
-        Ok(match core {
-            Some([.., c]) => {
-                tanh_inference(c.forward(leaky_relu_inference(refin, self.refine_slope))?)
-            }
-            None => tanh(self.refout.forward(leaky_relu(refin, self.refine_slope))),
-        })
+        let refin = self.conv_refin.forward(Tensor::cat(vec![refin, x], 1));
+        let refin = leaky_relu_inference(refin, self.refine_slope);
+        Ok(tanh_inference(self.refout.forward(refin)))
     }
 
     /// The decoder's stages at 1/4 and 1/2 of the input's resolution that lie between the
@@ -389,24 +372,12 @@ impl Generator {
     /// maps are about one panel of tiles, which reads each weight once anyway, and transformed
     /// weights held there would cost several times the file's size (BENCHMARKS.md). Where the packed copy holds a convolution's weights exactly, its burn
     /// weight is rebuilt from it when read, so the form holds those weights once.
-    pub fn for_inference(mut self) -> Self {
-        let core = (|| {
-            let conv0 = PackedConv::from_conv2d(&self.conv0, Activation::Relu)?;
-            let pack = |conv: &Conv2d| {
-                PackedConv::from_conv2d(conv, Activation::Identity)
-                    .map(|c| c.with_winograd(Winograd::Only))
-            };
-            let (refin, refout) = (pack(&self.conv_refin)?, pack(&self.refout)?);
-            pack_all([conv0, refin, refout].map(|c| Some(CoreConv::new(c))))
-        })();
-        for (i, conv) in [&mut self.conv0, &mut self.conv_refin, &mut self.refout]
-            .into_iter()
-            .enumerate()
-        {
-            share_weight(conv, core.as_ref(), i);
-        }
+    pub fn for_inference(self) -> Self {
         let (near, far) = (Winograd::Only, Winograd::Lazy);
         Generator {
+            conv0: self.conv0.pack(Prologue::None, None, Winograd::Off),
+            conv_refin: self.conv_refin.pack(Prologue::None, None, near),
+            refout: self.refout.pack(Prologue::None, None, near),
             dense_block1: self.dense_block1.for_inference(near),
             trans_block1: self.trans_block1.for_inference(),
             dense_block2: self.dense_block2.for_inference(near),
@@ -433,7 +404,6 @@ impl Generator {
             res72: self.res72.for_inference(near),
             dense_block8: self.dense_block8.for_inference(near),
             trans_block8: self.trans_block8.for_inference(),
-            core,
             ..self
         }
     }

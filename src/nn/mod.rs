@@ -1,4 +1,13 @@
-//! What the models share above the operations: the precondition of their inputs.
+//! What the models are built of above the operations: the fused convolution that chooses
+//! between the CPU core and burn's operations ([`FusedConv`]), the inference forms that keep a
+//! block's activations in one buffer ([`in_place`]), and the precondition of the models' inputs.
+
+mod fused_conv;
+pub mod in_place;
+mod projection;
+
+pub use fused_conv::{FusedConv, Prologue, stack};
+pub use projection::Projection;
 
 use burn::tensor::Tensor;
 

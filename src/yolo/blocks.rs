@@ -1,15 +1,11 @@
 //! The building blocks of YOLOv5: `Conv` (conv + BN + SiLU), `Bottleneck`, `C3` and `SPPF`,
 //! with the field names of the ultralytics modules so weights load under their PyTorch names.
 
-use crate::conv::{
-    Activation, PackedConv, Winograd, batch_norm_scale_shift, conv2d, share_weight,
-    share_weight_rows,
-};
-use crate::cpu::on_core;
-use crate::ops::silu_inference;
+use crate::conv::{Activation, CoreConv, Winograd, batch_norm_scale_shift};
+use crate::nn::{FusedConv, Prologue, in_place, stack};
 use burn::config::Config;
 use burn::module::{Module, Param};
-use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::conv::Conv2dConfig;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::{Device, Tensor};
@@ -41,16 +37,18 @@ impl ConvConfig {
     pub fn init(&self, device: &Device) -> Conv {
         let p = self.padding.unwrap_or(self.kernel / 2);
         Conv {
-            conv: Conv2dConfig::new([self.c_in, self.c_out], [self.kernel, self.kernel])
-                .with_stride([self.stride, self.stride])
-                .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
-                .with_bias(false)
-                .init(device),
+            conv: FusedConv::new(
+                Conv2dConfig::new([self.c_in, self.c_out], [self.kernel, self.kernel])
+                    .with_stride([self.stride, self.stride])
+                    .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+                    .with_bias(false)
+                    .init(device),
+                Activation::Silu,
+            ),
             bn: BatchNormConfig::new(self.c_out)
                 .with_epsilon(BN_EPS)
                 .init(device),
             fused: false,
-            core: None,
         }
     }
 }
@@ -58,27 +56,20 @@ impl ConvConfig {
 /// ultralytics `Conv`: Conv2d without bias, BatchNorm (eps 1e-3), SiLU.
 #[derive(Module, Debug)]
 pub struct Conv {
-    /// The convolution (`*.conv.weight`).
-    pub conv: Conv2d,
+    /// The convolution (`*.conv.weight`) and its SiLU, packed for the CPU core by
+    /// [`Conv::fuse`].
+    pub conv: FusedConv,
     /// The batch norm (`*.bn.*`).
     pub bn: BatchNorm,
     /// The norm is folded into `conv` (see [`Conv::fuse`]): `bn` is skipped.
     pub fused: bool,
-    /// The fused convolution + SiLU packed for the CPU core ([`crate::conv`]), made by
-    /// [`Conv::fuse`] when the weights are on burn-flex.
-    #[module(skip)]
-    pub core: Option<Arc<PackedConv>>,
 }
 
 impl Conv {
     /// `silu(bn(conv(x)))`, or `silu(conv(x))` once fused.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        if let Some(core) = self.core.as_deref().filter(|_| on_core(&x)) {
-            // The shapes were checked when the network was built (see `conv::chain`).
-            return conv2d(x, core).expect(crate::conv::PACKED_FITS);
-        }
-        let y = self.conv.forward(x);
-        silu_inference(if self.fused { y } else { self.bn.forward(y) })
+        let norm = (!self.fused).then_some(&self.bn);
+        self.conv.forward_with(Prologue::None, norm, x)
     }
 
     /// Folds the (inference-mode) batch norm into the convolution, as ultralytics'
@@ -91,19 +82,17 @@ impl Conv {
         }
         let (scale, mut bias) = batch_norm_scale_shift(&self.bn);
         let c = scale.dims()[0];
-        let weight = self.conv.weight.val() * scale.reshape([c, 1, 1, 1]);
-        if let Some(b) = &self.conv.bias {
+        let conv = &mut self.conv.conv;
+        let weight = conv.weight.val() * scale.reshape([c, 1, 1, 1]);
+        if let Some(b) = &conv.bias {
             bias = bias + b.val();
         }
-        self.conv.weight = Param::from_tensor(weight);
-        self.conv.bias = Some(Param::from_tensor(bias));
+        conv.weight = Param::from_tensor(weight);
+        conv.bias = Some(Param::from_tensor(bias));
         self.fused = true;
         // Both forms of the 3x3 stride-1 layers: yolov5s's maps range from 160x160 down to 10x10
         // (at 320) and Winograd only pays from about 16x16 up; the weights are small.
-        self.core = PackedConv::from_conv2d(&self.conv, Activation::Silu)
-            .map(|c| Arc::new(c.with_winograd(Winograd::Both)));
-        // The fused weight is the packed one: held once.
-        share_weight(&mut self.conv, self.core.as_ref(), 0);
+        self.conv = self.conv.pack(Prologue::None, None, Winograd::Both);
         self
     }
 }
@@ -212,9 +201,9 @@ pub struct C3 {
     /// The bottlenecks.
     pub m: Vec<Bottleneck>,
     /// `cv1` and `cv2` packed as one convolution for the CPU core (their output channels in
-    /// that order: what `cv3` reads), made by [`C3::fuse`].
+    /// that order: what `cv3` reads), made by [`C3::fuse`] ([`stack`]).
     #[module(skip)]
-    pub pair: Option<Arc<PackedConv>>,
+    pub pair: Option<Arc<CoreConv>>,
 }
 
 impl C3 {
@@ -225,20 +214,12 @@ impl C3 {
             return self;
         }
         let (mut cv1, mut cv2) = (self.cv1.fuse(), self.cv2.fuse());
-        let pair = match (cv1.core.as_deref(), cv2.core.as_deref()) {
-            (Some(a), Some(b)) if a.c_out() == b.c_out() => {
-                PackedConv::stacked(&[a, b]).map(Arc::new)
-            }
-            _ => None,
-        };
-        if let Some(p) = &pair {
-            // The pair serves the core: cv1's and cv2's own packed copies go, and their burn
-            // weights are rebuilt from the pair's rows when read.
-            let hidden = p.c_out() / 2;
-            share_weight_rows(&mut cv1.conv, Some(p), 0, 0);
-            share_weight_rows(&mut cv2.conv, Some(p), 0, hidden);
-            (cv1.core, cv2.core) = (None, None);
-        }
+        // The in-place form splits the pair's output in halves.
+        let halves = cv1.conv.conv.weight.lazy_shape().dims::<4>()[0]
+            == cv2.conv.conv.weight.lazy_shape().dims::<4>()[0];
+        let pair = halves
+            .then(|| stack(&mut [&mut cv1.conv, &mut cv2.conv]))
+            .flatten();
         C3 {
             cv1,
             cv2,
@@ -250,9 +231,7 @@ impl C3 {
 
     /// `cv3(cat(m(cv1(x)), cv2(x)))`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        if on_core(&x)
-            && let Some(y) = self.forward_in_place(&x)
-        {
+        if let Some(y) = self.in_place(&x) {
             return y;
         }
         let bypass = self.cv2.forward(x.clone());
@@ -262,43 +241,14 @@ impl C3 {
 }
 
 impl C3 {
-    /// The block on the CPU core with its activations in one buffer: cv1 and cv2 read the
-    /// input once, as one convolution whose output is the concatenation cv3 reads, and each
-    /// bottleneck writes its result back over cv1's channels (NCHW keeps an image's leading
-    /// channels contiguous), so nothing is concatenated. `None` when a convolution is not
-    /// packed or the input is not contiguous; a core error panics (a bug in the block, as in
-    /// burn's own convolution).
-    fn forward_in_place(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
-        let pair = self.pair.as_deref()?;
-        let cv3 = self.cv3.core.as_deref()?;
-        let m: Vec<(&PackedConv, &PackedConv, bool)> = self
+    /// The block in one buffer on the CPU core ([`in_place::csp`]), where it is packed.
+    fn in_place(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
+        let m: Vec<_> = self
             .m
             .iter()
-            .map(|b| Some((b.cv1.core.as_deref()?, b.cv2.core.as_deref()?, b.add)))
-            .collect::<Option<_>>()?;
-        let [n, _, h, w] = x.dims();
-        let fits = crate::conv::PACKED_FITS;
-        let (mut both, h, w) =
-            crate::cpu::with_host_values(x, |v| pair.forward(v, n, h, w))?.expect(fits);
-        let hidden = pair.c_out() / 2;
-        for image in both.chunks_exact_mut(2 * hidden * h * w) {
-            let main = &mut image[..hidden * h * w];
-            for (c1, c2, add) in &m {
-                // Fresh buffers, not zeroed ones: the core writes every value.
-                let (mid, _, _) = c1.forward(main, 1, h, w).expect(fits);
-                if *add {
-                    let (y, _, _) = c2.forward(&mid, 1, h, w).expect(fits);
-                    crate::cpu::add_in_place(main, &y);
-                } else {
-                    c2.forward_image(&mid, h, w, main).expect(fits);
-                }
-            }
-        }
-        let (out, oh, ow) = cv3.forward(&both, n, h, w).expect(fits);
-        Some(Tensor::from_data(
-            burn::tensor::TensorData::new(out, [n, cv3.c_out(), oh, ow]),
-            &x.device(),
-        ))
+            .map(|b| Some((b.cv1.conv.packed()?, b.cv2.conv.packed()?, b.add)))
+            .collect();
+        in_place::csp(self.pair.as_deref()?, &m, self.cv3.conv.packed()?, x)
     }
 }
 
@@ -386,16 +336,17 @@ mod tests {
                 .init(&device);
             let x = Tensor::<4>::random([2, 24, h, w], Distribution::Uniform(-2.0, 2.0), &device);
             let want = block.forward(x.clone());
-            let reference_cv2 = block.cv2.clone().fuse().conv.weight.val();
+            let reference_cv2 = block.cv2.clone().fuse().conv.conv.weight.val();
             // Fusing twice keeps the pair.
             let fused = block.fuse().fuse();
-            assert!(fused.pair.is_some() && fused.cv1.core.is_none() && fused.cv2.core.is_none());
+            assert!(fused.pair.is_some());
+            assert!(fused.cv1.conv.packed().is_none() && fused.cv2.conv.packed().is_none());
             let got = fused.forward(x);
             let diff: f32 = (got - want).abs().max().into_scalar();
             assert!(diff < 1e-4, "shortcut {shortcut}, {h}x{w}: off by {diff}");
             // cv2's burn weight is rebuilt, exactly, from its rows of the pair.
-            assert!(!fused.cv2.conv.weight.is_initialized());
-            let rebuilt = fused.cv2.conv.weight.val();
+            assert!(!fused.cv2.conv.conv.weight.is_initialized());
+            let rebuilt = fused.cv2.conv.conv.weight.val();
             assert_eq!(rebuilt.into_data(), reference_cv2.into_data());
         }
     }

@@ -2,11 +2,12 @@
 //! channels, and the decode of those maps into boxes in input pixels.
 
 use burn::module::{Module, Param};
-use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::conv::Conv2dConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::conv::{Activation, CoreConv, Cores, PackedConv, chain, pack_all, share_weight};
-use crate::cpu::on_core;
+use crate::conv::{Activation, Winograd};
+use crate::nn::in_place::{self, DetectLayout};
+use crate::nn::{FusedConv, Prologue};
 use crate::ops::sigmoid_inference;
 
 use super::config::{STRIDES, Yolov5Config};
@@ -19,15 +20,12 @@ pub const NUM_ANCHORS: usize = 3;
 #[derive(Module, Debug)]
 pub struct DetectHead {
     /// `model.24.m.{0,1,2}`: one 1x1 prediction conv per level.
-    pub m: Vec<Conv2d>,
+    pub m: Vec<FusedConv>,
     /// `model.24.anchors`: `[3 levels, 3 anchors, (w, h)]` in stride units, as ultralytics
     /// stores them (multiply by the level's stride for pixels).
     pub anchors: Param<Tensor<3>>,
     /// Classes predicted.
     pub num_classes: usize,
-    /// The prediction convs packed for the CPU core (see [`DetectHead::fuse`]).
-    #[module(skip)]
-    pub core: Cores<3>,
 }
 
 impl DetectHead {
@@ -43,40 +41,33 @@ impl DetectHead {
         DetectHead {
             m: channels
                 .iter()
-                .map(|&c| Conv2dConfig::new([c, out], [1, 1]).init(device))
+                .map(|&c| {
+                    let conv = Conv2dConfig::new([c, out], [1, 1]).init(device);
+                    FusedConv::new(conv, Activation::Identity)
+                })
                 .collect(),
             anchors: Param::from_tensor(Tensor::from_data(
                 TensorData::new(anchors, [3, NUM_ANCHORS, 2]),
                 device,
             )),
             num_classes: cfg.num_classes,
-            core: None,
         }
     }
 
     /// Packs the prediction convs for the CPU core (a no-op off burn-flex).
-    pub fn fuse(mut self) -> Self {
-        let pack = |c: &Conv2d| PackedConv::from_conv2d(c, Activation::Identity).map(CoreConv::new);
-        self.core = match self.m.as_slice() {
-            [a, b, c] => pack_all([pack(a), pack(b), pack(c)]),
-            _ => None,
-        };
-        for (i, m) in self.m.iter_mut().enumerate() {
-            share_weight(m, self.core.as_ref(), i);
+    pub fn fuse(self) -> Self {
+        DetectHead {
+            m: self
+                .m
+                .into_iter()
+                .map(|m| m.pack(Prologue::None, None, Winograd::Off))
+                .collect(),
+            ..self
         }
-        self
     }
 
     /// The raw prediction maps, `[B, 3 * (nc + 5), H / s, W / s]` per level.
     pub fn forward_raw(&self, features: [Tensor<4>; 3]) -> [Tensor<4>; 3] {
-        if let Some(cores) = self.core.as_deref().filter(|_| on_core(&features[0])) {
-            let [p3, p4, p5] = features;
-            return [
-                chain(std::slice::from_ref(&cores[0]), p3),
-                chain(std::slice::from_ref(&cores[1]), p4),
-                chain(std::slice::from_ref(&cores[2]), p5),
-            ];
-        }
         let [p3, p4, p5] = features;
         [
             self.m[0].forward(p3),
@@ -88,9 +79,7 @@ impl DetectHead {
     /// Decodes raw maps into `[B, rows, nc + 5]` rows of `(cx, cy, w, h, obj, classes...)` in
     /// input pixels, ordered level, anchor, row, column: the inference output of ultralytics.
     pub fn decode(&self, raw: [Tensor<4>; 3]) -> Tensor<3> {
-        if raw.iter().all(on_core)
-            && let Some(rows) = self.decode_host(&raw)
-        {
+        if let Some(rows) = in_place::detect_decode(&raw, self.layout()) {
             return rows;
         }
         let levels = raw
@@ -101,79 +90,14 @@ impl DetectHead {
         Tensor::cat(levels, 1)
     }
 
-    /// [`Self::decode`] in one pass on the host buffers of the CPU backend, the same arithmetic
-    /// in the same order: burn's permute, slices and concatenations copy the maps about seven
-    /// times (BENCHMARKS.md has the cost). `None` where a map does not have the head's shape or
-    /// its values are not contiguous.
-    fn decode_host(&self, raw: &[Tensor<4>; 3]) -> Option<Tensor<3>> {
-        use rayon::prelude::*;
-        /// Pixels a task decodes: its `no` rows of the transposed output stay in the L1 cache.
-        const BLOCK: usize = 64;
-        let (no, na) = (self.num_classes + 5, NUM_ANCHORS);
-        let b = raw[0].dims()[0];
-        let anchors = self.anchors.val().into_data().try_into_vec::<f32>().ok()?;
-        let mut rows = 0;
-        for x in raw {
-            let [bx, c, ny, nx] = x.dims();
-            if bx != b || c != na * no {
-                return None;
-            }
-            rows += na * ny * nx;
+    /// What the one-pass decode on the CPU core needs ([`in_place::detect_decode`]).
+    fn layout(&self) -> DetectLayout<'_> {
+        DetectLayout {
+            anchors_per_level: NUM_ANCHORS,
+            outputs: self.num_classes + 5,
+            strides: &STRIDES,
+            anchors: self.anchors.val(),
         }
-        // Not zeroed: every value is written below, and a zeroing pass is a whole extra write.
-        let mut out = Vec::<f32>::with_capacity(b * rows * no);
-        let dst = &mut out.spare_capacity_mut()[..b * rows * no];
-        let mut first = 0;
-        for (level, x) in raw.iter().enumerate() {
-            let [_, _, ny, nx] = x.dims();
-            let hw = ny * nx;
-            let stride = STRIDES[level] as f32;
-            crate::cpu::with_host_values(x, |v| {
-                // Per image and anchor, `hw` rows of `no` values, in blocks of pixels.
-                let regions = dst
-                    .chunks_exact_mut(rows * no)
-                    .flat_map(|image| image[first * no..][..na * hw * no].chunks_exact_mut(hw * no))
-                    .enumerate();
-                let blocks = regions.flat_map(|(i, region)| {
-                    region
-                        .chunks_mut(BLOCK * no)
-                        .enumerate()
-                        .map(move |(j, block)| (i, j * BLOCK, block))
-                });
-                let blocks: Vec<_> = blocks.collect();
-                blocks.into_par_iter().for_each(|(i, p0, block)| {
-                    let (image, a) = (i / na, i % na);
-                    let maps = &v[(image * na + a) * no * hw..][..no * hw];
-                    let anchor = &anchors[(level * na + a) * 2..][..2];
-                    let len = block.len() / no;
-                    let mut s = [0f32; BLOCK];
-                    for j in 0..no {
-                        let s = &mut s[..len];
-                        s.copy_from_slice(&maps[j * hw + p0..][..len]);
-                        crate::cpu::sigmoid_in_place(s);
-                        for (q, &s) in s.iter().enumerate() {
-                            let p = p0 + q;
-                            // As the burn path: `(2 s + grid) * stride`, the grid holding
-                            // the -0.5; `(2 s)^2 * (anchor * stride)`.
-                            block[q * no + j].write(match j {
-                                0 => (s * 2.0 + ((p % nx) as f32 - 0.5)) * stride,
-                                1 => (s * 2.0 + ((p / nx) as f32 - 0.5)) * stride,
-                                2 | 3 => (s * 2.0) * (s * 2.0) * (anchor[j - 2] * stride),
-                                _ => s,
-                            });
-                        }
-                    }
-                });
-            })?;
-            first += na * hw;
-        }
-        // SAFETY: the levels' regions tile each image's rows, and every block of a region had
-        // its `no` values written for each of its pixels.
-        unsafe { out.set_len(b * rows * no) };
-        Some(Tensor::from_data(
-            TensorData::new(out, [b, rows, no]),
-            &raw[0].device(),
-        ))
     }
 
     fn decode_level(&self, level: usize, x: Tensor<4>) -> Tensor<3> {
@@ -238,7 +162,7 @@ mod tests {
             .map(|(i, x)| head.decode_level(i, x.clone()))
             .collect();
         let want = Tensor::cat(want, 1);
-        let got = head.decode_host(&raw).expect("maps of the head's shape");
+        let got = in_place::detect_decode(&raw, head.layout()).expect("maps of the head's shape");
         assert_eq!(got.dims(), [2, 3 * (9 * 13 + 5 * 7 + 3 * 4), 8]);
         let (got, want) = (
             got.into_data().try_into_vec::<f32>().unwrap(),
@@ -251,6 +175,6 @@ mod tests {
             raw[1].clone(),
             raw[2].clone().slice([0..2, 0..c - 1]),
         ];
-        assert!(head.decode_host(&odd).is_none());
+        assert!(in_place::detect_decode(&odd, head.layout()).is_none());
     }
 }

@@ -1,0 +1,184 @@
+//! The inference forms that keep a block's activations in one host buffer, on the CPU core:
+//! YOLOv5's C3 and Detect decode, DenseNet's dense block. Each gives what its block's burn
+//! operations give (tested against them in the blocks' modules) without the concatenations and
+//! copies those make, and `None` off the CPU backend or where a part is not packed, so the
+//! block keeps its one burn form for everything else. A core error here is a bug in the block,
+//! as it would be in burn's own convolution: it panics.
+
+use burn::tensor::{Tensor, TensorData};
+
+use crate::conv::{CoreConv, PACKED_FITS};
+use crate::cpu::{add_in_place, on_core, sigmoid_in_place, with_host_values};
+
+/// One bottleneck of a C3: its two convolutions and whether it adds its input back.
+pub type Bottleneck<'a> = (&'a CoreConv, &'a CoreConv, bool);
+
+/// ultralytics' C3, `cv3(cat(m(cv1(x)), cv2(x)))`, with `pair` cv1 and cv2 stacked (see
+/// [`super::stack`]): they read the input once, as one convolution whose output is the
+/// concatenation cv3 reads, and each bottleneck writes its result back over cv1's channels
+/// (NCHW keeps an image's leading channels contiguous), so nothing is concatenated.
+pub fn csp(
+    pair: &CoreConv,
+    bottlenecks: &[Option<Bottleneck>],
+    cv3: &CoreConv,
+    x: &Tensor<4>,
+) -> Option<Tensor<4>> {
+    if !on_core(x) {
+        return None;
+    }
+    let m: Vec<Bottleneck> = bottlenecks.iter().copied().collect::<Option<_>>()?;
+    let [n, _, h, w] = x.dims();
+    let (mut both, h, w) = with_host_values(x, |v| pair.forward_host(v, n, h, w))?.expect(PACKED_FITS);
+    let hidden = pair.c_out() / 2;
+    for image in both.chunks_exact_mut(2 * hidden * h * w) {
+        let main = &mut image[..hidden * h * w];
+        for (c1, c2, add) in &m {
+            // Fresh buffers, not zeroed ones: the core writes every value.
+            let (mid, _, _) = c1.forward_host(main, 1, h, w).expect(PACKED_FITS);
+            if *add {
+                let (y, _, _) = c2.forward_host(&mid, 1, h, w).expect(PACKED_FITS);
+                add_in_place(main, &y);
+            } else {
+                c2.forward_image(&mid, h, w, main).expect(PACKED_FITS);
+            }
+        }
+    }
+    let (out, oh, ow) = cv3.forward_host(&both, n, h, w).expect(PACKED_FITS);
+    Some(Tensor::from_data(
+        TensorData::new(out, [n, cv3.c_out(), oh, ow]),
+        &x.device(),
+    ))
+}
+
+/// A dense block, the input and every layer's new channels concatenated, with each layer
+/// `[conv1, conv2]` (its norms folded in): the output's channels are allocated once and each
+/// layer writes its new channels in place after the ones it read, so the growing concatenation
+/// is never copied.
+pub fn dense_block(layers: &[Option<[&CoreConv; 2]>], x: &Tensor<4>) -> Option<Tensor<4>> {
+    if !on_core(x) {
+        return None;
+    }
+    let layers: Vec<[&CoreConv; 2]> = layers.iter().copied().collect::<Option<_>>()?;
+    let [n, c, h, w] = x.dims();
+    let hw = h * w;
+    let total = c + layers.iter().map(|[_, c2]| c2.c_out()).sum::<usize>();
+    let mid_channels = layers.iter().map(|[c1, _]| c1.c_out()).max().unwrap_or(0);
+    let mut out = vec![0f32; n * total * hw];
+    with_host_values(x, |v| {
+        for (dst, src) in out.chunks_exact_mut(total * hw).zip(v.chunks_exact(c * hw)) {
+            dst[..c * hw].copy_from_slice(src);
+        }
+    })?;
+    let mut mid = vec![0f32; mid_channels * hw];
+    for image in out.chunks_exact_mut(total * hw) {
+        let mut seen = c;
+        for [c1, c2] in &layers {
+            let (features, rest) = image.split_at_mut(seen * hw);
+            let mid = &mut mid[..c1.c_out() * hw];
+            c1.forward_image(features, h, w, mid).expect(PACKED_FITS);
+            c2.forward_image(mid, h, w, &mut rest[..c2.c_out() * hw])
+                .expect(PACKED_FITS);
+            seen += c2.c_out();
+        }
+    }
+    Some(Tensor::from_data(
+        TensorData::new(out, [n, total, h, w]),
+        &x.device(),
+    ))
+}
+
+/// What the Detect decode needs of its head: anchors per level, values per anchor, the
+/// levels' strides and anchors.
+#[derive(Clone, Debug)]
+pub struct DetectLayout<'a> {
+    /// Anchors per level.
+    pub anchors_per_level: usize,
+    /// Values per anchor: `(cx, cy, w, h, obj)` and the classes.
+    pub outputs: usize,
+    /// Each level's stride in input pixels.
+    pub strides: &'a [usize],
+    /// The anchors, `[level, anchor, (w, h)]` in stride units.
+    pub anchors: Tensor<3>,
+}
+
+/// YOLOv5's Detect decode of the raw maps into `[B, rows, outputs]` rows of `(cx, cy, w, h, obj,
+/// classes...)` in input pixels, in one pass over the host buffers with the burn form's
+/// arithmetic in its order (so the same values, bit for bit): burn's permute, slices and
+/// concatenations copy the maps about seven times. `None` where a map does not have the
+/// layout's shape.
+pub fn detect_decode(raw: &[Tensor<4>], layout: DetectLayout) -> Option<Tensor<3>> {
+    use rayon::prelude::*;
+    /// Pixels a task decodes: its `no` rows of the transposed output stay in the L1 cache.
+    const BLOCK: usize = 64;
+    let (no, na) = (layout.outputs, layout.anchors_per_level);
+    let b = raw.first()?.dims()[0];
+    if raw.len() != layout.strides.len()
+        || layout.anchors.dims() != [raw.len(), na, 2]
+        || !raw.iter().all(on_core)
+    {
+        return None;
+    }
+    let anchors = crate::cpu::host_values(layout.anchors)?;
+    let mut rows = 0;
+    for x in raw {
+        let [bx, c, ny, nx] = x.dims();
+        if bx != b || c != na * no {
+            return None;
+        }
+        rows += na * ny * nx;
+    }
+    // Not zeroed: every value is written below, and a zeroing pass is a whole extra write.
+    let mut out = Vec::<f32>::with_capacity(b * rows * no);
+    let dst = &mut out.spare_capacity_mut()[..b * rows * no];
+    let mut first = 0;
+    for (level, x) in raw.iter().enumerate() {
+        let [_, _, ny, nx] = x.dims();
+        let hw = ny * nx;
+        let stride = layout.strides[level] as f32;
+        with_host_values(x, |v| {
+            // Per image and anchor, `hw` rows of `no` values, in blocks of pixels.
+            let regions = dst
+                .chunks_exact_mut(rows * no)
+                .flat_map(|image| image[first * no..][..na * hw * no].chunks_exact_mut(hw * no))
+                .enumerate();
+            let blocks = regions.flat_map(|(i, region)| {
+                region
+                    .chunks_mut(BLOCK * no)
+                    .enumerate()
+                    .map(move |(j, block)| (i, j * BLOCK, block))
+            });
+            let blocks: Vec<_> = blocks.collect();
+            blocks.into_par_iter().for_each(|(i, p0, block)| {
+                let (image, a) = (i / na, i % na);
+                let maps = &v[(image * na + a) * no * hw..][..no * hw];
+                let anchor = &anchors[(level * na + a) * 2..][..2];
+                let len = block.len() / no;
+                let mut s = [0f32; BLOCK];
+                for j in 0..no {
+                    let s = &mut s[..len];
+                    s.copy_from_slice(&maps[j * hw + p0..][..len]);
+                    sigmoid_in_place(s);
+                    for (q, &s) in s.iter().enumerate() {
+                        let p = p0 + q;
+                        // As the burn form: `(2 s + grid) * stride`, the grid holding the
+                        // -0.5; `(2 s)^2 * (anchor * stride)`.
+                        block[q * no + j].write(match j {
+                            0 => (s * 2.0 + ((p % nx) as f32 - 0.5)) * stride,
+                            1 => (s * 2.0 + ((p / nx) as f32 - 0.5)) * stride,
+                            2 | 3 => (s * 2.0) * (s * 2.0) * (anchor[j - 2] * stride),
+                            _ => s,
+                        });
+                    }
+                }
+            });
+        })?;
+        first += na * hw;
+    }
+    // SAFETY: the levels' regions tile each image's rows, and every block of a region had its
+    // `no` values written for each of its pixels.
+    unsafe { out.set_len(b * rows * no) };
+    Some(Tensor::from_data(
+        TensorData::new(out, [b, rows, no]),
+        &raw[0].device(),
+    ))
+}
