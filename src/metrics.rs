@@ -160,14 +160,14 @@ pub fn seam_fit_weights() -> [f64; SEAM_FIT] {
     std::array::from_fn(|i| 1.0 / n - mean * ((i + 1) as f64 - mean) / spread)
 }
 
-/// The pixel at depth `l` from side `side` (left, right, top, bottom), at position `p` along
-/// it: columns for the left and right sides, rows for the top and bottom.
-fn edge_pixel(w: usize, h: usize, side: usize, l: usize, p: usize) -> usize {
+/// The pixel at depth `l` from `side`, at position `p` along it: columns for the left and
+/// right sides, rows for the top and bottom.
+fn edge_pixel(w: usize, h: usize, side: Side, l: usize, p: usize) -> usize {
     let (x, y) = match side {
-        0 => (l, p),
-        1 => (w - 1 - l, p),
-        2 => (p, l),
-        _ => (p, h - 1 - l),
+        Side::Left => (l, p),
+        Side::Right => (w - 1 - l, p),
+        Side::Top => (p, l),
+        Side::Bottom => (p, h - 1 - l),
     };
     y * w + x
 }
@@ -180,8 +180,11 @@ fn median(values: &mut [f64]) -> f64 {
 }
 
 /// How many pixels a line of side `side` holds.
-fn edge_length(w: usize, h: usize, side: usize) -> usize {
-    if side < 2 { h } else { w }
+fn edge_length(w: usize, h: usize, side: Side) -> usize {
+    match side {
+        Side::Left | Side::Right => h,
+        Side::Top | Side::Bottom => w,
+    }
 }
 
 /// A side of a frame.
@@ -200,10 +203,6 @@ pub enum Side {
 impl Side {
     /// The four, in the order the seam measures walk them.
     pub const ALL: [Side; 4] = [Side::Left, Side::Right, Side::Top, Side::Bottom];
-
-    fn index(self) -> usize {
-        self as usize
-    }
 }
 
 /// `frame` less `cut` px on `side`: a frame whose edge lies over content, for [`edge_shift`].
@@ -245,13 +244,13 @@ pub fn edge_shift(
     check_pair(cut_output, &whole_cut)?;
     let (w, h) = (cut_output.width() as usize, cut_output.height() as usize);
     let (a, b) = (cut_output.as_raw(), whole_cut.as_raw());
-    let along = edge_length(w, h, side.index());
+    let along = edge_length(w, h, side);
     let mut worst = 0f64;
     for c in 0..3 {
         for l in 0..SEAM_LINES {
             let mut diffs: Vec<f64> = (0..along)
                 .map(|p| {
-                    let k = edge_pixel(w, h, side.index(), l, p) * 3 + c;
+                    let k = edge_pixel(w, h, side, l, p) * 3 + c;
                     a[k] as f64 - b[k] as f64
                 })
                 .collect();
@@ -282,7 +281,7 @@ pub fn flatten_seam(output: &RgbImage, input: &RgbImage, lines: usize) -> Result
     let spread: f64 = (0..SEAM_FIT)
         .map(|k| (k as f64 - (SEAM_FIT as f64 - 1.0) / 2.0).powi(2))
         .sum();
-    for side in 0..4 {
+    for side in Side::ALL {
         let along = edge_length(w, h, side);
         for c in 0..3 {
             // Read from the frame as flattened so far: a corner another side has set stays
@@ -335,13 +334,13 @@ pub fn border_seam(output: &RgbImage, input: &RgbImage) -> Result<f64> {
         )));
     }
     let (o, i) = (output.as_raw(), input.as_raw());
-    let change = |side: usize, l: usize, p: usize, c: usize| {
+    let change = |side: Side, l: usize, p: usize, c: usize| {
         let k = edge_pixel(w, h, side, l, p) * 3 + c;
         o[k] as f64 - i[k] as f64
     };
     let weights = seam_fit_weights();
     let mut worst = 0f64;
-    for side in 0..4 {
+    for side in Side::ALL {
         let along = edge_length(w, h, side);
         for c in 0..3 {
             for l in 0..SEAM_LINES {

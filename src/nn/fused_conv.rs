@@ -72,9 +72,14 @@ impl FusedConv {
     /// folded in, the burn weight is rebuilt from the copy when read, so the weights are held
     /// once. Left unpacked off burn-flex and where the core does not apply (groups, dilation,
     /// unequal strides or paddings).
-    pub fn pack(mut self, prologue: Prologue, norm: Option<&BatchNorm>, winograd: Winograd) -> Self {
-        self.packed = Self::packed_copy(&self.conv, prologue, norm, self.activation, winograd)
-            .map(Arc::new);
+    pub fn pack(
+        mut self,
+        prologue: Prologue,
+        norm: Option<&BatchNorm>,
+        winograd: Winograd,
+    ) -> Self {
+        self.packed =
+            Self::packed_copy(&self.conv, prologue, norm, self.activation, winograd).map(Arc::new);
         if norm.is_none() {
             share_weight(&mut self.conv, self.packed.as_ref());
         }
@@ -125,7 +130,12 @@ impl FusedConv {
 
     /// `activation(norm(conv(prologue(x))))`: on the core, the packed copy, which holds the
     /// prologue and norm it was packed with.
-    pub fn forward_with(&self, prologue: Prologue, norm: Option<&BatchNorm>, x: Tensor<4>) -> Tensor<4> {
+    pub fn forward_with(
+        &self,
+        prologue: Prologue,
+        norm: Option<&BatchNorm>,
+        x: Tensor<4>,
+    ) -> Tensor<4> {
         if let Some(core) = self.core_for(&x) {
             // The shapes were checked when the model was built and its input at its entry.
             return core.forward(x).expect(PACKED_FITS);
@@ -168,7 +178,11 @@ impl FusedConv {
 pub fn stack(parts: &mut [&mut FusedConv]) -> Option<Arc<CoreConv>> {
     let convs: Vec<&PackedConv> = parts
         .iter()
-        .map(|p| p.packed().filter(|c| !c.has_prologue()).map(CoreConv::packed))
+        .map(|p| {
+            p.packed()
+                .filter(|c| !c.has_prologue())
+                .map(CoreConv::packed)
+        })
         .collect::<Option<_>>()?;
     let stacked = Arc::new(CoreConv::new(PackedConv::stacked(&convs)?));
     let mut first = 0;
@@ -224,7 +238,7 @@ impl Module for FusedConv {
     }
 
     fn num_params(&self) -> usize {
-        self.conv.num_params()
+        Module::num_params(&self.conv)
     }
 
     fn visit<V: ModuleVisitor>(&self, visitor: &mut V) {

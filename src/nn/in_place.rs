@@ -28,7 +28,8 @@ pub fn csp(
     }
     let m: Vec<Bottleneck> = bottlenecks.iter().copied().collect::<Option<_>>()?;
     let [n, _, h, w] = x.dims();
-    let (mut both, h, w) = with_host_values(x, |v| pair.forward_host(v, n, h, w))?.expect(PACKED_FITS);
+    let (mut both, h, w) =
+        with_host_values(x, |v| pair.forward_host(v, n, h, w))?.expect(PACKED_FITS);
     let hidden = pair.c_out() / 2;
     for image in both.chunks_exact_mut(2 * hidden * h * w) {
         let main = &mut image[..hidden * h * w];

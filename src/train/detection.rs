@@ -145,7 +145,7 @@ mod tests {
         // apart, the term then some 1e-4.
         let mut model = small_yolo(&cpu);
         for m in &mut model.head.m {
-            m.weight = m.weight.clone().map(|w| w.mul_scalar(1e4));
+            m.conv.weight = m.conv.weight.clone().map(|w| w.mul_scalar(1e4));
         }
         let loss = DetectionLoss::new(model, &cpu);
         let device = cpu.autodiff();

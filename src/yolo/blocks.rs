@@ -203,7 +203,7 @@ pub struct C3 {
     /// `cv1` and `cv2` packed as one convolution for the CPU core (their output channels in
     /// that order: what `cv3` reads), made by [`C3::fuse`] ([`stack`]).
     #[module(skip)]
-    pub pair: Option<Arc<CoreConv>>,
+    pair: Option<Arc<CoreConv>>,
 }
 
 impl C3 {
