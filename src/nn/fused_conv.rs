@@ -93,7 +93,8 @@ impl FusedConv {
         activation: Activation,
         winograd: Winograd,
     ) -> Option<CoreConv> {
-        let folded = norm.map(batch_norm_affine).map(Option::from);
+        // A norm that cannot be folded (off the CPU backend) leaves the unit unpacked.
+        let folded = norm.map(batch_norm_affine);
         let folded = match &folded {
             Some(Some((s, t))) => Some((s.as_slice(), t.as_slice())),
             Some(None) => return None,
