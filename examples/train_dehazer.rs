@@ -124,6 +124,12 @@ struct Args {
     /// `evaluate` reports as the border seam). Needs frames of 64 px a side.
     #[arg(long, default_value_t = 0.0)]
     seam_weight: f32,
+    /// Weight of the edge term: the mean shift, along the 48 lines nearest the cut, between the
+    /// output of the frame cut 64 px short on a side drawn each step and the output of the
+    /// whole frame there (what `evaluate --edge-shift` reports). A second generator pass per
+    /// step; needs frames of 128 px a side.
+    #[arg(long, default_value_t = 0.0)]
+    edge_weight: f32,
     /// Reflect-pad each input by 64 px on every side, as the margin resize does when the
     /// generator runs, and score only the frame inside: no band learned along the frame's edges.
     #[arg(long)]
@@ -207,6 +213,7 @@ fn run(args: &Args) -> Result<()> {
                 refine_lr_scale: args.refine_lr_scale,
                 train_only: args.train_only,
                 seam_weight: args.seam_weight,
+                edge_weight: args.edge_weight,
                 lr_g: args.lr_g,
                 lr_d: args.lr_d,
                 ..TrainConfig::default()
@@ -251,9 +258,9 @@ fn run(args: &Args) -> Result<()> {
         trainer.epoch(&data, |l| {
             let rate = bar.position() as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let msg = format!(
-                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3} det {:.3} head {:.3} seam {:.4}) \
-                 D {:.3} {rate:.2} steps/s",
-                args.epochs, l.step, l.g, l.l1, l.det, l.det_head, l.seam, l.d
+                "epoch {epoch}/{} step {} G {:.3} (L1 {:.3} det {:.3} head {:.3} seam {:.4} \
+                 edge {:.4}) D {:.3} {rate:.2} steps/s",
+                args.epochs, l.step, l.g, l.l1, l.det, l.det_head, l.seam, l.edge, l.d
             );
             if log_lines && l.step % 25 == 0 {
                 eprintln!("{msg}");

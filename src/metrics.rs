@@ -218,13 +218,23 @@ pub fn cut_side(frame: &RgbImage, side: Side, cut: u32) -> Result<RgbImage> {
             "cutting {cut} px off the {side:?} side of a {w}x{h} frame leaves under {SEAM_LINES} px"
         )));
     }
-    let (x, y, cw, ch) = match side {
-        Side::Left => (cut, 0, w - cut, h),
-        Side::Right => (0, 0, w - cut, h),
-        Side::Top => (0, cut, w, h - cut),
-        Side::Bottom => (0, 0, w, h - cut),
-    };
+    let [x, y, cw, ch] = cut_window([w, h], side, cut);
     Ok(image::imageops::crop_imm(frame, x, y, cw, ch).to_image())
+}
+
+/// The window `[x, y, width, height]` of a `[width, height]` frame that [`cut_side`] keeps
+/// (`cut` below the frame's size across `side`).
+pub fn cut_window<T>([w, h]: [T; 2], side: Side, cut: T) -> [T; 4]
+where
+    T: Copy + Default + std::ops::Sub<Output = T>,
+{
+    let zero = T::default();
+    match side {
+        Side::Left => [cut, zero, w - cut, h],
+        Side::Right => [zero, zero, w - cut, h],
+        Side::Top => [zero, cut, w, h - cut],
+        Side::Bottom => [zero, zero, w, h - cut],
+    }
 }
 
 /// How much a dehazer's output depends on where the frame ends, in 8-bit levels: `cut_output`

@@ -310,6 +310,55 @@ fn a_margin_run_pads_the_input_scores_the_frame_and_resumes_exactly() {
 }
 
 #[test]
+fn an_edge_run_scores_the_cut_frame_against_the_whole_and_resumes_exactly() {
+    let _one = one_trainer();
+    let (dir, data, device) = tiny_training_set("train-edge");
+    // The cut frame must keep the 48 lines the term reads, at a multiple of 32.
+    let small = TrainConfig {
+        edge_weight: 1.0,
+        ..config()
+    };
+    match Trainer::new(small, None, &device) {
+        Err(Error::InvalidConfig(m)) => assert!(m.contains("edge term"), "{m}"),
+        other => panic!("a 96 px frame for the edge term: {:?}", other.err()),
+    }
+    let run = |edge_weight| {
+        let config = TrainConfig {
+            size: (128, 128),
+            edge_weight,
+            ..config()
+        };
+        let mut t = Trainer::new(config, None, &device).unwrap();
+        t.epoch(&data, |_| {}).unwrap();
+        t
+    };
+    let (plain, edged) = (run(0.0), run(1.0));
+    assert!(plain.history.iter().all(|l| l.edge == 0.0));
+    // A generator just initialised answers where the frame ends: the term reads it.
+    assert!(
+        edged
+            .history
+            .iter()
+            .all(|l| l.edge.is_finite() && l.edge > 0.0),
+        "{:?}",
+        edged.history
+    );
+    assert_ne!(
+        generator_values(&plain, true),
+        generator_values(&edged, true),
+        "the edge term moved no weight"
+    );
+    let ckpt = dir.join("edge.ckpt.safetensors");
+    edged.save_checkpoint(&ckpt).unwrap();
+    let mut straight = edged;
+    straight.epoch(&data, |_| {}).unwrap();
+    let mut resumed = Trainer::resume(&ckpt, None, &device).unwrap();
+    assert_eq!(resumed.config.edge_weight, 1.0);
+    resumed.epoch(&data, |_| {}).unwrap();
+    assert_eq!(resumed.history, straight.history);
+}
+
+#[test]
 fn bad_training_data_is_reported_by_name() {
     let dir = scratch("train-bad");
     tiny_dataset(&dir);

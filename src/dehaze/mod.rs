@@ -141,7 +141,7 @@ pub(crate) fn reflect_pad(
 }
 
 /// The `w x h` window at `(left, top)` of an interleaved 3-channel frame `stride` pixels wide.
-fn crop(
+pub(crate) fn crop(
     data: &[f32],
     stride: usize,
     (w, h): (usize, usize),

@@ -83,6 +83,12 @@ pub struct TrainConfig {
     /// Frames need 64 px a side.
     #[serde(default)]
     pub seam_weight: f32,
+    /// Weight of the edge term ([`seam::edge_loss`](super::seam::edge_loss)): the mean shift
+    /// along the lines nearest a cut between the output of the frame cut short on a side drawn
+    /// each step and the output of the whole frame there, in the generator's [-1, 1]. It costs
+    /// a second generator pass per step. Frames need 128 px a side.
+    #[serde(default)]
+    pub edge_weight: f32,
 }
 
 /// The generator's refinement layers (PyTorch name prefixes), see
@@ -117,6 +123,7 @@ impl Default for TrainConfig {
             refine_lr_scale: 1.0,
             train_only: None,
             seam_weight: 0.0,
+            edge_weight: 0.0,
         }
     }
 }
@@ -145,22 +152,35 @@ impl TrainConfig {
             && weight(self.detection_weight)
             && weight(self.detection_head_weight)
             && weight(self.vessel_weight)
-            && weight(self.seam_weight))
+            && weight(self.seam_weight)
+            && weight(self.edge_weight))
         {
             return Err(Error::InvalidConfig(format!(
                 "identity fraction {} must lie in [0, 1] and detection weights {} and {}, \
-                 vessel weight {} and seam weight {} be finite and not negative",
+                 vessel weight {}, seam weight {} and edge weight {} be finite and not negative",
                 self.identity_fraction,
                 self.detection_weight,
                 self.detection_head_weight,
                 self.vessel_weight,
-                self.seam_weight
+                self.seam_weight,
+                self.edge_weight
             )));
         }
         let span = crate::metrics::SEAM_SPAN;
         if self.seam_weight > 0.0 && (w < span || h < span) {
             return Err(Error::InvalidConfig(format!(
                 "the seam term reads {span} px from each edge: training size {w}x{h} is too small"
+            )));
+        }
+        // The cut frame keeps the lines the term reads and stays a multiple of 32.
+        let edge = super::seam::EDGE_CUT + crate::metrics::SEAM_LINES;
+        let edge = edge.div_ceil(32) * 32;
+        if self.edge_weight > 0.0 && (w < edge || h < edge) {
+            return Err(Error::InvalidConfig(format!(
+                "the edge term cuts a frame short by {} px and reads {} lines: training size \
+                 {w}x{h} is too small ({edge} px a side)",
+                super::seam::EDGE_CUT,
+                crate::metrics::SEAM_LINES
             )));
         }
         Ok(())

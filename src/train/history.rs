@@ -3,13 +3,13 @@
 use super::{StepLosses, Trainer};
 
 impl Trainer {
-    /// The losses as CSV (`epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam`).
+    /// The losses as CSV (`epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam,edge`).
     pub fn history_csv(&self) -> String {
-        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam\n");
+        let mut s = String::from("epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam,edge\n");
         for h in &self.history {
             s.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{}\n",
-                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv, h.det, h.det_head, h.seam
+                "{},{},{},{},{},{},{},{},{},{},{}\n",
+                h.epoch, h.step, h.g, h.d, h.l1, h.mse, h.adv, h.det, h.det_head, h.seam, h.edge
             ));
         }
         s

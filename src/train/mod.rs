@@ -41,8 +41,9 @@ use crate::dehaze::generator::GeneratorNames;
 use crate::dehaze::{
     Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, to_unit_range,
 };
-use crate::dehaze::{MARGIN, reflect_pad};
+use crate::dehaze::{MARGIN, crop, reflect_pad};
 use crate::error::{Error, Result};
+use crate::metrics::{Side, cut_window};
 use crate::resize::resize_bicubic_f32;
 pub use crate::rng::Rng;
 use crate::weights::{Family, META_MODEL, Prefixed, WeightsFile, state_dict, write_safetensors};
@@ -79,6 +80,9 @@ pub struct StepLosses {
     /// Seam term (0 without it).
     #[serde(default)]
     pub seam: f32,
+    /// Edge term (0 without it).
+    #[serde(default)]
+    pub edge: f32,
 }
 
 fn bce(p: Tensor<4>, target: f32) -> Tensor<1> {
@@ -401,27 +405,19 @@ impl Trainer {
         Tensor::from_data(TensorData::new(chw, [frames.len(), 3, h, w]), &self.device)
     }
 
-    /// One optimisation step of D then G on a batch of pairs.
-    pub fn step(&mut self, pairs: &[&Pair], rng: &mut Rng) -> Result<StepLosses> {
-        let (mut clear, mut hazy, mut masks) = (Vec::new(), Vec::new(), Vec::new());
-        for p in pairs {
-            let [c, h, m] = self.sample(p, rng);
-            clear.push(c);
-            hazy.push(h);
-            masks.push(m);
-        }
-        let size = self.config.size;
-        let y = self.batch(&clear, size);
-        let frame = self.batch(&hazy, size);
+    /// The generator's output on HWC `frames` of `size`, as the run trains it: reflect-padded
+    /// by [`MARGIN`] and cut back to the frame with `margin`, on the frozen trunk's features
+    /// with `train_only`.
+    fn generate(&mut self, frames: &[Vec<f32>], size: (usize, usize)) -> Result<Tensor<4>> {
         let x = if self.config.margin {
             let padded = (size.0 + 2 * MARGIN, size.1 + 2 * MARGIN);
-            let hazy: Vec<_> = hazy
+            let frames: Vec<_> = frames
                 .iter()
                 .map(|f| reflect_pad(f, size, padded, (MARGIN, MARGIN)))
                 .collect();
-            self.batch(&hazy, padded)
+            self.batch(&frames, padded)
         } else {
-            frame.clone()
+            self.batch(frames, size)
         };
         let fake = match self.config.train_only {
             Some(tail) => {
@@ -435,7 +431,7 @@ impl Trainer {
             }
             None => self.generator.forward(x)?,
         };
-        let fake = if self.config.margin {
+        Ok(if self.config.margin {
             let [b, ch, _, _] = fake.dims();
             fake.slice([
                 0..b,
@@ -445,6 +441,35 @@ impl Trainer {
             ])
         } else {
             fake
+        })
+    }
+
+    /// One optimisation step of D then G on a batch of pairs.
+    pub fn step(&mut self, pairs: &[&Pair], rng: &mut Rng) -> Result<StepLosses> {
+        let (mut clear, mut hazy, mut masks) = (Vec::new(), Vec::new(), Vec::new());
+        for p in pairs {
+            let [c, h, m] = self.sample(p, rng);
+            clear.push(c);
+            hazy.push(h);
+            masks.push(m);
+        }
+        let size = self.config.size;
+        let y = self.batch(&clear, size);
+        let frame = self.batch(&hazy, size);
+        let fake = self.generate(&hazy, size)?;
+        // The edge term's cut frames: drawn only when asked for, so that other runs keep their
+        // stream.
+        let edge = if self.config.edge_weight > 0.0 {
+            let side = Side::ALL[rng.below(Side::ALL.len())];
+            let [x, y0, cw, ch] = cut_window([size.0, size.1], side, seam::EDGE_CUT);
+            let cut: Vec<Vec<f32>> = hazy
+                .iter()
+                .map(|f| crop(f, size.0, (cw, ch), (x, y0)))
+                .collect();
+            let cut_fake = self.generate(&cut, (cw, ch))?;
+            Some(seam::edge_loss(cut_fake, fake.clone().detach(), side))
+        } else {
+            None
         };
         let c = &self.config;
 
@@ -496,6 +521,13 @@ impl Trainer {
         } else {
             0.0
         };
+        let edge = match edge {
+            Some(edge) => {
+                g_loss = g_loss + edge.clone().mul_scalar(c.edge_weight);
+                scalar(&edge)?
+            }
+            None => 0.0,
+        };
         let (mut det, mut det_head) = (0.0, 0.0);
         if let (Some(d), true) = (&self.detection, c.uses_detector()) {
             let terms = d.terms(fake, y, c.detection_head_weight > 0.0)?;
@@ -521,6 +553,7 @@ impl Trainer {
             det,
             det_head,
             seam,
+            edge,
         };
         if !(losses.g.is_finite() && losses.d.is_finite()) {
             return Err(Error::InvalidInput(format!(

@@ -8,15 +8,16 @@
 # G). Fog starts from candidates/dehaze-fog-r1 (fog-r's sets: the first 90 far and 45 near
 # frames), sand from candidates/dehaze-sand-g2 (stage G's sets, 90 far and 45 near). Seeded;
 # resumes exactly from its checkpoint where one is there.
-# Usage: [RUNS=DIR] [BIN=DIR] [INIT=W NAME=RUN SEED=S] [MARGIN=1] [SEAM=W] [FLAT=LINES]
+# Usage: [RUNS=DIR] [BIN=DIR] [INIT=W NAME=RUN SEED=S] [MARGIN=1] [SEAM=W] [EDGE=W] [FLAT=LINES]
 #        bash weights/train/stage-h.sh fog|sand EPOCHS
 #   makes the simulator sets, the start's outputs on them (data/sim-COND-{far,near}640-TAG, TAG
 #   r1 or g2), their first-90 / first-45 subsets and data/COND-crops640 where missing, and
 #   writes DIR/COND-t/ (DIR defaults to runs; DIR/RUN with NAME), one generator per epoch.
 #   INIT starts the training from other weights (a stage H' generator), the simulator
 #   targets staying the start's outputs; MARGIN=1 trains with the inference margin (--margin),
-#   SEAM=W adds the seam term at weight W (--seam-weight), FLAT=LINES takes the band out of
-#   the start's outputs' LINES outermost lines a side (dehaze --flatten-seam; TAG r1f or g2f).
+#   SEAM=W adds the seam term at weight W (--seam-weight), EDGE=W the edge term at weight W
+#   (--edge-weight), FLAT=LINES takes the band out of the start's outputs' LINES outermost
+#   lines a side (dehaze --flatten-seam; TAG r1f or g2f).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 cond=$1 epochs=$2 runs=${RUNS:-runs}
@@ -44,6 +45,7 @@ dir=$runs/${NAME:-$cond-t} init=${INIT:-$start} seed=${SEED:-$seed}
 extra=()
 [ -n "${MARGIN:-}" ] && extra+=(--margin)
 [ -n "${SEAM:-}" ] && extra+=(--seam-weight "$SEAM")
+[ -n "${EDGE:-}" ] && extra+=(--edge-weight "$EDGE")
 for set in far near; do
   src=data/sim-$cond-${set}640-png dst=data/sim-$cond-${set}640-$tag base=$dir/base-$set
   [ -f "$dst/done" ] && continue
