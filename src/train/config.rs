@@ -86,7 +86,10 @@ pub struct TrainConfig {
     /// Weight of the edge term ([`seam::edge_loss`](super::seam::edge_loss)): the mean shift
     /// along the lines nearest a cut between the output of the frame cut short on a side drawn
     /// each step and the output of the whole frame there, in the generator's [-1, 1]. It costs
-    /// a second generator pass per step. Frames need 128 px a side.
+    /// a second generator pass per step. Frames need 128 px a side. Training the whole
+    /// generator, its encoder's BatchNorms normalise each of the two frames by its own
+    /// statistics, which shifts the outputs too; with `train_only` the trunk runs on its
+    /// running statistics and the shift is the edge's alone.
     #[serde(default)]
     pub edge_weight: f32,
 }
