@@ -455,7 +455,6 @@ impl Trainer {
         }
         let size = self.config.size;
         let y = self.batch(&clear, size);
-        let frame = self.batch(&hazy, size);
         let fake = self.generate(&hazy, size)?;
         // The edge term's cut frames: drawn only when asked for, so that other runs keep their
         // stream.
@@ -515,7 +514,7 @@ impl Trainer {
                     .mul_scalar(c.perceptual_weight);
         }
         let seam = if c.seam_weight > 0.0 {
-            let seam = seam::seam_loss(fake.clone(), frame);
+            let seam = seam::seam_loss(fake.clone(), self.batch(&hazy, size));
             g_loss = g_loss + seam.clone().mul_scalar(c.seam_weight);
             scalar(&seam)?
         } else {
