@@ -3,24 +3,29 @@
 //! `../shared/peers/ort_bench.py` times ONNX Runtime.
 //!
 //! ```text
-//! cargo run --release --example bench -- --model yolov5n|yolov5s|generator|discriminator
+//! cargo run --release --example bench -- --model yolov5n|yolov5s|generator|discriminator|train-step
 //!     --size WxH [--device cpu|flex|ndarray|wgpu] [--runs N] [--unfused] [--precision f32|f16]
 //! ```
 //!
 //! Prints one line ending in `median_ms=<m> min_ms=<m> gflops=<g>` (achieved GFLOP/s). The
 //! FLOP counts: YOLOv5 as ultralytics reports them at 640x640 (n 4.5, s 16.5 GFLOP), the
 //! generator as measured for issue #6 at 512x384 (77 GFLOP), both scaled by the pixel count
-//! (every layer is a convolution over the frame); the discriminator counted layer by layer.
+//! (every layer is a convolution over the frame); the discriminator counted layer by layer; a
+//! training step as three times the forward passes of G (once) and of D (three times).
 
+use std::cell::RefCell;
 use std::time::Instant;
 
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::{Parser, ValueEnum};
+use image::RgbImage;
 use usv_vision::dehaze::{DiscriminatorConfig, GeneratorConfig};
 use usv_vision::device::Backend;
 use usv_vision::precision::{Precision, cast};
+use usv_vision::train::data::Pair;
+use usv_vision::train::{Rng, TrainConfig, Trainer};
 use usv_vision::yolo::Yolov5Config;
 use usv_vision::{Error, Result};
 
@@ -65,6 +70,9 @@ enum Model {
     Generator,
     /// The GAN's discriminator.
     Discriminator,
+    /// One training step of the GAN (`usv_vision::train::Trainer::step`: D and G, forward,
+    /// backward, Adam) on a fresh random pair, batch 1, the paper's losses.
+    TrainStep,
 }
 
 impl std::fmt::Display for Model {
@@ -106,6 +114,29 @@ fn peak_rss_mib() -> f64 {
 
 type Forward = Box<dyn Fn(Tensor<4>) -> Result<Vec<f32>>>;
 
+/// A training pair of `size` whose clear and hazy frames are the random input's first and
+/// second halves of values, as 8-bit pixels.
+fn random_pair(x: Tensor<4>, (w, h): (usize, usize)) -> Result<Pair> {
+    let values = x
+        .into_data()
+        .try_into_vec_as::<f32>()
+        .map_err(|e| Error::Readback(format!("{e:?}")))?;
+    let frame = |offset: usize| {
+        let bytes = (0..w * h * 3)
+            .map(|i| (values[(offset + i) % values.len()] * 255.0) as u8)
+            .collect();
+        RgbImage::from_raw(w as u32, h as u32, bytes).expect("w * h * 3 values")
+    };
+    Ok(Pair {
+        index: 0,
+        clear_path: "clear".into(),
+        hazy_path: "hazy".into(),
+        clear: frame(0),
+        hazy: frame(values.len() / 2),
+        vessel: None,
+    })
+}
+
 /// The model `args` names, in precision `p` on `device`, as a timed forward, and its FLOP.
 fn build(
     args: &Args,
@@ -136,6 +167,29 @@ fn build(
             let g = cast(if args.unfused { g } else { g.for_inference() }, p, device)?;
             let f: Forward = Box::new(move |x| read(g.forward(p.apply(x))?.into_data()));
             (f, 77e9 * area / (512.0 * 384.0))
+        }
+        Model::TrainStep => {
+            let config = TrainConfig {
+                size: (w, h),
+                ..TrainConfig::default()
+            };
+            let trainer = RefCell::new(Trainer::new(config, None, device)?);
+            let rng = RefCell::new(Rng::new(0));
+            // A step's multiply-adds are about three times its forward passes' (with the input
+            // and weight gradients): G's once, D's on the real, the fake and G's own fake.
+            let d = DiscriminatorConfig::new().init(device)?;
+            let mut convs: Vec<&Conv2d> = vec![&d.stem];
+            convs.extend(d.blocks.iter().map(|b| &b.conv));
+            convs.push(&d.conv6);
+            convs.extend(d.patch.iter());
+            let flops =
+                3.0 * 77e9 * area / (512.0 * 384.0) + 3.0 * 3.0 * chain_flops(&convs, (h, w));
+            let f: Forward = Box::new(move |x| {
+                let pair = random_pair(x, (w, h))?;
+                let losses = trainer.borrow_mut().step(&[&pair], &mut rng.borrow_mut())?;
+                Ok(vec![losses.g, losses.d])
+            });
+            (f, flops)
         }
         Model::Discriminator => {
             let d = DiscriminatorConfig::new().init(device)?;
@@ -208,7 +262,7 @@ fn bench(args: &Args) -> Result<()> {
         args.model,
         args.device,
         args.precision,
-        !args.unfused && args.model != Model::Discriminator,
+        !args.unfused && !matches!(args.model, Model::Discriminator | Model::TrainStep),
         args.runs,
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         flops / 1e9,

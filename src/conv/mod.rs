@@ -1,4 +1,4 @@
-//! The CPU convolution core for inference: weights packed once at load time, input pixels
+//! The CPU convolution core: for inference, weights packed once at load time, input pixels
 //! packed per block straight from the image (no im2col matrix), an AVX-512 or AVX2 micro-kernel
 //! chosen at run time (plain Rust elsewhere), bias and activation fused into the tile that
 //! has just been computed, and the work split over threads by pixel blocks and channel groups.
@@ -6,6 +6,8 @@
 //! same micro-kernels: 4x fewer multiply-adds, which pays on maps of 16 tiles and more
 //! (BENCHMARKS.md), with its weights transformed at load time or, to hold no more memory, at each call.
 //! 1x1 stride-1 layers with few output channels read their input in place, unpacked.
+//! For training, [`conv2d_trained`] makes it an operation of burn's autodiff with its own
+//! backward pass ([`input_grad`], [`weight_grad`], [`bias_grad`]).
 //!
 //! The models reach it through [`crate::nn::FusedConv`], which runs it on the CPU backend
 //! (burn-flex, f32) in place of burn's `conv2d` + bias + activation and keeps burn's operations
@@ -13,11 +15,14 @@
 
 //!
 //! The files, bottom up: `kernel` (micro-kernels), `pack` (weight and pixel panels),
-//! `winograd`, `packed` (construction) and `run` (the forward paths) work on host slices and
-//! name no burn type; `adapter` is the burn side (from `Conv2d` and `BatchNorm`, tensors in and
-//! out, weights shared with burn's modules).
+//! `winograd`, `packed` (construction), `run` (the forward paths) and `backward` (the
+//! gradients, for training) work on host slices and name no burn type; `adapter` is the burn
+//! side for inference (from `Conv2d` and `BatchNorm`, tensors in and out, weights shared with
+//! burn's modules) and `autodiff` for training (the core as an operation of burn's autodiff).
 
 mod adapter;
+mod autodiff;
+mod backward;
 mod kernel;
 mod pack;
 mod packed;
@@ -29,6 +34,8 @@ pub use adapter::{
     CoreConv, PackedSource, batch_norm_affine, batch_norm_scale_shift, conv2d, share_weight,
     share_weight_rows,
 };
+pub use autodiff::{CoreConvOps, conv2d_trained};
+pub use backward::{bias_grad, input_grad, weight_grad};
 pub use pack::Geometry;
 
 use crate::error::{Error, Result};

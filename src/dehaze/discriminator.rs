@@ -10,6 +10,7 @@ use burn::tensor::activation::{leaky_relu, sigmoid};
 use burn::tensor::{Device, Distribution, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::conv::conv2d_trained;
 use crate::error::{Error, Result};
 use crate::weights::{Family, TorchNames, WeightsFile};
 
@@ -151,11 +152,11 @@ impl Discriminator {
                 x.dims()
             )));
         }
-        let mut y = leaky_relu(self.stem.forward(x), SLOPE);
+        let mut y = leaky_relu(conv2d_trained(&self.stem, x), SLOPE);
         for blk in &self.blocks {
-            y = leaky_relu(blk.bn.forward(blk.conv.forward(y)), SLOPE);
+            y = leaky_relu(blk.bn.forward(conv2d_trained(&blk.conv, y)), SLOPE);
         }
-        let y = leaky_relu(self.conv6.forward(y), SLOPE);
+        let y = leaky_relu(conv2d_trained(&self.conv6, y), SLOPE);
         if let Some(fc) = &self.fc {
             let [_, ch, fh, fw] = y.dims();
             let [_, features] = fc.weight.val().dims();
@@ -170,7 +171,7 @@ impl Discriminator {
             return Ok(sigmoid(logits).reshape([b, 1, 1, 1]));
         }
         let patch = self.patch.as_ref().expect("a discriminator has one head");
-        Ok(sigmoid(patch.forward(y)))
+        Ok(sigmoid(conv2d_trained(patch, y)))
     }
 
     /// Loads a discriminator state_dict saved as safetensors under its PyTorch names.

@@ -13,7 +13,8 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use crate::conv::{
-    Activation, CoreConv, PACKED_FITS, PackedConv, Winograd, batch_norm_affine, share_weight,
+    Activation, CoreConv, PACKED_FITS, PackedConv, Winograd, batch_norm_affine, conv2d_trained,
+    share_weight,
 };
 use crate::cpu::on_core;
 use crate::ops::{avg_pool, silu_inference};
@@ -43,8 +44,9 @@ impl Prologue<'_> {
 /// `activation(norm(conv(prologue(x))))`, the unit every convolution of the models is: burn's
 /// `Conv2d` (its record is the `Conv2d`'s, under the same names) and, once packed
 /// ([`FusedConv::pack`]), a copy for the CPU core skipped from the record. [`FusedConv::forward`]
-/// runs the copy on tensors of the CPU backend outside autodiff and burn's operations elsewhere
-/// (GPU, training, an unpacked model).
+/// runs the copy on tensors of the CPU backend outside autodiff; in training on the CPU backend,
+/// the core's autodiff operation ([`conv2d_trained`]) with burn's maps around it; burn's
+/// operations elsewhere (GPU).
 ///
 /// The norms stay fields of the block that owns them, where their records keep PyTorch's names:
 /// a block passes them to `pack` and to `forward_with` alike.
@@ -141,7 +143,7 @@ impl FusedConv {
             // The shapes were checked when the model was built and its input at its entry.
             return core.forward(x).expect(PACKED_FITS);
         }
-        let y = self.conv.forward(prologue.apply(x));
+        let y = conv2d_trained(&self.conv, prologue.apply(x));
         let y = match norm {
             Some(norm) => norm.forward(y),
             None => y,

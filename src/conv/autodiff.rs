@@ -1,0 +1,386 @@
+//! The core's convolution as an operation of burn's autodiff, through burn's backend
+//! extension: on burn-flex in training, the forward pass runs on the packed kernels (the
+//! weights packed at each call, since each step changes them; direct, as Winograd's input
+//! transform is shared by too few output channels in the dense layers, measured slower) and
+//! the backward pass on [`backward`](super::backward). Every other backend, and any convolution the core does not
+//! take (groups, dilation, unequal strides or paddings), keeps burn's `conv2d`.
+
+use burn::backend::autodiff::Autodiff;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::ops::ModuleOps;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Backend, Dispatch, Flex, backend_extension};
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn_flex::FlexTensor;
+
+use super::backward::{bias_grad, input_grad, weight_grad};
+use super::*;
+
+/// The convolution with the core's forward and backward passes, a backend extension of burn
+/// (routed by burn's `Dispatch` to burn-flex and to autodiff over it).
+#[backend_extension(Flex, Autodiff)]
+pub trait CoreConvOps: Backend {
+    /// `conv2d(x, weight) + bias`.
+    fn core_conv2d_bias(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self>;
+    /// `conv2d(x, weight)`.
+    fn core_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self>;
+}
+
+/// The stride and padding of options the core takes: one stride and one padding for both axes,
+/// no dilation, no groups.
+fn core_options(options: &ConvOptions<2>) -> Option<(usize, usize)> {
+    let [(t, b), (l, r)] = options.padding;
+    let [sy, sx] = options.stride;
+    let plain = options.dilation == [1, 1] && options.groups == 1;
+    (plain && sy == sx && t == b && b == l && l == r).then_some((sy, t))
+}
+
+/// A contiguous f32 copy of `t` where it is a view (a tensor's own buffer otherwise).
+fn contiguous(t: &FlexTensor) -> FlexTensor {
+    if t.as_slice::<f32>().is_some() {
+        t.clone()
+    } else {
+        t.to_contiguous()
+    }
+}
+
+fn values(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>()
+        .expect("a contiguous f32 tensor (made so by `contiguous`)")
+}
+
+fn dims(t: &FlexTensor) -> [usize; 4] {
+    t.layout().shape().dims::<4>()
+}
+
+/// The geometry of `x` under `weight` with the core's `(stride, pad)`.
+fn geometry(x: &FlexTensor, weight: &FlexTensor, (stride, pad): (usize, usize)) -> Geometry {
+    let [_, c_in, h, w] = dims(x);
+    let [_, _, kh, kw] = dims(weight);
+    Geometry {
+        c_in,
+        h,
+        w,
+        kh,
+        kw,
+        stride,
+        pad,
+    }
+}
+
+fn flex(values: Vec<f32>, shape: impl Into<Vec<usize>>) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape.into()))
+}
+
+/// The core's forward pass on host tensors; `None` where the core does not take the shapes.
+fn forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: Option<&FlexTensor>,
+    core: (usize, usize),
+) -> Option<FlexTensor> {
+    let (x, weight) = (contiguous(x), contiguous(weight));
+    let bias = bias.map(contiguous);
+    let [n, c_in, h, w] = dims(&x);
+    let shape = dims(&weight);
+    if shape[1] != c_in {
+        return None;
+    }
+    let conv = PackedConv::new(
+        values(&weight),
+        shape,
+        bias.as_ref().map(values),
+        core.0,
+        core.1,
+        Activation::Identity,
+        Isa::detect(),
+    )
+    .ok()?;
+    let (y, oh, ow) = conv.forward(values(&x), n, h, w).ok()?;
+    Some(flex(y, [n, shape[0], oh, ow]))
+}
+
+impl CoreConvOps for Flex {
+    fn core_conv2d_bias(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self> {
+        core_options(&options)
+            .and_then(|core| forward(&x, &weight, Some(&bias), core))
+            .unwrap_or_else(|| Self::conv2d(x, weight, Some(bias), options))
+    }
+
+    fn core_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self> {
+        core_options(&options)
+            .and_then(|core| forward(&x, &weight, None, core))
+            .unwrap_or_else(|| Self::conv2d(x, weight, None, options))
+    }
+}
+
+/// What the backward pass keeps of the forward one: its input, its weights and the core's
+/// `(stride, pad)` (the bias gradient needs only the output gradient).
+type Saved = (FlexTensor, FlexTensor, (usize, usize));
+
+/// The gradients of `x` and `weight` (where their parents ask for them) and the bias's sum.
+fn gradients(
+    (x, weight, core): Saved,
+    gy: FlexTensor,
+    want_x: bool,
+    want_weight: bool,
+) -> (Option<FlexTensor>, Option<FlexTensor>, FlexTensor) {
+    let (x, weight, gy) = (contiguous(&x), contiguous(&weight), contiguous(&gy));
+    let g = geometry(&x, &weight, core);
+    let [n, c_out, _, _] = dims(&gy);
+    let (gy_values, x_dims, w_dims) = (values(&gy), dims(&x), dims(&weight));
+    // The shapes are the forward pass's own, checked when it ran.
+    let dx = want_x.then(|| {
+        let dx = input_grad(values(&weight), gy_values, &g, n, c_out, Isa::detect());
+        flex(dx.expect("the forward pass's shapes"), x_dims)
+    });
+    let dw = want_weight.then(|| {
+        let dw = weight_grad(values(&x), gy_values, &g, n, c_out);
+        flex(dw.expect("the forward pass's shapes"), w_dims)
+    });
+    let db = flex(bias_grad(gy_values, n, c_out), [c_out]);
+    (dx, dw, db)
+}
+
+/// The backward step of the convolution with a bias.
+#[derive(Debug)]
+struct WithBias;
+
+impl Backward<Flex, 3> for WithBias {
+    type State = Saved;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x, node_w, node_b] = ops.parents;
+        let gy = grads.consume::<Flex>(&ops.node);
+        let (dx, dw, db) = gradients(ops.state, gy, node_x.is_some(), node_w.is_some());
+        for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, Some(db))] {
+            if let (Some(node), Some(grad)) = (node, grad) {
+                grads.register::<Flex>(node.id, grad);
+            }
+        }
+    }
+}
+
+/// The backward step of the convolution without a bias.
+#[derive(Debug)]
+struct NoBias;
+
+impl Backward<Flex, 2> for NoBias {
+    type State = Saved;
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x, node_w] = ops.parents;
+        let gy = grads.consume::<Flex>(&ops.node);
+        let (dx, dw, _) = gradients(ops.state, gy, node_x.is_some(), node_w.is_some());
+        for (node, grad) in [(node_x, dx), (node_w, dw)] {
+            if let (Some(node), Some(grad)) = (node, grad) {
+                grads.register::<Flex>(node.id, grad);
+            }
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> CoreConvOps for Autodiff<Flex, C> {
+    fn core_conv2d_bias(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self> {
+        let Some(core) = core_options(&options) else {
+            return Self::conv2d(x, weight, Some(bias), options);
+        };
+        let Some(y) = forward(
+            x.primitive(),
+            weight.primitive(),
+            Some(bias.primitive()),
+            core,
+        ) else {
+            return Self::conv2d(x, weight, Some(bias), options);
+        };
+        match WithBias
+            .prepare::<C>([x.node(), weight.node(), bias.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                #[cfg(test)]
+                tests::TRACKED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                prep.finish((x.into_primitive(), weight.into_primitive(), core), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        }
+    }
+
+    fn core_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        options: ConvOptions<2>,
+    ) -> FloatTensor<Self> {
+        let Some(core) = core_options(&options) else {
+            return Self::conv2d(x, weight, None, options);
+        };
+        let Some(y) = forward(x.primitive(), weight.primitive(), None, core) else {
+            return Self::conv2d(x, weight, None, options);
+        };
+        match NoBias
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                #[cfg(test)]
+                tests::TRACKED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                prep.finish((x.into_primitive(), weight.into_primitive(), core), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        }
+    }
+}
+
+/// `conv(x)` with burn's `Conv2d`'s weights: on the core, forward and backward, where `x` is
+/// an f32 tensor of burn-flex in autodiff and the core takes the layer; burn's
+/// `Conv2d::forward` otherwise (outside autodiff a packed [`FusedConv`](crate::nn::FusedConv)
+/// is the core's form).
+pub fn conv2d_trained(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let pad = match conv.padding {
+        PaddingConfig2d::Valid => Some(0),
+        PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => Some(t),
+        _ => None,
+    };
+    let device = x.device();
+    let on_flex = device == Device::flex() && device.is_autodiff() && x.dtype() == DType::F32;
+    let (Some(pad), true) = (pad, on_flex) else {
+        return conv.forward(x);
+    };
+    let options = ConvOptions::new(conv.stride, [pad, pad], conv.dilation, conv.groups);
+    if core_options(&options).is_none() {
+        return conv.forward(x);
+    }
+    let weight = conv.weight.val().into_dispatch();
+    let y = match &conv.bias {
+        Some(bias) => <Dispatch as CoreConvOps>::core_conv2d_bias(
+            x.into_dispatch(),
+            weight,
+            bias.val().into_dispatch(),
+            options,
+        ),
+        None => <Dispatch as CoreConvOps>::core_conv2d(x.into_dispatch(), weight, options),
+    };
+    Tensor::from_dispatch(y)
+}
+
+#[cfg(test)]
+pub(super) mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::Distribution;
+
+    use super::*;
+
+    /// Convolutions recorded on the core's autodiff operation (the tests' proof that it ran).
+    pub static TRACKED: AtomicUsize = AtomicUsize::new(0);
+
+    fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec::<f32>().unwrap()
+    }
+
+    /// The largest difference relative to the reference's largest magnitude.
+    fn relative(got: Tensor<4>, want: Tensor<4>) -> f32 {
+        let (got, want) = (host(got), host(want));
+        let scale = want.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        got.iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs() / scale)
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn the_core_operation_gives_burns_outputs_and_gradients() {
+        let device = Device::flex().autodiff();
+        // (c_in, c_out, kernel, stride, pad, bias): the generator's and discriminator's kinds.
+        let cases = [
+            (4, 6, 3, 1, 1, true),
+            (5, 3, 1, 1, 0, false),
+            (3, 4, 7, 2, 3, false),
+            (3, 5, 4, 2, 1, false),
+            (6, 7, 3, 2, 1, false),
+            (6, 6, 4, 1, 1, true),
+        ];
+        for (c_in, c_out, k, stride, pad, bias) in cases {
+            let conv = Conv2dConfig::new([c_in, c_out], [k, k])
+                .with_stride([stride, stride])
+                .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+                .with_bias(bias)
+                .init(&device);
+            let normal = Distribution::Normal(0.0, 1.0);
+            let x = Tensor::<4>::random([2, c_in, 21, 18], normal, &device).require_grad();
+            let before = TRACKED.load(Ordering::Relaxed);
+            let core = conv2d_trained(&conv, x.clone());
+            assert!(
+                TRACKED.load(Ordering::Relaxed) > before,
+                "the core's operation ran"
+            );
+            let burn = conv.forward(x.clone());
+            // A weighted sum, so that each output's gradient differs.
+            let r = Tensor::<4>::random(burn.dims(), normal, &device);
+            let case = (c_in, c_out, k, stride, pad, bias);
+            assert!(
+                relative(core.clone(), burn.clone()) < 1e-5,
+                "{case:?}: output"
+            );
+            let core = (core * r.clone()).sum().backward();
+            let burn = (burn * r).sum().backward();
+            let grad = |grads| x.grad(grads).unwrap();
+            assert!(
+                relative(grad(&core), grad(&burn)) < 1e-5,
+                "{case:?}: input gradient"
+            );
+            let weight = conv.weight.val();
+            let (wc, wb) = (weight.grad(&core).unwrap(), weight.grad(&burn).unwrap());
+            assert!(relative(wc, wb) < 1e-5, "{case:?}: weight gradient");
+            if let Some(b) = &conv.bias {
+                let (bc, bb) = (b.val().grad(&core).unwrap(), b.val().grad(&burn).unwrap());
+                let (bc, bb) = (bc.reshape([1, c_out, 1, 1]), bb.reshape([1, c_out, 1, 1]));
+                assert!(relative(bc, bb) < 1e-5, "{case:?}: bias gradient");
+            }
+        }
+    }
+
+    #[test]
+    fn other_layers_and_devices_keep_burns_convolution() {
+        // Dilation is not the core's: burn's operation, with burn's gradients.
+        let device = Device::flex().autodiff();
+        let conv = Conv2dConfig::new([2, 3], [3, 3])
+            .with_dilation([2, 2])
+            .init(&device);
+        let x = Tensor::<4>::random([1, 2, 9, 9], Distribution::Default, &device);
+        let y = conv2d_trained(&conv, x.clone());
+        assert_eq!(host(y), host(conv.forward(x)));
+    }
+}

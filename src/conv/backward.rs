@@ -1,0 +1,409 @@
+//! The convolution's backward pass on host slices, for training: given the gradient `gy` of
+//! `y = conv(x, w) + b`, the gradients of `x`, `w` and `b`. The input gradient of a stride-1
+//! layer is itself a stride-1 convolution (of `gy`, with the kernel flipped and its channel
+//! axes swapped), so it runs on the forward core, Winograd included. A strided layer's input
+//! gradient and every weight gradient are GEMMs against the input's patches (the `gemm`
+//! crate, which packs any strides). No burn type appears here.
+
+use rayon::prelude::*;
+
+use super::*;
+
+/// The patches of one image `[c_in][h][w]` as `[k][oh * ow]` (the reduction index as
+/// [`Geometry`] orders it), zero where the kernel reads the padding.
+fn im2col(x: &[f32], g: &Geometry, cols: &mut [f32]) {
+    let (oh, ow, khw) = (g.oh(), g.ow(), g.kh * g.kw);
+    cols.par_chunks_mut(oh * ow)
+        .enumerate()
+        .for_each(|(k, row)| {
+            let (ci, ky, kx) = (k / khw, k % khw / g.kw, k % g.kw);
+            let plane = &x[ci * g.h * g.w..][..g.h * g.w];
+            for (oy, out) in row.chunks_exact_mut(ow).enumerate() {
+                let Some(iy) = (oy * g.stride + ky).checked_sub(g.pad).filter(|&y| y < g.h) else {
+                    out.fill(0.0);
+                    continue;
+                };
+                let src = &plane[iy * g.w..][..g.w];
+                for (ox, v) in out.iter_mut().enumerate() {
+                    *v = (ox * g.stride + kx)
+                        .checked_sub(g.pad)
+                        .and_then(|ix| src.get(ix))
+                        .copied()
+                        .unwrap_or(0.0);
+                }
+            }
+        });
+}
+
+/// Adds patches `[k][oh * ow]` back onto the image `[c_in][h][w]` they would be taken from:
+/// [`im2col`]'s adjoint. Each input channel is one task; its `kh * kw` rows are its own.
+fn col2im(cols: &[f32], g: &Geometry, dx: &mut [f32]) {
+    let (oh, ow, khw) = (g.oh(), g.ow(), g.kh * g.kw);
+    dx.par_chunks_mut(g.h * g.w)
+        .enumerate()
+        .for_each(|(ci, plane)| {
+            for t in 0..khw {
+                let (ky, kx) = (t / g.kw, t % g.kw);
+                let rows = &cols[(ci * khw + t) * oh * ow..][..oh * ow];
+                for (oy, src) in rows.chunks_exact(ow).enumerate() {
+                    let Some(iy) = (oy * g.stride + ky).checked_sub(g.pad).filter(|&y| y < g.h)
+                    else {
+                        continue;
+                    };
+                    let dst = &mut plane[iy * g.w..][..g.w];
+                    for (ox, &v) in src.iter().enumerate() {
+                        if let Some(d) = (ox * g.stride + kx)
+                            .checked_sub(g.pad)
+                            .and_then(|ix| dst.get_mut(ix))
+                        {
+                            *d += v;
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// A matrix read from a slice with its own row and column strides.
+#[derive(Clone, Copy)]
+struct View<'a> {
+    data: &'a [f32],
+    row_stride: usize,
+    col_stride: usize,
+}
+
+impl View<'_> {
+    /// Whether every element of a `rows x cols` matrix lies inside the slice.
+    fn holds(&self, rows: usize, cols: usize) -> bool {
+        rows == 0
+            || cols == 0
+            || (rows - 1) * self.row_stride + (cols - 1) * self.col_stride < self.data.len()
+    }
+}
+
+/// `dst = lhs * rhs` (`dst += lhs * rhs` with `accumulate`): `lhs` is `m x depth`, `rhs`
+/// `depth x n`, `dst` row-major `m x n`, threaded over the pool's threads.
+fn matmul(
+    dst: &mut [f32],
+    m: usize,
+    n: usize,
+    depth: usize,
+    lhs: View,
+    rhs: View,
+    accumulate: bool,
+) {
+    assert!(
+        dst.len() == m * n && lhs.holds(m, depth) && rhs.holds(depth, n),
+        "a {m}x{depth} by {depth}x{n} product out of its slices' bounds"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if depth == 0 {
+        if !accumulate {
+            dst.fill(0.0);
+        }
+        return;
+    }
+    let threads = rayon::current_num_threads();
+    // SAFETY: every element the strides reach lies inside its slice (asserted above), `dst` is
+    // exclusively borrowed and no input aliases it.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            depth,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.col_stride as isize,
+            lhs.row_stride as isize,
+            rhs.data.as_ptr(),
+            rhs.col_stride as isize,
+            rhs.row_stride as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::Rayon(threads),
+        )
+    }
+}
+
+/// Checks that `x` holds `n` images and `gy` their `c_out`-channel output gradients.
+fn check(x_len: usize, gy: &[f32], g: &Geometry, n: usize, c_out: usize) -> Result<()> {
+    let (plane, out) = (g.c_in * g.h * g.w, c_out * g.oh() * g.ow());
+    if x_len != n * plane || gy.len() != n * out {
+        return Err(Error::InvalidInput(format!(
+            "a convolution's backward pass over {n} images of {}x{}x{} into {c_out} channels: \
+             {x_len} input values (expected {}) and {} output gradients (expected {})",
+            g.c_in,
+            g.h,
+            g.w,
+            n * plane,
+            gy.len(),
+            n * out
+        )));
+    }
+    Ok(())
+}
+
+/// The bias gradient: `gy` (`[n][c_out][pixels]`) summed over images and pixels.
+pub fn bias_grad(gy: &[f32], n: usize, c_out: usize) -> Vec<f32> {
+    let pixels = gy.len() / (n * c_out).max(1);
+    (0..c_out)
+        .into_par_iter()
+        .map(|co| {
+            (0..n)
+                .map(|i| {
+                    gy[(i * c_out + co) * pixels..][..pixels]
+                        .iter()
+                        .sum::<f32>()
+                })
+                .sum()
+        })
+        .collect()
+}
+
+/// The weight gradient `[c_out][c_in][kh][kw]`: per image, `gy [c_out x pixels]` times the
+/// transposed patches of `x` (`[n][c_in][h][w]`), summed over the images.
+pub fn weight_grad(
+    x: &[f32],
+    gy: &[f32],
+    g: &Geometry,
+    n: usize,
+    c_out: usize,
+) -> Result<Vec<f32>> {
+    check(x.len(), gy, g, n, c_out)?;
+    let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
+    // A 1x1, stride-1, unpadded layer's patches are the image itself.
+    let in_place = (g.kh, g.kw, g.stride, g.pad) == (1, 1, 1, 0);
+    let mut cols = if in_place {
+        Vec::new()
+    } else {
+        vec![0f32; k * pixels]
+    };
+    let mut dw = vec![0f32; c_out * k];
+    for i in 0..n {
+        let image = &x[i * plane..][..plane];
+        let patches: &[f32] = if in_place {
+            image
+        } else {
+            im2col(image, g, &mut cols);
+            &cols
+        };
+        let out_grad = View {
+            data: &gy[i * c_out * pixels..][..c_out * pixels],
+            row_stride: pixels,
+            col_stride: 1,
+        };
+        // The patches read transposed: row p (a pixel), column kk.
+        let patches_t = View {
+            data: patches,
+            row_stride: 1,
+            col_stride: pixels,
+        };
+        matmul(&mut dw, c_out, k, pixels, out_grad, patches_t, i > 0);
+    }
+    Ok(dw)
+}
+
+/// The input gradient `[n][c_in][h][w]` of a convolution with weights `weight`
+/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel runs it as the core's
+/// forward convolution of `gy` with the flipped kernel (padding `k - 1 - pad`), packed for
+/// `isa`; other layers as `weight^T * gy` per image, scattered back by [`col2im`].
+pub fn input_grad(
+    weight: &[f32],
+    gy: &[f32],
+    g: &Geometry,
+    n: usize,
+    c_out: usize,
+    isa: Isa,
+) -> Result<Vec<f32>> {
+    let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
+    check(n * plane, gy, g, n, c_out)?;
+    if weight.len() != c_out * k {
+        return Err(Error::InvalidInput(format!(
+            "convolution weights of {} values for {c_out}x{}x{}x{}",
+            weight.len(),
+            g.c_in,
+            g.kh,
+            g.kw
+        )));
+    }
+    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh {
+        let khw = g.kh * g.kw;
+        let mut flipped = vec![0f32; weight.len()];
+        for (co, filters) in weight.chunks_exact(g.c_in * khw).enumerate() {
+            for (ci, taps) in filters.chunks_exact(khw).enumerate() {
+                let dst = &mut flipped[(ci * c_out + co) * khw..][..khw];
+                for (t, &v) in taps.iter().enumerate() {
+                    dst[khw - 1 - t] = v;
+                }
+            }
+        }
+        let shape = [g.c_in, c_out, g.kh, g.kw];
+        let pad = g.kh - 1 - g.pad;
+        let conv = PackedConv::new(&flipped, shape, None, 1, pad, Activation::Identity, isa)?
+            .with_winograd(Winograd::Lazy);
+        let (dx, _, _) = conv.forward(gy, n, g.oh(), g.ow())?;
+        return Ok(dx);
+    }
+    let mut cols = vec![0f32; k * pixels];
+    let mut dx = vec![0f32; n * plane];
+    // The weights read transposed: row kk, column co.
+    let weight_t = View {
+        data: weight,
+        row_stride: 1,
+        col_stride: k,
+    };
+    for i in 0..n {
+        let out_grad = View {
+            data: &gy[i * c_out * pixels..][..c_out * pixels],
+            row_stride: pixels,
+            col_stride: 1,
+        };
+        matmul(&mut cols, k, pixels, c_out, weight_t, out_grad, false);
+        col2im(&cols, g, &mut dx[i * plane..][..plane]);
+    }
+    Ok(dx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The direct sums, in f64.
+    fn reference(
+        x: &[f32],
+        w: &[f32],
+        gy: &[f32],
+        g: &Geometry,
+        n: usize,
+        c_out: usize,
+    ) -> (Vec<f64>, Vec<f64>) {
+        let (oh, ow) = (g.oh(), g.ow());
+        let mut dx = vec![0f64; x.len()];
+        let mut dw = vec![0f64; w.len()];
+        for i in 0..n {
+            for co in 0..c_out {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let gv = gy[((i * c_out + co) * oh + oy) * ow + ox] as f64;
+                        for ci in 0..g.c_in {
+                            for ky in 0..g.kh {
+                                for kx in 0..g.kw {
+                                    let (iy, ix) = (oy * g.stride + ky, ox * g.stride + kx);
+                                    if iy < g.pad || ix < g.pad {
+                                        continue;
+                                    }
+                                    let (iy, ix) = (iy - g.pad, ix - g.pad);
+                                    if iy >= g.h || ix >= g.w {
+                                        continue;
+                                    }
+                                    let xi = ((i * g.c_in + ci) * g.h + iy) * g.w + ix;
+                                    let wi = ((co * g.c_in + ci) * g.kh + ky) * g.kw + kx;
+                                    dx[xi] += gv * w[wi] as f64;
+                                    dw[wi] += gv * x[xi] as f64;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        (dx, dw)
+    }
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s as f32 / u32::MAX as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn worst(got: &[f32], want: &[f64]) -> f64 {
+        let scale = want.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
+        got.iter()
+            .zip(want)
+            .map(|(&a, &b)| (a as f64 - b).abs() / scale)
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn the_gradients_match_the_direct_sums_for_every_layer_shape() {
+        // (c_in, c_out, h, w, k, stride, pad, n): the generator's and discriminator's kinds.
+        let cases = [
+            (5, 7, 9, 11, 3, 1, 1, 2),   // 3x3 stride 1 (dense layers, decoder)
+            (6, 4, 8, 8, 1, 1, 0, 1),    // 1x1 (bottlenecks, transitions)
+            (3, 5, 13, 10, 7, 2, 3, 1),  // conv0: 7x7 stride 2
+            (3, 6, 12, 9, 4, 2, 1, 2),   // discriminator stem: 4x4 stride 2
+            (4, 3, 11, 8, 3, 2, 1, 1),   // discriminator blocks: 3x3 stride 2
+            (5, 5, 7, 6, 4, 1, 1, 1),    // discriminator conv6: 4x4 stride 1
+            (9, 11, 20, 20, 3, 1, 1, 1), // enough tiles for Winograd
+        ];
+        for (seed, &(c_in, c_out, h, w, k, stride, pad, n)) in cases.iter().enumerate() {
+            let g = Geometry {
+                c_in,
+                h,
+                w,
+                kh: k,
+                kw: k,
+                stride,
+                pad,
+            };
+            let x = values(n * c_in * h * w, 3 * seed as u32);
+            let wt = values(c_out * c_in * k * k, 3 * seed as u32 + 1);
+            let gy = values(n * c_out * g.oh() * g.ow(), 3 * seed as u32 + 2);
+            let (dx_ref, dw_ref) = reference(&x, &wt, &gy, &g, n, c_out);
+            for isa in [Isa::Portable, Isa::detect()] {
+                let dx = input_grad(&wt, &gy, &g, n, c_out, isa).unwrap();
+                assert!(
+                    worst(&dx, &dx_ref) < 1e-5,
+                    "{:?} {isa:?}: input gradient",
+                    cases[seed]
+                );
+            }
+            let dw = weight_grad(&x, &gy, &g, n, c_out).unwrap();
+            assert!(
+                worst(&dw, &dw_ref) < 1e-5,
+                "{:?}: weight gradient",
+                cases[seed]
+            );
+            let db = bias_grad(&gy, n, c_out);
+            let pixels = g.oh() * g.ow();
+            for (co, &b) in db.iter().enumerate() {
+                let want: f64 = (0..n)
+                    .flat_map(|i| &gy[(i * c_out + co) * pixels..][..pixels])
+                    .map(|&v| v as f64)
+                    .sum();
+                assert!((b as f64 - want).abs() < 1e-4, "bias gradient {co}");
+            }
+        }
+    }
+
+    #[test]
+    fn mismatched_lengths_are_errors_not_panics() {
+        let g = Geometry {
+            c_in: 2,
+            h: 4,
+            w: 4,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+        };
+        let gy = vec![0f32; 3 * 16];
+        assert!(weight_grad(&[0.0; 31], &gy, &g, 1, 3).is_err());
+        assert!(input_grad(&[0.0; 10], &gy, &g, 1, 3, Isa::Portable).is_err());
+        assert!(input_grad(&[0.0; 54], &gy[1..], &g, 1, 3, Isa::Portable).is_err());
+    }
+}
