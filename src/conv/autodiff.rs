@@ -1,8 +1,7 @@
 //! The core's convolution as an operation of burn's autodiff, through burn's backend
 //! extension: on burn-flex in training, the forward pass runs on the packed kernels (the
-//! weights packed at each call, since each step changes them; direct, as Winograd's input
-//! transform is shared by too few output channels in the dense layers, measured slower) and
-//! the backward pass on [`backward`](super::backward). Every other backend, and any convolution the core does not
+//! weights packed at each call, since each step changes them) and the backward pass on
+//! [`backward`](super::backward). Every other backend, and any convolution the core does not
 //! take (groups, dilation, unequal strides or paddings), keeps burn's `conv2d`.
 
 use burn::backend::autodiff::Autodiff;
@@ -19,7 +18,7 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use burn_flex::FlexTensor;
 
-use super::backward::{bias_grad, input_grad, weight_grad};
+use super::backward::{bias_grad, input_grad, training_winograd, weight_grad};
 use super::*;
 
 /// The convolution with the core's forward and backward passes, a backend extension of burn
@@ -110,7 +109,8 @@ fn forward(
         Activation::Identity,
         Isa::detect(),
     )
-    .ok()?;
+    .ok()?
+    .with_winograd(training_winograd(shape[0]));
     let (y, oh, ow) = conv.forward(values(&x), n, h, w).ok()?;
     Some(flex(y, [n, shape[0], oh, ow]))
 }
@@ -331,6 +331,8 @@ pub(super) mod tests {
             (3, 5, 4, 2, 1, false),
             (6, 7, 3, 2, 1, false),
             (6, 6, 4, 1, 1, true),
+            // Winograd's forward form (64 output channels).
+            (8, 64, 3, 1, 1, true),
         ];
         for (c_in, c_out, k, stride, pad, bias) in cases {
             let conv = Conv2dConfig::new([c_in, c_out], [k, k])

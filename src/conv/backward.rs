@@ -9,6 +9,18 @@ use rayon::prelude::*;
 
 use super::*;
 
+/// The Winograd form a forward convolution packed for one training step takes:
+/// [`Winograd::Lazy`] where its input transform is shared by 64 output channels or more, the
+/// direct convolution below that (the dense layers' 3x3 convolutions, with 32, measured slower
+/// with it). The input gradients always take it where it applies: measured, that is faster.
+pub(super) fn training_winograd(c_out: usize) -> Winograd {
+    if c_out >= 64 {
+        Winograd::Lazy
+    } else {
+        Winograd::Off
+    }
+}
+
 /// The patches of one image `[c_in][h][w]` as `[k][oh * ow]` (the reduction index as
 /// [`Geometry`] orders it), zero where the kernel reads the padding.
 fn im2col(x: &[f32], g: &Geometry, cols: &mut [f32]) {
