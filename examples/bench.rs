@@ -5,6 +5,7 @@
 //! ```text
 //! cargo run --release --example bench -- --model yolov5n|yolov5s|generator|discriminator|train-step
 //!     --size WxH [--device cpu|flex|ndarray|wgpu] [--runs N] [--unfused] [--precision f32|f16]
+//!     [--burn-convolutions]
 //! ```
 //!
 //! Prints one line ending in `median_ms=<m> min_ms=<m> gflops=<g>` (achieved GFLOP/s). The
@@ -21,6 +22,7 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::{Parser, ValueEnum};
 use image::RgbImage;
+use usv_vision::conv::with_burn_convolutions;
 use usv_vision::dehaze::{DiscriminatorConfig, GeneratorConfig};
 use usv_vision::device::Backend;
 use usv_vision::precision::{Precision, cast};
@@ -57,6 +59,9 @@ struct Args {
     /// Float type (f16 on wgpu only).
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     precision: Precision,
+    /// `train-step` on burn's own convolutions instead of the core's (the path to compare with).
+    #[arg(long)]
+    burn_convolutions: bool,
 }
 
 /// The models `--model` times.
@@ -184,9 +189,15 @@ fn build(
             convs.extend(d.patch.iter());
             let flops =
                 3.0 * 77e9 * area / (512.0 * 384.0) + 3.0 * 3.0 * chain_flops(&convs, (h, w));
+            let on_burn = args.burn_convolutions;
             let f: Forward = Box::new(move |x| {
                 let pair = random_pair(x, (w, h))?;
-                let losses = trainer.borrow_mut().step(&[&pair], &mut rng.borrow_mut())?;
+                let step = || trainer.borrow_mut().step(&[&pair], &mut rng.borrow_mut());
+                let losses = if on_burn {
+                    with_burn_convolutions(step)
+                } else {
+                    step()
+                }?;
                 Ok(vec![losses.g, losses.d])
             });
             (f, flops)

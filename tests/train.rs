@@ -396,3 +396,48 @@ fn bad_training_data_is_reported_by_name() {
     };
     assert!(Trainer::new(bad, None, &select_device("cpu").unwrap()).is_err());
 }
+
+#[test]
+fn loss_curves_draws_runs_side_by_side_and_names_a_bad_line() {
+    let dir = scratch("loss-curves");
+    let csv = "epoch,step,g_loss,d_loss,l1,mse,adv,det,det_head,seam,edge\n";
+    let rows = |scale: f32| -> String {
+        (1..=20)
+            .map(|s| format!("1,{s},{},{},0,0,0,0,0,0,0\n", scale / s as f32, 1.0 + scale))
+            .collect()
+    };
+    let (a, b, bad) = (dir.join("a.csv"), dir.join("b.csv"), dir.join("bad.csv"));
+    std::fs::write(&a, format!("{csv}{}", rows(1.0))).unwrap();
+    std::fs::write(&b, format!("{csv}{}", rows(2.0))).unwrap();
+    std::fs::write(&bad, format!("{csv}1,1,0.5,x,0,0,0,0,0,0,0\n")).unwrap();
+    let out = dir.join("both.png");
+    let run = |runs: &[String]| {
+        std::process::Command::new(example_bin("loss_curves"))
+            .arg("--out")
+            .arg(&out)
+            .args(runs)
+            .output()
+            .unwrap()
+    };
+    let spec = |label: &str, p: &std::path::Path| format!("{label}={}", p.display());
+    let ok = run(&[spec("old", &a), spec("new", &b)]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let picture = image::open(&out).unwrap();
+    assert_eq!((picture.width(), picture.height()), (1240, 460));
+    let failed = run(&[spec("bad", &bad)]);
+    let err = String::from_utf8_lossy(&failed.stderr);
+    assert!(
+        !failed.status.success() && err.contains("bad.csv, line 2") && err.contains("d_loss"),
+        "{err}"
+    );
+    let failed = run(&[a.display().to_string()]);
+    let err = String::from_utf8_lossy(&failed.stderr);
+    assert!(
+        !failed.status.success() && err.contains("LABEL=FILE"),
+        "{err}"
+    );
+}

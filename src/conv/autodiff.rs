@@ -262,10 +262,31 @@ impl<C: CheckpointStrategy> CoreConvOps for Autodiff<Flex, C> {
     }
 }
 
+thread_local! {
+    /// Set while [`with_burn_convolutions`] runs on this thread.
+    static BURN_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Restores the thread's choice when dropped, a panic included.
+struct Restore(bool);
+
+impl Drop for Restore {
+    fn drop(&mut self) {
+        BURN_ONLY.set(self.0);
+    }
+}
+
+/// Runs `f` with burn's own convolutions in training on this thread, the core left out: the
+/// reference the core's operation is checked against, and the way to time the two alike.
+pub fn with_burn_convolutions<R>(f: impl FnOnce() -> R) -> R {
+    let _restore = Restore(BURN_ONLY.replace(true));
+    f()
+}
+
 /// `conv(x)` with burn's `Conv2d`'s weights: on the core, forward and backward, where `x` is
 /// an f32 tensor of burn-flex in autodiff and the core takes the layer; burn's
 /// `Conv2d::forward` otherwise (outside autodiff a packed [`FusedConv`](crate::nn::FusedConv)
-/// is the core's form).
+/// is the core's form), and inside [`with_burn_convolutions`].
 pub fn conv2d_trained(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let pad = match conv.padding {
         PaddingConfig2d::Valid => Some(0),
@@ -273,7 +294,10 @@ pub fn conv2d_trained(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         _ => None,
     };
     let device = x.device();
-    let on_flex = device == Device::flex() && device.is_autodiff() && x.dtype() == DType::F32;
+    let on_flex = device == Device::flex()
+        && device.is_autodiff()
+        && x.dtype() == DType::F32
+        && !BURN_ONLY.get();
     let (Some(pad), true) = (pad, on_flex) else {
         return conv.forward(x);
     };

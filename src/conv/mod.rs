@@ -34,7 +34,7 @@ pub use adapter::{
     CoreConv, PackedSource, batch_norm_affine, batch_norm_scale_shift, conv2d, share_weight,
     share_weight_rows,
 };
-pub use autodiff::{CoreConvOps, conv2d_trained};
+pub use autodiff::{CoreConvOps, conv2d_trained, with_burn_convolutions};
 pub use backward::{bias_grad, input_grad, weight_grad};
 pub use pack::Geometry;
 
