@@ -226,7 +226,7 @@ pub fn weight_grad(
 /// The input gradient `[n][c_in][h][w]` of a convolution with weights `weight`
 /// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel runs it as the core's
 /// forward convolution of `gy` with the flipped kernel (padding `k - 1 - pad`), packed for
-/// `isa`; other layers as `weight^T * gy` per image, scattered back by [`col2im`].
+/// `isa`; other layers as `weight^T * gy` per image, scattered back onto the image.
 pub fn input_grad(
     weight: &[f32],
     gy: &[f32],
