@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 
 use burn::module::{Module, ModuleMapper, Param};
 use burn::tensor::{Gradients, Tensor, TensorData};
+use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::weights::{TorchNames, WeightsFile};
@@ -95,14 +96,37 @@ impl<N: TorchNames> ModuleMapper for Update<'_, N> {
             .moments
             .entry(name)
             .or_insert_with(|| (vec![0.0; g.len()], vec![0.0; g.len()]));
+        if m.len() != g.len() || v.len() != g.len() || p.len() != g.len() {
+            self.error = Some(Error::InvalidInput(format!(
+                "Adam's moments of {} hold {} and {} values, the parameter {} and its gradient {}",
+                crate::weights::torch_name_of(&self.path, self.names),
+                m.len(),
+                v.len(),
+                p.len(),
+                g.len()
+            )));
+            return param;
+        }
         let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
         let step = (lr * (1.0 - c.beta2.powi(t)).sqrt() / (1.0 - c.beta1.powi(t))) as f32;
         let eps_hat = (c.eps * (1.0 - c.beta2.powi(t)).sqrt()) as f32;
-        for i in 0..g.len() {
-            m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-            v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-            p[i] -= step * m[i] / (v[i].sqrt() + eps_hat);
-        }
+        // Over threads in chunks, each compiled for the CPU's widest vectors: every value's
+        // arithmetic is the same as in one plain loop (no fused multiply-adds), so a run's
+        // numbers do not depend on the threads.
+        let chunk = crate::cpu::CHUNK;
+        m.par_chunks_mut(chunk)
+            .zip(v.par_chunks_mut(chunk))
+            .zip(p.par_chunks_mut(chunk))
+            .zip(g.par_chunks(chunk))
+            .for_each(|(((m, v), p), g)| {
+                crate::cpu::multiversion(|| {
+                    for i in 0..g.len() {
+                        m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                        v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                        p[i] -= step * m[i] / (v[i].sqrt() + eps_hat);
+                    }
+                })
+            });
         let updated =
             Tensor::<D>::from_data(TensorData::new(p, shape), &device.autodiff()).require_grad();
         param.map(|_| updated)
