@@ -25,15 +25,9 @@ impl PackedConv {
         folded: Option<(&[f32], &[f32])>,
         activation: Activation,
     ) -> Option<Self> {
-        use burn::nn::PaddingConfig2d;
         let weight = conv.weight.val();
-        let pad = match conv.padding {
-            PaddingConfig2d::Valid => 0,
-            PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => t,
-            _ => return None,
-        };
-        let [sy, sx] = conv.stride;
-        if !on_core(&weight) || conv.groups != 1 || conv.dilation != [1, 1] || sy != sx {
+        let (stride, pad) = core_geometry(conv)?;
+        if !on_core(&weight) {
             return None;
         }
         let shape = weight.dims();
@@ -42,7 +36,15 @@ impl PackedConv {
             Some(b) => Some(host_values(b.val())?),
             None => None,
         };
-        Self::new_folded(&weight, shape, bias.as_deref(), folded, sy, pad, activation)
+        Self::new_folded(
+            &weight,
+            shape,
+            bias.as_deref(),
+            folded,
+            stride,
+            pad,
+            activation,
+        )
     }
 
     /// [`Self::new`] for the best kernel of this CPU, with an output BatchNorm folded in (see
@@ -76,6 +78,18 @@ impl PackedConv {
             .collect();
         Self::new(&w, shape, Some(&b), stride, pad, activation, Isa::detect()).ok()
     }
+}
+
+/// The one `(stride, padding)` of a burn `Conv2d` the core takes: equal strides, equal paddings on
+/// every side, no dilation, no groups; `None` for any other layer (it stays on burn's path).
+pub(super) fn core_geometry(conv: &burn::nn::conv::Conv2d) -> Option<(usize, usize)> {
+    let pad = match conv.padding {
+        PaddingConfig2d::Valid => 0,
+        PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => t,
+        _ => return None,
+    };
+    let [sy, sx] = conv.stride;
+    (conv.groups == 1 && conv.dilation == [1, 1] && sy == sx).then_some((sy, pad))
 }
 
 /// The per-channel `(scale, shift)` an inference-mode BatchNorm applies, `gamma / sqrt(var +

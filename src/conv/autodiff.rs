@@ -12,7 +12,6 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::ops::ModuleOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Backend, Dispatch, Flex, backend_extension};
-use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{DType, Device, Tensor, TensorData};
@@ -142,13 +141,10 @@ impl CoreConvOps for Flex {
 /// `(stride, pad)` (the bias gradient needs only the output gradient).
 type Saved = (FlexTensor, FlexTensor, (usize, usize));
 
-/// The gradients of `x` and `weight` (where their parents ask for them) and the bias's sum.
-fn gradients(
-    (x, weight, core): Saved,
-    gy: FlexTensor,
-    want_x: bool,
-    want_weight: bool,
-) -> (Option<FlexTensor>, Option<FlexTensor>, FlexTensor) {
+/// The gradients `[x, weight, bias]` that `want` asks for (a convolution without a bias never
+/// asks for the third).
+fn gradients((x, weight, core): Saved, gy: FlexTensor, want: [bool; 3]) -> [Option<FlexTensor>; 3] {
+    let [want_x, want_weight, want_bias] = want;
     let (x, weight, gy) = (contiguous(&x), contiguous(&weight), contiguous(&gy));
     let g = geometry(&x, &weight, core);
     let [n, c_out, _, _] = dims(&gy);
@@ -162,8 +158,21 @@ fn gradients(
         let dw = weight_grad(values(&x), gy_values, &g, n, c_out);
         flex(dw.expect("the forward pass's shapes"), w_dims)
     });
-    let db = flex(bias_grad(gy_values, n, c_out), [c_out]);
-    (dx, dw, db)
+    let db = want_bias.then(|| flex(bias_grad(gy_values, n, c_out), [c_out]));
+    [dx, dw, db]
+}
+
+/// A convolution's backward step, whose parents are `[x, weight]` or `[x, weight, bias]`:
+/// each parent that needs a gradient gets it.
+fn backward<const N: usize>(ops: Ops<Saved, N>, grads: &mut Gradients) {
+    let gy = grads.consume::<Flex>(&ops.node);
+    let parents: [_; 3] = std::array::from_fn(|i| ops.parents.get(i).cloned().flatten());
+    let want = parents.each_ref().map(Option::is_some);
+    for (node, grad) in parents.into_iter().zip(gradients(ops.state, gy, want)) {
+        if let (Some(node), Some(grad)) = (node, grad) {
+            grads.register::<Flex>(node.id, grad);
+        }
+    }
 }
 
 /// The backward step of the convolution with a bias.
@@ -174,14 +183,7 @@ impl Backward<Flex, 3> for WithBias {
     type State = Saved;
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [node_x, node_w, node_b] = ops.parents;
-        let gy = grads.consume::<Flex>(&ops.node);
-        let (dx, dw, db) = gradients(ops.state, gy, node_x.is_some(), node_w.is_some());
-        for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, Some(db))] {
-            if let (Some(node), Some(grad)) = (node, grad) {
-                grads.register::<Flex>(node.id, grad);
-            }
-        }
+        backward(ops, grads)
     }
 }
 
@@ -193,14 +195,38 @@ impl Backward<Flex, 2> for NoBias {
     type State = Saved;
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [node_x, node_w] = ops.parents;
-        let gy = grads.consume::<Flex>(&ops.node);
-        let (dx, dw, _) = gradients(ops.state, gy, node_x.is_some(), node_w.is_some());
-        for (node, grad) in [(node_x, dx), (node_w, dw)] {
-            if let (Some(node), Some(grad)) = (node, grad) {
-                grads.register::<Flex>(node.id, grad);
-            }
+        backward(ops, grads)
+    }
+}
+
+/// The forward output `y` of the core, recorded with `step` where a parent (`[x, weight]` and
+/// any bias) needs a gradient.
+fn record<S, C, const N: usize>(
+    step: S,
+    parents: [&FloatTensor<Autodiff<Flex, C>>; N],
+    core: (usize, usize),
+    y: FlexTensor,
+) -> FloatTensor<Autodiff<Flex, C>>
+where
+    S: Backward<Flex, N, State = Saved>,
+    C: CheckpointStrategy,
+{
+    match step
+        .prepare::<C>(parents.map(|t| t.node()))
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => {
+            #[cfg(test)]
+            tests::TRACKED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let saved = (
+                parents[0].primitive().clone(),
+                parents[1].primitive().clone(),
+                core,
+            );
+            prep.finish(saved, y)
         }
+        OpsKind::UnTracked(prep) => prep.finish(y),
     }
 }
 
@@ -211,28 +237,18 @@ impl<C: CheckpointStrategy> CoreConvOps for Autodiff<Flex, C> {
         bias: FloatTensor<Self>,
         options: ConvOptions<2>,
     ) -> FloatTensor<Self> {
-        let Some(core) = core_options(&options) else {
-            return Self::conv2d(x, weight, Some(bias), options);
-        };
-        let Some(y) = forward(
-            x.primitive(),
-            weight.primitive(),
-            Some(bias.primitive()),
-            core,
-        ) else {
-            return Self::conv2d(x, weight, Some(bias), options);
-        };
-        match WithBias
-            .prepare::<C>([x.node(), weight.node(), bias.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => {
-                #[cfg(test)]
-                tests::TRACKED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                prep.finish((x.into_primitive(), weight.into_primitive(), core), y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(y),
+        let on_core = core_options(&options).and_then(|core| {
+            let y = forward(
+                x.primitive(),
+                weight.primitive(),
+                Some(bias.primitive()),
+                core,
+            )?;
+            Some((core, y))
+        });
+        match on_core {
+            Some((core, y)) => record::<_, C, 3>(WithBias, [&x, &weight, &bias], core, y),
+            None => Self::conv2d(x, weight, Some(bias), options),
         }
     }
 
@@ -241,23 +257,15 @@ impl<C: CheckpointStrategy> CoreConvOps for Autodiff<Flex, C> {
         weight: FloatTensor<Self>,
         options: ConvOptions<2>,
     ) -> FloatTensor<Self> {
-        let Some(core) = core_options(&options) else {
-            return Self::conv2d(x, weight, None, options);
-        };
-        let Some(y) = forward(x.primitive(), weight.primitive(), None, core) else {
-            return Self::conv2d(x, weight, None, options);
-        };
-        match NoBias
-            .prepare::<C>([x.node(), weight.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => {
-                #[cfg(test)]
-                tests::TRACKED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                prep.finish((x.into_primitive(), weight.into_primitive(), core), y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(y),
+        let on_core = core_options(&options).and_then(|core| {
+            Some((
+                core,
+                forward(x.primitive(), weight.primitive(), None, core)?,
+            ))
+        });
+        match on_core {
+            Some((core, y)) => record::<_, C, 2>(NoBias, [&x, &weight], core, y),
+            None => Self::conv2d(x, weight, None, options),
         }
     }
 }
@@ -288,23 +296,15 @@ pub fn with_burn_convolutions<R>(f: impl FnOnce() -> R) -> R {
 /// `Conv2d::forward` otherwise (outside autodiff a packed [`FusedConv`](crate::nn::FusedConv)
 /// is the core's form), and inside [`with_burn_convolutions`].
 pub fn conv2d_trained(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    let pad = match conv.padding {
-        PaddingConfig2d::Valid => Some(0),
-        PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => Some(t),
-        _ => None,
-    };
     let device = x.device();
     let on_flex = device == Device::flex()
         && device.is_autodiff()
         && x.dtype() == DType::F32
         && !BURN_ONLY.get();
-    let (Some(pad), true) = (pad, on_flex) else {
+    let (Some((stride, pad)), true) = (adapter::core_geometry(conv), on_flex) else {
         return conv.forward(x);
     };
-    let options = ConvOptions::new(conv.stride, [pad, pad], conv.dilation, conv.groups);
-    if core_options(&options).is_none() {
-        return conv.forward(x);
-    }
+    let options = ConvOptions::new([stride, stride], [pad, pad], [1, 1], 1);
     let weight = conv.weight.val().into_dispatch();
     let y = match &conv.bias {
         Some(bias) => <Dispatch as CoreConvOps>::core_conv2d_bias(
@@ -322,6 +322,7 @@ pub fn conv2d_trained(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 pub(super) mod tests {
     use std::sync::atomic::{AtomicUsize, Ordering};
 
+    use burn::nn::PaddingConfig2d;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::Distribution;
 
