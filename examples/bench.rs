@@ -23,7 +23,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use clap::{Parser, ValueEnum};
 use image::RgbImage;
 use usv_vision::conv::with_burn_convolutions;
-use usv_vision::dehaze::{DiscriminatorConfig, GeneratorConfig};
+use usv_vision::dehaze::{Discriminator, DiscriminatorConfig, GeneratorConfig};
 use usv_vision::device::Backend;
 use usv_vision::precision::{Precision, cast};
 use usv_vision::train::data::Pair;
@@ -88,6 +88,20 @@ impl std::fmt::Display for Model {
                 .get_name(),
         )
     }
+}
+
+/// The generator's FLOP over `area` pixels: 77 GFLOP at 512x384 (issue #6), scaled.
+fn generator_flops(area: f64) -> f64 {
+    77e9 * area / (512.0 * 384.0)
+}
+
+/// The discriminator's FLOP on an `h x w` input, counted layer by layer.
+fn discriminator_flops(d: &Discriminator, size: (usize, usize)) -> f64 {
+    let mut convs: Vec<&Conv2d> = vec![&d.stem];
+    convs.extend(d.blocks.iter().map(|b| &b.conv));
+    convs.push(&d.conv6);
+    convs.extend(d.patch.iter());
+    chain_flops(&convs, size)
 }
 
 /// Multiply-adds times two of a chain of convolutions on an `h x w` input.
@@ -171,24 +185,20 @@ fn build(
             let g = GeneratorConfig::new().init(device);
             let g = cast(if args.unfused { g } else { g.for_inference() }, p, device)?;
             let f: Forward = Box::new(move |x| read(g.forward(p.apply(x))?.into_data()));
-            (f, 77e9 * area / (512.0 * 384.0))
+            (f, generator_flops(area))
         }
         Model::TrainStep => {
             let config = TrainConfig {
                 size: (w, h),
                 ..TrainConfig::default()
             };
-            let trainer = RefCell::new(Trainer::new(config, None, device)?);
-            let rng = RefCell::new(Rng::new(0));
+            let trainer = Trainer::new(config, None, device)?;
             // A step's multiply-adds are about three times its forward passes' (with the input
             // and weight gradients): G's once, D's on the real, the fake and G's own fake.
-            let d = DiscriminatorConfig::new().init(device)?;
-            let mut convs: Vec<&Conv2d> = vec![&d.stem];
-            convs.extend(d.blocks.iter().map(|b| &b.conv));
-            convs.push(&d.conv6);
-            convs.extend(d.patch.iter());
-            let flops =
-                3.0 * 77e9 * area / (512.0 * 384.0) + 3.0 * 3.0 * chain_flops(&convs, (h, w));
+            let flops = 3.0
+                * (generator_flops(area)
+                    + 3.0 * discriminator_flops(&trainer.discriminator, (h, w)));
+            let (trainer, rng) = (RefCell::new(trainer), RefCell::new(Rng::new(0)));
             let on_burn = args.burn_convolutions;
             let f: Forward = Box::new(move |x| {
                 let pair = random_pair(x, (w, h))?;
@@ -204,11 +214,7 @@ fn build(
         }
         Model::Discriminator => {
             let d = DiscriminatorConfig::new().init(device)?;
-            let mut convs: Vec<&Conv2d> = vec![&d.stem];
-            convs.extend(d.blocks.iter().map(|b| &b.conv));
-            convs.push(&d.conv6);
-            convs.extend(d.patch.iter());
-            let flops = chain_flops(&convs, (h, w));
+            let flops = discriminator_flops(&d, (h, w));
             let d = cast(d, p, device)?;
             let f: Forward = Box::new(move |x| read(d.forward(p.apply(x))?.into_data()));
             (f, flops)
