@@ -110,6 +110,15 @@ class Discriminator(nn.Module):
         return y
 
 
+def pattern(c, h, w):
+    """The tests' deterministic input in [-1, 1] (`unit_pattern` in tests/common)."""
+    ci, hi, wi = np.meshgrid(np.arange(c), np.arange(h), np.arange(w), indexing="ij")
+    v = ci.astype(np.uint64) * 7919 + hi.astype(np.uint64) * 104729 + wi.astype(np.uint64) * 31337
+    v = (v * np.uint64(2654435761)) % np.uint64(2 ** 32)
+    x = (v >> np.uint64(24)).astype(np.float32) / np.float32(255.0)
+    return torch.from_numpy(x * np.float32(2) - np.float32(1))[None]
+
+
 # ---- seeded weights: the same numbers as usv_vision::weights::seeded ----
 MASK = np.uint64(0xFFFFFFFFFFFFFFFF)
 

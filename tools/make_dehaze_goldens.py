@@ -29,14 +29,6 @@ import dehaze_reference as R  # noqa: E402
 torch.set_grad_enabled(False)
 
 
-def pattern(c, h, w):
-    ci, hi, wi = np.meshgrid(np.arange(c), np.arange(h), np.arange(w), indexing="ij")
-    v = ci.astype(np.uint64) * 7919 + hi.astype(np.uint64) * 104729 + wi.astype(np.uint64) * 31337
-    v = (v * np.uint64(2654435761)) % np.uint64(2 ** 32)
-    x = (v >> np.uint64(24)).astype(np.float32) / np.float32(255.0)
-    return torch.from_numpy(x * np.float32(2) - np.float32(1))[None]
-
-
 def save(out, name, y):
     y = y.float().contiguous().numpy()
     y.astype("<f4").tofile(os.path.join(out, name + ".bin"))
@@ -74,11 +66,11 @@ def metrics(a, b):
 def main(images, out):
     os.makedirs(os.path.join(out, "pairs"), exist_ok=True)
     gen = R.seed_model(R.Generator()).eval()
-    save(out, "generator", gen(pattern(3, 64, 96)))
+    save(out, "generator", gen(R.pattern(3, 64, 96)))
     disc = R.seed_model(R.Discriminator()).eval()
-    save(out, "disc_patch", disc(pattern(3, 160, 224)))
+    save(out, "disc_patch", disc(R.pattern(3, 160, 224)))
     fc = R.seed_model(R.Discriminator(fc_input=(160, 224))).eval()
-    save(out, "disc_fc", fc(pattern(3, 160, 224)))
+    save(out, "disc_fc", fc(R.pattern(3, 160, 224)))
 
     # A torch-written fp16 state_dict (the generator's first tensors) for the converter test.
     sd = gen.state_dict()

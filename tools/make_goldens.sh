@@ -30,3 +30,4 @@ dataset="$root/../shared/data/usv_dataset_train"
 "$venv/bin/python" "$root/tools/make_jpeg_goldens.py" "$work/yolov5s.pt" "$work/dk/usr/share/darknet/data" \
   "$root/tests/fixtures/jpeg" $dataset
 "$venv/bin/python" "$root/tools/make_dehaze_goldens.py" "$root/tests/fixtures/yolo/images" "$root/tests/fixtures/dehaze"
+"$venv/bin/python" "$root/tools/make_grad_goldens.py" "$root/tests/fixtures/dehaze"

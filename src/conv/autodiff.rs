@@ -319,7 +319,7 @@ pub fn conv2d_trained(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 }
 
 #[cfg(test)]
-pub(super) mod tests {
+pub(crate) mod tests {
     use std::sync::atomic::{AtomicUsize, Ordering};
 
     use burn::nn::PaddingConfig2d;

@@ -34,6 +34,9 @@ pub use adapter::{
     CoreConv, PackedSource, batch_norm_affine, batch_norm_scale_shift, conv2d, share_weight,
     share_weight_rows,
 };
+/// Convolutions recorded on the core's autodiff operation (tests' proof that it ran).
+#[cfg(test)]
+pub(crate) use autodiff::tests::TRACKED;
 pub use autodiff::{CoreConvOps, conv2d_trained, with_burn_convolutions};
 pub use backward::{bias_grad, input_grad, weight_grad};
 pub use pack::Geometry;

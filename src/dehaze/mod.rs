@@ -7,6 +7,8 @@ pub mod dcp;
 pub mod densenet;
 pub mod discriminator;
 pub mod generator;
+#[cfg(test)]
+mod gradient_parity;
 
 use std::path::Path;
 

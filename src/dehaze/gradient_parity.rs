@@ -1,0 +1,219 @@
+//! Training gradients against PyTorch's (`tools/make_grad_goldens.py`, fixture
+//! `tests/fixtures/dehaze/gradients.*`): every kind of layer of the generator and the
+//! discriminator, in training mode, on burn-flex with autodiff, where their convolutions run
+//! on the core's own forward and backward passes ([`crate::conv::conv2d_trained`]). The
+//! script says why the cases are parts of the generator and not the whole of it.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::{Gradients, Tensor, TensorData};
+use serde::Deserialize;
+
+use super::densenet::DenseBlock;
+use super::discriminator::DiscriminatorNames;
+use super::generator::{GeneratorNames, Tail};
+use super::*;
+use crate::ops::max_pool;
+use crate::weights::{Family, TorchNames, seeded, torch_name_of, write_safetensors};
+
+/// The issue's bound: each gradient within 1e-4 of PyTorch's, relative, in the 2-norm.
+const TOLERANCE: f64 = 1e-4;
+
+#[derive(Deserialize)]
+struct Golden {
+    cases: Vec<Case>,
+}
+
+#[derive(Deserialize)]
+struct Case {
+    case: String,
+    net: String,
+    inputs: Vec<(String, usize, usize, usize)>,
+    output: Vec<usize>,
+    tensors: Vec<Recorded>,
+}
+
+#[derive(Deserialize)]
+struct Recorded {
+    name: String,
+    shape: Vec<usize>,
+    offset: usize,
+    f32_vs_f64: f64,
+}
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/dehaze")
+        .join(name)
+}
+
+/// `2 u - 1` from the seeded stream `name` (the script's `seeded_input`), as a tracked tensor.
+fn seeded_input(name: &str, shape: [usize; 4], device: &Device) -> Tensor<4> {
+    let n = shape.iter().product();
+    let v: Vec<f32> = seeded::uniform(name, n)
+        .into_iter()
+        .map(|u| (2.0 * u - 1.0) as f32)
+        .collect();
+    Tensor::from_data(TensorData::new(v, shape), device).require_grad()
+}
+
+/// The seeded weights of `module` as a safetensors file, the form a user's weights come in
+/// (loaded, a module is made trainable again by `train()`, as the trainer does).
+fn seeded_file(module: &impl Module, names: &impl TorchNames, family: Family) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("usv-grad-parity-{}", std::process::id()));
+    let path = dir.join(format!("{}.safetensors", family.tag()));
+    let meta = [("usv_vision.model".to_string(), family.tag().to_string())].into();
+    write_safetensors(&path, &seeded::state_dict(module, names), meta, false).unwrap();
+    path
+}
+
+/// Every parameter gradient of a module, by PyTorch name.
+struct Collect<'a, N> {
+    names: &'a N,
+    grads: &'a Gradients,
+    path: Vec<String>,
+    found: BTreeMap<String, Vec<f32>>,
+}
+
+impl<N: TorchNames> ModuleVisitor for Collect<'_, N> {
+    crate::weights::track_path!();
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = param.val().grad(self.grads) {
+            let name = torch_name_of(&self.path, self.names);
+            self.found.insert(name, g.try_into_vec_as::<f32>().unwrap());
+        }
+    }
+}
+
+fn collect<M: Module>(
+    module: &M,
+    names: &impl TorchNames,
+    grads: &Gradients,
+) -> BTreeMap<String, Vec<f32>> {
+    let mut c = Collect {
+        names,
+        grads,
+        path: Vec::new(),
+        found: BTreeMap::new(),
+    };
+    module.visit(&mut c);
+    c.found
+}
+
+/// `|got - want| / |want|` in the 2-norm, in f64.
+fn relative_error(got: &[f32], want: &[f32]) -> f64 {
+    let (mut diff, mut norm) = (0f64, 0f64);
+    for (&a, &b) in got.iter().zip(want) {
+        diff += (a as f64 - b as f64).powi(2);
+        norm += (b as f64).powi(2);
+    }
+    (diff / norm.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+#[test]
+fn training_gradients_match_pytorch_on_every_layer_kind() {
+    let golden: Golden =
+        serde_json::from_str(&std::fs::read_to_string(fixture("gradients.json")).unwrap()).unwrap();
+    let values: Vec<f32> = std::fs::read(fixture("gradients.bin"))
+        .unwrap()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let device = Device::flex().autodiff();
+    let shape = GeneratorConfig::new().init(&device);
+    let g = Generator::load(
+        seeded_file(&shape, &GeneratorNames, Family::Generator),
+        &device,
+    )
+    .unwrap()
+    .train();
+    let config = DiscriminatorConfig::new();
+    let shape = config.init(&device).unwrap();
+    let path = seeded_file(&shape, &DiscriminatorNames, Family::Discriminator);
+    let d = Discriminator::load(path, &config, &device).unwrap().train();
+    let tracked = crate::conv::TRACKED.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(golden.cases.len(), 5, "the script's cases");
+    for case in &golden.cases {
+        let inputs: Vec<Tensor<4>> = case
+            .inputs
+            .iter()
+            .map(|(name, c, h, w)| {
+                seeded_input(&format!("{}.{name}", case.case), [1, *c, *h, *w], &device)
+            })
+            .collect();
+        let x = || inputs[0].clone();
+        let y = match case.case.as_str() {
+            "stem" => max_pool(&g.pool0, g.conv0.forward(x())),
+            "two_dense_layers" => DenseBlock {
+                layers: g.dense_block1.layers[..2].to_vec(),
+            }
+            .forward(x()),
+            "transition" => g.trans_block1.forward(x()),
+            "decoder_from_half" => g.forward_tail(Tail::Half, x(), inputs[1].clone()).unwrap(),
+            "discriminator" => d.forward(x()).unwrap(),
+            other => panic!("a case this test does not know: {other}"),
+        };
+        assert_eq!(
+            y.dims().to_vec(),
+            case.output,
+            "{}: output shape",
+            case.case
+        );
+        let r = seeded_input(&format!("{}.r", case.case), y.dims(), &device);
+        let grads = (y * r.detach()).sum().backward();
+        let mut found = if case.net == "generator" {
+            collect(&g, &GeneratorNames, &grads)
+        } else {
+            collect(&d, &DiscriminatorNames, &grads)
+        };
+        for ((name, ..), x) in case.inputs.iter().zip(&inputs) {
+            let grad = x.grad(&grads).expect("the input's gradient");
+            found.insert(
+                format!("input:{name}"),
+                grad.try_into_vec_as::<f32>().unwrap(),
+            );
+        }
+        let mut worst = (0f64, "", 0f64);
+        for t in &case.tensors {
+            let n: usize = t.shape.iter().product();
+            let want = &values[t.offset..t.offset + n];
+            let got = found
+                .get(&t.name)
+                .unwrap_or_else(|| panic!("{}: no gradient for {}", case.case, t.name));
+            assert_eq!(
+                got.len(),
+                n,
+                "{}: {} has {} values",
+                case.case,
+                t.name,
+                got.len()
+            );
+            let e = relative_error(got, want);
+            assert!(
+                e <= TOLERANCE,
+                "{}: {} is {e:.2e} from PyTorch's (PyTorch's own f32 is {:.2e} from its f64)",
+                case.case,
+                t.name,
+                t.f32_vs_f64
+            );
+            if e > worst.0 {
+                worst = (e, &t.name, t.f32_vs_f64);
+            }
+        }
+        eprintln!(
+            "{}: {} gradients, at most {:.2e} from PyTorch's ({}; PyTorch's own f32 is {:.2e} from its f64 there)",
+            case.case,
+            case.tensors.len(),
+            worst.0,
+            worst.1,
+            worst.2
+        );
+    }
+    assert!(
+        crate::conv::TRACKED.load(std::sync::atomic::Ordering::Relaxed) > tracked,
+        "the convolutions ran on the core's operation"
+    );
+}
