@@ -17,7 +17,9 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use burn_flex::FlexTensor;
 
-use super::backward::{bias_grad, input_grad, training_winograd, weight_grad};
+use super::backward::{
+    SMALL_MAP, bias_grad, input_grad, patch_forward, training_winograd, weight_grad,
+};
 use super::*;
 
 /// The convolution with the core's forward and backward passes, a backend extension of burn
@@ -98,6 +100,15 @@ fn forward(
     let shape = dims(&weight);
     if shape[1] != c_in {
         return None;
+    }
+    if h + 2 * core.1 < shape[2] || w + 2 * core.1 < shape[3] {
+        return None;
+    }
+    let g = geometry(&x, &weight, core);
+    if g.oh() * g.ow() < SMALL_MAP {
+        let bias = bias.as_ref().map(values);
+        let y = patch_forward(values(&x), values(&weight), bias, &g, n, shape[0]).ok()?;
+        return Some(flex(y, [n, shape[0], g.oh(), g.ow()]));
     }
     let conv = PackedConv::new(
         values(&weight),
@@ -348,25 +359,28 @@ pub(crate) mod tests {
     #[test]
     fn the_core_operation_gives_burns_outputs_and_gradients() {
         let device = Device::flex().autodiff();
-        // (c_in, c_out, kernel, stride, pad, bias): the generator's and discriminator's kinds.
+        // (c_in, c_out, kernel, stride, pad, bias, h, w): the generator's and discriminator's
+        // kinds, on maps that take the packed kernels and (the strided ones, and the last)
+        // on maps small enough for the patch GEMMs.
         let cases = [
-            (4, 6, 3, 1, 1, true),
-            (5, 3, 1, 1, 0, false),
-            (3, 4, 7, 2, 3, false),
-            (3, 5, 4, 2, 1, false),
-            (6, 7, 3, 2, 1, false),
-            (6, 6, 4, 1, 1, true),
+            (4, 6, 3, 1, 1, true, 21, 18),
+            (5, 3, 1, 1, 0, false, 21, 18),
+            (3, 4, 7, 2, 3, false, 21, 18),
+            (3, 5, 4, 2, 1, false, 21, 18),
+            (6, 7, 3, 2, 1, false, 21, 18),
+            (6, 6, 4, 1, 1, true, 21, 18),
             // Winograd's forward form (64 output channels).
-            (8, 64, 3, 1, 1, true),
+            (8, 64, 3, 1, 1, true, 21, 18),
+            (16, 64, 3, 1, 1, true, 9, 10),
         ];
-        for (c_in, c_out, k, stride, pad, bias) in cases {
+        for (c_in, c_out, k, stride, pad, bias, h, w) in cases {
             let conv = Conv2dConfig::new([c_in, c_out], [k, k])
                 .with_stride([stride, stride])
                 .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
                 .with_bias(bias)
                 .init(&device);
             let normal = Distribution::Normal(0.0, 1.0);
-            let x = Tensor::<4>::random([2, c_in, 21, 18], normal, &device).require_grad();
+            let x = Tensor::<4>::random([2, c_in, h, w], normal, &device).require_grad();
             let before = TRACKED.load(Ordering::Relaxed);
             let core = conv2d_trained(&conv, x.clone());
             assert!(

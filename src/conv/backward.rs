@@ -1,9 +1,11 @@
 //! The convolution's backward pass on host slices, for training: given the gradient `gy` of
-//! `y = conv(x, w) + b`, the gradients of `x`, `w` and `b`. The input gradient of a stride-1
-//! layer is itself a stride-1 convolution (of `gy`, with the kernel flipped and its channel
-//! axes swapped), so it runs on the forward core, Winograd included. A strided layer's input
-//! gradient and every weight gradient are GEMMs against the input's patches (the `gemm`
-//! crate, which packs any strides). No burn type appears here.
+//! `y = conv(x, w) + b`, the gradients of `x`, `w` and `b`, and the forward pass of the maps
+//! too small for the packed kernels. The input gradient of a stride-1 layer is itself a
+//! stride-1 convolution (of `gy`, with the kernel flipped and its channel axes swapped), so it
+//! runs on the forward core, Winograd included. The rest are GEMMs (the `gemm` crate, which
+//! reads any strides): a strided or small layer's input gradient and forward pass against the
+//! input's patches, a stride-1 layer's weight gradient tap by tap against the padded input
+//! itself. No burn type appears here.
 
 use rayon::prelude::*;
 
@@ -20,6 +22,11 @@ pub(super) fn training_winograd(c_out: usize) -> Winograd {
         Winograd::Off
     }
 }
+
+/// Maps of fewer output pixels than this run the training passes as GEMMs against patches:
+/// there the packed kernels would pack more weights than they have pixels to reuse them on
+/// (measured, BENCHMARKS.md: the generator's 6x8 and 12x16 maps at 256x192 ran 2-4x faster).
+pub(super) const SMALL_MAP: usize = 256;
 
 /// The patches of one image `[c_in][h][w]` as `[k][oh * ow]` (the reduction index as
 /// [`Geometry`] orders it), zero where the kernel reads the padding.
@@ -94,7 +101,8 @@ impl View<'_> {
 }
 
 /// `dst = lhs * rhs` (`dst += lhs * rhs` with `accumulate`): `lhs` is `m x depth`, `rhs`
-/// `depth x n`, `dst` row-major `m x n`, threaded over the pool's threads.
+/// `depth x n`, `dst` row-major `m x n`, over `threads` threads (the caller's own with 1).
+#[allow(clippy::too_many_arguments)]
 fn matmul(
     dst: &mut [f32],
     m: usize,
@@ -103,6 +111,7 @@ fn matmul(
     lhs: View,
     rhs: View,
     accumulate: bool,
+    threads: usize,
 ) {
     assert!(
         dst.len() == m * n && lhs.holds(m, depth) && rhs.holds(depth, n),
@@ -117,7 +126,11 @@ fn matmul(
         }
         return;
     }
-    let threads = rayon::current_num_threads();
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
     // SAFETY: every element the strides reach lies inside its slice (asserted above), `dst` is
     // exclusively borrowed and no input aliases it.
     unsafe {
@@ -140,7 +153,7 @@ fn matmul(
             false,
             false,
             false,
-            gemm::Parallelism::Rayon(threads),
+            parallelism,
         )
     }
 }
@@ -181,7 +194,8 @@ pub fn bias_grad(gy: &[f32], n: usize, c_out: usize) -> Vec<f32> {
 }
 
 /// The weight gradient `[c_out][c_in][kh][kw]`: per image, `gy [c_out x pixels]` times the
-/// transposed patches of `x` (`[n][c_in][h][w]`), summed over the images.
+/// transposed patches of `x` (`[n][c_in][h][w]`), summed over the images; a stride-1 layer's
+/// tap by tap, without the patches.
 pub fn weight_grad(
     x: &[f32],
     gy: &[f32],
@@ -193,6 +207,9 @@ pub fn weight_grad(
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
     // A 1x1, stride-1, unpadded layer's patches are the image itself.
     let in_place = (g.kh, g.kw, g.stride, g.pad) == (1, 1, 1, 0);
+    if g.stride == 1 && !in_place {
+        return Ok(weight_grad_by_tap(x, gy, g, n, c_out));
+    }
     let mut cols = if in_place {
         Vec::new()
     } else {
@@ -218,15 +235,148 @@ pub fn weight_grad(
             row_stride: 1,
             col_stride: pixels,
         };
-        matmul(&mut dw, c_out, k, pixels, out_grad, patches_t, i > 0);
+        let threads = rayon::current_num_threads();
+        matmul(
+            &mut dw,
+            c_out,
+            k,
+            pixels,
+            out_grad,
+            patches_t,
+            i > 0,
+            threads,
+        );
     }
     Ok(dw)
 }
 
+/// [`weight_grad`] of a stride-1 layer, one GEMM per kernel tap and no patch matrix. With the
+/// input zero-padded into planes of row length `wp` and the output gradient laid out with the
+/// same row length (zeros past its width), the input that tap `(ky, kx)` meets at every output
+/// pixel is one strided matrix: the padded planes read from offset `ky * wp + kx`. The taps
+/// run in parallel, each over every image.
+fn weight_grad_by_tap(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize) -> Vec<f32> {
+    let (oh, ow, khw) = (g.oh(), g.ow(), g.kh * g.kw);
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    let rows = oh * wp;
+    // The last tap reads `kw - 1` values past the padded plane's end.
+    let plane = hp * wp + g.kw - 1;
+    let mut padded = vec![0f32; n * g.c_in * plane];
+    padded
+        .par_chunks_mut(plane)
+        .zip(x.par_chunks(g.h * g.w))
+        .for_each(|(dst, src)| {
+            for (y, row) in src.chunks_exact(g.w).enumerate() {
+                dst[(y + g.pad) * wp + g.pad..][..g.w].copy_from_slice(row);
+            }
+        });
+    let mut out_grad = vec![0f32; n * c_out * rows];
+    out_grad
+        .par_chunks_mut(rows)
+        .zip(gy.par_chunks(oh * ow))
+        .for_each(|(dst, src)| {
+            for (dst, src) in dst.chunks_exact_mut(wp).zip(src.chunks_exact(ow)) {
+                dst[..ow].copy_from_slice(src);
+            }
+        });
+    let taps: Vec<Vec<f32>> = (0..khw)
+        .into_par_iter()
+        .map(|t| {
+            let offset = t / g.kw * wp + t % g.kw;
+            let mut dw = vec![0f32; c_out * g.c_in];
+            for i in 0..n {
+                let lhs = View {
+                    data: &out_grad[i * c_out * rows..][..c_out * rows],
+                    row_stride: rows,
+                    col_stride: 1,
+                };
+                // Row p (an output pixel of the padded layout), column ci.
+                let rhs = View {
+                    data: &padded[i * g.c_in * plane + offset..][..g.c_in * plane - offset],
+                    row_stride: 1,
+                    col_stride: plane,
+                };
+                matmul(&mut dw, c_out, g.c_in, rows, lhs, rhs, i > 0, 1);
+            }
+            dw
+        })
+        .collect();
+    let mut dw = vec![0f32; c_out * g.c_in * khw];
+    dw.par_chunks_mut(khw).enumerate().for_each(|(j, dst)| {
+        for (t, v) in dst.iter_mut().enumerate() {
+            *v = taps[t][j];
+        }
+    });
+    dw
+}
+
+/// `conv(x, weight) + bias` (`x` `[n][c_in][h][w]`, `weight` `[c_out][c_in][kh][kw]`) as one
+/// GEMM per image of the weights against the input's patches: training's forward pass over a
+/// map of fewer than [`SMALL_MAP`] output pixels.
+pub fn patch_forward(
+    x: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    g: &Geometry,
+    n: usize,
+    c_out: usize,
+) -> Result<Vec<f32>> {
+    let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
+    if x.len() != n * plane || weight.len() != c_out * k || bias.is_some_and(|b| b.len() != c_out) {
+        return Err(Error::InvalidInput(format!(
+            "a convolution of {n} images of {}x{}x{} into {c_out} channels: {} input values \
+             (expected {}), {} weights (expected {}), {} biases",
+            g.c_in,
+            g.h,
+            g.w,
+            x.len(),
+            n * plane,
+            weight.len(),
+            c_out * k,
+            bias.map_or(0, <[f32]>::len)
+        )));
+    }
+    let in_place = (g.kh, g.kw, g.stride, g.pad) == (1, 1, 1, 0);
+    let mut cols = if in_place {
+        Vec::new()
+    } else {
+        vec![0f32; k * pixels]
+    };
+    let mut y = vec![0f32; n * c_out * pixels];
+    let weights = View {
+        data: weight,
+        row_stride: k,
+        col_stride: 1,
+    };
+    let threads = rayon::current_num_threads();
+    for (i, out) in y.chunks_exact_mut(c_out * pixels).enumerate() {
+        let image = &x[i * plane..][..plane];
+        let patches: &[f32] = if in_place {
+            image
+        } else {
+            im2col(image, g, &mut cols);
+            &cols
+        };
+        let patches = View {
+            data: patches,
+            row_stride: pixels,
+            col_stride: 1,
+        };
+        matmul(out, c_out, pixels, k, weights, patches, false, threads);
+        if let Some(bias) = bias {
+            for (row, b) in out.chunks_exact_mut(pixels).zip(bias) {
+                row.iter_mut().for_each(|v| *v += b);
+            }
+        }
+    }
+    Ok(y)
+}
+
 /// The input gradient `[n][c_in][h][w]` of a convolution with weights `weight`
-/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel runs it as the core's
-/// forward convolution of `gy` with the flipped kernel (padding `k - 1 - pad`), packed for
-/// `isa`; other layers as `weight^T * gy` per image, scattered back onto the image.
+/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel over a map of at least
+/// [`SMALL_MAP`] pixels runs it as the core's forward convolution of `gy` with the flipped
+/// kernel (padding `k - 1 - pad`), packed for `isa`; other layers as `weight^T * gy` per
+/// image, scattered back onto the image.
 pub fn input_grad(
     weight: &[f32],
     gy: &[f32],
@@ -246,7 +396,7 @@ pub fn input_grad(
             g.kw
         )));
     }
-    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh {
+    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && pixels >= SMALL_MAP {
         let khw = g.kh * g.kw;
         let mut flipped = vec![0f32; weight.len()];
         for (co, filters) in weight.chunks_exact(g.c_in * khw).enumerate() {
@@ -278,7 +428,10 @@ pub fn input_grad(
             row_stride: pixels,
             col_stride: 1,
         };
-        matmul(&mut cols, k, pixels, c_out, weight_t, out_grad, false);
+        let threads = rayon::current_num_threads();
+        matmul(
+            &mut cols, k, pixels, c_out, weight_t, out_grad, false, threads,
+        );
         col2im(&cols, g, &mut dx[i * plane..][..plane]);
     }
     Ok(dx)
@@ -328,6 +481,48 @@ mod tests {
             }
         }
         (dx, dw)
+    }
+
+    /// `conv(x, w) + b` by direct sums, in f64.
+    fn forward_reference(
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        g: &Geometry,
+        n: usize,
+        c_out: usize,
+    ) -> Vec<f64> {
+        let (oh, ow) = (g.oh(), g.ow());
+        let mut y = vec![0f64; n * c_out * oh * ow];
+        for i in 0..n {
+            for co in 0..c_out {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let mut sum = b[co] as f64;
+                        for ci in 0..g.c_in {
+                            for ky in 0..g.kh {
+                                for kx in 0..g.kw {
+                                    let (iy, ix) = (oy * g.stride + ky, ox * g.stride + kx);
+                                    if iy < g.pad
+                                        || ix < g.pad
+                                        || iy - g.pad >= g.h
+                                        || ix - g.pad >= g.w
+                                    {
+                                        continue;
+                                    }
+                                    let xi =
+                                        ((i * g.c_in + ci) * g.h + iy - g.pad) * g.w + ix - g.pad;
+                                    let wi = ((co * g.c_in + ci) * g.kh + ky) * g.kw + kx;
+                                    sum += x[xi] as f64 * w[wi] as f64;
+                                }
+                            }
+                        }
+                        y[((i * c_out + co) * oh + oy) * ow + ox] = sum;
+                    }
+                }
+            }
+        }
+        y
     }
 
     fn values(len: usize, seed: u32) -> Vec<f32> {
@@ -384,6 +579,10 @@ mod tests {
                     cases[seed]
                 );
             }
+            let b = values(c_out, 3 * seed as u32 + 3);
+            let y = patch_forward(&x, &wt, Some(&b), &g, n, c_out).unwrap();
+            let y_ref = forward_reference(&x, &wt, &b, &g, n, c_out);
+            assert!(worst(&y, &y_ref) < 1e-5, "{:?}: forward", cases[seed]);
             let dw = weight_grad(&x, &gy, &g, n, c_out).unwrap();
             assert!(
                 worst(&dw, &dw_ref) < 1e-5,
@@ -417,5 +616,9 @@ mod tests {
         assert!(weight_grad(&[0.0; 31], &gy, &g, 1, 3).is_err());
         assert!(input_grad(&[0.0; 10], &gy, &g, 1, 3, Isa::Portable).is_err());
         assert!(input_grad(&[0.0; 54], &gy[1..], &g, 1, 3, Isa::Portable).is_err());
+        let x = vec![0f32; 32];
+        assert!(patch_forward(&x[1..], &[0.0; 54], None, &g, 1, 3).is_err());
+        assert!(patch_forward(&x, &[0.0; 53], None, &g, 1, 3).is_err());
+        assert!(patch_forward(&x, &[0.0; 54], Some(&[0.0; 2]), &g, 1, 3).is_err());
     }
 }

@@ -38,7 +38,7 @@ pub use adapter::{
 #[cfg(test)]
 pub(crate) use autodiff::tests::TRACKED;
 pub use autodiff::{CoreConvOps, conv2d_trained, with_burn_convolutions};
-pub use backward::{bias_grad, input_grad, weight_grad};
+pub use backward::{bias_grad, input_grad, patch_forward, weight_grad};
 pub use pack::Geometry;
 
 use crate::error::{Error, Result};
