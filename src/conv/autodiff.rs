@@ -18,7 +18,7 @@ use burn::tensor::{DType, Device, Tensor, TensorData};
 use burn_flex::FlexTensor;
 
 use super::backward::{
-    SMALL_MAP, bias_grad, input_grad, patch_forward, training_winograd, weight_grad,
+    bias_grad, input_grad, on_gemm, patch_forward, training_winograd, weight_grad,
 };
 use super::*;
 
@@ -105,7 +105,7 @@ fn forward(
         return None;
     }
     let g = geometry(&x, &weight, core);
-    if g.oh() * g.ow() < SMALL_MAP {
+    if on_gemm(&g) {
         let bias = bias.as_ref().map(values);
         let y = patch_forward(values(&x), values(&weight), bias, &g, n, shape[0]).ok()?;
         return Some(flex(y, [n, shape[0], g.oh(), g.ow()]));

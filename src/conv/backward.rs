@@ -24,9 +24,21 @@ pub(super) fn training_winograd(c_out: usize) -> Winograd {
 }
 
 /// Maps of fewer output pixels than this run the training passes as GEMMs against patches:
-/// there the packed kernels would pack more weights than they have pixels to reuse them on
-/// (measured, BENCHMARKS.md: the generator's 6x8 and 12x16 maps at 256x192 ran 2-4x faster).
-pub(super) const SMALL_MAP: usize = 256;
+/// there the packed kernels would pack more weights than they have pixels to reuse them on.
+const SMALL_MAP: usize = 256;
+
+/// A 1x1, stride-1, unpadded layer: its input is its own patch matrix.
+fn is_pointwise(g: &Geometry) -> bool {
+    (g.kh, g.kw, g.stride, g.pad) == (1, 1, 1, 0)
+}
+
+/// Whether training runs a layer's forward pass and input gradient as GEMMs
+/// ([`patch_forward`]) instead of on the packed kernels: maps of fewer than [`SMALL_MAP`]
+/// output pixels and 1x1 layers, whose input is already the GEMM's operand (both measured
+/// faster so, BENCHMARKS.md).
+pub(super) fn on_gemm(g: &Geometry) -> bool {
+    g.oh() * g.ow() < SMALL_MAP || is_pointwise(g)
+}
 
 /// The patches of one image `[c_in][h][w]` as `[k][oh * ow]` (the reduction index as
 /// [`Geometry`] orders it), zero where the kernel reads the padding.
@@ -205,8 +217,7 @@ pub fn weight_grad(
 ) -> Result<Vec<f32>> {
     check(x.len(), gy, g, n, c_out)?;
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
-    // A 1x1, stride-1, unpadded layer's patches are the image itself.
-    let in_place = (g.kh, g.kw, g.stride, g.pad) == (1, 1, 1, 0);
+    let in_place = is_pointwise(g);
     if g.stride == 1 && !in_place {
         return Ok(weight_grad_by_tap(x, gy, g, n, c_out));
     }
@@ -311,8 +322,8 @@ fn weight_grad_by_tap(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usiz
 }
 
 /// `conv(x, weight) + bias` (`x` `[n][c_in][h][w]`, `weight` `[c_out][c_in][kh][kw]`) as one
-/// GEMM per image of the weights against the input's patches: training's forward pass over a
-/// map of fewer than [`SMALL_MAP`] output pixels.
+/// GEMM per image of the weights against the input's patches: training's forward pass of the
+/// layers [`on_gemm`] picks.
 pub fn patch_forward(
     x: &[f32],
     weight: &[f32],
@@ -336,7 +347,7 @@ pub fn patch_forward(
             bias.map_or(0, <[f32]>::len)
         )));
     }
-    let in_place = (g.kh, g.kw, g.stride, g.pad) == (1, 1, 1, 0);
+    let in_place = is_pointwise(g);
     let mut cols = if in_place {
         Vec::new()
     } else {
@@ -373,10 +384,10 @@ pub fn patch_forward(
 }
 
 /// The input gradient `[n][c_in][h][w]` of a convolution with weights `weight`
-/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel over a map of at least
-/// [`SMALL_MAP`] pixels runs it as the core's forward convolution of `gy` with the flipped
-/// kernel (padding `k - 1 - pad`), packed for `isa`; other layers as `weight^T * gy` per
-/// image, scattered back onto the image.
+/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel that is not
+/// [`on_gemm`] runs it as the core's forward convolution of `gy` with the flipped kernel
+/// (padding `k - 1 - pad`), packed for `isa`; other layers as `weight^T * gy` per image,
+/// scattered back onto the image.
 pub fn input_grad(
     weight: &[f32],
     gy: &[f32],
@@ -396,7 +407,7 @@ pub fn input_grad(
             g.kw
         )));
     }
-    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && pixels >= SMALL_MAP {
+    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !on_gemm(g) {
         let khw = g.kh * g.kw;
         let mut flipped = vec![0f32; weight.len()];
         for (co, filters) in weight.chunks_exact(g.c_in * khw).enumerate() {
@@ -414,7 +425,13 @@ pub fn input_grad(
         let (dx, _, _) = conv.forward(gy, n, g.oh(), g.ow())?;
         return Ok(dx);
     }
-    let mut cols = vec![0f32; k * pixels];
+    // A 1x1 layer's columns are its input gradient itself.
+    let pointwise = is_pointwise(g);
+    let mut cols = if pointwise {
+        Vec::new()
+    } else {
+        vec![0f32; k * pixels]
+    };
     let mut dx = vec![0f32; n * plane];
     // The weights read transposed: row kk, column co.
     let weight_t = View {
@@ -429,6 +446,19 @@ pub fn input_grad(
             col_stride: 1,
         };
         let threads = rayon::current_num_threads();
+        if pointwise {
+            matmul(
+                &mut dx[i * plane..][..plane],
+                k,
+                pixels,
+                c_out,
+                weight_t,
+                out_grad,
+                false,
+                threads,
+            );
+            continue;
+        }
         matmul(
             &mut cols, k, pixels, c_out, weight_t, out_grad, false, threads,
         );
