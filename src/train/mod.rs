@@ -329,71 +329,6 @@ impl Trainer {
         write_safetensors(path, &tensors, metadata, false)
     }
 
-    /// The clear target, the input and (with a vessel weight) the vessel's mask, each rotated,
-    /// cropped or resized alike to the training size, as HWC values: the frames in [-1, 1],
-    /// the mask in [0, 1].
-    fn sample(&self, pair: &Pair, rng: &mut Rng) -> [Vec<f32>; 3] {
-        let (w, h) = self.config.size;
-        let (fw, fh) = pair.clear.dimensions();
-        let mut hazy = &pair.hazy;
-        // Drawn only when asked for, so that runs without identity pairs keep their stream.
-        if self.config.identity_fraction > 0.0 && rng.unit() < self.config.identity_fraction as f64
-        {
-            hazy = &pair.clear;
-        }
-        let mask = (self.config.vessel_weight > 0.0).then(|| {
-            let inside = |x: u32, y: u32| {
-                pair.vessel.is_some_and(|[x1, y1, x2, y2]| {
-                    let (cx, cy) = (x as f32 + 0.5, y as f32 + 0.5);
-                    (x1..=x2).contains(&cx) && (y1..=y2).contains(&cy)
-                })
-            };
-            RgbImage::from_fn(fw, fh, |x, y| image::Rgb([255 * inside(x, y) as u8; 3]))
-        });
-        let mut images = [pair.clear.clone(), hazy.clone()]
-            .into_iter()
-            .chain(mask)
-            .collect::<Vec<_>>();
-        let mut vessel = pair.vessel;
-        if self.config.rotate {
-            let k = rng.below(4);
-            vessel = vessel.map(|b| rotate_box(b, k, (fw as f32, fh as f32)));
-            for img in &mut images {
-                *img = match k {
-                    1 => image::imageops::rotate90(img),
-                    2 => image::imageops::rotate180(img),
-                    3 => image::imageops::rotate270(img),
-                    _ => continue,
-                };
-            }
-        }
-        let (fw, fh) = (images[0].width() as usize, images[0].height() as usize);
-        let mut out: Vec<Vec<f32>> = if self.config.crop && fw >= w && fh >= h {
-            let held = vessel.filter(|_| self.config.crop_vessel);
-            let x0 = window_start(rng, fw, w, held.map(|b| (b[0], b[2])));
-            let y0 = window_start(rng, fh, h, held.map(|b| (b[1], b[3])));
-            let (x0, y0) = (x0 as u32, y0 as u32);
-            images
-                .iter()
-                .map(|img| {
-                    to_unit_range(
-                        &image::imageops::crop_imm(img, x0, y0, w as u32, h as u32).to_image(),
-                    )
-                })
-                .collect()
-        } else {
-            images
-                .iter()
-                .map(|img| resize_bicubic_f32(&to_unit_range(img), (fw, fh), 3, (w, h)))
-                .collect()
-        };
-        // No vessel weight: an empty mask. Bicubic overshoot at the box's edges stays a weight
-        // in [0, 1].
-        out.resize_with(3, Vec::new);
-        out[2].iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
-        out.try_into().expect("clear, hazy and mask")
-    }
-
     /// HWC frames of `(w, h)` as an NCHW batch.
     fn batch(&self, frames: &[Vec<f32>], (w, h): (usize, usize)) -> Tensor<4> {
         let mut chw: Vec<f32> = Vec::with_capacity(frames.len() * 3 * w * h);
@@ -446,9 +381,14 @@ impl Trainer {
 
     /// One optimisation step of D then G on a batch of pairs.
     pub fn step(&mut self, pairs: &[&Pair], rng: &mut Rng) -> Result<StepLosses> {
+        let samples = pairs.iter().map(|p| sample(&self.config, p, rng)).collect();
+        self.step_on(samples, rng)
+    }
+
+    /// [`Trainer::step`] on pairs already sampled.
+    fn step_on(&mut self, samples: Vec<Sample>, rng: &mut Rng) -> Result<StepLosses> {
         let (mut clear, mut hazy, mut masks) = (Vec::new(), Vec::new(), Vec::new());
-        for p in pairs {
-            let [c, h, m] = self.sample(p, rng);
+        for [c, h, m] in samples {
             clear.push(c);
             hazy.push(h);
             masks.push(m);
@@ -565,6 +505,9 @@ impl Trainer {
     }
 
     /// One pass over the data in a seeded random order; `on_step` sees each step's losses.
+    /// A thread samples the pairs (rotation, crop or resize) a step ahead of the step that
+    /// takes them, on a stream of its own, so that the epoch's numbers do not depend on how
+    /// far ahead it runs.
     pub fn epoch(
         &mut self,
         data: &PairedDataset,
@@ -575,12 +518,98 @@ impl Trainer {
         for i in (1..order.len()).rev() {
             order.swap(i, rng.below(i + 1));
         }
-        for chunk in order.chunks(self.config.batch_size) {
-            let pairs: Vec<_> = chunk.iter().map(|&i| &data.pairs[i]).collect();
-            let losses = self.step(&pairs, &mut rng)?;
-            on_step(&losses);
-        }
+        let mut sampling = Rng::new(rng.next_u64());
+        let config = self.config.clone();
+        std::thread::scope(|scope| {
+            // Two batches in flight: one being trained on, one ready.
+            let (ready, batches) = std::sync::mpsc::sync_channel::<Vec<Sample>>(1);
+            let order = &order;
+            scope.spawn(move || {
+                for chunk in order.chunks(config.batch_size) {
+                    let batch = chunk
+                        .iter()
+                        .map(|&i| sample(&config, &data.pairs[i], &mut sampling))
+                        .collect();
+                    // The step has stopped (an error): nothing more to sample.
+                    if ready.send(batch).is_err() {
+                        return;
+                    }
+                }
+            });
+            for batch in batches {
+                let losses = self.step_on(batch, &mut rng)?;
+                on_step(&losses);
+            }
+            Ok(())
+        })?;
         self.epoch += 1;
         Ok(())
     }
+}
+
+/// One pair as a step takes it: see [`sample`].
+type Sample = [Vec<f32>; 3];
+
+/// The clear target, the input and (with a vessel weight) the vessel's mask, each rotated,
+/// cropped or resized alike to the training size, as HWC values: the frames in [-1, 1],
+/// the mask in [0, 1].
+fn sample(config: &TrainConfig, pair: &Pair, rng: &mut Rng) -> Sample {
+    let (w, h) = config.size;
+    let (fw, fh) = pair.clear.dimensions();
+    let mut hazy = &pair.hazy;
+    // Drawn only when asked for, so that runs without identity pairs keep their stream.
+    if config.identity_fraction > 0.0 && rng.unit() < config.identity_fraction as f64 {
+        hazy = &pair.clear;
+    }
+    let mask = (config.vessel_weight > 0.0).then(|| {
+        let inside = |x: u32, y: u32| {
+            pair.vessel.is_some_and(|[x1, y1, x2, y2]| {
+                let (cx, cy) = (x as f32 + 0.5, y as f32 + 0.5);
+                (x1..=x2).contains(&cx) && (y1..=y2).contains(&cy)
+            })
+        };
+        RgbImage::from_fn(fw, fh, |x, y| image::Rgb([255 * inside(x, y) as u8; 3]))
+    });
+    let mut images = [pair.clear.clone(), hazy.clone()]
+        .into_iter()
+        .chain(mask)
+        .collect::<Vec<_>>();
+    let mut vessel = pair.vessel;
+    if config.rotate {
+        let k = rng.below(4);
+        vessel = vessel.map(|b| rotate_box(b, k, (fw as f32, fh as f32)));
+        for img in &mut images {
+            *img = match k {
+                1 => image::imageops::rotate90(img),
+                2 => image::imageops::rotate180(img),
+                3 => image::imageops::rotate270(img),
+                _ => continue,
+            };
+        }
+    }
+    let (fw, fh) = (images[0].width() as usize, images[0].height() as usize);
+    let mut out: Vec<Vec<f32>> = if config.crop && fw >= w && fh >= h {
+        let held = vessel.filter(|_| config.crop_vessel);
+        let x0 = window_start(rng, fw, w, held.map(|b| (b[0], b[2])));
+        let y0 = window_start(rng, fh, h, held.map(|b| (b[1], b[3])));
+        let (x0, y0) = (x0 as u32, y0 as u32);
+        images
+            .iter()
+            .map(|img| {
+                to_unit_range(
+                    &image::imageops::crop_imm(img, x0, y0, w as u32, h as u32).to_image(),
+                )
+            })
+            .collect()
+    } else {
+        images
+            .iter()
+            .map(|img| resize_bicubic_f32(&to_unit_range(img), (fw, fh), 3, (w, h)))
+            .collect()
+    };
+    // No vessel weight: an empty mask. Bicubic overshoot at the box's edges stays a weight
+    // in [0, 1].
+    out.resize_with(3, Vec::new);
+    out[2].iter_mut().for_each(|v| *v = v.clamp(0.0, 1.0));
+    out.try_into().expect("clear, hazy and mask")
 }
