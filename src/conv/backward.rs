@@ -322,8 +322,8 @@ fn weight_grad_by_tap(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usiz
 }
 
 /// `conv(x, weight) + bias` (`x` `[n][c_in][h][w]`, `weight` `[c_out][c_in][kh][kw]`) as one
-/// GEMM per image of the weights against the input's patches: training's forward pass of the
-/// layers [`on_gemm`] picks.
+/// GEMM per image of the weights against the input's patches: training's forward pass of 1x1
+/// layers and of maps of fewer than 256 output pixels.
 pub fn patch_forward(
     x: &[f32],
     weight: &[f32],
@@ -384,10 +384,10 @@ pub fn patch_forward(
 }
 
 /// The input gradient `[n][c_in][h][w]` of a convolution with weights `weight`
-/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel that is not
-/// [`on_gemm`] runs it as the core's forward convolution of `gy` with the flipped kernel
-/// (padding `k - 1 - pad`), packed for `isa`; other layers as `weight^T * gy` per image,
-/// scattered back onto the image.
+/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel of more than one tap over
+/// a map of at least 256 output pixels runs it as the core's forward convolution of `gy` with
+/// the flipped kernel (padding `k - 1 - pad`), packed for `isa`; other layers as
+/// `weight^T * gy` per image, scattered back onto the image.
 pub fn input_grad(
     weight: &[f32],
     gy: &[f32],
