@@ -66,6 +66,35 @@ fn im2col(x: &[f32], g: &Geometry, cols: &mut [f32]) {
         });
 }
 
+/// The patch matrices of one image after another, in one buffer; a 1x1 layer's image is its
+/// own.
+struct Patches {
+    cols: Vec<f32>,
+    in_place: bool,
+}
+
+impl Patches {
+    fn new(g: &Geometry) -> Self {
+        let in_place = is_pointwise(g);
+        let cols = if in_place {
+            Vec::new()
+        } else {
+            vec![0f32; g.k() * g.oh() * g.ow()]
+        };
+        Patches { cols, in_place }
+    }
+
+    /// The patches of `image` (`[c_in][h][w]`) as `[k][oh * ow]`.
+    fn of<'a>(&'a mut self, image: &'a [f32], g: &Geometry) -> &'a [f32] {
+        if self.in_place {
+            image
+        } else {
+            im2col(image, g, &mut self.cols);
+            &self.cols
+        }
+    }
+}
+
 /// Adds patches `[k][oh * ow]` back onto the image `[c_in][h][w]` they would be taken from:
 /// [`im2col`]'s adjoint. Each input channel is one task; its `kh * kw` rows are its own.
 fn col2im(cols: &[f32], g: &Geometry, dx: &mut [f32]) {
@@ -217,24 +246,13 @@ pub fn weight_grad(
 ) -> Result<Vec<f32>> {
     check(x.len(), gy, g, n, c_out)?;
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
-    let in_place = is_pointwise(g);
-    if g.stride == 1 && !in_place {
+    if g.stride == 1 && !is_pointwise(g) {
         return Ok(weight_grad_by_tap(x, gy, g, n, c_out));
     }
-    let mut cols = if in_place {
-        Vec::new()
-    } else {
-        vec![0f32; k * pixels]
-    };
+    let mut patches_of = Patches::new(g);
     let mut dw = vec![0f32; c_out * k];
     for i in 0..n {
-        let image = &x[i * plane..][..plane];
-        let patches: &[f32] = if in_place {
-            image
-        } else {
-            im2col(image, g, &mut cols);
-            &cols
-        };
+        let patches = patches_of.of(&x[i * plane..][..plane], g);
         let out_grad = View {
             data: &gy[i * c_out * pixels..][..c_out * pixels],
             row_stride: pixels,
@@ -347,12 +365,7 @@ pub fn patch_forward(
             bias.map_or(0, <[f32]>::len)
         )));
     }
-    let in_place = is_pointwise(g);
-    let mut cols = if in_place {
-        Vec::new()
-    } else {
-        vec![0f32; k * pixels]
-    };
+    let mut patches_of = Patches::new(g);
     let mut y = vec![0f32; n * c_out * pixels];
     let weights = View {
         data: weight,
@@ -361,15 +374,8 @@ pub fn patch_forward(
     };
     let threads = rayon::current_num_threads();
     for (i, out) in y.chunks_exact_mut(c_out * pixels).enumerate() {
-        let image = &x[i * plane..][..plane];
-        let patches: &[f32] = if in_place {
-            image
-        } else {
-            im2col(image, g, &mut cols);
-            &cols
-        };
         let patches = View {
-            data: patches,
+            data: patches_of.of(&x[i * plane..][..plane], g),
             row_stride: pixels,
             col_stride: 1,
         };
