@@ -26,6 +26,7 @@ mod backward;
 mod kernel;
 mod pack;
 mod packed;
+mod patches;
 mod run;
 mod winograd;
 
