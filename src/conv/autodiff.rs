@@ -360,8 +360,8 @@ pub(crate) mod tests {
     fn the_core_operation_gives_burns_outputs_and_gradients() {
         let device = Device::flex().autodiff();
         // (c_in, c_out, kernel, stride, pad, bias, h, w): the generator's and discriminator's
-        // kinds, on maps that take the packed kernels and (the strided ones, and the last)
-        // on maps small enough for the patch GEMMs.
+        // kinds; the 3x3 and 4x4 stride-1 ones on 21x18 take the packed kernels, the 1x1, the
+        // strided ones and the last (a map under 256 pixels) the GEMMs.
         let cases = [
             (4, 6, 3, 1, 1, true, 21, 18),
             (5, 3, 1, 1, 0, false, 21, 18),
