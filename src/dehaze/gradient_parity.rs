@@ -16,7 +16,7 @@ use super::discriminator::DiscriminatorNames;
 use super::generator::{GeneratorNames, Tail};
 use super::*;
 use crate::ops::max_pool;
-use crate::weights::{Family, TorchNames, seeded, torch_name_of, write_safetensors};
+use crate::weights::{Family, META_MODEL, TorchNames, seeded, torch_name_of, write_safetensors};
 
 /// The bound: each gradient within 1e-4 of PyTorch's, relative, in the 2-norm.
 const TOLERANCE: f64 = 1e-4;
@@ -64,7 +64,7 @@ fn seeded_input(name: &str, shape: [usize; 4], device: &Device) -> Tensor<4> {
 fn seeded_file(module: &impl Module, names: &impl TorchNames, family: Family) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("usv-grad-parity-{}", std::process::id()));
     let path = dir.join(format!("{}.safetensors", family.tag()));
-    let meta = [("usv_vision.model".to_string(), family.tag().to_string())].into();
+    let meta = [(META_MODEL.to_string(), family.tag().to_string())].into();
     write_safetensors(&path, &seeded::state_dict(module, names), meta, false).unwrap();
     path
 }
