@@ -101,10 +101,10 @@ fn forward(
     if shape[1] != c_in {
         return None;
     }
-    if h + 2 * core.1 < shape[2] || w + 2 * core.1 < shape[3] {
+    let g = geometry(&x, &weight, core);
+    if !g.fits() {
         return None;
     }
-    let g = geometry(&x, &weight, core);
     if on_gemm(&g) {
         let bias = bias.as_ref().map(values);
         let y = patch_forward(values(&x), values(&weight), bias, &g, n, shape[0]).ok()?;

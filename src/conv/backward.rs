@@ -9,7 +9,7 @@
 
 use rayon::prelude::*;
 
-use super::patches::{Patches, View, col2im, is_pointwise, matmul};
+use super::patches::{Patches, View, col2im, matmul};
 use super::*;
 
 /// The Winograd form a forward convolution packed for one training step takes:
@@ -33,11 +33,24 @@ const SMALL_MAP: usize = 256;
 /// output pixels and 1x1 layers, whose input is already the GEMM's operand (both measured
 /// faster so, BENCHMARKS.md).
 pub(super) fn on_gemm(g: &Geometry) -> bool {
-    g.oh() * g.ow() < SMALL_MAP || is_pointwise(g)
+    g.oh() * g.ow() < SMALL_MAP || g.is_pointwise()
 }
 
-/// Checks that `x` holds `n` images and `gy` their `c_out`-channel output gradients.
+/// An error unless the kernel of `g` fits its padded input.
+fn check_fits(g: &Geometry) -> Result<()> {
+    if g.fits() {
+        return Ok(());
+    }
+    Err(Error::InvalidInput(format!(
+        "a {}x{} convolution (padding {}) over a {}x{} input",
+        g.kh, g.kw, g.pad, g.h, g.w
+    )))
+}
+
+/// Checks that the kernel fits, `x` holds `n` images and `gy` their `c_out`-channel output
+/// gradients.
 fn check(x_len: usize, gy: &[f32], g: &Geometry, n: usize, c_out: usize) -> Result<()> {
+    check_fits(g)?;
     let (plane, out) = (g.c_in * g.h * g.w, c_out * g.oh() * g.ow());
     if x_len != n * plane || gy.len() != n * out {
         return Err(Error::InvalidInput(format!(
@@ -83,7 +96,7 @@ pub fn weight_grad(
 ) -> Result<Vec<f32>> {
     check(x.len(), gy, g, n, c_out)?;
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
-    if g.stride == 1 && !is_pointwise(g) {
+    if g.stride == 1 && !g.is_pointwise() {
         return Ok(weight_grad_by_tap(x, gy, g, n, c_out));
     }
     let mut patches_of = Patches::new(g);
@@ -187,6 +200,7 @@ pub fn patch_forward(
     n: usize,
     c_out: usize,
 ) -> Result<Vec<f32>> {
+    check_fits(g)?;
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
     if x.len() != n * plane || weight.len() != c_out * k || bias.is_some_and(|b| b.len() != c_out) {
         return Err(Error::InvalidInput(format!(
@@ -239,8 +253,9 @@ pub fn input_grad(
     c_out: usize,
     isa: Isa,
 ) -> Result<Vec<f32>> {
-    let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
+    let plane = g.c_in * g.h * g.w;
     check(n * plane, gy, g, n, c_out)?;
+    let (k, pixels) = (g.k(), g.oh() * g.ow());
     if weight.len() != c_out * k {
         return Err(Error::InvalidInput(format!(
             "convolution weights of {} values for {c_out}x{}x{}x{}",
@@ -269,7 +284,7 @@ pub fn input_grad(
         return Ok(dx);
     }
     // A 1x1 layer's columns are its input gradient itself.
-    let pointwise = is_pointwise(g);
+    let pointwise = g.is_pointwise();
     let mut cols = if pointwise {
         Vec::new()
     } else {
@@ -493,5 +508,10 @@ mod tests {
         assert!(patch_forward(&x[1..], &[0.0; 54], None, &g, 1, 3).is_err());
         assert!(patch_forward(&x, &[0.0; 53], None, &g, 1, 3).is_err());
         assert!(patch_forward(&x, &[0.0; 54], Some(&[0.0; 2]), &g, 1, 3).is_err());
+        // A kernel larger than the padded input: an error, not an underflow.
+        let big = Geometry { kh: 7, kw: 7, ..g };
+        assert!(weight_grad(&x, &gy, &big, 1, 3).is_err());
+        assert!(input_grad(&[0.0; 294], &gy, &big, 1, 3, Isa::Portable).is_err());
+        assert!(patch_forward(&x, &[0.0; 294], None, &big, 1, 3).is_err());
     }
 }

@@ -38,10 +38,21 @@ impl Geometry {
         self.c_in * self.kh * self.kw
     }
 
-    /// A 1x1, stride-1, unpadded convolution reads each pixel once in order: the image is one
-    /// long row, which packs with one copy per panel row.
+    /// Whether the kernel fits the padded input (the output is at least one pixel).
+    pub fn fits(&self) -> bool {
+        self.h + 2 * self.pad >= self.kh && self.w + 2 * self.pad >= self.kw
+    }
+
+    /// A 1x1, stride-1, unpadded convolution: each output pixel reads its own input pixel, so
+    /// the image is its own patch matrix.
+    pub fn is_pointwise(&self) -> bool {
+        (self.kh, self.kw, self.stride, self.pad) == (1, 1, 1, 0)
+    }
+
+    /// A pointwise convolution reads each pixel once in order: the image is one long row,
+    /// which packs with one copy per panel row.
     pub fn flattened(self) -> Self {
-        if self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0 {
+        if self.is_pointwise() {
             Geometry {
                 h: 1,
                 w: self.h * self.w,

@@ -169,13 +169,7 @@ impl PackedConv {
     /// The geometry over an `h x w` input, or an error when the kernel does not fit it.
     pub fn geometry(&self, h: usize, w: usize) -> Result<Geometry> {
         let [kh, kw] = self.kernel;
-        if h + 2 * self.pad < kh || w + 2 * self.pad < kw {
-            return Err(Error::InvalidInput(format!(
-                "a {kh}x{kw} convolution (padding {}) over a {h}x{w} input",
-                self.pad
-            )));
-        }
-        Ok(Geometry {
+        let g = Geometry {
             c_in: self.c_in,
             h,
             w,
@@ -183,6 +177,13 @@ impl PackedConv {
             kw,
             stride: self.stride,
             pad: self.pad,
-        })
+        };
+        if !g.fits() {
+            return Err(Error::InvalidInput(format!(
+                "a {kh}x{kw} convolution (padding {}) over a {h}x{w} input",
+                self.pad
+            )));
+        }
+        Ok(g)
     }
 }

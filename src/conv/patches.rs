@@ -6,11 +6,6 @@ use rayon::prelude::*;
 
 use super::*;
 
-/// A 1x1, stride-1, unpadded layer: its input is its own patch matrix.
-pub(super) fn is_pointwise(g: &Geometry) -> bool {
-    (g.kh, g.kw, g.stride, g.pad) == (1, 1, 1, 0)
-}
-
 /// The patches of one image `[c_in][h][w]` as `[k][oh * ow]` (the reduction index as
 /// [`Geometry`] orders it), zero where the kernel reads the padding.
 fn im2col(x: &[f32], g: &Geometry, cols: &mut [f32]) {
@@ -46,7 +41,7 @@ pub(super) struct Patches {
 
 impl Patches {
     pub(super) fn new(g: &Geometry) -> Self {
-        let in_place = is_pointwise(g);
+        let in_place = g.is_pointwise();
         let cols = if in_place {
             Vec::new()
         } else {

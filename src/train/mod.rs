@@ -518,7 +518,7 @@ impl Trainer {
         let mut sampling = Rng::new(rng.next_u64());
         let config = self.config.clone();
         std::thread::scope(|scope| {
-            // Two batches in flight: one being trained on, one ready.
+            // At most one sampled batch waits for the step.
             let (ready, batches) = std::sync::mpsc::sync_channel::<Vec<Sample>>(1);
             let order = &order;
             scope.spawn(move || {
