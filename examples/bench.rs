@@ -5,7 +5,7 @@
 //! ```text
 //! cargo run --release --example bench -- --model yolov5n|yolov5s|generator|discriminator|train-step
 //!     --size WxH [--device cpu|flex|ndarray|wgpu] [--runs N] [--unfused] [--precision f32|f16]
-//!     [--burn-convolutions]
+//!     [--burn-ops]
 //! ```
 //!
 //! Prints one line ending in `median_ms=<m> min_ms=<m> gflops=<g>` (achieved GFLOP/s). The
@@ -22,7 +22,7 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::{Parser, ValueEnum};
 use image::RgbImage;
-use usv_vision::conv::with_burn_convolutions;
+use usv_vision::cpu::with_burn_operations;
 use usv_vision::dehaze::{Discriminator, DiscriminatorConfig, GeneratorConfig};
 use usv_vision::device::Backend;
 use usv_vision::precision::{Precision, cast};
@@ -59,9 +59,10 @@ struct Args {
     /// Float type (f16 on wgpu only).
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     precision: Precision,
-    /// `train-step` on burn's own convolutions instead of the core's (the path to compare with).
+    /// `train-step` on burn's own convolutions and BatchNorms instead of the core's (the path
+    /// to compare with).
     #[arg(long)]
-    burn_convolutions: bool,
+    burn_ops: bool,
 }
 
 /// The models `--model` times.
@@ -199,12 +200,12 @@ fn build(
                 * (generator_flops(area)
                     + 3.0 * discriminator_flops(&trainer.discriminator, (h, w)));
             let (trainer, rng) = (RefCell::new(trainer), RefCell::new(Rng::new(0)));
-            let on_burn = args.burn_convolutions;
+            let on_burn = args.burn_ops;
             let f: Forward = Box::new(move |x| {
                 let pair = random_pair(x, (w, h))?;
                 let step = || trainer.borrow_mut().step(&[&pair], &mut rng.borrow_mut());
                 let losses = if on_burn {
-                    with_burn_convolutions(step)
+                    with_burn_operations(step)
                 } else {
                     step()
                 }?;

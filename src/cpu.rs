@@ -115,6 +115,67 @@ pub fn on_core<const D: usize>(x: &Tensor<D>) -> bool {
     device == Device::flex() && !device.is_autodiff() && x.dtype() == DType::F32
 }
 
+/// Whether a tensor takes the core's training operations ([`conv2d_trained`](crate::conv::conv2d_trained),
+/// [`batch_norm_act`](crate::nn::batch_norm_act)): f32 on burn-flex inside autodiff, outside
+/// [`with_burn_operations`].
+pub fn trains_on_core<const D: usize>(x: &Tensor<D>) -> bool {
+    let device = x.device();
+    device == Device::flex() && device.is_autodiff() && x.dtype() == DType::F32 && !BURN_ONLY.get()
+}
+
+thread_local! {
+    /// Set while [`with_burn_operations`] runs on this thread.
+    static BURN_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Restores the thread's choice when dropped, a panic included.
+struct Restore(bool);
+
+impl Drop for Restore {
+    fn drop(&mut self) {
+        BURN_ONLY.set(self.0);
+    }
+}
+
+/// Runs `f` with burn's own operations in training on this thread, the core's convolutions
+/// and BatchNorms left out: the reference the core's operations are checked against, and the
+/// way to time the two alike.
+pub fn with_burn_operations<R>(f: impl FnOnce() -> R) -> R {
+    let _restore = Restore(BURN_ONLY.replace(true));
+    f()
+}
+
+/// Host views of burn-flex tensors, for the core's autodiff operations.
+pub(crate) mod host {
+    use burn::tensor::TensorData;
+    use burn_flex::FlexTensor;
+
+    /// A contiguous f32 copy of `t` where it is a view (a tensor's own buffer otherwise).
+    pub(crate) fn contiguous(t: &FlexTensor) -> FlexTensor {
+        if t.as_slice::<f32>().is_some() {
+            t.clone()
+        } else {
+            t.to_contiguous()
+        }
+    }
+
+    /// The values of a tensor made contiguous by [`contiguous`].
+    pub(crate) fn values(t: &FlexTensor) -> &[f32] {
+        t.as_slice::<f32>()
+            .expect("a contiguous f32 tensor (made so by `contiguous`)")
+    }
+
+    /// The tensor's dims.
+    pub(crate) fn shape(t: &FlexTensor) -> Vec<usize> {
+        t.layout().shape().to_vec()
+    }
+
+    /// A tensor of `values` in `shape`.
+    pub(crate) fn flex(values: Vec<f32>, shape: impl Into<Vec<usize>>) -> FlexTensor {
+        FlexTensor::from_data(TensorData::new(values, shape.into()))
+    }
+}
+
 /// Calls `f` with the values of a contiguous f32 tensor of burn-flex, borrowed: a tensor
 /// whose buffer is shared (a residual branch keeps it) would otherwise be copied whole.
 pub(crate) fn with_host_values<const D: usize, R>(

@@ -13,14 +13,16 @@ use burn::backend::ops::ModuleOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Backend, Dispatch, Flex, backend_extension};
 use burn::nn::conv::Conv2d;
+use burn::tensor::Tensor;
 use burn::tensor::ops::ConvOptions;
-use burn::tensor::{DType, Device, Tensor, TensorData};
 use burn_flex::FlexTensor;
 
 use super::backward::{
     bias_grad, input_grad, on_gemm, patch_forward, training_winograd, weight_grad,
 };
 use super::*;
+use crate::cpu::host::{contiguous, flex, values};
+use crate::cpu::trains_on_core;
 
 /// The convolution with the core's forward and backward passes, a backend extension of burn
 /// (routed by burn's `Dispatch` to burn-flex and to autodiff over it).
@@ -50,20 +52,6 @@ fn core_options(options: &ConvOptions<2>) -> Option<(usize, usize)> {
     (plain && sy == sx && t == b && b == l && l == r).then_some((sy, t))
 }
 
-/// A contiguous f32 copy of `t` where it is a view (a tensor's own buffer otherwise).
-fn contiguous(t: &FlexTensor) -> FlexTensor {
-    if t.as_slice::<f32>().is_some() {
-        t.clone()
-    } else {
-        t.to_contiguous()
-    }
-}
-
-fn values(t: &FlexTensor) -> &[f32] {
-    t.as_slice::<f32>()
-        .expect("a contiguous f32 tensor (made so by `contiguous`)")
-}
-
 fn dims(t: &FlexTensor) -> [usize; 4] {
     t.layout().shape().dims::<4>()
 }
@@ -81,10 +69,6 @@ fn geometry(x: &FlexTensor, weight: &FlexTensor, (stride, pad): (usize, usize)) 
         stride,
         pad,
     }
-}
-
-fn flex(values: Vec<f32>, shape: impl Into<Vec<usize>>) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, shape.into()))
 }
 
 /// The core's forward pass on host tensors; `None` where the core does not take the shapes.
@@ -281,38 +265,12 @@ impl<C: CheckpointStrategy> CoreConvOps for Autodiff<Flex, C> {
     }
 }
 
-thread_local! {
-    /// Set while [`with_burn_convolutions`] runs on this thread.
-    static BURN_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Restores the thread's choice when dropped, a panic included.
-struct Restore(bool);
-
-impl Drop for Restore {
-    fn drop(&mut self) {
-        BURN_ONLY.set(self.0);
-    }
-}
-
-/// Runs `f` with burn's own convolutions in training on this thread, the core left out: the
-/// reference the core's operation is checked against, and the way to time the two alike.
-pub fn with_burn_convolutions<R>(f: impl FnOnce() -> R) -> R {
-    let _restore = Restore(BURN_ONLY.replace(true));
-    f()
-}
-
 /// `conv(x)` with burn's `Conv2d`'s weights: on the core, forward and backward, where `x` is
 /// an f32 tensor of burn-flex in autodiff and the core takes the layer; burn's
 /// `Conv2d::forward` otherwise (outside autodiff a packed [`FusedConv`](crate::nn::FusedConv)
-/// is the core's form), and inside [`with_burn_convolutions`].
+/// is the core's form), and inside [`with_burn_operations`](crate::cpu::with_burn_operations).
 pub fn conv2d_trained(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    let device = x.device();
-    let on_flex = device == Device::flex()
-        && device.is_autodiff()
-        && x.dtype() == DType::F32
-        && !BURN_ONLY.get();
-    let (Some((stride, pad)), true) = (adapter::core_geometry(conv), on_flex) else {
+    let (Some((stride, pad)), true) = (adapter::core_geometry(conv), trains_on_core(&x)) else {
         return conv.forward(x);
     };
     let options = ConvOptions::new([stride, stride], [pad, pad], [1, 1], 1);
@@ -335,7 +293,7 @@ pub(crate) mod tests {
 
     use burn::nn::PaddingConfig2d;
     use burn::nn::conv::Conv2dConfig;
-    use burn::tensor::Distribution;
+    use burn::tensor::{Device, Distribution};
 
     use super::*;
 

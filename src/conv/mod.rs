@@ -38,7 +38,7 @@ pub use adapter::{
 /// Convolutions recorded on the core's autodiff operation (tests' proof that it ran).
 #[cfg(test)]
 pub(crate) use autodiff::tests::TRACKED;
-pub use autodiff::{CoreConvOps, conv2d_trained, with_burn_convolutions};
+pub use autodiff::{CoreConvOps, conv2d_trained};
 pub use backward::{bias_grad, input_grad, patch_forward, weight_grad};
 pub use pack::Geometry;
 

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::conv::conv2d_trained;
 use crate::error::{Error, Result};
+use crate::nn::batch_norm_act;
 use crate::weights::{Family, TorchNames, WeightsFile};
 
 const SLOPE: f64 = 0.2;
@@ -154,7 +155,7 @@ impl Discriminator {
         }
         let mut y = leaky_relu(conv2d_trained(&self.stem, x), SLOPE);
         for blk in &self.blocks {
-            y = leaky_relu(blk.bn.forward(conv2d_trained(&blk.conv, y)), SLOPE);
+            y = batch_norm_act(&blk.bn, conv2d_trained(&blk.conv, y), SLOPE);
         }
         let y = leaky_relu(conv2d_trained(&self.conv6, y), SLOPE);
         if let Some(fc) = &self.fc {

@@ -17,6 +17,7 @@ use crate::conv::{
     share_weight,
 };
 use crate::cpu::on_core;
+use crate::nn::batch_norm_act;
 use crate::ops::{avg_pool, silu_inference};
 
 /// What a [`FusedConv`] applies to its input first: a prologue (the core applies it while it
@@ -36,7 +37,7 @@ impl Prologue<'_> {
         match self {
             Prologue::None => x,
             Prologue::Relu => relu(x),
-            Prologue::NormRelu(norm) => relu(norm.forward(x)),
+            Prologue::NormRelu(norm) => batch_norm_act(norm, x, 0.0),
         }
     }
 }
@@ -144,14 +145,13 @@ impl FusedConv {
             return core.forward(x).expect(PACKED_FITS);
         }
         let y = conv2d_trained(&self.conv, prologue.apply(x));
-        let y = match norm {
-            Some(norm) => norm.forward(y),
-            None => y,
-        };
-        match self.activation {
-            Activation::Identity => y,
-            Activation::Relu => relu(y),
-            Activation::Silu => silu_inference(y),
+        match (norm, self.activation) {
+            (Some(norm), Activation::Identity) => batch_norm_act(norm, y, 1.0),
+            (Some(norm), Activation::Relu) => batch_norm_act(norm, y, 0.0),
+            (Some(norm), Activation::Silu) => silu_inference(batch_norm_act(norm, y, 1.0)),
+            (None, Activation::Identity) => y,
+            (None, Activation::Relu) => relu(y),
+            (None, Activation::Silu) => silu_inference(y),
         }
     }
 
