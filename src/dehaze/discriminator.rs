@@ -6,13 +6,13 @@ use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::activation::{leaky_relu, sigmoid};
+use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Distribution, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::conv::conv2d_trained;
 use crate::error::{Error, Result};
-use crate::nn::batch_norm_act;
+use crate::nn::{batch_norm_act, leaky_relu_act};
 use crate::weights::{Family, TorchNames, WeightsFile};
 
 const SLOPE: f64 = 0.2;
@@ -153,11 +153,11 @@ impl Discriminator {
                 x.dims()
             )));
         }
-        let mut y = leaky_relu(conv2d_trained(&self.stem, x), SLOPE);
+        let mut y = leaky_relu_act(conv2d_trained(&self.stem, x), SLOPE);
         for blk in &self.blocks {
             y = batch_norm_act(&blk.bn, conv2d_trained(&blk.conv, y), SLOPE);
         }
-        let y = leaky_relu(conv2d_trained(&self.conv6, y), SLOPE);
+        let y = leaky_relu_act(conv2d_trained(&self.conv6, y), SLOPE);
         if let Some(fc) = &self.fc {
             let [_, ch, fh, fw] = y.dims();
             let [_, features] = fc.weight.val().dims();

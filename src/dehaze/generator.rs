@@ -14,8 +14,8 @@ use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
 use crate::conv::{Activation, Winograd};
 use crate::error::Result;
-use crate::nn::{FusedConv, Prologue, check_image_batch};
-use crate::ops::{avg_pool, leaky_relu_inference, max_pool, tanh_inference};
+use crate::nn::{FusedConv, Prologue, check_image_batch, leaky_relu_act};
+use crate::ops::{avg_pool, max_pool, tanh_inference};
 use crate::precision::{self, Precision};
 use crate::weights::{Family, TorchNames, WeightsFile};
 use serde::{Deserialize, Serialize};
@@ -305,7 +305,7 @@ impl Generator {
         let x = self.entering(Precision::F32, x);
         let refin = self.decoder_stages(tail, Tail::Refinement, features, &x);
         let refin = self.conv_refin.forward(Tensor::cat(vec![refin, x], 1));
-        let refin = leaky_relu_inference(refin, self.refine_slope);
+        let refin = leaky_relu_act(refin, self.refine_slope);
         Ok(tanh_inference(self.refout.forward(refin)))
     }
 

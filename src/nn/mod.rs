@@ -1,16 +1,16 @@
 //! What the models are built of above the operations: the fused convolution that chooses
 //! between the CPU core and burn's operations ([`FusedConv`]), the training BatchNorm with its
-//! activation ([`batch_norm_act`]), the inference forms that keep a
+//! activation ([`batch_norm_act`]) and LeakyReLU ([`leaky_relu_act`]), the inference forms that keep a
 //! block's activations in one buffer ([`in_place`]), and the precondition of the models' inputs.
 
-mod batch_norm;
 mod fused_conv;
 pub mod in_place;
 mod projection;
+mod trained;
 
-pub use batch_norm::{CoreNormOps, batch_norm_act};
 pub use fused_conv::{FusedConv, Prologue, stack};
 pub use projection::Projection;
+pub use trained::{CoreTrainOps, batch_norm_act, leaky_relu_act};
 
 use burn::tensor::Tensor;
 

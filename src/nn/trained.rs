@@ -1,12 +1,14 @@
-//! BatchNorm in training, with the activation after it, as one autodiff operation on burn-flex.
+//! The training operations around the convolutions, as autodiff operations on burn-flex: a
+//! BatchNorm on the batch's statistics with the activation after it, and a LeakyReLU alone.
 //!
 //! burn builds a training BatchNorm out of a dozen element-wise tensor operations forward and
-//! as many backward, each a pass over the activation and an allocation, and the ReLU after it
-//! is two more. Here the forward pass is three passes over the input (the mean, the variance,
-//! the output) and the backward pass two (the two sums, the input gradient), on host slices
-//! split over threads by channel. Elsewhere (GPU, inference, inside
-//! [`with_burn_operations`](crate::cpu::with_burn_operations)) it is burn's `BatchNorm` and
-//! activation, as before.
+//! as many backward, each a pass over the activation and an allocation, the ReLU after it two
+//! more, and a LeakyReLU out of a mask, a product and a selection each way. Here the BatchNorm's
+//! forward pass is three passes over the input (the mean, the variance, the output) and its
+//! backward pass two (the two sums, the input gradient), and the LeakyReLU one pass each way, on
+//! host slices split over threads. Elsewhere (GPU, inference, inside
+//! [`with_burn_operations`](crate::cpu::with_burn_operations)) they are burn's operations, as
+//! before.
 
 use burn::backend::TensorMetadata;
 use burn::backend::autodiff::Autodiff;
@@ -23,12 +25,13 @@ use burn::tensor::{Tensor, TensorData};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
-use crate::cpu::{host, multiversion, trains_on_core};
+use crate::cpu::{CHUNK, host, multiversion, trains_on_core};
+use crate::ops::leaky_relu_inference;
 
-/// A training BatchNorm with its activation, a backend extension of burn (routed by burn's
-/// `Dispatch` to burn-flex and to autodiff over it).
+/// The core's training operations besides the convolution, a backend extension of burn
+/// (routed by burn's `Dispatch` to burn-flex and to autodiff over it).
 #[backend_extension(Flex, Autodiff)]
-pub trait CoreNormOps: Backend {
+pub trait CoreTrainOps: Backend {
     /// `act(gamma * (x - mean) / sqrt(var + epsilon) + beta)` on the batch's own statistics,
     /// with `act(z) = z` for `z > 0` and `negative_slope * z` otherwise, and those statistics
     /// as a `[2, channels]` tensor: the mean, then the biased variance.
@@ -39,6 +42,43 @@ pub trait CoreNormOps: Backend {
         epsilon: f64,
         negative_slope: f64,
     ) -> (FloatTensor<Self>, FloatTensor<Self>);
+    /// `x` for `x > 0`, `negative_slope * x` otherwise (`negative_slope >= 0`).
+    fn core_leaky_relu(x: FloatTensor<Self>, negative_slope: f64) -> FloatTensor<Self>;
+}
+
+/// The derivative of `act(z)` (`z` for `z > 0`, `negative_slope * z` otherwise) where the
+/// activation's input, or for `negative_slope >= 0` its output, is `z`.
+#[inline(always)]
+fn slope_at(z: f32, negative_slope: f32) -> f32 {
+    if z > 0.0 { 1.0 } else { negative_slope }
+}
+
+/// `act(x)` elementwise, split over threads.
+fn leaky_forward(x: &[f32], negative_slope: f32) -> Vec<f32> {
+    let mut y = x.to_vec();
+    y.par_chunks_mut(CHUNK).for_each(|y| {
+        multiversion(|| {
+            for y in y {
+                *y *= slope_at(*y, negative_slope);
+            }
+        })
+    });
+    y
+}
+
+/// The input gradient of `act` from its output `y` and the output's gradient `gy`.
+fn leaky_backward(y: &[f32], gy: &[f32], negative_slope: f32) -> Vec<f32> {
+    let mut dx = gy.to_vec();
+    dx.par_chunks_mut(CHUNK)
+        .zip(y.par_chunks(CHUNK))
+        .for_each(|(dx, y)| {
+            multiversion(|| {
+                for (dx, &y) in dx.iter_mut().zip(y) {
+                    *dx *= slope_at(y, negative_slope);
+                }
+            })
+        });
+    dx
 }
 
 /// A BatchNorm on one batch's statistics with its activation, on host slices `[n, c, plane]`.
@@ -135,10 +175,9 @@ impl BatchNormAct {
         (scale, self.beta[ch] - self.mean[ch] * scale)
     }
 
-    /// The activation's derivative where its input is `z`.
     #[inline(always)]
     fn slope_at(&self, z: f32) -> f32 {
-        if z > 0.0 { 1.0 } else { self.negative_slope }
+        slope_at(z, self.negative_slope)
     }
 
     /// The output for `x`, split over threads by plane.
@@ -237,7 +276,7 @@ fn forward(
     (y, norm, x)
 }
 
-impl CoreNormOps for Flex {
+impl CoreTrainOps for Flex {
     fn core_batch_norm_act(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
@@ -247,6 +286,29 @@ impl CoreNormOps for Flex {
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
         let (y, norm, _) = forward(&x, &gamma, &beta, epsilon, negative_slope);
         (y, FlexTensor::from_data(norm.stats()))
+    }
+
+    fn core_leaky_relu(x: FloatTensor<Self>, negative_slope: f64) -> FloatTensor<Self> {
+        let x = host::contiguous(&x);
+        let y = leaky_forward(host::values(&x), negative_slope as f32);
+        host::flex(y, host::shape(&x))
+    }
+}
+
+/// The LeakyReLU's backward step; it keeps the output (whose sign is the input's).
+#[derive(Debug)]
+struct LeakyStep;
+
+impl Backward<Flex, 1> for LeakyStep {
+    type State = (FlexTensor, f32);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let gy = host::contiguous(&grads.consume::<Flex>(&ops.node));
+        let (y, negative_slope) = ops.state;
+        if let [Some(node)] = ops.parents {
+            let dx = leaky_backward(host::values(&y), host::values(&gy), negative_slope);
+            grads.register::<Flex>(node.id, host::flex(dx, host::shape(&y)));
+        }
     }
 }
 
@@ -275,7 +337,7 @@ impl Backward<Flex, 3> for NormStep {
     }
 }
 
-impl<C: CheckpointStrategy> CoreNormOps for Autodiff<Flex, C> {
+impl<C: CheckpointStrategy> CoreTrainOps for Autodiff<Flex, C> {
     fn core_batch_norm_act(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
@@ -305,6 +367,22 @@ impl<C: CheckpointStrategy> CoreNormOps for Autodiff<Flex, C> {
         };
         (y, stats)
     }
+
+    fn core_leaky_relu(x: FloatTensor<Self>, negative_slope: f64) -> FloatTensor<Self> {
+        let y = <Flex as CoreTrainOps>::core_leaky_relu(x.primitive().clone(), negative_slope);
+        match LeakyStep
+            .prepare::<C>([x.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                #[cfg(test)]
+                tests::TRACKED.set(tests::TRACKED.get() + 1);
+                prep.finish((y.clone(), negative_slope as f32), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        }
+    }
 }
 
 /// `act(norm(x))` for a BatchNorm, `act(z)` being `z` for `z > 0` and `negative_slope * z`
@@ -321,7 +399,7 @@ pub fn batch_norm_act(norm: &BatchNorm, x: Tensor<4>, negative_slope: f64) -> Te
         };
     }
     let device = x.device();
-    let (y, stats) = <Dispatch as CoreNormOps>::core_batch_norm_act(
+    let (y, stats) = <Dispatch as CoreTrainOps>::core_batch_norm_act(
         x.into_dispatch(),
         norm.gamma.val().into_dispatch(),
         norm.beta.val().into_dispatch(),
@@ -344,6 +422,17 @@ pub fn batch_norm_act(norm: &BatchNorm, x: Tensor<4>, negative_slope: f64) -> Te
     ));
     norm.running_var
         .update(mix(norm.running_var.value_sync(), stats.narrow(0, 1, 1)));
+    Tensor::from_dispatch(y)
+}
+
+/// LeakyReLU, `x` for `x > 0` and `negative_slope * x` otherwise (`negative_slope >= 0`): in
+/// training on burn-flex the core's operation, for inference on the CPU in place
+/// ([`leaky_relu_inference`]), burn's `leaky_relu` elsewhere.
+pub fn leaky_relu_act(x: Tensor<4>, negative_slope: f64) -> Tensor<4> {
+    if !(trains_on_core(&x) && negative_slope >= 0.0) {
+        return leaky_relu_inference(x, negative_slope);
+    }
+    let y = <Dispatch as CoreTrainOps>::core_leaky_relu(x.into_dispatch(), negative_slope);
     Tensor::from_dispatch(y)
 }
 
@@ -420,6 +509,26 @@ mod tests {
                     "{dims:?} slope {slope}: part {k} differs by {worst}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn the_core_leaky_relu_gives_burns_outputs_and_gradients() {
+        let device = Device::flex().autodiff();
+        let dims = [2, 3, 7, 9];
+        let x = Tensor::<4>::random(dims, Distribution::Uniform(-1.0, 1.0), &device);
+        let weights = Tensor::<4>::random(dims, Distribution::Uniform(-1.0, 1.0), &device);
+        for slope in [0.0, 0.2] {
+            let run = || {
+                let x = x.clone().require_grad();
+                let y = leaky_relu_act(x.clone(), slope);
+                let grads = (y.clone() * weights.clone()).sum().backward();
+                (host(y), host(x.grad(&grads).unwrap()))
+            };
+            let before = TRACKED.get();
+            let ours = run();
+            assert_eq!(TRACKED.get(), before + 1, "the core's operation ran once");
+            assert_eq!(ours, with_burn_operations(run), "slope {slope}");
         }
     }
 }
