@@ -5,7 +5,7 @@
 //!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W
 //!     [--detection-head-weight H]]
 //!     [--identity-fraction F] [--vessel-weight W] [--lr-g R] [--lr-d R] [--refine-lr-scale S]
-//!     [--train-only quarter|half|refinement] [--keep-epochs] --out OUT.safetensors
+//!     [--train-only quarter|half|refinement] [--keep-epochs] [--burn-ops] --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be
 //! given more than once (one generator for several conditions). Writes OUT (the generator, fp16,
@@ -19,13 +19,14 @@ use std::time::Instant;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
+use usv_vision::cpu::with_burn_operations;
 use usv_vision::dehaze::generator::Tail;
 use usv_vision::device::Backend;
 use usv_vision::fsutil::write_atomic;
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::train::detection::DetectionLoss;
 use usv_vision::train::perceptual::Perceptual;
-use usv_vision::train::{TrainConfig, Trainer};
+use usv_vision::train::{StepLosses, TrainConfig, Trainer};
 use usv_vision::{Error, Result};
 
 mod support;
@@ -144,6 +145,10 @@ struct Args {
     /// frames is not always the last.
     #[arg(long)]
     keep_epochs: bool,
+    /// Train on burn's own convolutions and BatchNorms instead of the crate's core (the path
+    /// before the core's, to compare a run with).
+    #[arg(long)]
+    burn_ops: bool,
 }
 
 fn sibling(out: &Path, suffix: &str) -> PathBuf {
@@ -255,7 +260,7 @@ fn run(args: &Args) -> Result<()> {
     let log_lines = !std::io::IsTerminal::is_terminal(&std::io::stderr());
     while trainer.epoch < args.epochs {
         let epoch = trainer.epoch + 1;
-        trainer.epoch(&data, |l| {
+        let on_step = |l: &StepLosses| {
             let rate = bar.position() as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let msg = format!(
                 "epoch {epoch}/{} step {} G {:.3} (L1 {:.3} det {:.3} head {:.3} seam {:.4} \
@@ -267,7 +272,12 @@ fn run(args: &Args) -> Result<()> {
             }
             bar.set_message(msg);
             bar.inc(1);
-        })?;
+        };
+        if args.burn_ops {
+            with_burn_operations(|| trainer.epoch(&data, on_step))?;
+        } else {
+            trainer.epoch(&data, on_step)?;
+        }
         trainer.save_checkpoint(&checkpoint)?;
         export(&trainer, args)?;
         if args.keep_epochs {
