@@ -86,6 +86,40 @@ fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
 }
 
 #[test]
+fn the_core_operations_train_as_burns_own_do() {
+    // The core's convolutions, BatchNorms and LeakyReLUs against burn's operations, through the
+    // whole trainer: the same losses at the first step (the same weights and batch), and a
+    // second step that stays close (Adam's first update is about lr * sign(g), so the two runs
+    // part only where a gradient is near zero).
+    let _one = one_trainer();
+    let dir = scratch("train-paths");
+    tiny_dataset(&dir.join("data"));
+    let data = PairedDataset::open(&dir.join("data"), Some(&(3..=3)), None).unwrap();
+    let device = select_device("cpu").unwrap();
+    let run = || {
+        let mut trainer = Trainer::new(config(), None, &device).unwrap();
+        trainer.epoch(&data, |_| {}).unwrap();
+        trainer.history
+    };
+    let core = run();
+    let burn = usv_vision::cpu::with_burn_operations(run);
+    assert_eq!(core.len(), 2);
+    // Bit-equal losses would mean the core never ran: its rounding is not burn's.
+    assert_ne!(core, burn, "the core's operations ran");
+    for (step, tolerance) in [(0, 1e-5), (1, 2e-3)] {
+        let (c, b) = (&core[step], &burn[step]);
+        for (term, c, b) in [("G", c.g, b.g), ("D", c.d, b.d), ("L1", c.l1, b.l1)] {
+            let relative = (c - b).abs() / b.abs().max(1e-6);
+            assert!(
+                relative < tolerance,
+                "step {}: {term} {c} on the core, {b} on burn's operations",
+                step + 1
+            );
+        }
+    }
+}
+
+#[test]
 fn lossless_pairs_are_read_and_a_frame_in_both_formats_is_an_error() {
     let dir = scratch("train-png");
     tiny_dataset(&dir);
