@@ -267,7 +267,7 @@ fn run(args: &Args) -> Result<()> {
                  edge {:.4}) D {:.3} {rate:.2} steps/s",
                 args.epochs, l.step, l.g, l.l1, l.det, l.det_head, l.seam, l.edge, l.d
             );
-            if log_lines && l.step % 25 == 0 {
+            if log_lines && l.step.is_multiple_of(25) {
                 eprintln!("{msg}");
             }
             bar.set_message(msg);
