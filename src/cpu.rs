@@ -116,8 +116,8 @@ pub fn on_core<const D: usize>(x: &Tensor<D>) -> bool {
 }
 
 /// Whether a tensor takes the core's training operations ([`conv2d_trained`](crate::conv::conv2d_trained),
-/// [`batch_norm_act`](crate::nn::batch_norm_act)): f32 on burn-flex inside autodiff, outside
-/// [`with_burn_operations`].
+/// [`batch_norm_act`](crate::nn::batch_norm_act), [`leaky_relu_act`](crate::nn::leaky_relu_act)):
+/// f32 on burn-flex inside autodiff, outside [`with_burn_operations`].
 pub fn trains_on_core<const D: usize>(x: &Tensor<D>) -> bool {
     let device = x.device();
     device == Device::flex() && device.is_autodiff() && x.dtype() == DType::F32 && !BURN_ONLY.get()
@@ -137,8 +137,8 @@ impl Drop for Restore {
     }
 }
 
-/// Runs `f` with burn's own operations in training on this thread, the core's convolutions
-/// and BatchNorms left out: the reference the core's operations are checked against, and the
+/// Runs `f` with burn's own operations in training on this thread, the core's convolutions,
+/// BatchNorms and LeakyReLUs left out: the reference the core's operations are checked against, and the
 /// way to time the two alike.
 pub fn with_burn_operations<R>(f: impl FnOnce() -> R) -> R {
     let _restore = Restore(BURN_ONLY.replace(true));
