@@ -59,8 +59,8 @@ struct Args {
     /// Float type (f16 on wgpu only).
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     precision: Precision,
-    /// `train-step` on burn's own convolutions and BatchNorms instead of the core's (the path
-    /// to compare with).
+    /// `train-step` on burn's own operations (convolutions, BatchNorms, LeakyReLUs) instead of
+    /// the core's (the path to compare with).
     #[arg(long)]
     burn_ops: bool,
 }

@@ -145,8 +145,8 @@ struct Args {
     /// frames is not always the last.
     #[arg(long)]
     keep_epochs: bool,
-    /// Train on burn's own convolutions and BatchNorms instead of the crate's core (the path
-    /// before the core's, to compare a run with).
+    /// Train on burn's own operations (convolutions, BatchNorms, LeakyReLUs) instead of the
+    /// crate's core (the path before the core's, to compare a run with).
     #[arg(long)]
     burn_ops: bool,
 }

@@ -145,10 +145,38 @@ pub fn with_burn_operations<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// Host views of burn-flex tensors, for the core's autodiff operations.
+/// Host views of burn-flex tensors and their recording in burn's autodiff graph, for the core's
+/// autodiff operations.
 pub(crate) mod host {
+    use burn::backend::Flex;
+    use burn::backend::autodiff::Autodiff;
+    use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+    use burn::backend::autodiff::ops::{Backward, OpsKind};
+    use burn::backend::tensor::FloatTensor;
     use burn::tensor::TensorData;
     use burn_flex::FlexTensor;
+
+    /// The forward output `y` of an operation on `parents`, recorded with its backward `step` and
+    /// the state `saved` makes where a parent needs a gradient; and whether it was recorded.
+    pub(crate) fn record<S, C, const N: usize>(
+        step: S,
+        parents: [&FloatTensor<Autodiff<Flex, C>>; N],
+        saved: impl FnOnce() -> S::State,
+        y: FlexTensor,
+    ) -> (FloatTensor<Autodiff<Flex, C>>, bool)
+    where
+        S: Backward<Flex, N>,
+        C: CheckpointStrategy,
+    {
+        match step
+            .prepare::<C>(parents.map(|t| t.node()))
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => (prep.finish(saved(), y), true),
+            OpsKind::UnTracked(prep) => (prep.finish(y), false),
+        }
+    }
 
     /// A contiguous f32 copy of `t` where it is a view (a tensor's own buffer otherwise).
     pub(crate) fn contiguous(t: &FlexTensor) -> FlexTensor {

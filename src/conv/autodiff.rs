@@ -8,7 +8,7 @@ use burn::backend::autodiff::Autodiff;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::ops::ModuleOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Backend, Dispatch, Flex, backend_extension};
@@ -21,7 +21,7 @@ use super::backward::{
     bias_grad, input_grad, on_gemm, patch_forward, training_winograd, weight_grad,
 };
 use super::*;
-use crate::cpu::host::{contiguous, flex, values};
+use crate::cpu::host::{self, contiguous, flex, values};
 use crate::cpu::trains_on_core;
 
 /// The convolution with the core's forward and backward passes, a backend extension of burn
@@ -206,23 +206,19 @@ where
     S: Backward<Flex, N, State = Saved>,
     C: CheckpointStrategy,
 {
-    match step
-        .prepare::<C>(parents.map(|t| t.node()))
-        .compute_bound()
-        .stateful()
-    {
-        OpsKind::Tracked(prep) => {
-            #[cfg(test)]
-            tests::TRACKED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            let saved = (
-                parents[0].primitive().clone(),
-                parents[1].primitive().clone(),
-                core,
-            );
-            prep.finish(saved, y)
-        }
-        OpsKind::UnTracked(prep) => prep.finish(y),
+    let saved = || {
+        (
+            parents[0].primitive().clone(),
+            parents[1].primitive().clone(),
+            core,
+        )
+    };
+    let (y, _tracked) = host::record::<_, C, N>(step, parents, saved, y);
+    #[cfg(test)]
+    if _tracked {
+        tests::TRACKED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
+    y
 }
 
 impl<C: CheckpointStrategy> CoreConvOps for Autodiff<Flex, C> {

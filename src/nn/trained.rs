@@ -15,7 +15,7 @@ use burn::backend::autodiff::Autodiff;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Backend, Dispatch, Flex, backend_extension};
@@ -98,33 +98,41 @@ fn planes(values: &[f32], [n, c, plane]: [usize; 3], ch: usize) -> impl Iterator
     (0..n).map(move |i| &values[(i * c + ch) * plane..][..plane])
 }
 
-/// `sum f(a[i], b[i])` of both components, in f32 lanes flushed into f64 every block (the
-/// compiler vectorises the lanes; the f64 totals keep long planes exact enough).
+/// `sum f(a[i], b[i])` of each of the `K` components, in f32 lanes flushed into f64 every block
+/// (the compiler vectorises the lanes; the f64 totals keep long planes exact enough).
 #[inline(always)]
-fn sum_pairs(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> [f32; 2]) -> [f64; 2] {
+fn sums<const K: usize>(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> [f32; K]) -> [f64; K] {
     const LANES: usize = 16;
-    let mut total = [0f64; 2];
+    let mut total = [0f64; K];
     for (a, b) in a.chunks(512).zip(b.chunks(512)) {
-        let mut lanes = [[0f32; LANES]; 2];
+        let mut lanes = [[0f32; LANES]; K];
         let (blocks_a, blocks_b) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
         let tail = blocks_a.remainder().iter().zip(blocks_b.remainder());
         for (a, b) in blocks_a.zip(blocks_b) {
             for i in 0..LANES {
-                let [p, q] = f(a[i], b[i]);
-                lanes[0][i] += p;
-                lanes[1][i] += q;
+                let values = f(a[i], b[i]);
+                for k in 0..K {
+                    lanes[k][i] += values[k];
+                }
             }
         }
-        for k in 0..2 {
+        for k in 0..K {
             total[k] += lanes[k].iter().map(|&l| l as f64).sum::<f64>();
         }
         for (&a, &b) in tail {
-            let [p, q] = f(a, b);
-            total[0] += p as f64;
-            total[1] += q as f64;
+            let values = f(a, b);
+            for k in 0..K {
+                total[k] += values[k] as f64;
+            }
         }
     }
     total
+}
+
+/// `sum f(a[i])`, as [`sums`] adds.
+#[inline(always)]
+fn sum(a: &[f32], f: impl Fn(f32) -> f32) -> f64 {
+    sums(a, a, |v, _| [f(v)])[0]
 }
 
 impl BatchNormAct {
@@ -143,12 +151,10 @@ impl BatchNormAct {
             .into_par_iter()
             .map(|ch| {
                 multiversion(|| {
-                    let sum: f64 = planes(x, dims, ch)
-                        .map(|p| sum_pairs(p, p, |v, _| [v, 0.0])[0])
-                        .sum();
-                    let mean = (sum / count) as f32;
+                    let total: f64 = planes(x, dims, ch).map(|p| sum(p, |v| v)).sum();
+                    let mean = (total / count) as f32;
                     let squares: f64 = planes(x, dims, ch)
-                        .map(|p| sum_pairs(p, p, |v, _| [(v - mean) * (v - mean), 0.0])[0])
+                        .map(|p| sum(p, |v| (v - mean) * (v - mean)))
                         .sum();
                     (mean, (squares / count) as f32)
                 })
@@ -213,7 +219,7 @@ impl BatchNormAct {
                     planes(x, self.dims, ch)
                         .zip(planes(gy, self.dims, ch))
                         .fold([0f64; 2], |acc, (x, gy)| {
-                            let [p, q] = sum_pairs(x, gy, |x, gy| {
+                            let [p, q] = sums(x, gy, |x, gy| {
                                 let g = gy * self.slope_at(x * scale + shift);
                                 [g * (x - mean), g]
                             });
@@ -353,36 +359,27 @@ impl<C: CheckpointStrategy> CoreTrainOps for Autodiff<Flex, C> {
             negative_slope,
         );
         let stats = Self::float_from_data(norm.stats(), &x.device());
-        let y = match NormStep
-            .prepare::<C>([x.node(), gamma.node(), beta.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => {
-                #[cfg(test)]
-                tests::TRACKED.set(tests::TRACKED.get() + 1);
-                prep.finish((x_host, norm), y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(y),
-        };
+        let parents = [&x, &gamma, &beta];
+        let (y, _tracked) = host::record::<_, C, 3>(NormStep, parents, || (x_host, norm), y);
+        #[cfg(test)]
+        count_tracked(_tracked);
         (y, stats)
     }
 
     fn core_leaky_relu(x: FloatTensor<Self>, negative_slope: f64) -> FloatTensor<Self> {
         let y = <Flex as CoreTrainOps>::core_leaky_relu(x.primitive().clone(), negative_slope);
-        match LeakyStep
-            .prepare::<C>([x.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => {
-                #[cfg(test)]
-                tests::TRACKED.set(tests::TRACKED.get() + 1);
-                prep.finish((y.clone(), negative_slope as f32), y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(y),
-        }
+        // The state shares the output's buffer.
+        let state = (y.clone(), negative_slope as f32);
+        let (y, _tracked) = host::record::<_, C, 1>(LeakyStep, [&x], || state, y);
+        #[cfg(test)]
+        count_tracked(_tracked);
+        y
     }
+}
+
+#[cfg(test)]
+fn count_tracked(tracked: bool) {
+    tests::TRACKED.set(tests::TRACKED.get() + tracked as usize);
 }
 
 /// `act(norm(x))` for a BatchNorm, `act(z)` being `z` for `z > 0` and `negative_slope * z`
