@@ -150,7 +150,7 @@ fn gradients((x, weight, core): Saved, gy: FlexTensor, want: [bool; 3]) -> [Opti
         flex(dx.expect("the forward pass's shapes"), x_dims)
     });
     let dw = want_weight.then(|| {
-        let dw = weight_grad(values(&x), gy_values, &g, n, c_out);
+        let dw = weight_grad(values(&x), gy_values, &g, n, c_out, Isa::detect());
         flex(dw.expect("the forward pass's shapes"), w_dims)
     });
     let db = want_bias.then(|| flex(bias_grad(gy_values, n, c_out), [c_out]));

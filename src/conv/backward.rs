@@ -9,6 +9,7 @@
 
 use rayon::prelude::*;
 
+use super::correlate;
 use super::patches::{Patches, View, col2im, matmul};
 use super::*;
 
@@ -84,17 +85,23 @@ pub fn bias_grad(gy: &[f32], n: usize, c_out: usize) -> Vec<f32> {
         .collect()
 }
 
-/// The weight gradient `[c_out][c_in][kh][kw]`: per image, `gy [c_out x pixels]` times the
-/// transposed patches of `x` (`[n][c_in][h][w]`), summed over the images; a stride-1 layer's
-/// tap by tap, without the patches.
+/// The weight gradient `[c_out][c_in][kh][kw]` of `x` (`[n][c_in][h][w]`) under `gy`, summed
+/// over the images: on AVX-512 (`isa`), with strides of 1 and 2, as direct correlations of
+/// the input's rows ([`correlate`](super::correlate)); elsewhere per image as `gy [c_out x
+/// pixels]` times the transposed patches of `x`, a stride-1 layer's tap by tap without the
+/// patches.
 pub fn weight_grad(
     x: &[f32],
     gy: &[f32],
     g: &Geometry,
     n: usize,
     c_out: usize,
+    isa: Isa,
 ) -> Result<Vec<f32>> {
     check(x.len(), gy, g, n, c_out)?;
+    if isa == Isa::Avx512 && g.stride <= 2 && correlate::available() {
+        return Ok(correlate::weight_grad(x, gy, g, n, c_out));
+    }
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
     if g.stride == 1 && !g.is_pointwise() {
         return Ok(weight_grad_by_tap(x, gy, g, n, c_out));
@@ -444,6 +451,13 @@ mod tests {
             (4, 3, 11, 8, 3, 2, 1, 1),   // discriminator blocks: 3x3 stride 2
             (5, 5, 7, 6, 4, 1, 1, 1),    // discriminator conv6: 4x4 stride 1
             (9, 11, 20, 20, 3, 1, 1, 1), // enough tiles for Winograd
+            // The AVX-512 weight gradient's blocks of 3, 2, 4 and 1 vectors of output
+            // channels, several panels, bands and images, odd strided sizes.
+            (5, 40, 9, 11, 3, 1, 1, 2),
+            (4, 70, 8, 7, 3, 2, 1, 1),
+            (3, 64, 40, 36, 3, 1, 1, 2),
+            (2, 130, 5, 6, 4, 1, 1, 1),
+            (1, 17, 33, 35, 7, 2, 3, 1),
         ];
         for (seed, &(c_in, c_out, h, w, k, stride, pad, n)) in cases.iter().enumerate() {
             let g = Geometry {
@@ -471,12 +485,14 @@ mod tests {
             let y = patch_forward(&x, &wt, Some(&b), &g, n, c_out).unwrap();
             let y_ref = forward_reference(&x, &wt, &b, &g, n, c_out);
             assert!(worst(&y, &y_ref) < 1e-5, "{:?}: forward", cases[seed]);
-            let dw = weight_grad(&x, &gy, &g, n, c_out).unwrap();
-            assert!(
-                worst(&dw, &dw_ref) < 1e-5,
-                "{:?}: weight gradient",
-                cases[seed]
-            );
+            for isa in [Isa::Portable, Isa::detect()] {
+                let dw = weight_grad(&x, &gy, &g, n, c_out, isa).unwrap();
+                assert!(
+                    worst(&dw, &dw_ref) < 1e-5,
+                    "{:?} {isa:?}: weight gradient",
+                    cases[seed]
+                );
+            }
             let db = bias_grad(&gy, n, c_out);
             let pixels = g.oh() * g.ow();
             for (co, &b) in db.iter().enumerate() {
@@ -501,7 +517,7 @@ mod tests {
             pad: 1,
         };
         let gy = vec![0f32; 3 * 16];
-        assert!(weight_grad(&[0.0; 31], &gy, &g, 1, 3).is_err());
+        assert!(weight_grad(&[0.0; 31], &gy, &g, 1, 3, Isa::detect()).is_err());
         assert!(input_grad(&[0.0; 10], &gy, &g, 1, 3, Isa::Portable).is_err());
         assert!(input_grad(&[0.0; 54], &gy[1..], &g, 1, 3, Isa::Portable).is_err());
         let x = vec![0f32; 32];
@@ -510,7 +526,7 @@ mod tests {
         assert!(patch_forward(&x, &[0.0; 54], Some(&[0.0; 2]), &g, 1, 3).is_err());
         // A kernel larger than the padded input: an error, not an underflow.
         let big = Geometry { kh: 7, kw: 7, ..g };
-        assert!(weight_grad(&x, &gy, &big, 1, 3).is_err());
+        assert!(weight_grad(&x, &gy, &big, 1, 3, Isa::detect()).is_err());
         assert!(input_grad(&[0.0; 294], &gy, &big, 1, 3, Isa::Portable).is_err());
         assert!(patch_forward(&x, &[0.0; 294], None, &big, 1, 3).is_err());
     }

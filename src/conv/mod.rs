@@ -23,6 +23,7 @@
 mod adapter;
 mod autodiff;
 mod backward;
+mod correlate;
 mod kernel;
 mod pack;
 mod packed;

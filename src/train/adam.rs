@@ -73,17 +73,6 @@ impl<N: TorchNames> ModuleMapper for Update<'_, N> {
         let value = param.val().inner();
         let device = value.device();
         let shape = value.shape();
-        let read = |t: Tensor<D>| {
-            t.try_into_vec_as::<f32>()
-                .map_err(|e| Error::Readback(format!("{name}: {e:?}")))
-        };
-        let (g, mut p) = match (read(grad), read(value)) {
-            (Ok(g), Ok(p)) => (g, p),
-            (Err(e), _) | (_, Err(e)) => {
-                self.error = Some(e);
-                return param;
-            }
-        };
         let c = self.adam.config;
         let t = self.adam.step as i32;
         let lr = if c.scaled.iter().any(|p| name.starts_with(p)) {
@@ -91,45 +80,103 @@ impl<N: TorchNames> ModuleMapper for Update<'_, N> {
         } else {
             c.lr
         };
+        let rule = Rule {
+            b1: c.beta1 as f32,
+            b2: c.beta2 as f32,
+            step: (lr * (1.0 - c.beta2.powi(t)).sqrt() / (1.0 - c.beta1.powi(t))) as f32,
+            eps_hat: (c.eps * (1.0 - c.beta2.powi(t)).sqrt()) as f32,
+        };
+        let len = shape.num_elements();
         let (m, v) = self
             .adam
             .moments
-            .entry(name)
-            .or_insert_with(|| (vec![0.0; g.len()], vec![0.0; g.len()]));
+            .entry(name.clone())
+            .or_insert_with(|| (vec![0.0; len], vec![0.0; len]));
+        // On burn-flex the gradient and the parameter are read in place (a copy of each, at
+        // every step, costs more than the update itself); elsewhere read back.
+        let in_place = crate::cpu::with_host_values(&grad, |g| {
+            crate::cpu::with_host_values(&value, |p| rule.apply(m, v, g, p))
+        })
+        .flatten();
+        let p = match in_place {
+            Some(p) => p,
+            None => {
+                let read = |t: Tensor<D>| {
+                    t.try_into_vec_as::<f32>()
+                        .map_err(|e| Error::Readback(format!("{name}: {e:?}")))
+                };
+                match (read(grad), read(value)) {
+                    (Ok(g), Ok(p)) => rule.apply(m, v, &g, &p),
+                    (Err(e), _) | (_, Err(e)) => Err(e),
+                }
+            }
+        };
+        let p = match p {
+            Ok(p) => p,
+            Err(Error::InvalidInput(what)) => {
+                self.error = Some(Error::InvalidInput(format!(
+                    "Adam's moments of {name}: {what}"
+                )));
+                return param;
+            }
+            Err(e) => {
+                self.error = Some(e);
+                return param;
+            }
+        };
+        let updated =
+            Tensor::<D>::from_data(TensorData::new(p, shape), &device.autodiff()).require_grad();
+        param.map(|_| updated)
+    }
+}
+
+/// One step's update rule, with the bias corrections folded into `step` and `eps_hat`.
+#[derive(Clone, Copy)]
+struct Rule {
+    b1: f32,
+    b2: f32,
+    step: f32,
+    eps_hat: f32,
+}
+
+impl Rule {
+    /// Updates the moments `m`, `v` with the gradient `g` in place and returns the stepped
+    /// parameter `p`; an error where the lengths differ.
+    fn apply(self, m: &mut [f32], v: &mut [f32], g: &[f32], p: &[f32]) -> Result<Vec<f32>> {
         if m.len() != g.len() || v.len() != g.len() || p.len() != g.len() {
-            self.error = Some(Error::InvalidInput(format!(
-                "Adam's moments of {} hold {} and {} values, the parameter {} and its gradient {}",
-                crate::weights::torch_name_of(&self.path, self.names),
+            return Err(Error::InvalidInput(format!(
+                "{} and {} values, the parameter {} and its gradient {}",
                 m.len(),
                 v.len(),
                 p.len(),
                 g.len()
             )));
-            return param;
         }
-        let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
-        let step = (lr * (1.0 - c.beta2.powi(t)).sqrt() / (1.0 - c.beta1.powi(t))) as f32;
-        let eps_hat = (c.eps * (1.0 - c.beta2.powi(t)).sqrt()) as f32;
+        let Rule {
+            b1,
+            b2,
+            step,
+            eps_hat,
+        } = self;
+        let mut out = vec![0f32; p.len()];
         // Over threads in chunks, each compiled for the CPU's widest vectors: every value's
         // arithmetic is the same as in one plain loop (no fused multiply-adds), so a run's
         // numbers do not depend on the threads.
         let chunk = crate::cpu::CHUNK;
         m.par_chunks_mut(chunk)
             .zip(v.par_chunks_mut(chunk))
-            .zip(p.par_chunks_mut(chunk))
-            .zip(g.par_chunks(chunk))
-            .for_each(|(((m, v), p), g)| {
+            .zip(out.par_chunks_mut(chunk))
+            .zip(p.par_chunks(chunk).zip(g.par_chunks(chunk)))
+            .for_each(|(((m, v), out), (p, g))| {
                 crate::cpu::multiversion(|| {
                     for i in 0..g.len() {
                         m[i] = b1 * m[i] + (1.0 - b1) * g[i];
                         v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                        p[i] -= step * m[i] / (v[i].sqrt() + eps_hat);
+                        out[i] = p[i] - step * m[i] / (v[i].sqrt() + eps_hat);
                     }
                 })
             });
-        let updated =
-            Tensor::<D>::from_data(TensorData::new(p, shape), &device.autodiff()).require_grad();
-        param.map(|_| updated)
+        Ok(out)
     }
 }
 

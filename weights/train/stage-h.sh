@@ -9,7 +9,7 @@
 # frames), sand from candidates/dehaze-sand-g2 (stage G's sets, 90 far and 45 near). Seeded;
 # resumes exactly from its checkpoint where one is there.
 # Usage: [RUNS=DIR] [BIN=DIR] [INIT=W NAME=RUN SEED=S] [MARGIN=1] [SEAM=W] [EDGE=W] [FLAT=LINES]
-#        bash weights/train/stage-h.sh fog|sand EPOCHS
+#        [LIGHT=N] bash weights/train/stage-h.sh fog|sand EPOCHS
 #   makes the simulator sets, the start's outputs on them (data/sim-COND-{far,near}640-TAG, TAG
 #   r1 or g2), their first-90 / first-45 subsets and data/COND-crops640 where missing, and
 #   writes DIR/COND-t/ (DIR defaults to runs; DIR/RUN with NAME), one generator per epoch.
@@ -17,7 +17,10 @@
 #   targets staying the start's outputs; MARGIN=1 trains with the inference margin (--margin),
 #   SEAM=W adds the seam term at weight W (--seam-weight), EDGE=W the edge term at weight W
 #   (--edge-weight), FLAT=LINES takes the band out of the start's outputs' LINES outermost
-#   lines a side (dehaze --flatten-seam; TAG r1f or g2f).
+#   lines a side (dehaze --flatten-seam; TAG r1f or g2f). LIGHT=N adds N simulator pairs of
+#   light haze with the vessel close (250-400 m of visibility, 40-120 m), their targets the
+#   simulator's own clear frames: what the generator must leave a plain view of (and 30 held out,
+#   for score.sh).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 cond=$1 epochs=$2 runs=${RUNS:-runs}
@@ -46,6 +49,12 @@ extra=()
 [ -n "${MARGIN:-}" ] && extra+=(--margin)
 [ -n "${SEAM:-}" ] && extra+=(--seam-weight "$SEAM")
 [ -n "${EDGE:-}" ] && extra+=(--edge-weight "$EDGE")
+light=()
+if [ -n "${LIGHT:-}" ]; then
+  sim "$cond" "sim-$cond-light640-png-$LIGHT" "$LIGHT" 250-400 40-120 65
+  sim "$cond" "sim-$cond-light640-val" 30 250-400 40-120 75
+  light=(--data "data/sim-$cond-light640-png-$LIGHT")
+fi
 for set in far near; do
   src=data/sim-$cond-${set}640-png dst=data/sim-$cond-${set}640-$tag base=$dir/base-$set
   [ -f "$dst/done" ] && continue
@@ -74,7 +83,7 @@ for set in far:90 near:45; do
   awk -F, -v k="$k" 'NR == 1 || $1 <= k' "$src/boxes.csv" > "$dst/boxes.csv"
 done
 train_stage "$dir/dehaze-$cond.safetensors" -- --data "data/sim-$cond-far640-$tag-first90" \
-  --data "data/sim-$cond-near640-$tag-first45" --data "data/$cond-crops640" --epochs "$epochs" \
+  --data "data/sim-$cond-near640-$tag-first45" --data "data/$cond-crops640" "${light[@]}" --epochs "$epochs" \
   --detector weights/yolov5s.safetensors -- \
   --init "$init" --size 640x480 --no-rotate --train-only quarter --adv-weight 0 \
   --mse-weight 1 --l1-weight 1 --vessel-weight 20 --lr-g 2e-5 --seed "$seed" \

@@ -1,0 +1,338 @@
+//! A convolution's weight gradient on AVX-512 without patches or packing: the gradient of
+//! weight `(co, ci, ky, kx)` is the correlation of output channel `co`'s gradient with input
+//! channel `ci` read at the tap's offset. With the input zero-padded (and split into
+//! `stride x stride` phase planes where the stride is 2) every tap reads one contiguous row of
+//! it, so the kernel broadcasts the input's values from their rows in place, against vectors
+//! of 16 output channels of the gradient (transposed once per call, pixel-major): an
+//! outer-product GEMM whose only packed operand is shared by every tap. Blocks of up to 4
+//! vectors of output channels by 24 / that many `(ci, tap)` columns keep their 24 accumulators
+//! in registers over a band of output rows.
+
+use rayon::prelude::*;
+
+use super::Geometry;
+
+/// f32 lanes of an AVX-512 vector.
+const LANES: usize = 16;
+/// Vectors of output channels a block holds at most.
+const PANEL: usize = 4;
+/// The columns of a block of `nv` vectors of output channels: 24 accumulators where the
+/// column pointers leave the general registers enough (measured: 12 pointers spill), 20 and
+/// 10 below.
+const fn columns(nv: usize) -> usize {
+    match nv {
+        4 => 6,
+        3 => 8,
+        _ => 10,
+    }
+}
+/// Columns a block holds at most.
+const MAX_COLUMNS: usize = 10;
+/// Output pixels a band holds at most: its gradient vectors (`PANEL` per pixel) stay in the
+/// L2 cache while every column of the task streams past them.
+const BAND_PIXELS: usize = 1024;
+/// Blocks of columns a task takes at most: enough that handing tasks to threads costs little.
+const BLOCKS_PER_TASK: usize = 8;
+/// Tasks per thread at least, where the layer has the blocks: so that no thread waits long
+/// for the last.
+const TASKS_PER_THREAD: usize = 4;
+
+/// A buffer of f32 whose start is aligned to 64 bytes (a cache line, an AVX-512 vector).
+struct Aligned {
+    data: Vec<f32>,
+    start: usize,
+}
+
+impl Aligned {
+    fn zeros(len: usize) -> Aligned {
+        let data = vec![0f32; len + LANES];
+        let start = data.as_ptr().align_offset(64).min(LANES);
+        Aligned { data, start }
+    }
+
+    fn as_slice(&self) -> &[f32] {
+        &self.data[self.start..]
+    }
+
+    fn as_mut_slice(&mut self) -> &mut [f32] {
+        &mut self.data[self.start..]
+    }
+}
+
+/// The operands laid out for the kernel: each image's input channels as `stride * stride`
+/// phase planes of `hq x wq` (zero-padded), so that tap `(ky, kx)` meets output pixel
+/// `(oy, ox)` at `oy * wq + ox + offset` in phase `(ky % s, kx % s)`; and the output gradient
+/// transposed, `[n][oh * ow][cv]` with `cv` the output channels rounded up to whole vectors.
+struct Layout {
+    phases: Vec<f32>,
+    out_grad: Aligned,
+    /// Floats per phase plane (`hq * wq`, and the tail the last taps read into).
+    phase_len: usize,
+    wq: usize,
+    cv: usize,
+    /// Per tap: its phase and its offset in that phase plane.
+    taps: Vec<(usize, usize)>,
+}
+
+impl Layout {
+    fn new(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize) -> Layout {
+        let s = g.stride;
+        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+        let (hq, wq) = (hp.div_ceil(s), wp.div_ceil(s));
+        let phase_len = hq * wq + g.kw;
+        let image = s * s * phase_len;
+        let mut phases = vec![0f32; n * g.c_in * image];
+        phases
+            .par_chunks_mut(image)
+            .zip(x.par_chunks(g.h * g.w))
+            .for_each(|(dst, src)| {
+                for (y, row) in src.chunks_exact(g.w).enumerate() {
+                    let yp = y + g.pad;
+                    if s == 1 {
+                        dst[yp * wq + g.pad..][..g.w].copy_from_slice(row);
+                        continue;
+                    }
+                    for (xi, &v) in row.iter().enumerate() {
+                        let xp = xi + g.pad;
+                        dst[((yp % s) * s + xp % s) * phase_len + yp / s * wq + xp / s] = v;
+                    }
+                }
+            });
+        let pixels = g.oh() * g.ow();
+        let cv = c_out.next_multiple_of(LANES);
+        let mut out_grad = Aligned::zeros(n * pixels * cv);
+        out_grad
+            .as_mut_slice()
+            .par_chunks_mut(pixels * cv)
+            .zip(gy.par_chunks(c_out * pixels))
+            .for_each(|(dst, src)| {
+                // 64 pixels at a time: their `cv`-wide rows stay in the L1 cache while every
+                // channel writes into them.
+                for p0 in (0..pixels).step_by(64) {
+                    let end = (p0 + 64).min(pixels);
+                    for (co, channel) in src.chunks_exact(pixels).enumerate() {
+                        for (p, &v) in channel[p0..end].iter().enumerate() {
+                            dst[(p0 + p) * cv + co] = v;
+                        }
+                    }
+                }
+            });
+        let taps = (0..g.kh * g.kw)
+            .map(|t| {
+                let (ky, kx) = (t / g.kw, t % g.kw);
+                ((ky % s) * s + kx % s, (ky / s) * wq + kx / s)
+            })
+            .collect();
+        Layout {
+            phases,
+            out_grad,
+            phase_len,
+            wq,
+            cv,
+            taps,
+        }
+    }
+}
+
+/// Whether [`weight_grad`] runs on this CPU.
+pub(super) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The weight gradient that tasks writing disjoint elements of it share.
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+// SAFETY: each task writes only its own elements (see `weight_grad`).
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    /// Writes element `i`.
+    ///
+    /// # Safety
+    /// `i` must be in bounds and no other task write it.
+    unsafe fn write(&self, i: usize, v: f32) {
+        // SAFETY: the caller's contract.
+        unsafe { *self.0.add(i) = v };
+    }
+}
+
+/// The weight gradient `[c_out][c_in][kh][kw]` of `x` (`[n][c_in][h][w]`) under the output
+/// gradient `gy` (`[n][c_out][oh][ow]`), summed over the images; the lengths are the
+/// caller's to check. Strides of 1 and 2 (any kernel, any padding). Requires [`available`].
+pub(super) fn weight_grad(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize) -> Vec<f32> {
+    assert!(available(), "the weight gradient's kernel needs AVX-512");
+    let layout = Layout::new(x, gy, g, n, c_out);
+    let (khw, s2, (oh, ow)) = (g.kh * g.kw, g.stride * g.stride, (g.oh(), g.ow()));
+    let (k, cv) = (g.c_in * khw, layout.cv);
+    let vectors = cv / LANES;
+    // Panels as even as whole vectors allow (25 vectors: 4 of 4 and 3 of 3).
+    let panels = vectors.div_ceil(PANEL);
+    let width = |panel: usize| vectors / panels + usize::from(panel < vectors % panels);
+    let first_vector = |panel: usize| (0..panel).map(width).sum::<usize>();
+    // Columns past the layer's own read zeros (their sums are dropped).
+    let zeros = vec![0f32; layout.phase_len];
+    let band_rows = (BAND_PIXELS / ow).clamp(1, oh);
+    let mut dw = vec![0f32; c_out * k];
+    let shared = Shared(dw.as_mut_ptr());
+    let all_blocks: usize = (0..panels).map(|p| k.div_ceil(columns(width(p)))).sum();
+    let per_task =
+        (all_blocks / (TASKS_PER_THREAD * rayon::current_num_threads())).clamp(1, BLOCKS_PER_TASK);
+    let tasks: Vec<(usize, usize)> = (0..panels)
+        .flat_map(|panel| {
+            let blocks = k.div_ceil(columns(width(panel)));
+            (0..blocks.div_ceil(per_task)).map(move |t| (panel, t * per_task))
+        })
+        .collect();
+    tasks.into_par_iter().for_each(|(panel, first)| {
+        let (nv, v0) = (width(panel), first_vector(panel));
+        let cols = columns(nv);
+        let blocks = first..(first + per_task).min(k.div_ceil(cols));
+        // The task's sums, [column][the panel's output channels].
+        const WIDE: usize = PANEL * LANES;
+        let mut sums = vec![0f32; blocks.len() * cols * WIDE];
+        let mut started = false;
+        for i in 0..n {
+            let image = &layout.out_grad.as_slice()[i * oh * ow * cv..];
+            for oy0 in (0..oh).step_by(band_rows) {
+                let rows = band_rows.min(oh - oy0);
+                let gyt = image[oy0 * ow * cv + v0 * LANES..].as_ptr();
+                for block in blocks.clone() {
+                    let c0 = block * cols;
+                    let mut x = [zeros.as_ptr(); MAX_COLUMNS];
+                    for (j, p) in x.iter_mut().take(cols).enumerate() {
+                        let c = c0 + j;
+                        if c < k {
+                            let (ci, (phase, offset)) = (c / khw, layout.taps[c % khw]);
+                            let plane = ((i * g.c_in + ci) * s2 + phase) * layout.phase_len;
+                            *p = layout.phases[plane + offset + oy0 * layout.wq..].as_ptr();
+                        }
+                    }
+                    let band = Band {
+                        gyt,
+                        cv,
+                        x,
+                        rows,
+                        ow,
+                        wq: layout.wq,
+                    };
+                    let acc = sums[(block - first) * cols * WIDE..].as_mut_ptr();
+                    // SAFETY: AVX-512F is there (asserted above). The gradient's band holds
+                    // `rows * ow` pixels of `cv` floats from `gyt`, `nv` vectors of them
+                    // inside the row; each column row holds `(rows - 1) * wq + ow` floats from
+                    // its pointer (the phase plane's `hq >= oh + (kh - 1) / s` rows and `wq >=
+                    // ow + (kw - 1) / s`, and the zeros as long as a plane); the block's `cols`
+                    // rows of `sums` from `acc` are inside it.
+                    unsafe { accumulate(nv, &band, (acc, WIDE), started) };
+                }
+                started = true;
+            }
+        }
+        // Each output channel's run of the task's columns at once: contiguous in `dw`.
+        let c_first = first * cols;
+        let run = (blocks.len() * cols).min(k - c_first);
+        for co in (0..nv * LANES).take_while(|co| v0 * LANES + co < c_out) {
+            let row = (v0 * LANES + co) * k + c_first;
+            for (j, column) in sums.chunks_exact(WIDE).take(run).enumerate() {
+                // SAFETY: in bounds (`co < c_out`, `c_first + j < k`), and columns
+                // `c_first..c_first + run` of this panel's output channels are this task's
+                // alone.
+                unsafe { shared.write(row + j, column[co]) };
+            }
+        }
+    });
+    dw
+}
+
+/// One band of output rows for a block: the transposed gradient from the block's first output
+/// channel (pixels `cv` apart), and the block's column rows from the band's first row.
+struct Band {
+    gyt: *const f32,
+    cv: usize,
+    x: [*const f32; MAX_COLUMNS],
+    rows: usize,
+    ow: usize,
+    wq: usize,
+}
+
+/// Adds (or, the first time, writes) the band's `nv` vectors of output channels by
+/// [`columns`]`(nv)` columns of sums into `acc` (columns `ld` floats apart).
+///
+/// # Safety
+/// As `avx512::block`.
+unsafe fn accumulate(nv: usize, band: &Band, acc: (*mut f32, usize), started: bool) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the caller's contract.
+    unsafe {
+        match nv {
+            4 => avx512::block::<4, 6>(band, acc, started),
+            3 => avx512::block::<3, 8>(band, acc, started),
+            2 => avx512::block::<2, 10>(band, acc, started),
+            _ => avx512::block::<1, 10>(band, acc, started),
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!(
+        "the weight gradient's kernel needs AVX-512 ({nv}, {:?}, {started})",
+        acc.0
+    )
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::{Band, LANES};
+
+    /// `acc[c][v] (+)= sum over the band's pixels of gyt[p][v] * x[c][p]`: `NV` vectors of
+    /// output channels by `NC` columns, in registers.
+    ///
+    /// # Safety
+    /// AVX-512F must be there; `band.gyt` valid for `rows * ow` pixels of `cv` floats (the
+    /// first `NV * 16` of each read), each of the first `NC` column rows for `(rows - 1) * wq +
+    /// ow` reads, and `acc` for `NC` rows of `NV * 16` floats, `ld` apart.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn block<const NV: usize, const NC: usize>(
+        band: &Band,
+        (acc, ld): (*mut f32, usize),
+        started: bool,
+    ) {
+        // SAFETY: the caller's contract bounds every pointer below.
+        unsafe {
+            let mut sums = [[_mm512_setzero_ps(); NV]; NC];
+            if started {
+                for (c, row) in sums.iter_mut().enumerate() {
+                    for (v, s) in row.iter_mut().enumerate() {
+                        *s = _mm512_loadu_ps(acc.add(c * ld + v * LANES));
+                    }
+                }
+            }
+            for oy in 0..band.rows {
+                let (g, xo) = (band.gyt.add(oy * band.ow * band.cv), oy * band.wq);
+                for ox in 0..band.ow {
+                    let gp = g.add(ox * band.cv);
+                    let gv: [__m512; NV] =
+                        std::array::from_fn(|v| _mm512_load_ps(gp.add(v * LANES)));
+                    for (row, p) in sums.iter_mut().zip(&band.x) {
+                        let b = _mm512_set1_ps(*p.add(xo + ox));
+                        for (s, &gv) in row.iter_mut().zip(&gv) {
+                            *s = _mm512_fmadd_ps(gv, b, *s);
+                        }
+                    }
+                }
+            }
+            for (c, row) in sums.iter().enumerate() {
+                for (v, s) in row.iter().enumerate() {
+                    _mm512_storeu_ps(acc.add(c * ld + v * LANES), *s);
+                }
+            }
+        }
+    }
+}
