@@ -89,7 +89,7 @@ fn forward(
     if !g.fits() {
         return None;
     }
-    if on_gemm(&g) {
+    if on_gemm(&g, shape[0]) {
         let bias = bias.as_ref().map(values);
         let y = patch_forward(values(&x), values(&weight), bias, &g, n, shape[0]).ok()?;
         return Some(flex(y, [n, shape[0], g.oh(), g.ow()]));
@@ -315,7 +315,7 @@ pub(crate) mod tests {
         let device = Device::flex().autodiff();
         // (c_in, c_out, kernel, stride, pad, bias, h, w): the generator's and discriminator's
         // kinds; the 3x3 and 4x4 stride-1 ones on 21x18 take the packed kernels, the 1x1, the
-        // strided ones and the last (a map under 256 pixels) the GEMMs.
+        // strided ones and the wide one on a map under 256 pixels the GEMMs.
         let cases = [
             (4, 6, 3, 1, 1, true, 21, 18),
             (5, 3, 1, 1, 0, false, 21, 18),
@@ -326,6 +326,8 @@ pub(crate) mod tests {
             // Winograd's forward form (64 output channels).
             (8, 64, 3, 1, 1, true, 21, 18),
             (16, 64, 3, 1, 1, true, 9, 10),
+            // A narrow layer on a small map: the packed kernels.
+            (16, 32, 3, 1, 1, true, 9, 10),
         ];
         for (c_in, c_out, k, stride, pad, bias, h, w) in cases {
             let conv = Conv2dConfig::new([c_in, c_out], [k, k])

@@ -25,16 +25,20 @@ pub(super) fn training_winograd(c_out: usize) -> Winograd {
     }
 }
 
-/// Maps of fewer output pixels than this run the training passes as GEMMs against patches:
-/// there the packed kernels would pack more weights than they have pixels to reuse them on.
+/// Maps of fewer output pixels than this run a wide layer's training passes as GEMMs against
+/// patches: there the packed kernels would pack more weights than they have pixels to reuse
+/// them on.
 const SMALL_MAP: usize = 256;
+/// Output channels from which a layer counts as wide.
+const WIDE: usize = 64;
 
 /// Whether training runs a layer's forward pass and input gradient as GEMMs
-/// ([`patch_forward`]) instead of on the packed kernels: maps of fewer than [`SMALL_MAP`]
-/// output pixels and 1x1 layers, whose input is already the GEMM's operand (both measured
-/// faster so, BENCHMARKS.md).
-pub(super) fn on_gemm(g: &Geometry) -> bool {
-    g.oh() * g.ow() < SMALL_MAP || g.is_pointwise()
+/// ([`patch_forward`]) instead of on the packed kernels: wide layers on maps of fewer than
+/// [`SMALL_MAP`] output pixels, and 1x1 layers, whose input is already the GEMM's operand
+/// (each measured faster so, BENCHMARKS.md; the dense layers' 3x3 convolutions into 32
+/// channels are faster packed on such maps too).
+pub(super) fn on_gemm(g: &Geometry, c_out: usize) -> bool {
+    (g.oh() * g.ow() < SMALL_MAP && c_out >= WIDE) || g.is_pointwise()
 }
 
 /// An error unless the kernel of `g` fits its padded input.
@@ -198,7 +202,7 @@ fn weight_grad_by_tap(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usiz
 
 /// `conv(x, weight) + bias` (`x` `[n][c_in][h][w]`, `weight` `[c_out][c_in][kh][kw]`) as one
 /// GEMM per image of the weights against the input's patches: training's forward pass of 1x1
-/// layers and of maps of fewer than 256 output pixels.
+/// layers and of wide layers on small maps (`on_gemm`).
 pub fn patch_forward(
     x: &[f32],
     weight: &[f32],
@@ -248,9 +252,9 @@ pub fn patch_forward(
 }
 
 /// The input gradient `[n][c_in][h][w]` of a convolution with weights `weight`
-/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel of more than one tap over
-/// a map of at least 256 output pixels runs it as the core's forward convolution of `gy` with
-/// the flipped kernel (padding `k - 1 - pad`), packed for `isa`; other layers as
+/// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel of more than one tap that
+/// `on_gemm` leaves to the packed kernels runs it as the core's forward convolution of `gy`
+/// with the flipped kernel (padding `k - 1 - pad`), packed for `isa`; other layers as
 /// `weight^T * gy` per image, scattered back onto the image.
 pub fn input_grad(
     weight: &[f32],
@@ -272,7 +276,7 @@ pub fn input_grad(
             g.kw
         )));
     }
-    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !on_gemm(g) {
+    if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !on_gemm(g, c_out) {
         let khw = g.kh * g.kw;
         let mut flipped = vec![0f32; weight.len()];
         for (co, filters) in weight.chunks_exact(g.c_in * khw).enumerate() {
