@@ -42,6 +42,19 @@ pub fn tanh_in_place(values: &mut [f32]) {
 /// costs little beside the work.
 pub(crate) const CHUNK: usize = 16 * 1024;
 
+/// `len` zeros, written over threads in chunks: a large buffer's zeroing is otherwise one
+/// thread's `memset` while the others wait.
+pub(crate) fn zeros(len: usize) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut v = Vec::with_capacity(len);
+    v.spare_capacity_mut()
+        .par_chunks_mut(CHUNK)
+        .for_each(|c| c.fill(std::mem::MaybeUninit::new(0.0)));
+    // SAFETY: the chunks cover the `len` elements, each written just above.
+    unsafe { v.set_len(len) };
+    v
+}
+
 /// `a += b` elementwise, split over threads: a residual added on the host.
 pub fn add_in_place(a: &mut [f32], b: &[f32]) {
     zip_in_place(a, b, |a, b| a + b)

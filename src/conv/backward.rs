@@ -228,7 +228,7 @@ pub fn patch_forward(
         )));
     }
     let mut patches_of = Patches::new(g);
-    let mut y = vec![0f32; n * c_out * pixels];
+    let mut y = crate::cpu::zeros(n * c_out * pixels);
     let weights = View {
         data: weight,
         row_stride: k,
@@ -278,15 +278,18 @@ pub fn input_grad(
     }
     if g.stride == 1 && g.kh == g.kw && g.pad < g.kh && !on_gemm(g, c_out) {
         let khw = g.kh * g.kw;
-        let mut flipped = vec![0f32; weight.len()];
-        for (co, filters) in weight.chunks_exact(g.c_in * khw).enumerate() {
-            for (ci, taps) in filters.chunks_exact(khw).enumerate() {
-                let dst = &mut flipped[(ci * c_out + co) * khw..][..khw];
-                for (t, &v) in taps.iter().enumerate() {
-                    dst[khw - 1 - t] = v;
+        let mut flipped = crate::cpu::zeros(weight.len());
+        flipped
+            .par_chunks_exact_mut(c_out * khw)
+            .enumerate()
+            .for_each(|(ci, filters)| {
+                for (co, dst) in filters.chunks_exact_mut(khw).enumerate() {
+                    let taps = &weight[(co * g.c_in + ci) * khw..][..khw];
+                    for (t, &v) in taps.iter().enumerate() {
+                        dst[khw - 1 - t] = v;
+                    }
                 }
-            }
-        }
+            });
         let shape = [g.c_in, c_out, g.kh, g.kw];
         let pad = g.kh - 1 - g.pad;
         let conv = PackedConv::new(&flipped, shape, None, 1, pad, Activation::Identity, isa)?
@@ -299,9 +302,9 @@ pub fn input_grad(
     let mut cols = if pointwise {
         Vec::new()
     } else {
-        vec![0f32; k * pixels]
+        crate::cpu::zeros(k * pixels)
     };
-    let mut dx = vec![0f32; n * plane];
+    let mut dx = crate::cpu::zeros(n * plane);
     // The weights read transposed: row kk, column co.
     let weight_t = View {
         data: weight,

@@ -45,7 +45,7 @@ struct Aligned {
 
 impl Aligned {
     fn zeros(len: usize) -> Aligned {
-        let data = vec![0f32; len + LANES];
+        let data = crate::cpu::zeros(len + LANES);
         let start = data.as_ptr().align_offset(64).min(LANES);
         Aligned { data, start }
     }
@@ -81,7 +81,7 @@ impl Layout {
         let (hq, wq) = (hp.div_ceil(s), wp.div_ceil(s));
         let phase_len = hq * wq + g.kw;
         let image = s * s * phase_len;
-        let mut phases = vec![0f32; n * g.c_in * image];
+        let mut phases = crate::cpu::zeros(n * g.c_in * image);
         phases
             .par_chunks_mut(image)
             .zip(x.par_chunks(g.h * g.w))
@@ -180,7 +180,7 @@ pub(super) fn weight_grad(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: 
     // Columns past the layer's own read zeros (their sums are dropped).
     let zeros = vec![0f32; layout.phase_len];
     let band_rows = (BAND_PIXELS / ow).clamp(1, oh);
-    let mut dw = vec![0f32; c_out * k];
+    let mut dw = crate::cpu::zeros(c_out * k);
     let shared = Shared(dw.as_mut_ptr());
     let all_blocks: usize = (0..panels).map(|p| k.div_ceil(columns(width(p)))).sum();
     let per_task =

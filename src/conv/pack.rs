@@ -1,6 +1,8 @@
-//! Packing: weights once, at load time, into the panels the micro-kernel broadcasts from;
+//! Packing: weights once, at load time (at each call in training), into the panels the micro-kernel broadcasts from;
 //! input pixels per block of the reduction, straight from the image into the panels it loads
 //! (im2col and packing in one pass, never materialising the whole im2col matrix).
+
+use rayon::prelude::*;
 
 /// The shape of one convolution over one image. The reduction index is
 /// `k = (ci * kh + ky) * kw + kx`, PyTorch's weight layout `[c_out][c_in][kh][kw]` flattened.
@@ -68,15 +70,19 @@ impl Geometry {
 /// past `c_out` zero.
 pub fn pack_weights(weight: &[f32], c_out: usize, k: usize, mr: usize) -> Vec<f32> {
     let panels = c_out.div_ceil(mr);
-    let mut packed = vec![0f32; panels * k * mr];
-    for (p, panel) in packed.chunks_exact_mut(k * mr).enumerate() {
-        for r in 0..mr.min(c_out - p * mr) {
-            let row = &weight[(p * mr + r) * k..][..k];
-            for (kk, &v) in row.iter().enumerate() {
-                panel[kk * mr + r] = v;
+    let mut packed = crate::cpu::zeros(panels * k * mr);
+    // Over threads by panel: training packs each step's weights at every call.
+    packed
+        .par_chunks_exact_mut(k * mr)
+        .enumerate()
+        .for_each(|(p, panel)| {
+            for r in 0..mr.min(c_out - p * mr) {
+                let row = &weight[(p * mr + r) * k..][..k];
+                for (kk, &v) in row.iter().enumerate() {
+                    panel[kk * mr + r] = v;
+                }
             }
-        }
-    }
+        });
     packed
 }
 

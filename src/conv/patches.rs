@@ -45,7 +45,7 @@ impl Patches {
         let cols = if in_place {
             Vec::new()
         } else {
-            vec![0f32; g.k() * g.oh() * g.ow()]
+            crate::cpu::zeros(g.k() * g.oh() * g.ow())
         };
         Patches { cols, in_place }
     }

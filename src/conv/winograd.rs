@@ -36,7 +36,7 @@ const G: [[f64; 3]; ALPHA] = [
 pub fn transform_weights(weight: &[f32], c_out: usize, c_in: usize, mr: usize) -> Vec<f32> {
     debug_assert_eq!(weight.len(), c_out * c_in * 9);
     let panels = c_out.div_ceil(mr);
-    let mut u = vec![0f32; panels * POINTS * c_in * mr];
+    let mut u = crate::cpu::zeros(panels * POINTS * c_in * mr);
     for co in 0..c_out {
         let (p, r) = (co / mr, co % mr);
         for ci in 0..c_in {

@@ -189,7 +189,7 @@ impl BatchNormAct {
     /// The output for `x`, split over threads by plane.
     fn forward(&self, x: &[f32]) -> Vec<f32> {
         let [_, c, plane] = self.dims;
-        let mut y = vec![0f32; x.len()];
+        let mut y = crate::cpu::zeros(x.len());
         y.par_chunks_mut(plane)
             .zip(x.par_chunks(plane))
             .enumerate()
@@ -229,7 +229,7 @@ impl BatchNormAct {
                 ((centred * self.inv_std(ch) as f64) as f32, plain as f32)
             })
             .unzip();
-        let mut dx = vec![0f32; x.len()];
+        let mut dx = crate::cpu::zeros(x.len());
         dx.par_chunks_mut(plane)
             .zip(x.par_chunks(plane).zip(gy.par_chunks(plane)))
             .enumerate()

@@ -158,24 +158,26 @@ impl Rule {
             step,
             eps_hat,
         } = self;
-        let mut out = vec![0f32; p.len()];
+        let mut out = Vec::with_capacity(p.len());
         // Over threads in chunks, each compiled for the CPU's widest vectors: every value's
         // arithmetic is the same as in one plain loop (no fused multiply-adds), so a run's
-        // numbers do not depend on the threads.
+        // numbers do not depend on the threads. The output is written once, never zeroed.
         let chunk = crate::cpu::CHUNK;
         m.par_chunks_mut(chunk)
             .zip(v.par_chunks_mut(chunk))
-            .zip(out.par_chunks_mut(chunk))
+            .zip(out.spare_capacity_mut()[..p.len()].par_chunks_mut(chunk))
             .zip(p.par_chunks(chunk).zip(g.par_chunks(chunk)))
             .for_each(|(((m, v), out), (p, g))| {
                 crate::cpu::multiversion(|| {
                     for i in 0..g.len() {
                         m[i] = b1 * m[i] + (1.0 - b1) * g[i];
                         v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                        out[i] = p[i] - step * m[i] / (v[i].sqrt() + eps_hat);
+                        out[i].write(p[i] - step * m[i] / (v[i].sqrt() + eps_hat));
                     }
                 })
             });
+        // SAFETY: the chunks cover `p.len()` elements, each written just above.
+        unsafe { out.set_len(p.len()) };
         Ok(out)
     }
 }
