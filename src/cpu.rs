@@ -42,6 +42,18 @@ pub fn tanh_in_place(values: &mut [f32]) {
 /// costs little beside the work.
 pub(crate) const CHUNK: usize = 16 * 1024;
 
+/// Runs `f` on a thread of rayon's pool (at once where the caller is one): a step's serial
+/// work between its parallel passes then shares the cores with the pool's other threads only,
+/// where from a thread outside the pool it would compete with all of them as they look for
+/// work (measured: a training step 0.92-0.94x its time so, BENCHMARKS.md).
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        rayon::scope(|_| f())
+    }
+}
+
 /// `len` zeros, written over threads in chunks: a large buffer's zeroing is otherwise one
 /// thread's `memset` while the others wait.
 pub(crate) fn zeros(len: usize) -> Vec<f32> {

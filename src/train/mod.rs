@@ -379,7 +379,7 @@ impl Trainer {
     /// One optimisation step of D then G on a batch of pairs.
     pub fn step(&mut self, pairs: &[&Pair], rng: &mut Rng) -> Result<StepLosses> {
         let samples = pairs.iter().map(|p| sample(&self.config, p, rng)).collect();
-        self.step_on(samples, rng)
+        crate::cpu::on_pool(|| self.step_on(samples, rng))
     }
 
     /// [`Trainer::step`] on pairs already sampled.
@@ -534,7 +534,7 @@ impl Trainer {
                 }
             });
             for batch in batches {
-                let losses = self.step_on(batch, &mut rng)?;
+                let losses = crate::cpu::on_pool(|| self.step_on(batch, &mut rng))?;
                 on_step(&losses);
             }
             Ok(())
