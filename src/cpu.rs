@@ -42,18 +42,6 @@ pub fn tanh_in_place(values: &mut [f32]) {
 /// costs little beside the work.
 pub(crate) const CHUNK: usize = 16 * 1024;
 
-/// Runs `f` on a thread of rayon's pool (at once where the caller is one): a step's serial
-/// work between its parallel passes then shares the cores with the pool's other threads only,
-/// where from a thread outside the pool it would compete with all of them as they look for
-/// work (measured: a training step 0.92-0.94x its time so, BENCHMARKS.md).
-pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    if rayon::current_thread_index().is_some() {
-        f()
-    } else {
-        rayon::scope(|_| f())
-    }
-}
-
 /// `len` zeros, written over threads in chunks: a large buffer's zeroing is otherwise one
 /// thread's `memset` while the others wait.
 pub(crate) fn zeros(len: usize) -> Vec<f32> {
@@ -170,6 +158,22 @@ pub fn with_burn_operations<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// Runs `f` on a thread of rayon's pool (at once where the caller is one), with the caller's
+/// [`with_burn_operations`] choice: a step's serial work between its parallel passes then
+/// shares the cores with the pool's other threads only, where from a thread outside the pool
+/// it would compete with all of them as they look for work (measured: a training step
+/// 0.90-0.94x its time so, BENCHMARKS.md).
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    let burn_only = BURN_ONLY.get();
+    rayon::scope(|_| {
+        let _restore = Restore(BURN_ONLY.replace(burn_only));
+        f()
+    })
+}
+
 /// Host views of burn-flex tensors and their recording in burn's autodiff graph, for the core's
 /// autodiff operations.
 pub(crate) mod host {
@@ -242,4 +246,28 @@ pub(crate) fn with_host_values<const D: usize, R>(
 /// The values of a tensor as f32 on the host.
 pub(crate) fn host_values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
     t.into_data().try_into_vec::<f32>().ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn on_pool_runs_on_the_pool_with_the_callers_choice_of_operations() {
+        let (index, burn_only) = on_pool(|| (rayon::current_thread_index(), BURN_ONLY.get()));
+        assert!(index.is_some(), "ran on a thread of the pool");
+        assert!(!burn_only);
+        let burn_only = with_burn_operations(|| on_pool(|| BURN_ONLY.get()));
+        assert!(burn_only, "with_burn_operations reaches the pool's thread");
+        assert!(!BURN_ONLY.get(), "and is restored on the caller's");
+    }
+
+    #[test]
+    fn zeros_are_zeros_at_every_length() {
+        for len in [0, 1, CHUNK - 1, CHUNK, 3 * CHUNK + 5] {
+            let z = zeros(len);
+            assert_eq!(z.len(), len);
+            assert!(z.iter().all(|&v| v == 0.0));
+        }
+    }
 }
