@@ -292,5 +292,6 @@ fn bench(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
+    usv_vision::cpu::one_malloc_arena();
     support::exit_with("bench", bench(&Args::parse()))
 }

@@ -174,6 +174,24 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     })
 }
 
+/// Limits glibc's malloc to one arena, for programs that train through [`on_pool`]: its
+/// step's buffers are then allocated on the pool's threads, and glibc gives each thread an
+/// arena of its own, which freed tensors of one step leave fragmented for the next (measured:
+/// a 256x192 step's peak memory 925-1172 MiB against 768 with one arena, at the same speed).
+/// A process-wide setting, so a library does not make it for its users: the crate's examples
+/// call it first thing. Returns whether it was set (false off glibc).
+pub fn one_malloc_arena() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only sets an option of the allocator; M_ARENA_MAX is glibc's.
+        unsafe { libc::mallopt(libc::M_ARENA_MAX, 1) == 1 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
 /// Host views of burn-flex tensors and their recording in burn's autodiff graph, for the core's
 /// autodiff operations.
 pub(crate) mod host {
