@@ -4,9 +4,9 @@
 //! `stride x stride` phase planes where the stride is 2) every tap reads one contiguous row of
 //! it, so the kernel broadcasts the input's values from their rows in place, against vectors
 //! of 16 output channels of the gradient (transposed once per call, pixel-major): an
-//! outer-product GEMM whose only packed operand is shared by every tap. Blocks of up to 4
-//! vectors of output channels by 24 / that many `(ci, tap)` columns keep their 24 accumulators
-//! in registers over a band of output rows.
+//! outer-product GEMM whose only packed operand is shared by every tap. Blocks of 4, 3, 2 or 1
+//! vectors of output channels by 6, 8, 10 or 10 `(ci, tap)` columns keep their accumulators in
+//! registers over a band of output rows.
 
 use rayon::prelude::*;
 

@@ -1,6 +1,7 @@
-//! Packing: weights once, at load time (at each call in training), into the panels the micro-kernel broadcasts from;
-//! input pixels per block of the reduction, straight from the image into the panels it loads
-//! (im2col and packing in one pass, never materialising the whole im2col matrix).
+//! Packing: weights once, at load time (at each call in training), into the panels the
+//! micro-kernel broadcasts from; input pixels per block of the reduction, straight from the
+//! image into the panels it loads (im2col and packing in one pass, never materialising the
+//! whole im2col matrix).
 
 use rayon::prelude::*;
 
