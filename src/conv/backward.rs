@@ -91,10 +91,9 @@ pub fn bias_grad(gy: &[f32], n: usize, c_out: usize) -> Vec<f32> {
 
 /// The weight gradient `[c_out][c_in][kh][kw]` of `x` (`[n][c_in][h][w]`) under `gy`, summed
 /// over the images: on AVX-512 (`isa`), with strides of 1 and 2, as an outer-product GEMM over
-/// the output pixels that reads the input's rows in place ([`correlate`](super::correlate));
-/// elsewhere per image as `gy [c_out x
-/// pixels]` times the transposed patches of `x`, a stride-1 layer's tap by tap without the
-/// patches.
+/// the output pixels that reads the input's rows in place (`conv::correlate`); elsewhere per
+/// image as `gy [c_out x pixels]` times the transposed patches of `x`, a stride-1 layer's tap
+/// by tap without the patches.
 pub fn weight_grad(
     x: &[f32],
     gy: &[f32],
