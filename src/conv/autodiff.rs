@@ -17,9 +17,7 @@ use burn::tensor::Tensor;
 use burn::tensor::ops::ConvOptions;
 use burn_flex::FlexTensor;
 
-use super::backward::{
-    bias_grad, input_grad, on_gemm, patch_forward, training_winograd, weight_grad,
-};
+use super::backward::{bias_grad, input_grad, on_gemm, patch_forward, weight_grad};
 use super::*;
 use crate::cpu::host::{self, contiguous, flex, values};
 use crate::cpu::trains_on_core;
@@ -104,7 +102,10 @@ fn forward(
         Isa::detect(),
     )
     .ok()?
-    .with_winograd(training_winograd(shape[0]));
+    // Winograd's form wherever it applies (3x3, stride 1, padding 1, from 16 tiles of 4x4 up),
+    // whatever the width: measured faster on AVX-512 for every layer of the step (BENCHMARKS.md),
+    // the weights transformed at each call as they change at each step.
+    .with_winograd(Winograd::Lazy);
     let (y, oh, ow) = conv.forward(values(&x), n, h, w).ok()?;
     Some(flex(y, [n, shape[0], oh, ow]))
 }

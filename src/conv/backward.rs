@@ -13,18 +13,6 @@ use super::correlate;
 use super::patches::{Patches, View, col2im, matmul};
 use super::*;
 
-/// The Winograd form a forward convolution packed for one training step takes:
-/// [`Winograd::Lazy`] where its input transform is shared by 64 output channels or more, the
-/// direct convolution below that (the dense layers' 3x3 convolutions, with 32, measured slower
-/// with it). The input gradients always take it where it applies: measured, that is faster.
-pub(super) fn training_winograd(c_out: usize) -> Winograd {
-    if c_out >= 64 {
-        Winograd::Lazy
-    } else {
-        Winograd::Off
-    }
-}
-
 /// Maps of fewer output pixels than this run a wide layer's training passes as GEMMs against
 /// patches: there the packed kernels would pack more weights than they have pixels to reuse
 /// them on.
