@@ -83,6 +83,8 @@ const WEIGHT_GRADS: &[(&str, usize, Geometry)] = &[
     ("generator.decoder 512", 512, layer(512, 6, 8, 3, 1, 1)),
     ("discriminator.stem", 36, layer(3, 192, 256, 4, 2, 1)),
     ("discriminator.block1", 72, layer(36, 96, 128, 3, 2, 1)),
+    ("generator.last", 3, layer(20, 192, 256, 3, 1, 1)),
+    ("generator.first 3x3", 20, layer(19, 192, 256, 3, 1, 1)),
 ];
 
 fn bench_weight_grad(c: &mut Criterion) {

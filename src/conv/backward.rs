@@ -78,8 +78,9 @@ pub fn bias_grad(gy: &[f32], n: usize, c_out: usize) -> Vec<f32> {
 }
 
 /// The weight gradient `[c_out][c_in][kh][kw]` of `x` (`[n][c_in][h][w]`) under `gy`, summed
-/// over the images: on AVX-512 (`isa`), with strides of 1 and 2, as an outer-product GEMM over
-/// the output pixels that reads the input's rows in place (`conv::correlate`); elsewhere per
+/// over the images: on AVX-512 (`isa`), with strides of 1 and 2 and 16 output channels or
+/// more, as an outer-product GEMM over the output pixels that reads the input's rows in place
+/// (`conv::correlate`); elsewhere per
 /// image as `gy [c_out x pixels]` times the transposed patches of `x`, a stride-1 layer's tap
 /// by tap without the patches.
 pub fn weight_grad(
@@ -91,7 +92,8 @@ pub fn weight_grad(
     isa: Isa,
 ) -> Result<Vec<f32>> {
     check(x.len(), gy, g, n, c_out)?;
-    if isa == Isa::Avx512 && g.stride <= 2 && correlate::available() {
+    let wide = c_out >= correlate::MIN_OUTPUT_CHANNELS;
+    if isa == Isa::Avx512 && g.stride <= 2 && wide && correlate::available() {
         return Ok(correlate::weight_grad(x, gy, g, n, c_out));
     }
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
@@ -448,6 +450,7 @@ mod tests {
             (9, 11, 20, 20, 3, 1, 1, 1), // enough tiles for Winograd
             // The AVX-512 weight gradient's blocks of 3, 2, 4 and 1 vectors of output
             // channels, several panels, bands and images, odd strided sizes.
+            (3, 16, 10, 12, 3, 1, 1, 1),
             (5, 40, 9, 11, 3, 1, 1, 2),
             (4, 70, 8, 7, 3, 2, 1, 1),
             (3, 64, 40, 36, 3, 1, 1, 2),

@@ -14,6 +14,10 @@ use super::Geometry;
 
 /// f32 lanes of an AVX-512 vector.
 const LANES: usize = 16;
+/// The fewest output channels the kernel takes: below one vector of them most lanes would
+/// compute nothing (the generator's last layer, into 3 channels, measured twice as fast on the
+/// GEMM path).
+pub(super) const MIN_OUTPUT_CHANNELS: usize = LANES;
 /// Vectors of output channels a block holds at most.
 const PANEL: usize = 4;
 /// The columns of a block of `nv` vectors of output channels: 24 accumulators where the
