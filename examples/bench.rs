@@ -292,6 +292,6 @@ fn bench(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    usv_vision::cpu::one_malloc_arena();
+    usv_vision::cpu::malloc_for_training();
     support::exit_with("bench", bench(&Args::parse()))
 }

@@ -303,6 +303,6 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    usv_vision::cpu::one_malloc_arena();
+    usv_vision::cpu::malloc_for_training();
     support::exit_with("train_dehazer", run(&Args::parse()))
 }

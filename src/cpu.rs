@@ -174,17 +174,25 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     })
 }
 
-/// Limits glibc's malloc to one arena, for programs that train through [`on_pool`]: its
-/// step's buffers are then allocated on the pool's threads, and glibc gives each thread an
-/// arena of its own, which freed tensors of one step leave fragmented for the next (measured:
-/// a 256x192 step's peak memory 925-1172 MiB against 768 with one arena, at the same speed).
-/// A process-wide setting, so a library does not make it for its users: the crate's examples
-/// call it first thing. Returns whether it was set (false off glibc).
-pub fn one_malloc_arena() -> bool {
+/// Sets glibc's malloc up for programs that train through [`on_pool`]. One arena: a step's
+/// buffers are allocated on the pool's threads, and glibc gives each thread an arena of its own,
+/// which freed tensors of one step leave fragmented for the next (a 256x192 step's peak memory
+/// 925-1172 MiB against 768 with one arena, at the same speed). Buffers up to glibc's largest
+/// threshold (32 MiB) from the heap and no trimming of it: otherwise each step maps and unmaps
+/// its large tensors afresh, and the kernel's page faults and TLB shootdowns cost more than
+/// Adam's arithmetic (BENCHMARKS.md). A process-wide setting, so a library does not make it for
+/// its users: the crate's examples call it first thing. Returns whether all was set (false off
+/// glibc).
+pub fn malloc_for_training() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
-        // SAFETY: mallopt only sets an option of the allocator; M_ARENA_MAX is glibc's.
-        unsafe { libc::mallopt(libc::M_ARENA_MAX, 1) == 1 }
+        const MMAP_THRESHOLD_MAX: libc::c_int = 32 << 20;
+        // SAFETY: mallopt only sets options of the allocator, each one of glibc's, in range.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, 1) == 1
+                && libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
+        }
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     {

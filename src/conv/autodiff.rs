@@ -270,16 +270,28 @@ pub fn conv2d_trained(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let (Some((stride, pad)), true) = (adapter::core_geometry(conv), trains_on_core(&x)) else {
         return conv.forward(x);
     };
+    let bias = conv.bias.as_ref().map(|b| b.val());
+    conv2d_weights_trained(x, conv.weight.val(), bias, stride, pad)
+}
+
+/// `conv2d(x, weight) + bias` with one `stride` and one `pad` on both axes, as the core's
+/// autodiff operation where [`trains_on_core`] holds for `x` (burn's `conv2d` where the core does
+/// not take the shapes): for layers whose weights are not a `Conv2d`'s, such as a 1x1
+/// transposed convolution's, swapped.
+pub(crate) fn conv2d_weights_trained(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    stride: usize,
+    pad: usize,
+) -> Tensor<4> {
     let options = ConvOptions::new([stride, stride], [pad, pad], [1, 1], 1);
-    let weight = conv.weight.val().into_dispatch();
-    let y = match &conv.bias {
-        Some(bias) => <Dispatch as CoreConvOps>::core_conv2d_bias(
-            x.into_dispatch(),
-            weight,
-            bias.val().into_dispatch(),
-            options,
-        ),
-        None => <Dispatch as CoreConvOps>::core_conv2d(x.into_dispatch(), weight, options),
+    let (x, weight) = (x.into_dispatch(), weight.into_dispatch());
+    let y = match bias {
+        Some(bias) => {
+            <Dispatch as CoreConvOps>::core_conv2d_bias(x, weight, bias.into_dispatch(), options)
+        }
+        None => <Dispatch as CoreConvOps>::core_conv2d(x, weight, options),
     };
     Tensor::from_dispatch(y)
 }

@@ -96,9 +96,16 @@ impl Layout {
                         dst[yp * wq + g.pad..][..g.w].copy_from_slice(row);
                         continue;
                     }
-                    for (xi, &v) in row.iter().enumerate() {
-                        let xp = xi + g.pad;
-                        dst[((yp % s) * s + xp % s) * phase_len + yp / s * wq + xp / s] = v;
+                    // Phase column and position in it, stepped (no division per value).
+                    let row_start = (yp % s) * s * phase_len + yp / s * wq;
+                    let (mut phase, mut at) = (g.pad % s, g.pad / s);
+                    for &v in row {
+                        dst[row_start + phase * phase_len + at] = v;
+                        phase += 1;
+                        if phase == s {
+                            phase = 0;
+                            at += 1;
+                        }
                     }
                 }
             });
@@ -109,18 +116,7 @@ impl Layout {
             .as_mut_slice()
             .par_chunks_mut(pixels * cv)
             .zip(gy.par_chunks(c_out * pixels))
-            .for_each(|(dst, src)| {
-                // 64 pixels at a time: their `cv`-wide rows stay in the L1 cache while every
-                // channel writes into them.
-                for p0 in (0..pixels).step_by(64) {
-                    let end = (p0 + 64).min(pixels);
-                    for (co, channel) in src.chunks_exact(pixels).enumerate() {
-                        for (p, &v) in channel[p0..end].iter().enumerate() {
-                            dst[(p0 + p) * cv + co] = v;
-                        }
-                    }
-                }
-            });
+            .for_each(|(dst, src)| transpose(src, c_out, pixels, dst, cv));
         let taps = (0..g.kh * g.kw)
             .map(|t| {
                 let (ky, kx) = (t / g.kw, t % g.kw);
@@ -134,6 +130,43 @@ impl Layout {
             wq,
             cv,
             taps,
+        }
+    }
+}
+
+/// `src` (`[rows][cols]`) transposed into `dst` (`[cols][ld]`, its first `rows` columns):
+/// blocks of 16 x 16 in AVX-512 registers, the edges one value at a time. Requires
+/// [`available`].
+fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32], ld: usize) {
+    assert!(src.len() >= rows * cols && dst.len() >= cols * ld && ld >= rows);
+    let whole = |n: usize| {
+        if cfg!(target_arch = "x86_64") {
+            n / LANES * LANES
+        } else {
+            0
+        }
+    };
+    let (full_rows, full_cols) = (whole(rows), whole(cols));
+    for c0 in (0..full_cols).step_by(LANES) {
+        for r0 in (0..full_rows).step_by(LANES) {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: AVX-512F is there (the caller's contract); rows r0..r0 + 16 of `src` hold
+            // columns c0..c0 + 16, rows c0..c0 + 16 of `dst` columns r0..r0 + 16 (asserted).
+            unsafe {
+                avx512::transpose16(
+                    src.as_ptr().add(r0 * cols + c0),
+                    cols,
+                    dst.as_mut_ptr().add(c0 * ld + r0),
+                    ld,
+                )
+            };
+        }
+    }
+    let value = |r: usize, c: usize| src[r * cols + c];
+    for c in 0..cols {
+        let first = if c < full_cols { full_rows } else { 0 };
+        for r in first..rows {
+            dst[c * ld + r] = value(r, c);
         }
     }
 }
@@ -295,6 +328,61 @@ mod avx512 {
 
     use super::{Band, LANES};
 
+    /// Sixteen rows of sixteen floats from `src` (rows `lds` apart) written transposed to
+    /// `dst` (rows `ldd` apart): four rounds of shuffles within registers.
+    ///
+    /// # Safety
+    /// AVX-512F must be there; `src` valid for 16 reads of 16 floats `lds` apart, `dst` for 16
+    /// writes of 16 floats `ldd` apart.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transpose16(src: *const f32, lds: usize, dst: *mut f32, ldd: usize) {
+        // SAFETY: the caller's contract bounds every pointer below.
+        unsafe {
+            let r: [__m512; 16] = std::array::from_fn(|i| _mm512_loadu_ps(src.add(i * lds)));
+            // Pairs of rows interleaved by single floats, then by pairs of floats (as f64).
+            let t: [__m512; 16] = std::array::from_fn(|i| {
+                let (a, b) = (r[i & !1], r[i | 1]);
+                if i % 2 == 0 {
+                    _mm512_unpacklo_ps(a, b)
+                } else {
+                    _mm512_unpackhi_ps(a, b)
+                }
+            });
+            let r: [__m512; 16] = std::array::from_fn(|i| {
+                let base = i & !3;
+                let (a, b) = (
+                    _mm512_castps_pd(t[base + ((i >> 1) & 1)]),
+                    _mm512_castps_pd(t[base + 2 + ((i >> 1) & 1)]),
+                );
+                _mm512_castpd_ps(if i % 2 == 0 {
+                    _mm512_unpacklo_pd(a, b)
+                } else {
+                    _mm512_unpackhi_pd(a, b)
+                })
+            });
+            // Then by 128-bit lanes: even lanes of two registers (0x88), odd ones (0xdd).
+            let t: [__m512; 16] = std::array::from_fn(|i| {
+                let j = (i & 8) | (i & 3);
+                if i & 4 == 0 {
+                    _mm512_shuffle_f32x4::<0x88>(r[j], r[j + 4])
+                } else {
+                    _mm512_shuffle_f32x4::<0xdd>(r[j], r[j + 4])
+                }
+            });
+            let r: [__m512; 16] = std::array::from_fn(|i| {
+                let j = i & 7;
+                if i & 8 == 0 {
+                    _mm512_shuffle_f32x4::<0x88>(t[j], t[j + 8])
+                } else {
+                    _mm512_shuffle_f32x4::<0xdd>(t[j], t[j + 8])
+                }
+            });
+            for (i, v) in r.iter().enumerate() {
+                _mm512_storeu_ps(dst.add(i * ldd), *v);
+            }
+        }
+    }
+
     /// `acc[c][v] (+)= sum over the band's pixels of gyt[p][v] * x[c][p]`: `NV` vectors of
     /// output channels by `NC` columns, in registers.
     ///
@@ -335,6 +423,38 @@ mod avx512 {
             for (c, row) in sums.iter().enumerate() {
                 for (v, s) in row.iter().enumerate() {
                     _mm512_storeu_ps(acc.add(c * ld + v * LANES), *s);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transpose_matches_the_definition_at_every_edge() {
+        if !available() {
+            eprintln!("skipped: no AVX-512 here");
+            return;
+        }
+        for (rows, cols) in [
+            (16usize, 16usize),
+            (32, 48),
+            (37, 53),
+            (3, 70),
+            (70, 3),
+            (1, 1),
+        ] {
+            let ld = rows.next_multiple_of(LANES) + 16;
+            let src: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+            let mut dst = vec![-1.0; cols * ld];
+            transpose(&src, rows, cols, &mut dst, ld);
+            for c in 0..cols {
+                for r in 0..ld {
+                    let want = if r < rows { src[r * cols + c] } else { -1.0 };
+                    assert_eq!(dst[c * ld + r], want, "{rows}x{cols}: ({r}, {c})");
                 }
             }
         }

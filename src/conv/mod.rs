@@ -36,6 +36,7 @@ pub use adapter::{
     CoreConv, PackedSource, batch_norm_affine, batch_norm_scale_shift, conv2d, share_weight,
     share_weight_rows,
 };
+pub(crate) use autodiff::conv2d_weights_trained;
 /// Convolutions recorded on the core's autodiff operation (tests' proof that it ran).
 #[cfg(test)]
 pub(crate) use autodiff::tests::TRACKED;

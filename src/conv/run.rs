@@ -14,6 +14,9 @@ const WINOGRAD_KC: usize = 128;
 /// Output channels, in panels, of one Winograd task: its transformed outputs (as large as the
 /// input block with 8-channel panels) share the L2 cache with that block.
 const WINOGRAD_GROUP_PANELS: usize = 16;
+/// Panels of tiles from which [`Winograd::Lazy`] transforms its weights once per call rather
+/// than once per panel.
+const AT_CALL_PANELS: usize = 2;
 
 thread_local! {
     /// Each thread's packed pixel panels, reused from call to call.
@@ -104,8 +107,10 @@ impl PackedConv {
     /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output.
     unsafe fn compute(&self, x: &[f32], g: &Geometry, prologue: Option<Prologue>, out: *mut f32) {
         if self.takes_winograd(g.h, g.w) {
+            let at_call = self.winograd_at_call(g);
+            let u = self.winograd.as_deref().or(at_call.as_deref());
             // SAFETY: the caller's contract, forwarded.
-            unsafe { self.compute_winograd(x, g, prologue, out, self.winograd.as_deref()) };
+            unsafe { self.compute_winograd(x, g, prologue, out, u) };
             return;
         }
         let (oh, ow) = (g.oh(), g.ow());
@@ -210,6 +215,27 @@ impl PackedConv {
                 }
             });
         });
+    }
+
+    /// The lazy form's weights transformed once for this call, where its map has several
+    /// panels of tiles: each panel's tasks would transform them again ([`Winograd::Lazy`] keeps
+    /// a panel's transform in L2 for the one or two panels of a small map, where the whole
+    /// transform would stream from memory). The same f32 arithmetic as at use, so the same
+    /// output.
+    fn winograd_at_call(&self, g: &Geometry) -> Option<Vec<f32>> {
+        let (mr, nr) = kernel::tile(self.isa);
+        let (th, tw) = winograd::tiles(g.h, g.w);
+        if self.form != Winograd::Lazy || (th * tw).div_ceil(nr) < AT_CALL_PANELS {
+            return None;
+        }
+        let (c_in, k) = (self.c_in, 9 * self.c_in);
+        let per_panel = winograd::POINTS * c_in * mr;
+        let mut u = vec![0.0; self.c_out.div_ceil(mr) * per_panel];
+        u.par_chunks_mut(per_panel).enumerate().for_each(|(i, u)| {
+            let panel = &self.weights[i * k * mr..][..k * mr];
+            winograd::transform_weight_panel(panel, mr, (0, c_in), u);
+        });
+        Some(u)
     }
 
     /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u` (`None`:

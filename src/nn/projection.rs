@@ -8,8 +8,8 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
 
 use super::Prologue;
-use crate::conv::{Activation, CoreConv, PACKED_FITS, PackedConv};
-use crate::cpu::{host_values, on_core};
+use crate::conv::{Activation, CoreConv, PACKED_FITS, PackedConv, conv2d_weights_trained};
+use crate::cpu::{host_values, on_core, trains_on_core};
 
 /// A 1x1, stride-1 `ConvTranspose2d` without bias, stored in PyTorch's transposed layout
 /// `[in, out, 1, 1]` and run as the 1x1 convolution it is (fast on every backend). Like a
@@ -69,12 +69,15 @@ impl Projection {
     }
 
     /// `conv_transpose2d(prologue(x), weight)`: on the CPU core, the packed copy, which holds
-    /// the prologue it was packed with.
+    /// the prologue it was packed with; in training on the core, the core's autodiff operation.
     pub fn forward_with(&self, prologue: Prologue, x: Tensor<4>) -> Tensor<4> {
         if let Some(core) = self.packed.as_deref().filter(|_| on_core(&x)) {
             return core.forward(x).expect(PACKED_FITS);
         }
         let w = self.weight.val().swap_dims(0, 1);
+        if trains_on_core(&x) {
+            return conv2d_weights_trained(prologue.apply(x), w, None, 1, 0);
+        }
         conv2d(
             prologue.apply(x),
             w,
