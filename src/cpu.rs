@@ -35,7 +35,10 @@ pub fn tanh_in_place(values: &mut [f32]) {
             *x = 1.0 - 2.0 / (1.0 + exp_poly(2.0 * *x));
         }
     }
-    multiversion(|| tanh(values))
+    multiversion(
+        #[inline(always)]
+        || tanh(values),
+    )
 }
 
 /// Values an elementwise task takes at a time (64 KiB): enough that handing tasks to threads
@@ -66,7 +69,12 @@ pub(crate) fn zip_in_place(a: &mut [f32], b: &[f32], f: impl Fn(f32, f32) -> f32
     use rayon::prelude::*;
     a.par_chunks_mut(CHUNK)
         .zip(b.par_chunks(CHUNK))
-        .for_each(|(a, b)| multiversion(|| a.iter_mut().zip(b).for_each(|(a, &b)| *a = f(*a, b))));
+        .for_each(|(a, b)| {
+            multiversion(
+                #[inline(always)]
+                || a.iter_mut().zip(b).for_each(|(a, &b)| *a = f(*a, b)),
+            )
+        });
 }
 
 /// SiLU over a slice, in place, with the vectorised exponential (see [`silu_inference`](crate::ops::silu_inference)).
@@ -77,7 +85,10 @@ pub fn silu_in_place(values: &mut [f32]) {
             *x /= 1.0 + exp_poly(-*x);
         }
     }
-    multiversion(|| silu(values))
+    multiversion(
+        #[inline(always)]
+        || silu(values),
+    )
 }
 
 /// The logistic sigmoid over a slice, in place (see [`sigmoid_inference`](crate::ops::sigmoid_inference)).
@@ -88,13 +99,17 @@ pub fn sigmoid_in_place(values: &mut [f32]) {
             *x = 1.0 / (1.0 + exp_poly(-*x));
         }
     }
-    multiversion(|| sigmoid(values))
+    multiversion(
+        #[inline(always)]
+        || sigmoid(values),
+    )
 }
 
 /// Runs `body` compiled for AVX-512 or AVX2 where the CPU has them: the crate itself targets
-/// baseline x86-64, whose SSE2 code runs a loop at a quarter of the width. `body` is a closure
-/// (inlined, with the generic code it calls), not a pointer, so each copy compiles it for its
-/// own instruction set.
+/// baseline x86-64, whose SSE2 code runs a loop at a quarter of the width. `body` is a closure,
+/// not a pointer, so each copy compiles it for its own instruction set, provided it is inlined:
+/// give it `#[inline(always)]` (LLVM leaves a large closure a call, compiled for the baseline;
+/// measured in Adam's update and Winograd's weight transform).
 #[inline(always)]
 pub(crate) fn multiversion<R>(body: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]

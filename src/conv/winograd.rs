@@ -83,20 +83,29 @@ fn g3<T: Lanes>(d: [T; 3]) -> [T; ALPHA] {
 pub fn transform_weight_panel(panel: &[f32], mr: usize, (k0, kc): (usize, usize), out: &mut [f32]) {
     assert!(panel.len() >= (k0 + kc) * 9 * mr && out.len() >= POINTS * kc * mr);
     // Compiled for the widest vectors the CPU has (8 or 4 lanes of a channel's taps at once).
-    crate::cpu::multiversion(|| match mr {
-        8 => weight_panel::<8>(panel, k0, kc, out),
-        4 => weight_panel::<4>(panel, k0, kc, out),
-        _ => unreachable!("the micro-kernels are 4 or 8 rows tall"),
-    })
+    crate::cpu::multiversion(
+        #[inline(always)]
+        || match mr {
+            8 => weight_panel::<8>(panel, k0, kc, out),
+            4 => weight_panel::<4>(panel, k0, kc, out),
+            _ => unreachable!("the micro-kernels are 4 or 8 rows tall"),
+        },
+    )
 }
 
 #[inline(always)]
 fn weight_panel<const MR: usize>(panel: &[f32], k0: usize, kc: usize, out: &mut [f32]) {
     for kk in 0..kc {
         let taps = &panel[(k0 + kk) * 9 * MR..][..9 * MR];
-        let tap = |t: usize| -> [f32; MR] { std::array::from_fn(|r| taps[t * MR + r]) };
-        let cols: [[[f32; MR]; ALPHA]; 3] =
-            std::array::from_fn(|x| g3([tap(x), tap(3 + x), tap(6 + x)]));
+        let tap = |t: usize| -> [f32; MR] {
+            let mut v = [0.0; MR];
+            v.copy_from_slice(&taps[t * MR..][..MR]);
+            v
+        };
+        let mut cols = [[[0.0; MR]; ALPHA]; 3];
+        for (x, col) in cols.iter_mut().enumerate() {
+            *col = g3([tap(x), tap(3 + x), tap(6 + x)]);
+        }
         for i in 0..ALPHA {
             let row = g3([cols[0][i], cols[1][i], cols[2][i]]);
             for (j, v) in row.iter().enumerate() {
@@ -191,18 +200,29 @@ impl Lanes for f32 {
     }
 }
 
+// Plain loops, not `array::from_fn`: its closures stay calls inside the multiversioned
+// transforms (measured: a call and a copy per value of a weight panel).
 impl<const N: usize> Lanes for [f32; N] {
     #[inline(always)]
-    fn add(self, o: Self) -> Self {
-        std::array::from_fn(|i| self[i] + o[i])
+    fn add(mut self, o: Self) -> Self {
+        for (a, b) in self.iter_mut().zip(o) {
+            *a += b;
+        }
+        self
     }
     #[inline(always)]
-    fn sub(self, o: Self) -> Self {
-        std::array::from_fn(|i| self[i] - o[i])
+    fn sub(mut self, o: Self) -> Self {
+        for (a, b) in self.iter_mut().zip(o) {
+            *a -= b;
+        }
+        self
     }
     #[inline(always)]
-    fn scale(self, s: f32) -> Self {
-        self.map(|v| v * s)
+    fn scale(mut self, s: f32) -> Self {
+        for a in self.iter_mut() {
+            *a *= s;
+        }
+        self
     }
 }
 

@@ -57,11 +57,14 @@ fn slope_at(z: f32, negative_slope: f32) -> f32 {
 fn leaky_forward(x: &[f32], negative_slope: f32) -> Vec<f32> {
     let mut y = x.to_vec();
     y.par_chunks_mut(CHUNK).for_each(|y| {
-        multiversion(|| {
-            for y in y {
-                *y *= slope_at(*y, negative_slope);
-            }
-        })
+        multiversion(
+            #[inline(always)]
+            || {
+                for y in y {
+                    *y *= slope_at(*y, negative_slope);
+                }
+            },
+        )
     });
     y
 }
@@ -72,11 +75,14 @@ fn leaky_backward(y: &[f32], gy: &[f32], negative_slope: f32) -> Vec<f32> {
     dx.par_chunks_mut(CHUNK)
         .zip(y.par_chunks(CHUNK))
         .for_each(|(dx, y)| {
-            multiversion(|| {
-                for (dx, &y) in dx.iter_mut().zip(y) {
-                    *dx *= slope_at(y, negative_slope);
-                }
-            })
+            multiversion(
+                #[inline(always)]
+                || {
+                    for (dx, &y) in dx.iter_mut().zip(y) {
+                        *dx *= slope_at(y, negative_slope);
+                    }
+                },
+            )
         });
     dx
 }
@@ -150,14 +156,17 @@ impl BatchNormAct {
         let (mean, var) = (0..c)
             .into_par_iter()
             .map(|ch| {
-                multiversion(|| {
-                    let total: f64 = planes(x, dims, ch).map(|p| sum(p, |v| v)).sum();
-                    let mean = (total / count) as f32;
-                    let squares: f64 = planes(x, dims, ch)
-                        .map(|p| sum(p, |v| (v - mean) * (v - mean)))
-                        .sum();
-                    (mean, (squares / count) as f32)
-                })
+                multiversion(
+                    #[inline(always)]
+                    || {
+                        let total: f64 = planes(x, dims, ch).map(|p| sum(p, |v| v)).sum();
+                        let mean = (total / count) as f32;
+                        let squares: f64 = planes(x, dims, ch)
+                            .map(|p| sum(p, |v| (v - mean) * (v - mean)))
+                            .sum();
+                        (mean, (squares / count) as f32)
+                    },
+                )
             })
             .unzip();
         BatchNormAct {
@@ -195,12 +204,15 @@ impl BatchNormAct {
             .enumerate()
             .for_each(|(i, (y, x))| {
                 let (scale, shift) = self.affine(i % c);
-                multiversion(|| {
-                    for (y, &x) in y.iter_mut().zip(x) {
-                        let z = x * scale + shift;
-                        *y = z * self.slope_at(z);
-                    }
-                })
+                multiversion(
+                    #[inline(always)]
+                    || {
+                        for (y, &x) in y.iter_mut().zip(x) {
+                            let z = x * scale + shift;
+                            *y = z * self.slope_at(z);
+                        }
+                    },
+                )
             });
         y
     }
@@ -215,17 +227,20 @@ impl BatchNormAct {
             .map(|ch| {
                 let (scale, shift) = self.affine(ch);
                 let mean = self.mean[ch];
-                let [centred, plain] = multiversion(|| {
-                    planes(x, self.dims, ch)
-                        .zip(planes(gy, self.dims, ch))
-                        .fold([0f64; 2], |acc, (x, gy)| {
-                            let [p, q] = sums(x, gy, |x, gy| {
-                                let g = gy * self.slope_at(x * scale + shift);
-                                [g * (x - mean), g]
-                            });
-                            [acc[0] + p, acc[1] + q]
-                        })
-                });
+                let [centred, plain] = multiversion(
+                    #[inline(always)]
+                    || {
+                        planes(x, self.dims, ch)
+                            .zip(planes(gy, self.dims, ch))
+                            .fold([0f64; 2], |acc, (x, gy)| {
+                                let [p, q] = sums(x, gy, |x, gy| {
+                                    let g = gy * self.slope_at(x * scale + shift);
+                                    [g * (x - mean), g]
+                                });
+                                [acc[0] + p, acc[1] + q]
+                            })
+                    },
+                );
                 ((centred * self.inv_std(ch) as f64) as f32, plain as f32)
             })
             .unzip();
@@ -241,12 +256,15 @@ impl BatchNormAct {
                 // dx = scale * (g - mean(g) - xhat * mean(g * xhat)).
                 let k0 = (scale as f64 * d_beta[ch] as f64 / count) as f32;
                 let k1 = (scale as f64 * inv_std as f64 * d_gamma[ch] as f64 / count) as f32;
-                multiversion(|| {
-                    for ((dx, &x), &gy) in dx.iter_mut().zip(x).zip(gy) {
-                        let g = gy * self.slope_at(x * scale + shift);
-                        *dx = scale * g - k0 - (x - mean) * k1;
-                    }
-                })
+                multiversion(
+                    #[inline(always)]
+                    || {
+                        for ((dx, &x), &gy) in dx.iter_mut().zip(x).zip(gy) {
+                            let g = gy * self.slope_at(x * scale + shift);
+                            *dx = scale * g - k0 - (x - mean) * k1;
+                        }
+                    },
+                )
             });
         [dx, d_gamma, d_beta]
     }

@@ -168,13 +168,16 @@ impl Rule {
             .zip(out.spare_capacity_mut()[..p.len()].par_chunks_mut(chunk))
             .zip(p.par_chunks(chunk).zip(g.par_chunks(chunk)))
             .for_each(|(((m, v), out), (p, g))| {
-                crate::cpu::multiversion(|| {
-                    for i in 0..g.len() {
-                        m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-                        v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                        out[i].write(p[i] - step * m[i] / (v[i].sqrt() + eps_hat));
-                    }
-                })
+                crate::cpu::multiversion(
+                    #[inline(always)]
+                    || {
+                        for i in 0..g.len() {
+                            m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                            v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                            out[i].write(p[i] - step * m[i] / (v[i].sqrt() + eps_hat));
+                        }
+                    },
+                )
             });
         // SAFETY: the chunks cover `p.len()` elements, each written just above.
         unsafe { out.set_len(p.len()) };
