@@ -219,9 +219,9 @@ impl PackedConv {
 
     /// The lazy form's weights transformed once for this call, where its map has several
     /// panels of tiles: each panel's tasks would transform them again ([`Winograd::Lazy`] keeps
-    /// a panel's transform in L2 for the one or two panels of a small map, where the whole
-    /// transform would stream from memory). The same f32 arithmetic as at use, so the same
-    /// output.
+    /// a weight panel's transform in L2 for the single panel of a small map, where the whole
+    /// transform, four times the weights, would stream from memory). The same f32 arithmetic as
+    /// at use, so the same output.
     fn winograd_at_call(&self, g: &Geometry) -> Option<Vec<f32>> {
         let (mr, nr) = kernel::tile(self.isa);
         let (th, tw) = winograd::tiles(g.h, g.w);

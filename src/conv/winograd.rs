@@ -200,8 +200,8 @@ impl Lanes for f32 {
     }
 }
 
-// Plain loops, not `array::from_fn`: its closures stay calls inside the multiversioned
-// transforms (measured: a call and a copy per value of a weight panel).
+// Plain loops, not `array::from_fn`, whose closures stayed calls inside the weight transform
+// (seen in its disassembly: a call and a copy per vector of a weight panel).
 impl<const N: usize> Lanes for [f32; N] {
     #[inline(always)]
     fn add(mut self, o: Self) -> Self {
