@@ -9,7 +9,7 @@
 # frames), sand from candidates/dehaze-sand-g2 (stage G's sets, 90 far and 45 near). Seeded;
 # resumes exactly from its checkpoint where one is there.
 # Usage: [RUNS=DIR] [BIN=DIR] [INIT=W NAME=RUN SEED=S] [MARGIN=1] [SEAM=W] [EDGE=W] [FLAT=LINES]
-#        [LIGHT=N] bash weights/train/stage-h.sh fog|sand EPOCHS
+#        [LIGHT=N [LIGHT_TARGET=clear|hazy]] bash weights/train/stage-h.sh fog|sand EPOCHS
 #   makes the simulator sets, the start's outputs on them (data/sim-COND-{far,near}640-TAG, TAG
 #   r1 or g2), their first-90 / first-45 subsets and data/COND-crops640 where missing, and
 #   writes DIR/COND-t/ (DIR defaults to runs; DIR/RUN with NAME), one generator per epoch.
@@ -20,7 +20,9 @@
 #   lines a side (dehaze --flatten-seam; TAG r1f or g2f). LIGHT=N adds N simulator pairs of
 #   light haze with the vessel close (250-400 m of visibility, 40-120 m), their targets the
 #   simulator's own clear frames: what the generator must leave a plain view of (and 30 held out,
-#   for score.sh).
+#   for score.sh). LIGHT_TARGET=hazy makes those pairs' targets their hazy frames themselves
+#   (data/sim-COND-light640-png-N-identity): the identity, a frame the detector already reads
+#   left as it is.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 cond=$1 epochs=$2 runs=${RUNS:-runs}
@@ -53,7 +55,21 @@ light=()
 if [ -n "${LIGHT:-}" ]; then
   sim "$cond" "sim-$cond-light640-png-$LIGHT" "$LIGHT" 250-400 40-120 65
   sim "$cond" "sim-$cond-light640-val" 30 250-400 40-120 75
-  light=(--data "data/sim-$cond-light640-png-$LIGHT")
+  lset=data/sim-$cond-light640-png-$LIGHT
+  if [ "${LIGHT_TARGET:-clear}" = hazy ]; then
+    src=$lset lset=$lset-identity
+    if [ ! -f "$lset/done" ]; then
+      mkdir -p "$lset/Hazed" "$lset/Clear"
+      for f in "$src"/Hazed/*_indoor_hazy.png; do
+        n=$(basename "$f" _indoor_hazy.png)
+        cp "$f" "$lset/Hazed/"
+        cp "$f" "$lset/Clear/${n}_indoor_GT.png"
+      done
+      cp "$src/boxes.csv" "$lset/"
+      touch "$lset/done"
+    fi
+  fi
+  light=(--data "$lset")
 fi
 for set in far near; do
   src=data/sim-$cond-${set}640-png dst=data/sim-$cond-${set}640-$tag base=$dir/base-$set
