@@ -173,20 +173,40 @@ pub fn with_burn_operations<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// Runs `f` on a thread of rayon's pool (at once where the caller is one), with the caller's
-/// [`with_burn_operations`] choice: a step's serial work between its parallel passes then
-/// shares the cores with the pool's other threads only, where from a thread outside the pool
-/// it would compete with all of them as they look for work (measured: a training step
-/// 0.90-0.94x its time so, BENCHMARKS.md).
+/// Runs `f` on the first thread of rayon's pool (at once where the caller is that thread),
+/// with the caller's [`with_burn_operations`] choice: a step's serial work between its parallel
+/// passes then shares the cores with the pool's other threads only, where from a thread outside
+/// the pool it would compete with all of them as they look for work (measured: a training step
+/// 0.90-0.94x its time so, BENCHMARKS.md). Always the same thread, because a BatchNorm's running
+/// statistics (burn's `RunningState`) keep one pending update per thread and average them when
+/// read: steps on whichever thread was free made a run's statistics, and so its resumption,
+/// depend on the threads' timing.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    if rayon::current_thread_index().is_some() {
+    if rayon::current_thread_index() == Some(0) {
         return f();
     }
     let burn_only = BURN_ONLY.get();
-    rayon::scope(|_| {
-        let _restore = Restore(BURN_ONLY.replace(burn_only));
-        f()
-    })
+    let task = std::sync::Mutex::new(Some(f));
+    let out = std::sync::Mutex::new(None);
+    // Every thread of the pool runs this once; the first runs `f`, the others go back to work
+    // (its parallel passes among it).
+    rayon::broadcast(|ctx| {
+        if ctx.index() != 0 {
+            return;
+        }
+        let f = task.lock().ok().and_then(|mut t| t.take());
+        if let Some(f) = f {
+            let _restore = Restore(BURN_ONLY.replace(burn_only));
+            let r = f();
+            if let Ok(mut out) = out.lock() {
+                *out = Some(r);
+            }
+        }
+    });
+    out.into_inner()
+        .ok()
+        .flatten()
+        .expect("the pool's first thread ran the task (a panic in it propagates first)")
 }
 
 /// Sets glibc's malloc up for programs that train through [`on_pool`]. One arena: a step's
@@ -296,7 +316,12 @@ mod tests {
     #[test]
     fn on_pool_runs_on_the_pool_with_the_callers_choice_of_operations() {
         let (index, burn_only) = on_pool(|| (rayon::current_thread_index(), BURN_ONLY.get()));
-        assert!(index.is_some(), "ran on a thread of the pool");
+        assert_eq!(index, Some(0), "ran on the pool's first thread");
+        let from_a_worker = rayon::broadcast(|_| on_pool(rayon::current_thread_index));
+        assert!(
+            from_a_worker.iter().all(|&i| i == Some(0)),
+            "from every thread of the pool too: {from_a_worker:?}"
+        );
         assert!(!burn_only);
         let burn_only = with_burn_operations(|| on_pool(|| BURN_ONLY.get()));
         assert!(burn_only, "with_burn_operations reaches the pool's thread");

@@ -307,9 +307,17 @@ fn a_partly_frozen_generator_trains_its_tail_alone_and_resumes_exactly() {
         assert_eq!(resumed.config.train_only, Some(tail));
         resumed.epoch(&data, |_| {}).unwrap();
         assert_eq!(resumed.history, straight.history, "{tail:?}");
+        let (a, b) = (nets(&resumed), nets(&straight));
+        let differ: Vec<_> =
+            a.0.iter()
+                .zip(&b.0)
+                .chain(a.1.iter().zip(&b.1))
+                .filter(|((_, _, x), (_, _, y))| x != y)
+                .map(|((name, _, _), _)| name)
+                .collect();
         assert!(
-            nets(&resumed) == nets(&straight),
-            "{tail:?}: resumed weights differ"
+            a == b && differ.is_empty(),
+            "{tail:?}: resumed weights differ: {differ:?}"
         );
     }
 }
