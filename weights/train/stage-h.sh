@@ -51,6 +51,18 @@ extra=()
 [ -n "${MARGIN:-}" ] && extra+=(--margin)
 [ -n "${SEAM:-}" ] && extra+=(--seam-weight "$SEAM")
 [ -n "${EDGE:-}" ] && extra+=(--edge-weight "$EDGE")
+# retarget SRC TARGETS DST: SRC's hazy frames and boxes in DST, each frame's target the image of
+# its name in TARGETS (`N_indoor_hazy.png`), then DST/done.
+retarget() {
+  mkdir -p "$3/Hazed" "$3/Clear"
+  for f in "$1"/Hazed/*_indoor_hazy.png; do
+    n=$(basename "$f" _indoor_hazy.png)
+    cp "$f" "$3/Hazed/"
+    cp "$2/${n}_indoor_hazy.png" "$3/Clear/${n}_indoor_GT.png"
+  done
+  cp "$1/boxes.csv" "$3/"
+  touch "$3/done"
+}
 light=()
 if [ -n "${LIGHT:-}" ]; then
   sim "$cond" "sim-$cond-light640-png-$LIGHT" "$LIGHT" 250-400 40-120 65
@@ -58,31 +70,16 @@ if [ -n "${LIGHT:-}" ]; then
   lset=data/sim-$cond-light640-png-$LIGHT
   if [ "${LIGHT_TARGET:-clear}" = hazy ]; then
     src=$lset lset=$lset-identity
-    if [ ! -f "$lset/done" ]; then
-      mkdir -p "$lset/Hazed" "$lset/Clear"
-      for f in "$src"/Hazed/*_indoor_hazy.png; do
-        n=$(basename "$f" _indoor_hazy.png)
-        cp "$f" "$lset/Hazed/"
-        cp "$f" "$lset/Clear/${n}_indoor_GT.png"
-      done
-      cp "$src/boxes.csv" "$lset/"
-      touch "$lset/done"
-    fi
+    [ -f "$lset/done" ] || retarget "$src" "$src/Hazed" "$lset"
   fi
   light=(--data "$lset")
 fi
 for set in far near; do
   src=data/sim-$cond-${set}640-png dst=data/sim-$cond-${set}640-$tag base=$dir/base-$set
   [ -f "$dst/done" ] && continue
-  mkdir -p "$dst/Hazed" "$dst/Clear" "$base"
+  mkdir -p "$base"
   run dehaze -- --method gan --weights "$start" "${flat[@]}" --output "$base" "$src"/Hazed/*.png
-  for f in "$src"/Hazed/*_indoor_hazy.png; do
-    n=$(basename "$f" _indoor_hazy.png)
-    cp "$f" "$dst/Hazed/"
-    cp "$base/${n}_indoor_hazy.png" "$dst/Clear/${n}_indoor_GT.png"
-  done
-  cp "$src/boxes.csv" "$dst/"
-  touch "$dst/done"
+  retarget "$src" "$base" "$dst"
 done
 # An epoch of the first 90 far and 45 near frames with the dataset's windows: about 280 steps,
 # which fit one session of this 2-core machine (fog's whole sets, 588 steps, took 2 h at 0.08
