@@ -11,7 +11,8 @@
 //!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S] [--cue DEG]
 //! ```
 //!
-//! With no arguments: fog at 150 m visibility, the Dark Channel Prior dehazing, seed 0.
+//! With no arguments: fog at 150 m visibility, the paper's pipeline (the GAN dehazer of
+//! `weights/dehaze-fog.safetensors`), seed 0.
 //! `--latency measured` is the one option that makes a seeded run differ from run to run: each
 //! frame waits the wall time its dehazing and detection took here.
 
@@ -46,8 +47,8 @@ struct Args {
     /// Meteorological visibility, metres.
     #[arg(long, default_value_t = 150.0)]
     visibility: f32,
-    /// Dehazer before detection (contrast: a local-contrast stretch).
-    #[arg(long, value_enum, default_value_t = DehazeMethod::Dcp)]
+    /// Dehazer before detection (gan: the paper's; contrast: a local-contrast stretch).
+    #[arg(long, value_enum, default_value_t = DehazeMethod::Gan)]
     dehaze: DehazeMethod,
     /// Generator weights for --dehaze gan [default: weights/dehaze-sand.safetensors in sand,
     /// weights/dehaze-fog.safetensors otherwise].
