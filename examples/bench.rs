@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! cargo run --release --example bench -- --model yolov5n|yolov5s|generator|discriminator|train-step
-//!     --size WxH [--device cpu|flex|ndarray|wgpu] [--runs N] [--unfused] [--precision f32|f16]
+//!     --size WxH [--device cpu|flex|ndarray|wgpu] [--runs N] [--unfused] [--precision f32|f16|bf16]
 //!     [--burn-ops]
 //! ```
 //!
@@ -56,7 +56,8 @@ struct Args {
     /// crate's convolution core, `usv_vision::conv`).
     #[arg(long)]
     unfused: bool,
-    /// Float type (f16 on wgpu only).
+    /// Float type (f16 on wgpu only; bf16 for `train-step` on the CPU core: its convolutions
+    /// multiply in bf16, as PyTorch's CPU autocast).
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     precision: Precision,
     /// `train-step` on burn's own operations (convolutions, BatchNorms, LeakyReLUs) instead of
@@ -191,6 +192,7 @@ fn build(
         Model::TrainStep => {
             let config = TrainConfig {
                 size: (w, h),
+                precision: p,
                 ..TrainConfig::default()
             };
             let trainer = Trainer::new(config, None, device)?;

@@ -5,7 +5,8 @@
 //!     [--resume CKPT | --init G.safetensors] [--detector Y.safetensors --detection-weight W
 //!     [--detection-head-weight H]]
 //!     [--identity-fraction F] [--vessel-weight W] [--lr-g R] [--lr-d R] [--refine-lr-scale S]
-//!     [--train-only quarter|half|refinement] [--keep-epochs] [--burn-ops] --out OUT.safetensors
+//!     [--train-only quarter|half|refinement] [--keep-epochs] [--burn-ops] [--precision f32|bf16]
+//!     --out OUT.safetensors
 //! ```
 //! DIR holds `Clear/N_indoor_GT.jpg` and `Hazed/N_indoor_hazy.jpg` (or `.png`); `--data` may be
 //! given more than once (one generator for several conditions). Writes OUT (the generator, fp16,
@@ -23,6 +24,7 @@ use usv_vision::cpu::with_burn_operations;
 use usv_vision::dehaze::generator::Tail;
 use usv_vision::device::Backend;
 use usv_vision::fsutil::write_atomic;
+use usv_vision::precision::Precision;
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::train::detection::DetectionLoss;
 use usv_vision::train::perceptual::Perceptual;
@@ -149,6 +151,11 @@ struct Args {
     /// crate's core (the path before the core's, to compare a run with).
     #[arg(long)]
     burn_ops: bool,
+    /// What the convolutions multiply in: bf16 rounds their operands and sums in f32, as
+    /// PyTorch's CPU autocast (on the CPU core; weights and optimisers stay f32). A resumed
+    /// run keeps its checkpoint's [default: f32].
+    #[arg(long, value_enum)]
+    precision: Option<Precision>,
 }
 
 fn sibling(out: &Path, suffix: &str) -> PathBuf {
@@ -221,6 +228,7 @@ fn run(args: &Args) -> Result<()> {
                 edge_weight: args.edge_weight,
                 lr_g: args.lr_g,
                 lr_d: args.lr_d,
+                precision: args.precision.unwrap_or_default(),
                 ..TrainConfig::default()
             };
             let mut t = Trainer::new(config, perceptual, &device)?;
@@ -240,11 +248,18 @@ fn run(args: &Args) -> Result<()> {
             "this checkpoint trains with the detection term: give --detector again".into(),
         ));
     }
+    if let Some(given) = args.precision.filter(|&p| p != trainer.config.precision) {
+        eprintln!(
+            "train_dehazer: the checkpoint trains in {}: --precision {given} is not used",
+            trainer.config.precision
+        );
+    }
     eprintln!(
-        "training on {} pairs at {}x{}, epochs {}..={}, checkpoint {}",
+        "training on {} pairs at {}x{} in {}, epochs {}..={}, checkpoint {}",
         data.pairs.len(),
         trainer.config.size.0,
         trainer.config.size.1,
+        trainer.config.precision,
         trainer.epoch + 1,
         args.epochs,
         checkpoint.display()

@@ -148,33 +148,65 @@ pub fn on_core<const D: usize>(x: &Tensor<D>) -> bool {
 /// f32 on burn-flex inside autodiff, outside [`with_burn_operations`].
 pub fn trains_on_core<const D: usize>(x: &Tensor<D>) -> bool {
     let device = x.device();
-    device == Device::flex() && device.is_autodiff() && x.dtype() == DType::F32 && !BURN_ONLY.get()
+    device == Device::flex()
+        && device.is_autodiff()
+        && x.dtype() == DType::F32
+        && !TRAINING.get().burn_only
+}
+
+/// How this thread trains: the choices of [`with_burn_operations`] and
+/// [`with_products_in`](crate::conv::with_products_in).
+#[derive(Clone, Copy)]
+struct Training {
+    burn_only: bool,
+    bf16_products: bool,
 }
 
 thread_local! {
-    /// Set while [`with_burn_operations`] runs on this thread.
-    static BURN_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    /// This thread's [`Training`] choices, set for the closures that make them.
+    static TRAINING: std::cell::Cell<Training> = const {
+        std::cell::Cell::new(Training { burn_only: false, bf16_products: false })
+    };
 }
 
-/// Restores the thread's choice when dropped, a panic included.
-struct Restore(bool);
+/// Restores the thread's choices when dropped, a panic included.
+struct Restore(Training);
 
 impl Drop for Restore {
     fn drop(&mut self) {
-        BURN_ONLY.set(self.0);
+        TRAINING.set(self.0);
     }
+}
+
+/// Runs `f` with this thread's choices changed by `change`, then restores them.
+fn with_training<R>(change: impl FnOnce(&mut Training), f: impl FnOnce() -> R) -> R {
+    let mut now = TRAINING.get();
+    let _restore = Restore(now);
+    change(&mut now);
+    TRAINING.set(now);
+    f()
 }
 
 /// Runs `f` with burn's own operations in training on this thread, the core's convolutions,
 /// BatchNorms and LeakyReLUs left out: the reference the core's operations are checked against, and the
 /// way to time the two alike.
 pub fn with_burn_operations<R>(f: impl FnOnce() -> R) -> R {
-    let _restore = Restore(BURN_ONLY.replace(true));
-    f()
+    with_training(|t| t.burn_only = true, f)
+}
+
+/// Runs `f` with the core's training convolutions on this thread multiplying in bf16 or not
+/// (the flag under [`with_products_in`](crate::conv::with_products_in)).
+pub(crate) fn with_bf16_products<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    with_training(|t| t.bf16_products = on, f)
+}
+
+/// Whether this thread's training convolutions multiply in bf16 ([`with_bf16_products`]).
+pub(crate) fn bf16_products() -> bool {
+    TRAINING.get().bf16_products
 }
 
 /// Runs `f` on the first thread of rayon's pool (at once where the caller is that thread),
-/// with the caller's [`with_burn_operations`] choice: a step's serial work between its parallel
+/// with the caller's [`with_burn_operations`] and [`with_bf16_products`] choices: a step's serial work between its parallel
 /// passes then shares the cores with the pool's other threads only, where from a thread outside
 /// the pool it would compete with all of them as they look for work (measured: a training step
 /// 0.90-0.94x its time so, BENCHMARKS.md). Always the same thread, because a BatchNorm's running
@@ -185,7 +217,7 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index() == Some(0) {
         return f();
     }
-    let burn_only = BURN_ONLY.get();
+    let choices = TRAINING.get();
     let task = std::sync::Mutex::new(Some(f));
     let out = std::sync::Mutex::new(None);
     // Every thread of the pool runs this once; the first runs `f`, the others go back to work
@@ -196,8 +228,7 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         }
         let f = task.lock().ok().and_then(|mut t| t.take());
         if let Some(f) = f {
-            let _restore = Restore(BURN_ONLY.replace(burn_only));
-            let r = f();
+            let r = with_training(|t| *t = choices, f);
             if let Ok(mut out) = out.lock() {
                 *out = Some(r);
             }
@@ -315,17 +346,25 @@ mod tests {
 
     #[test]
     fn on_pool_runs_on_the_pool_with_the_callers_choice_of_operations() {
-        let (index, burn_only) = on_pool(|| (rayon::current_thread_index(), BURN_ONLY.get()));
+        let burn_only = || TRAINING.get().burn_only;
+        let (index, burn) = on_pool(|| (rayon::current_thread_index(), burn_only()));
         assert_eq!(index, Some(0), "ran on the pool's first thread");
         let from_a_worker = rayon::broadcast(|_| on_pool(rayon::current_thread_index));
         assert!(
             from_a_worker.iter().all(|&i| i == Some(0)),
             "from every thread of the pool too: {from_a_worker:?}"
         );
-        assert!(!burn_only);
-        let burn_only = with_burn_operations(|| on_pool(|| BURN_ONLY.get()));
-        assert!(burn_only, "with_burn_operations reaches the pool's thread");
-        assert!(!BURN_ONLY.get(), "and is restored on the caller's");
+        assert!(!burn);
+        assert!(
+            with_burn_operations(|| on_pool(burn_only)),
+            "with_burn_operations reaches the pool's thread"
+        );
+        assert!(!burn_only(), "and is restored on the caller's");
+        let both = with_bf16_products(true, || {
+            with_burn_operations(|| on_pool(|| (bf16_products(), burn_only())))
+        });
+        assert_eq!(both, (true, true), "both choices reach it");
+        assert!(!bf16_products(), "and are restored");
     }
 
     #[test]

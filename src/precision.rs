@@ -1,7 +1,7 @@
 //! The float type a model computes in: f32 everywhere, or f16 on wgpu, where it halves the
 //! weights' and activations' memory and, on GPUs with fast half-precision arithmetic, the
-//! time. The CPU backends stay f32: this crate's convolution core computes in f32 and
-//! burn-ndarray has no f16.
+//! time. The CPU backends infer in f32: burn-ndarray has no f16. Training on the CPU core can
+//! also multiply in bf16 ([`Precision::Bf16`]), as PyTorch's CPU autocast does.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{DType, Device, Tensor};
@@ -17,13 +17,17 @@ pub enum Precision {
     F32,
     /// 16-bit floats, on wgpu only ([`Precision::check`]).
     F16,
+    /// f32 tensors whose convolutions multiply in bf16: their operands rounded to bf16 (8 bits
+    /// of mantissa), the products summed in f32, as PyTorch's CPU autocast does; on the CPU
+    /// core, in training only so far ([`Precision::check_training`]).
+    Bf16,
 }
 
 impl Precision {
     /// The tensors' dtype.
     pub fn dtype(self) -> DType {
         match self {
-            Precision::F32 => DType::F32,
+            Precision::F32 | Precision::Bf16 => DType::F32,
             Precision::F16 => DType::F16,
         }
     }
@@ -32,8 +36,18 @@ impl Precision {
     /// a wgpu adapter without f16 shaders ([`crate::device::Adapter::require_f16`]), here
     /// rather than at the first shader compilation.
     pub fn check(self, device: &Device) -> Result<()> {
-        if self != Precision::F16 {
-            return Ok(());
+        match self {
+            Precision::F32 => return Ok(()),
+            Precision::Bf16 => {
+                return Err(Error::Unsupported {
+                    device: format!("{device:?}"),
+                    feature: "bf16 inference".into(),
+                    reason: "bf16 is a training precision so far (train_dehazer --precision \
+                             bf16, on the CPU core); infer in f32"
+                        .into(),
+                });
+            }
+            Precision::F16 => {}
         }
         if crate::device::is_cpu(device) {
             return Err(Error::Device {
@@ -54,6 +68,22 @@ impl Precision {
         }
     }
 
+    /// Whether a model trains on `device` in this precision: f32 everywhere, bf16 on the CPU
+    /// core (burn-flex), f16 nowhere.
+    pub fn check_training(self, device: &Device) -> Result<()> {
+        let refused = match self {
+            Precision::F32 => return Ok(()),
+            Precision::Bf16 if *device == Device::flex() => return Ok(()),
+            Precision::Bf16 => "bf16 training runs on the CPU core, on the flex backend only",
+            Precision::F16 => "training runs in f32, or in bf16 on the CPU core",
+        };
+        Err(Error::Unsupported {
+            device: format!("{device:?}"),
+            feature: format!("{self} training"),
+            reason: refused.into(),
+        })
+    }
+
     /// `x` in this precision (a no-op when it is already).
     pub fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
         if x.dtype() == self.dtype() {
@@ -64,9 +94,24 @@ impl Precision {
     }
 }
 
+/// As its name (`"f32"`, `"bf16"`): a training run's checkpoint records it.
+impl serde::Serialize for Precision {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Precision {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        name.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 named_values!(Precision, "precision", {
     F32 => "f32" | "float32",
     F16 => "f16" | "float16" | "half",
+    Bf16 => "bf16" | "bfloat16",
 });
 
 /// Casts every float tensor a module holds (weights, biases, BatchNorm statistics) to `dtype`,
@@ -172,20 +217,30 @@ mod tests {
     #[test]
     fn names_parse_and_f16_is_refused_on_the_cpu() {
         assert_eq!("F16".parse::<Precision>().unwrap(), Precision::F16);
-        for p in [Precision::F32, Precision::F16] {
+        assert_eq!("bfloat16".parse::<Precision>().unwrap(), Precision::Bf16);
+        for &p in Precision::VALUES {
             assert_eq!(p.name().parse::<Precision>().unwrap(), p);
         }
         assert!(
-            "bf16"
-                .parse::<Precision>()
+            "f8".parse::<Precision>()
                 .unwrap_err()
                 .to_string()
-                .contains("f32, f16")
+                .contains("f32, f16, bf16")
         );
         let cpu = Device::flex();
         assert!(Precision::F32.check(&cpu).is_ok());
         let err = Precision::F16.check(&cpu).unwrap_err().to_string();
         assert!(err.contains("wgpu only"), "{err}");
+        let err = Precision::Bf16.check(&cpu).unwrap_err().to_string();
+        assert!(err.contains("training precision"), "{err}");
+        assert!(Precision::Bf16.check_training(&cpu).is_ok());
+        assert!(Precision::F32.check_training(&cpu).is_ok());
+        assert!(Precision::F16.check_training(&cpu).is_err());
+        assert_eq!(
+            Precision::Bf16.dtype(),
+            DType::F32,
+            "bf16 keeps f32 tensors"
+        );
     }
 
     #[test]

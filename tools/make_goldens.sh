@@ -31,3 +31,4 @@ dataset="$root/../shared/data/usv_dataset_train"
   "$root/tests/fixtures/jpeg" $dataset
 "$venv/bin/python" "$root/tools/make_dehaze_goldens.py" "$root/tests/fixtures/yolo/images" "$root/tests/fixtures/dehaze"
 "$venv/bin/python" "$root/tools/make_grad_goldens.py" "$root/tests/fixtures/dehaze"
+"$venv/bin/python" "$root/tools/make_bf16_grad_bounds.py" "$root/tests/fixtures/dehaze"

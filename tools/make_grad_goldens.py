@@ -87,14 +87,16 @@ def seeded_input(name, shape):
     return torch.from_numpy((2 * R.uniform(name, n) - 1).astype(np.float32).reshape(shape))
 
 
-def gradients(case, net, fn, inputs, prefixes, dtype):
-    """Gradients of sum(fn(net, *inputs) * r) by name, in `dtype`."""
+def gradients(case, net, fn, inputs, prefixes, dtype, bf16_autocast=False):
+    """Gradients of sum(fn(net, *inputs) * r) by name, in `dtype` (f32 parameters and inputs
+    under PyTorch's CPU bf16 autocast with `bf16_autocast`)."""
     net = net.to(dtype)
     net.zero_grad(set_to_none=True)
     xs = [seeded_input(f"{case}.{name}", (1, c, h, w)).to(dtype).requires_grad_() for name, c, h, w in inputs]
-    y = fn(net, *xs)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_autocast):
+        y = fn(net, *xs)
     r = seeded_input(f"{case}.r", tuple(y.shape)).to(dtype)
-    (y * r).sum().backward()
+    (y.to(dtype) * r).sum().backward()
     out = {f"input:{name}": x.grad for (name, *_), x in zip(inputs, xs)}
     for name, p in net.named_parameters():
         if any(name.startswith(pre) for pre in prefixes) and p.grad is not None and name not in LEFT_OUT:

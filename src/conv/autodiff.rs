@@ -2,7 +2,9 @@
 //! extension: on burn-flex in training, the forward pass runs on the packed kernels (the
 //! weights packed at each call, since each step changes them) and the backward pass on
 //! [`backward`](super::backward). Every other backend, and any convolution the core does not
-//! take (groups, dilation, unequal strides or paddings), keeps burn's `conv2d`.
+//! take (groups, dilation, unequal strides or paddings), keeps burn's `conv2d`. Inside
+//! [`with_products_in`]`(Precision::Bf16, ..)` both passes multiply bf16-rounded operands
+//! ([`bf16`](super::bf16)).
 
 use burn::backend::autodiff::Autodiff;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -21,6 +23,27 @@ use super::backward::{bias_grad, input_grad, on_gemm, patch_forward, weight_grad
 use super::*;
 use crate::cpu::host::{self, contiguous, flex, values};
 use crate::cpu::trains_on_core;
+use crate::precision::Precision;
+
+/// Runs `f` with the core's training convolutions on this thread (and on the pool's thread a
+/// step runs on, [`crate::cpu::on_pool`]) multiplying in `precision`: [`Precision::Bf16`]
+/// rounds each convolution's operands (input, weights, output gradient) to bf16 and sums the
+/// products in f32, as PyTorch's CPU autocast does; the tensors, the master weights, the bias
+/// and every other operation stay f32. F32 and F16 leave them f32 (the trainer refuses f16
+/// first, [`Precision::check_training`]).
+pub fn with_products_in<R>(precision: Precision, f: impl FnOnce() -> R) -> R {
+    crate::cpu::with_bf16_products(precision == Precision::Bf16, f)
+}
+
+/// An operand's values as the products take them: rounded to bf16 in
+/// [`with_products_in`]`(Precision::Bf16, ..)`, borrowed as they are otherwise.
+fn operand(values: &[f32]) -> std::borrow::Cow<'_, [f32]> {
+    if crate::cpu::bf16_products() {
+        std::borrow::Cow::Owned(super::bf16::rounded(values))
+    } else {
+        std::borrow::Cow::Borrowed(values)
+    }
+}
 
 /// The convolution with the core's forward and backward passes, a backend extension of burn
 /// (routed by burn's `Dispatch` to burn-flex and to autodiff over it).
@@ -87,13 +110,14 @@ fn forward(
     if !g.fits() {
         return None;
     }
+    let (x_values, w_values) = (operand(values(&x)), operand(values(&weight)));
     if on_gemm(&g, shape[0]) {
         let bias = bias.as_ref().map(values);
-        let y = patch_forward(values(&x), values(&weight), bias, &g, n, shape[0]).ok()?;
+        let y = patch_forward(&x_values, &w_values, bias, &g, n, shape[0]).ok()?;
         return Some(flex(y, [n, shape[0], g.oh(), g.ow()]));
     }
     let conv = PackedConv::new(
-        values(&weight),
+        &w_values,
         shape,
         bias.as_ref().map(values),
         core.0,
@@ -106,7 +130,7 @@ fn forward(
     // whatever the width: measured faster on AVX-512 for every layer of the step (BENCHMARKS.md),
     // the weights transformed at each call as they change at each step.
     .with_winograd(Winograd::Lazy);
-    let (y, oh, ow) = conv.forward(values(&x), n, h, w).ok()?;
+    let (y, oh, ow) = conv.forward(&x_values, n, h, w).ok()?;
     Some(flex(y, [n, shape[0], oh, ow]))
 }
 
@@ -144,17 +168,22 @@ fn gradients((x, weight, core): Saved, gy: FlexTensor, want: [bool; 3]) -> [Opti
     let (x, weight, gy) = (contiguous(&x), contiguous(&weight), contiguous(&gy));
     let g = geometry(&x, &weight, core);
     let [n, c_out, _, _] = dims(&gy);
-    let (gy_values, x_dims, w_dims) = (values(&gy), dims(&x), dims(&weight));
+    let (x_dims, w_dims) = (dims(&x), dims(&weight));
+    let gy_products = (want_x || want_weight).then(|| operand(values(&gy)));
+    let gy_products = gy_products.as_deref().unwrap_or(&[]);
     // The shapes are the forward pass's own, checked when it ran.
     let dx = want_x.then(|| {
-        let dx = input_grad(values(&weight), gy_values, &g, n, c_out, Isa::detect());
+        let w = operand(values(&weight));
+        let dx = input_grad(&w, gy_products, &g, n, c_out, Isa::detect());
         flex(dx.expect("the forward pass's shapes"), x_dims)
     });
     let dw = want_weight.then(|| {
-        let dw = weight_grad(values(&x), gy_values, &g, n, c_out, Isa::detect());
+        let x = operand(values(&x));
+        let dw = weight_grad(&x, gy_products, &g, n, c_out, Isa::detect());
         flex(dw.expect("the forward pass's shapes"), w_dims)
     });
-    let db = want_bias.then(|| flex(bias_grad(gy_values, n, c_out), [c_out]));
+    // The bias gradient sums the output gradient as it is, in f32.
+    let db = want_bias.then(|| flex(bias_grad(values(&gy), n, c_out), [c_out]));
     [dx, dw, db]
 }
 

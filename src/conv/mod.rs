@@ -23,6 +23,7 @@
 mod adapter;
 mod autodiff;
 mod backward;
+mod bf16;
 mod correlate;
 mod kernel;
 mod pack;
@@ -40,7 +41,7 @@ pub(crate) use autodiff::conv2d_weights_trained;
 /// Convolutions recorded on the core's autodiff operation (tests' proof that it ran).
 #[cfg(test)]
 pub(crate) use autodiff::tests::TRACKED;
-pub use autodiff::{CoreConvOps, conv2d_trained};
+pub use autodiff::{CoreConvOps, conv2d_trained, with_products_in};
 pub use backward::{bias_grad, input_grad, patch_forward, weight_grad};
 pub use pack::Geometry;
 

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::adam::AdamConfig;
 use crate::dehaze::generator::Tail;
 use crate::error::{Error, Result};
+use crate::precision::Precision;
 
 /// What training does; the defaults are the paper's (text form of the loss).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -92,6 +93,11 @@ pub struct TrainConfig {
     /// running statistics and the shift is the edge's alone.
     #[serde(default)]
     pub edge_weight: f32,
+    /// What the convolutions multiply in: f32, or bf16 on the CPU core
+    /// ([`crate::conv::with_products_in`]); the master weights, the optimisers and every other
+    /// operation stay f32. A checkpoint keeps it, so a resumed run goes on in it.
+    #[serde(default)]
+    pub precision: Precision,
 }
 
 /// The generator's refinement layers (PyTorch name prefixes), see
@@ -127,6 +133,7 @@ impl Default for TrainConfig {
             train_only: None,
             seam_weight: 0.0,
             edge_weight: 0.0,
+            precision: Precision::F32,
         }
     }
 }

@@ -36,6 +36,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use crate::conv::with_products_in;
 use crate::dehaze::discriminator::DiscriminatorNames;
 use crate::dehaze::generator::GeneratorNames;
 use crate::dehaze::{Discriminator, DiscriminatorConfig, Generator, GeneratorConfig};
@@ -143,6 +144,7 @@ impl Trainer {
         device: &Device,
     ) -> Result<Self> {
         config.validate()?;
+        config.precision.check_training(device)?;
         let device = device.clone().autodiff();
         // The backend's generator draws the initial weights: seeded, a run is reproducible. It
         // is global, so seeding and drawing are one step that other threads' trainers wait for.
@@ -379,7 +381,10 @@ impl Trainer {
     /// One optimisation step of D then G on a batch of pairs.
     pub fn step(&mut self, pairs: &[&Pair], rng: &mut Rng) -> Result<StepLosses> {
         let samples = pairs.iter().map(|p| sample(&self.config, p, rng)).collect();
-        crate::cpu::on_pool(|| self.step_on(samples, rng))
+        let precision = self.config.precision;
+        with_products_in(precision, || {
+            crate::cpu::on_pool(|| self.step_on(samples, rng))
+        })
     }
 
     /// [`Trainer::step`] on pairs already sampled.
@@ -534,7 +539,10 @@ impl Trainer {
                 }
             });
             for batch in batches {
-                let losses = crate::cpu::on_pool(|| self.step_on(batch, &mut rng))?;
+                let precision = self.config.precision;
+                let losses = with_products_in(precision, || {
+                    crate::cpu::on_pool(|| self.step_on(batch, &mut rng))
+                })?;
                 on_step(&losses);
             }
             Ok(())
