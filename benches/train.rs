@@ -11,7 +11,7 @@
 use burn::nn::{BatchNorm, BatchNormConfig};
 use burn::tensor::{Device, Distribution, Tensor};
 use criterion::{BatchSize, BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use usv_vision::conv::{Geometry, Isa, weight_grad};
+use usv_vision::conv::{Geometry, Isa, Operands, weight_grad};
 use usv_vision::cpu::with_burn_operations;
 use usv_vision::nn::batch_norm_act;
 
@@ -104,9 +104,20 @@ fn bench_weight_grad(c: &mut Criterion) {
         ));
         for (path, isa) in [("cpu", Isa::detect()), ("portable", Isa::Portable)] {
             group.bench_function(BenchmarkId::new(path, label), |b| {
-                b.iter(|| weight_grad(&x, &gy, &g, 1, c_out, isa).unwrap())
+                b.iter(|| weight_grad(&x, &gy, &g, 1, c_out, isa, Operands::F32).unwrap())
             });
         }
+        // The operands of `--precision bf16`, multiplied as bf16 pairs where the CPU has
+        // AVX512_BF16.
+        let round = |v: &[f32]| {
+            v.iter()
+                .map(|&v| half::bf16::from_f32(v).to_f32())
+                .collect::<Vec<_>>()
+        };
+        let (xr, gyr) = (round(&x), round(&gy));
+        group.bench_function(BenchmarkId::new("cpu-bf16", label), |b| {
+            b.iter(|| weight_grad(&xr, &gyr, &g, 1, c_out, Isa::detect(), Operands::Bf16).unwrap())
+        });
     }
     group.finish();
 }

@@ -35,13 +35,21 @@ pub fn with_products_in<R>(precision: Precision, f: impl FnOnce() -> R) -> R {
     crate::cpu::with_bf16_products(precision == Precision::Bf16, f)
 }
 
-/// An operand's values as the products take them: rounded to bf16 in
-/// [`with_products_in`]`(Precision::Bf16, ..)`, borrowed as they are otherwise.
-fn operand(values: &[f32]) -> std::borrow::Cow<'_, [f32]> {
+/// What this thread's training convolutions multiply ([`with_products_in`]).
+fn operands() -> Operands {
     if crate::cpu::bf16_products() {
-        std::borrow::Cow::Owned(super::bf16::rounded(values))
+        Operands::Bf16
     } else {
-        std::borrow::Cow::Borrowed(values)
+        Operands::F32
+    }
+}
+
+/// An operand's values as the products take them: rounded to bf16 for [`Operands::Bf16`],
+/// borrowed as they are otherwise.
+fn operand(values: &[f32], operands: Operands) -> std::borrow::Cow<'_, [f32]> {
+    match operands {
+        Operands::Bf16 => std::borrow::Cow::Owned(super::bf16::rounded(values)),
+        Operands::F32 => std::borrow::Cow::Borrowed(values),
     }
 }
 
@@ -110,10 +118,14 @@ fn forward(
     if !g.fits() {
         return None;
     }
-    let (x_values, w_values) = (operand(values(&x)), operand(values(&weight)));
+    let operands = operands();
+    let (x_values, w_values) = (
+        operand(values(&x), operands),
+        operand(values(&weight), operands),
+    );
     if on_gemm(&g, shape[0]) {
         let bias = bias.as_ref().map(values);
-        let y = patch_forward(&x_values, &w_values, bias, &g, n, shape[0]).ok()?;
+        let y = patch_forward(&x_values, &w_values, bias, &g, n, shape[0], operands).ok()?;
         return Some(flex(y, [n, shape[0], g.oh(), g.ow()]));
     }
     let conv = PackedConv::new(
@@ -129,7 +141,8 @@ fn forward(
     // Winograd's form wherever it applies (3x3, stride 1, padding 1, from 16 tiles of 4x4 up),
     // whatever the width: measured faster on AVX-512 for every layer of the step (BENCHMARKS.md),
     // the weights transformed at each call as they change at each step.
-    .with_winograd(Winograd::Lazy);
+    .with_winograd(Winograd::Lazy)
+    .with_operands(operands);
     let (y, oh, ow) = conv.forward(&x_values, n, h, w).ok()?;
     Some(flex(y, [n, shape[0], oh, ow]))
 }
@@ -169,17 +182,18 @@ fn gradients((x, weight, core): Saved, gy: FlexTensor, want: [bool; 3]) -> [Opti
     let g = geometry(&x, &weight, core);
     let [n, c_out, _, _] = dims(&gy);
     let (x_dims, w_dims) = (dims(&x), dims(&weight));
-    let gy_products = (want_x || want_weight).then(|| operand(values(&gy)));
+    let operands = operands();
+    let gy_products = (want_x || want_weight).then(|| operand(values(&gy), operands));
     let gy_products = gy_products.as_deref().unwrap_or(&[]);
     // The shapes are the forward pass's own, checked when it ran.
     let dx = want_x.then(|| {
-        let w = operand(values(&weight));
-        let dx = input_grad(&w, gy_products, &g, n, c_out, Isa::detect());
+        let w = operand(values(&weight), operands);
+        let dx = input_grad(&w, gy_products, &g, n, c_out, Isa::detect(), operands);
         flex(dx.expect("the forward pass's shapes"), x_dims)
     });
     let dw = want_weight.then(|| {
-        let x = operand(values(&x));
-        let dw = weight_grad(&x, gy_products, &g, n, c_out, Isa::detect());
+        let x = operand(values(&x), operands);
+        let dw = weight_grad(&x, gy_products, &g, n, c_out, Isa::detect(), operands);
         flex(dw.expect("the forward pass's shapes"), w_dims)
     });
     // The bias gradient sums the output gradient as it is, in f32.

@@ -10,7 +10,7 @@
 use rayon::prelude::*;
 
 use super::correlate;
-use super::patches::{Patches, View, col2im, matmul};
+use super::patches::{Patches, View, col2im, product};
 use super::*;
 
 /// Maps of fewer output pixels than this run a wide layer's training passes as GEMMs against
@@ -82,7 +82,8 @@ pub fn bias_grad(gy: &[f32], n: usize, c_out: usize) -> Vec<f32> {
 /// more, as an outer-product GEMM over the output pixels that reads the input's rows in place
 /// (`conv::correlate`); elsewhere per
 /// image as `gy [c_out x pixels]` times the transposed patches of `x`, a stride-1 layer's tap
-/// by tap without the patches.
+/// by tap without the patches. With [`Operands::Bf16`] the GEMMs multiply bf16 pairs where the
+/// CPU has AVX512_BF16.
 pub fn weight_grad(
     x: &[f32],
     gy: &[f32],
@@ -90,15 +91,19 @@ pub fn weight_grad(
     n: usize,
     c_out: usize,
     isa: Isa,
+    operands: Operands,
 ) -> Result<Vec<f32>> {
     check(x.len(), gy, g, n, c_out)?;
     let wide = c_out >= correlate::MIN_OUTPUT_CHANNELS;
     if isa == Isa::Avx512 && g.stride <= 2 && wide && correlate::available() {
-        return Ok(correlate::weight_grad(x, gy, g, n, c_out));
+        return Ok(match operands {
+            Operands::F32 => correlate::weight_grad(x, gy, g, n, c_out),
+            Operands::Bf16 => correlate::weight_grad_bf16(x, gy, g, n, c_out),
+        });
     }
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
     if g.stride == 1 && !g.is_pointwise() {
-        return Ok(weight_grad_by_tap(x, gy, g, n, c_out));
+        return Ok(weight_grad_by_tap(x, gy, g, n, c_out, operands));
     }
     let mut patches_of = Patches::new(g);
     let mut dw = vec![0f32; c_out * k];
@@ -116,11 +121,10 @@ pub fn weight_grad(
             col_stride: pixels,
         };
         let threads = rayon::current_num_threads();
-        matmul(
+        product(
+            operands,
             &mut dw,
-            c_out,
-            k,
-            pixels,
+            (c_out, k, pixels),
             out_grad,
             patches_t,
             i > 0,
@@ -135,7 +139,14 @@ pub fn weight_grad(
 /// same row length (zeros past its width), the input that tap `(ky, kx)` meets at every output
 /// pixel is one strided matrix: the padded planes read from offset `ky * wp + kx`. The taps
 /// run in parallel, each over every image.
-fn weight_grad_by_tap(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize) -> Vec<f32> {
+fn weight_grad_by_tap(
+    x: &[f32],
+    gy: &[f32],
+    g: &Geometry,
+    n: usize,
+    c_out: usize,
+    operands: Operands,
+) -> Vec<f32> {
     let (oh, ow, khw) = (g.oh(), g.ow(), g.kh * g.kw);
     let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
     let rows = oh * wp;
@@ -176,7 +187,7 @@ fn weight_grad_by_tap(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usiz
                     row_stride: 1,
                     col_stride: plane,
                 };
-                matmul(&mut dw, c_out, g.c_in, rows, lhs, rhs, i > 0, 1);
+                product(operands, &mut dw, (c_out, g.c_in, rows), lhs, rhs, i > 0, 1);
             }
             dw
         })
@@ -192,7 +203,8 @@ fn weight_grad_by_tap(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usiz
 
 /// `conv(x, weight) + bias` (`x` `[n][c_in][h][w]`, `weight` `[c_out][c_in][kh][kw]`) as one
 /// GEMM per image of the weights against the input's patches: training's forward pass of 1x1
-/// layers and of wide layers on small maps (`on_gemm`).
+/// layers and of wide layers on small maps (`on_gemm`); of bf16 pairs with [`Operands::Bf16`]
+/// where the CPU has AVX512_BF16.
 pub fn patch_forward(
     x: &[f32],
     weight: &[f32],
@@ -200,6 +212,7 @@ pub fn patch_forward(
     g: &Geometry,
     n: usize,
     c_out: usize,
+    operands: Operands,
 ) -> Result<Vec<f32>> {
     check_fits(g)?;
     let (k, pixels, plane) = (g.k(), g.oh() * g.ow(), g.c_in * g.h * g.w);
@@ -231,7 +244,15 @@ pub fn patch_forward(
             row_stride: pixels,
             col_stride: 1,
         };
-        matmul(out, c_out, pixels, k, weights, patches, false, threads);
+        product(
+            operands,
+            out,
+            (c_out, pixels, k),
+            weights,
+            patches,
+            false,
+            threads,
+        );
         if let Some(bias) = bias {
             for (row, b) in out.chunks_exact_mut(pixels).zip(bias) {
                 row.iter_mut().for_each(|v| *v += b);
@@ -245,7 +266,8 @@ pub fn patch_forward(
 /// (`[c_out][c_in][kh][kw]`). A stride-1 layer with a square kernel of more than one tap that
 /// `on_gemm` leaves to the packed kernels runs it as the core's forward convolution of `gy`
 /// with the flipped kernel (padding `k - 1 - pad`), packed for `isa`; other layers as
-/// `weight^T * gy` per image, scattered back onto the image.
+/// `weight^T * gy` per image, scattered back onto the image (a GEMM of bf16 pairs with
+/// [`Operands::Bf16`] where the CPU has AVX512_BF16).
 pub fn input_grad(
     weight: &[f32],
     gy: &[f32],
@@ -253,6 +275,7 @@ pub fn input_grad(
     n: usize,
     c_out: usize,
     isa: Isa,
+    operands: Operands,
 ) -> Result<Vec<f32>> {
     let plane = g.c_in * g.h * g.w;
     check(n * plane, gy, g, n, c_out)?;
@@ -283,7 +306,8 @@ pub fn input_grad(
         let shape = [g.c_in, c_out, g.kh, g.kw];
         let pad = g.kh - 1 - g.pad;
         let conv = PackedConv::new(&flipped, shape, None, 1, pad, Activation::Identity, isa)?
-            .with_winograd(Winograd::Lazy);
+            .with_winograd(Winograd::Lazy)
+            .with_operands(operands);
         let (dx, _, _) = conv.forward(gy, n, g.oh(), g.ow())?;
         return Ok(dx);
     }
@@ -309,11 +333,11 @@ pub fn input_grad(
         };
         let threads = rayon::current_num_threads();
         if pointwise {
-            matmul(
-                &mut dx[i * plane..][..plane],
-                k,
-                pixels,
-                c_out,
+            let dx = &mut dx[i * plane..][..plane];
+            product(
+                operands,
+                dx,
+                (k, pixels, c_out),
                 weight_t,
                 out_grad,
                 false,
@@ -321,8 +345,14 @@ pub fn input_grad(
             );
             continue;
         }
-        matmul(
-            &mut cols, k, pixels, c_out, weight_t, out_grad, false, threads,
+        product(
+            operands,
+            &mut cols,
+            (k, pixels, c_out),
+            weight_t,
+            out_grad,
+            false,
+            threads,
         );
         col2im(&cols, g, &mut dx[i * plane..][..plane]);
     }
@@ -439,6 +469,14 @@ mod tests {
 
     #[test]
     fn the_gradients_match_the_direct_sums_for_every_layer_shape() {
+        eprintln!(
+            "bf16 weight gradients: {}",
+            if correlate::available_bf16() {
+                "bf16 pairs (AVX512_BF16), and so are the GEMMs"
+            } else {
+                "f32 values (no AVX512_BF16 here)"
+            }
+        );
         // (c_in, c_out, h, w, k, stride, pad, n): the generator's and discriminator's kinds.
         let cases = [
             (5, 7, 9, 11, 3, 1, 1, 2),   // 3x3 stride 1 (dense layers, decoder)
@@ -472,7 +510,7 @@ mod tests {
             let gy = values(n * c_out * g.oh() * g.ow(), 3 * seed as u32 + 2);
             let (dx_ref, dw_ref) = reference(&x, &wt, &gy, &g, n, c_out);
             for isa in [Isa::Portable, Isa::detect()] {
-                let dx = input_grad(&wt, &gy, &g, n, c_out, isa).unwrap();
+                let dx = input_grad(&wt, &gy, &g, n, c_out, isa, Operands::F32).unwrap();
                 assert!(
                     worst(&dx, &dx_ref) < 1e-5,
                     "{:?} {isa:?}: input gradient",
@@ -480,17 +518,39 @@ mod tests {
                 );
             }
             let b = values(c_out, 3 * seed as u32 + 3);
-            let y = patch_forward(&x, &wt, Some(&b), &g, n, c_out).unwrap();
+            let y = patch_forward(&x, &wt, Some(&b), &g, n, c_out, Operands::F32).unwrap();
             let y_ref = forward_reference(&x, &wt, &b, &g, n, c_out);
             assert!(worst(&y, &y_ref) < 1e-5, "{:?}: forward", cases[seed]);
             for isa in [Isa::Portable, Isa::detect()] {
-                let dw = weight_grad(&x, &gy, &g, n, c_out, isa).unwrap();
+                let dw = weight_grad(&x, &gy, &g, n, c_out, isa, Operands::F32).unwrap();
                 assert!(
                     worst(&dw, &dw_ref) < 1e-5,
                     "{:?} {isa:?}: weight gradient",
                     cases[seed]
                 );
             }
+            // On bf16 values (the pairs kernels where the CPU has AVX512_BF16): the products
+            // are exact, so the sums match the direct ones over the rounded operands.
+            let bf16 = super::super::bf16::rounded;
+            let (xr, wr, gyr) = (bf16(&x), bf16(&wt), bf16(&gy));
+            let (dx_ref, dw_ref) = reference(&xr, &wr, &gyr, &g, n, c_out);
+            for isa in [Isa::Portable, Isa::detect()] {
+                let dw = weight_grad(&xr, &gyr, &g, n, c_out, isa, Operands::Bf16).unwrap();
+                assert!(
+                    worst(&dw, &dw_ref) < 1e-5,
+                    "{:?} {isa:?}: bf16 weight gradient",
+                    cases[seed]
+                );
+                let dx = input_grad(&wr, &gyr, &g, n, c_out, isa, Operands::Bf16).unwrap();
+                assert!(
+                    worst(&dx, &dx_ref) < 1e-5,
+                    "{:?} {isa:?}: bf16 input gradient",
+                    cases[seed]
+                );
+            }
+            let y = patch_forward(&xr, &wr, Some(&b), &g, n, c_out, Operands::Bf16).unwrap();
+            let y_ref = forward_reference(&xr, &wr, &b, &g, n, c_out);
+            assert!(worst(&y, &y_ref) < 1e-5, "{:?}: bf16 forward", cases[seed]);
             let db = bias_grad(&gy, n, c_out);
             let pixels = g.oh() * g.ow();
             for (co, &b) in db.iter().enumerate() {
@@ -505,6 +565,7 @@ mod tests {
 
     #[test]
     fn mismatched_lengths_are_errors_not_panics() {
+        use Operands::F32;
         let g = Geometry {
             c_in: 2,
             h: 4,
@@ -515,17 +576,17 @@ mod tests {
             pad: 1,
         };
         let gy = vec![0f32; 3 * 16];
-        assert!(weight_grad(&[0.0; 31], &gy, &g, 1, 3, Isa::detect()).is_err());
-        assert!(input_grad(&[0.0; 10], &gy, &g, 1, 3, Isa::Portable).is_err());
-        assert!(input_grad(&[0.0; 54], &gy[1..], &g, 1, 3, Isa::Portable).is_err());
+        assert!(weight_grad(&[0.0; 31], &gy, &g, 1, 3, Isa::detect(), F32).is_err());
+        assert!(input_grad(&[0.0; 10], &gy, &g, 1, 3, Isa::Portable, F32).is_err());
+        assert!(input_grad(&[0.0; 54], &gy[1..], &g, 1, 3, Isa::Portable, F32).is_err());
         let x = vec![0f32; 32];
-        assert!(patch_forward(&x[1..], &[0.0; 54], None, &g, 1, 3).is_err());
-        assert!(patch_forward(&x, &[0.0; 53], None, &g, 1, 3).is_err());
-        assert!(patch_forward(&x, &[0.0; 54], Some(&[0.0; 2]), &g, 1, 3).is_err());
+        assert!(patch_forward(&x[1..], &[0.0; 54], None, &g, 1, 3, F32).is_err());
+        assert!(patch_forward(&x, &[0.0; 53], None, &g, 1, 3, F32).is_err());
+        assert!(patch_forward(&x, &[0.0; 54], Some(&[0.0; 2]), &g, 1, 3, F32).is_err());
         // A kernel larger than the padded input: an error, not an underflow.
         let big = Geometry { kh: 7, kw: 7, ..g };
-        assert!(weight_grad(&x, &gy, &big, 1, 3, Isa::detect()).is_err());
-        assert!(input_grad(&[0.0; 294], &gy, &big, 1, 3, Isa::Portable).is_err());
-        assert!(patch_forward(&x, &[0.0; 294], None, &big, 1, 3).is_err());
+        assert!(weight_grad(&x, &gy, &big, 1, 3, Isa::detect(), F32).is_err());
+        assert!(input_grad(&[0.0; 294], &gy, &big, 1, 3, Isa::Portable, F32).is_err());
+        assert!(patch_forward(&x, &[0.0; 294], None, &big, 1, 3, F32).is_err());
     }
 }

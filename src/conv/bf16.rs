@@ -21,21 +21,25 @@ pub fn round(v: f32) -> f32 {
     f32::from_bits(bits.wrapping_add(0x7fff + lsb) & 0xffff_0000)
 }
 
-/// `values` rounded to bf16 ([`round`]), over threads.
+/// `values` rounded to bf16 ([`round`]), over threads, into a buffer written once (never
+/// zeroed first: this pass runs over every operand of a bf16 step).
 pub fn rounded(values: &[f32]) -> Vec<f32> {
-    let mut out = crate::cpu::zeros(values.len());
-    out.par_chunks_mut(CHUNK)
+    let mut out = Vec::with_capacity(values.len());
+    out.spare_capacity_mut()[..values.len()]
+        .par_chunks_mut(CHUNK)
         .zip(values.par_chunks(CHUNK))
         .for_each(|(dst, src)| {
             crate::cpu::multiversion(
                 #[inline(always)]
                 || {
                     for (d, &s) in dst.iter_mut().zip(src) {
-                        *d = round(s);
+                        d.write(round(s));
                     }
                 },
             )
         });
+    // SAFETY: the chunks above cover the first `values.len()` elements, each written once.
+    unsafe { out.set_len(values.len()) };
     out
 }
 

@@ -7,6 +7,11 @@
 //! outer-product GEMM whose only packed operand is shared by every tap. Blocks of 4, 3, 2 or 1
 //! vectors of output channels by 6, 8, 10 or 10 `(ci, tap)` columns keep their accumulators in
 //! registers over a band of output rows.
+//!
+//! Operands already rounded to bf16 ([`weight_grad_bf16`]) run, on CPUs with AVX512_BF16, as
+//! bf16 pairs of neighbouring output pixels (`VDPBF16PS`: two products per f32 lane and
+//! instruction): the input's phase planes in bf16, the gradient's pixels paired within each
+//! output row (a row of odd width padded with a zero gradient), the sums in f32.
 
 use rayon::prelude::*;
 
@@ -63,60 +68,126 @@ impl Aligned {
     }
 }
 
+/// The form the kernel multiplies in.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Form {
+    /// f32 values, one pixel at a time.
+    F32,
+    /// bf16 values (operands already rounded to bf16), two pixels at a time.
+    Bf16,
+}
+
+/// Each image's input channels as phase planes (see [`Layout`]), in f32 or in bf16.
+enum Phases {
+    F32(Vec<f32>),
+    Bf16(Vec<u16>),
+}
+
 /// The operands laid out for the kernel: each image's input channels as `stride * stride`
 /// phase planes of `hq x wq` (zero-padded), so that tap `(ky, kx)` meets output pixel
 /// `(oy, ox)` at `oy * wq + ox + offset` in phase `(ky % s, kx % s)`; and the output gradient
-/// transposed, `[n][oh * ow][cv]` with `cv` the output channels rounded up to whole vectors.
+/// transposed, `[n][oh * ow][cv]` with `cv` the output channels rounded up to whole vectors
+/// (in bf16: `[n][oh][pairs][cv]` of bf16 pairs, each pair's bits in one f32 slot, `pairs =
+/// ceil(ow / 2)` per row).
 struct Layout {
-    phases: Vec<f32>,
+    phases: Phases,
     out_grad: Aligned,
     /// Floats per phase plane (`hq * wq`, and the tail the last taps read into).
     phase_len: usize,
     wq: usize,
     cv: usize,
+    /// Gradient rows per output row: `ow` pixels, or `ceil(ow / 2)` pairs of them.
+    row_len: usize,
     /// Per tap: its phase and its offset in that phase plane.
     taps: Vec<(usize, usize)>,
 }
 
+/// The input as zero-padded phase planes (see [`Layout`]), each value as `convert` makes it.
+fn phase_planes<T: Copy + Default + Send + Sync>(
+    x: &[f32],
+    g: &Geometry,
+    n: usize,
+    (phase_len, wq): (usize, usize),
+    convert: impl Fn(f32) -> T + Sync,
+) -> Vec<T> {
+    let s = g.stride;
+    let image = s * s * phase_len;
+    let mut phases = vec![T::default(); n * g.c_in * image];
+    phases
+        .par_chunks_mut(image)
+        .zip(x.par_chunks(g.h * g.w))
+        .for_each(|(dst, src)| {
+            for (y, row) in src.chunks_exact(g.w).enumerate() {
+                let yp = y + g.pad;
+                if s == 1 {
+                    for (d, &v) in dst[yp * wq + g.pad..][..g.w].iter_mut().zip(row) {
+                        *d = convert(v);
+                    }
+                    continue;
+                }
+                // Phase column and position in it, stepped (no division per value).
+                let row_start = (yp % s) * s * phase_len + yp / s * wq;
+                let (mut phase, mut at) = (g.pad % s, g.pad / s);
+                for &v in row {
+                    dst[row_start + phase * phase_len + at] = convert(v);
+                    phase += 1;
+                    if phase == s {
+                        phase = 0;
+                        at += 1;
+                    }
+                }
+            }
+        });
+    phases
+}
+
+/// The top half of a bf16 value's f32 bits: exact for values rounded to bf16.
+fn bf16_bits(v: f32) -> u32 {
+    v.to_bits() >> 16
+}
+
 impl Layout {
-    fn new(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize) -> Layout {
+    fn new(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize, form: Form) -> Layout {
         let s = g.stride;
         let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
         let (hq, wq) = (hp.div_ceil(s), wp.div_ceil(s));
         let phase_len = hq * wq + g.kw;
-        let image = s * s * phase_len;
-        let mut phases = crate::cpu::zeros(n * g.c_in * image);
-        phases
-            .par_chunks_mut(image)
-            .zip(x.par_chunks(g.h * g.w))
-            .for_each(|(dst, src)| {
-                for (y, row) in src.chunks_exact(g.w).enumerate() {
-                    let yp = y + g.pad;
-                    if s == 1 {
-                        dst[yp * wq + g.pad..][..g.w].copy_from_slice(row);
-                        continue;
-                    }
-                    // Phase column and position in it, stepped (no division per value).
-                    let row_start = (yp % s) * s * phase_len + yp / s * wq;
-                    let (mut phase, mut at) = (g.pad % s, g.pad / s);
-                    for &v in row {
-                        dst[row_start + phase * phase_len + at] = v;
-                        phase += 1;
-                        if phase == s {
-                            phase = 0;
-                            at += 1;
+        let phases = match form {
+            Form::F32 => Phases::F32(phase_planes(x, g, n, (phase_len, wq), |v| v)),
+            Form::Bf16 => Phases::Bf16(phase_planes(x, g, n, (phase_len, wq), |v| {
+                bf16_bits(v) as u16
+            })),
+        };
+        let (oh, ow) = (g.oh(), g.ow());
+        let pixels = oh * ow;
+        let cv = c_out.next_multiple_of(LANES);
+        let row_len = match form {
+            Form::F32 => ow,
+            Form::Bf16 => ow.div_ceil(2),
+        };
+        let mut out_grad = Aligned::zeros(n * oh * row_len * cv);
+        out_grad
+            .as_mut_slice()
+            .par_chunks_mut(oh * row_len * cv)
+            .zip(gy.par_chunks(c_out * pixels))
+            .for_each(|(dst, src)| match form {
+                Form::F32 => transpose(src, c_out, pixels, dst, cv),
+                Form::Bf16 => {
+                    let mut t = crate::cpu::zeros(pixels * cv);
+                    transpose(src, c_out, pixels, &mut t, cv);
+                    // Pixels (2q, 2q + 1) of each row as one pair: low half the first.
+                    for (pairs, row) in dst.chunks_exact_mut(row_len * cv).zip(t.chunks(ow * cv)) {
+                        for (q, pair) in pairs.chunks_exact_mut(cv).enumerate() {
+                            let first = &row[2 * q * cv..][..cv];
+                            let second = row.get((2 * q + 1) * cv..(2 * q + 2) * cv);
+                            for (c, p) in pair.iter_mut().enumerate() {
+                                let hi = second.map_or(0, |r| bf16_bits(r[c]));
+                                *p = f32::from_bits(bf16_bits(first[c]) | hi << 16);
+                            }
                         }
                     }
                 }
             });
-        let pixels = g.oh() * g.ow();
-        let cv = c_out.next_multiple_of(LANES);
-        let mut out_grad = Aligned::zeros(n * pixels * cv);
-        out_grad
-            .as_mut_slice()
-            .par_chunks_mut(pixels * cv)
-            .zip(gy.par_chunks(c_out * pixels))
-            .for_each(|(dst, src)| transpose(src, c_out, pixels, dst, cv));
         let taps = (0..g.kh * g.kw)
             .map(|t| {
                 let (ky, kx) = (t / g.kw, t % g.kw);
@@ -129,6 +200,7 @@ impl Layout {
             phase_len,
             wq,
             cv,
+            row_len,
             taps,
         }
     }
@@ -183,6 +255,19 @@ pub(super) fn available() -> bool {
     }
 }
 
+/// Whether [`weight_grad_bf16`] multiplies bf16 pairs on this CPU (AVX512_BF16), rather than
+/// the f32 values.
+pub(super) fn available_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        available() && std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// The weight gradient that tasks writing disjoint elements of it share.
 #[derive(Clone, Copy)]
 struct Shared(*mut f32);
@@ -205,8 +290,31 @@ impl Shared {
 /// gradient `gy` (`[n][c_out][oh][ow]`), summed over the images; the lengths are the
 /// caller's to check. Strides of 1 and 2 (any kernel, any padding). Requires [`available`].
 pub(super) fn weight_grad(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize) -> Vec<f32> {
+    correlate(x, gy, g, n, c_out, Form::F32)
+}
+
+/// [`weight_grad`] of operands whose values are bf16 (rounded to it), multiplied as bf16 pairs
+/// where [`available_bf16`], as f32 values elsewhere: the same products, exact in f32, summed
+/// in f32 in another order.
+pub(super) fn weight_grad_bf16(
+    x: &[f32],
+    gy: &[f32],
+    g: &Geometry,
+    n: usize,
+    c_out: usize,
+) -> Vec<f32> {
+    let form = if available_bf16() {
+        Form::Bf16
+    } else {
+        Form::F32
+    };
+    correlate(x, gy, g, n, c_out, form)
+}
+
+/// The weight gradient in `form` (see [`weight_grad`]).
+fn correlate(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize, form: Form) -> Vec<f32> {
     assert!(available(), "the weight gradient's kernel needs AVX-512");
-    let layout = Layout::new(x, gy, g, n, c_out);
+    let layout = Layout::new(x, gy, g, n, c_out, form);
     let (khw, s2, (oh, ow)) = (g.kh * g.kw, g.stride * g.stride, (g.oh(), g.ow()));
     let (k, cv) = (g.c_in * khw, layout.cv);
     let vectors = cv / LANES;
@@ -216,6 +324,7 @@ pub(super) fn weight_grad(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: 
     let first_vector = |panel: usize| (0..panel).map(width).sum::<usize>();
     // Columns past the layer's own read zeros (their sums are dropped).
     let zeros = vec![0f32; layout.phase_len];
+    let row_len = layout.row_len;
     let band_rows = (BAND_PIXELS / ow).clamp(1, oh);
     let mut dw = crate::cpu::zeros(c_out * k);
     let shared = Shared(dw.as_mut_ptr());
@@ -237,19 +346,23 @@ pub(super) fn weight_grad(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: 
         let mut sums = vec![0f32; blocks.len() * cols * WIDE];
         let mut started = false;
         for i in 0..n {
-            let image = &layout.out_grad.as_slice()[i * oh * ow * cv..];
+            let image = &layout.out_grad.as_slice()[i * oh * row_len * cv..];
             for oy0 in (0..oh).step_by(band_rows) {
                 let rows = band_rows.min(oh - oy0);
-                let gyt = image[oy0 * ow * cv + v0 * LANES..].as_ptr();
+                let gyt = image[oy0 * row_len * cv + v0 * LANES..].as_ptr();
                 for block in blocks.clone() {
                     let c0 = block * cols;
-                    let mut x = [zeros.as_ptr(); MAX_COLUMNS];
+                    let mut x = [zeros.as_ptr() as *const u8; MAX_COLUMNS];
                     for (j, p) in x.iter_mut().take(cols).enumerate() {
                         let c = c0 + j;
                         if c < k {
                             let (ci, (phase, offset)) = (c / khw, layout.taps[c % khw]);
                             let plane = ((i * g.c_in + ci) * s2 + phase) * layout.phase_len;
-                            *p = layout.phases[plane + offset + oy0 * layout.wq..].as_ptr();
+                            let at = plane + offset + oy0 * layout.wq;
+                            *p = match &layout.phases {
+                                Phases::F32(v) => v[at..].as_ptr() as *const u8,
+                                Phases::Bf16(v) => v[at..].as_ptr() as *const u8,
+                            };
                         }
                     }
                     let band = Band {
@@ -257,17 +370,18 @@ pub(super) fn weight_grad(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: 
                         cv,
                         x,
                         rows,
-                        ow,
+                        row_len,
                         wq: layout.wq,
                     };
                     let acc = sums[(block - first) * cols * WIDE..].as_mut_ptr();
-                    // SAFETY: AVX-512F is there (asserted above). The gradient's band holds
-                    // `rows * ow` pixels of `cv` floats from `gyt`, `nv` vectors of them
-                    // inside the row; each column row holds `(rows - 1) * wq + ow` floats from
-                    // its pointer (the phase plane's `hq >= oh + (kh - 1) / s` rows and `wq >=
-                    // ow + (kw - 1) / s`, and the zeros as long as a plane); the block's `cols`
-                    // rows of `sums` from `acc` are inside it.
-                    unsafe { accumulate(nv, &band, (acc, WIDE), started) };
+                    // SAFETY: AVX-512F is there (asserted above), and AVX512_BF16 for bf16
+                    // (`available_bf16`). The gradient's band holds `rows * row_len` pixels
+                    // (pairs) of `cv` floats from `gyt`, `nv` vectors of them inside the row;
+                    // each column row holds `(rows - 1) * wq + 2 * row_len` values from its
+                    // pointer at most (the phase plane's `hq >= oh + (kh - 1) / s` rows, `wq >=
+                    // ow + (kw - 1) / s`, and a tail of `kw >= 1` past them; the zeros as long
+                    // as a plane); the block's `cols` rows of `sums` from `acc` are inside it.
+                    unsafe { accumulate(nv, form, &band, (acc, WIDE), started) };
                 }
                 started = true;
             }
@@ -289,36 +403,44 @@ pub(super) fn weight_grad(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: 
 }
 
 /// One band of output rows for a block: the transposed gradient from the block's first output
-/// channel (pixels `cv` apart), and the block's column rows from the band's first row.
+/// channel (pixels, or pairs of them, `cv` apart), and the block's column rows from the band's
+/// first row (f32 or bf16 values, as the layout's form).
 struct Band {
     gyt: *const f32,
     cv: usize,
-    x: [*const f32; MAX_COLUMNS],
+    x: [*const u8; MAX_COLUMNS],
     rows: usize,
-    ow: usize,
+    /// Gradient vectors per output row (pixels, or pairs of them).
+    row_len: usize,
     wq: usize,
 }
 
 /// Adds (or, the first time, writes) the band's `nv` vectors of output channels by
-/// [`columns`]`(nv)` columns of sums into `acc` (columns `ld` floats apart).
+/// [`columns`]`(nv)` columns of sums into `acc` (columns `ld` floats apart), in `form`.
 ///
 /// # Safety
-/// As `avx512::block`.
-unsafe fn accumulate(nv: usize, band: &Band, acc: (*mut f32, usize), started: bool) {
+/// As `avx512::block` (and `avx512::block_bf16` in bf16).
+unsafe fn accumulate(nv: usize, form: Form, band: &Band, acc: (*mut f32, usize), started: bool) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract.
     unsafe {
-        match nv {
-            4 => avx512::block::<4, 6>(band, acc, started),
-            3 => avx512::block::<3, 8>(band, acc, started),
-            2 => avx512::block::<2, 10>(band, acc, started),
-            _ => avx512::block::<1, 10>(band, acc, started),
+        use avx512::{block, block_bf16};
+        match (form, nv) {
+            (Form::F32, 4) => block::<4, 6>(band, acc, started),
+            (Form::F32, 3) => block::<3, 8>(band, acc, started),
+            (Form::F32, 2) => block::<2, 10>(band, acc, started),
+            (Form::F32, _) => block::<1, 10>(band, acc, started),
+            (Form::Bf16, 4) => block_bf16::<4, 6>(band, acc, started),
+            (Form::Bf16, 3) => block_bf16::<3, 8>(band, acc, started),
+            (Form::Bf16, 2) => block_bf16::<2, 10>(band, acc, started),
+            (Form::Bf16, _) => block_bf16::<1, 10>(band, acc, started),
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!(
-        "the weight gradient's kernel needs AVX-512 ({nv}, {:?}, {started})",
-        acc.0
+        "the weight gradient's kernel needs AVX-512 ({nv}, {:?}, {started}, {})",
+        acc.0,
+        form == Form::F32
     )
 }
 
@@ -407,15 +529,67 @@ mod avx512 {
                 }
             }
             for oy in 0..band.rows {
-                let (g, xo) = (band.gyt.add(oy * band.ow * band.cv), oy * band.wq);
-                for ox in 0..band.ow {
+                let (g, xo) = (band.gyt.add(oy * band.row_len * band.cv), oy * band.wq);
+                for ox in 0..band.row_len {
                     let gp = g.add(ox * band.cv);
                     let gv: [__m512; NV] =
                         std::array::from_fn(|v| _mm512_load_ps(gp.add(v * LANES)));
                     for (row, p) in sums.iter_mut().zip(&band.x) {
-                        let b = _mm512_set1_ps(*p.add(xo + ox));
+                        let b = _mm512_set1_ps(*(*p as *const f32).add(xo + ox));
                         for (s, &gv) in row.iter_mut().zip(&gv) {
                             *s = _mm512_fmadd_ps(gv, b, *s);
+                        }
+                    }
+                }
+            }
+            for (c, row) in sums.iter().enumerate() {
+                for (v, s) in row.iter().enumerate() {
+                    _mm512_storeu_ps(acc.add(c * ld + v * LANES), *s);
+                }
+            }
+        }
+    }
+
+    /// [`block`] in bf16: `acc[c][v] (+)= sum over the band's pixel pairs of gyt[q][v] .
+    /// x[c][2q, 2q + 1]`, the gradient's lanes pairs of bf16, the column rows bf16 values, two
+    /// products per lane and instruction (`VDPBF16PS`), the sums in f32.
+    ///
+    /// # Safety
+    /// AVX-512F and AVX512_BF16 must be there; `band.gyt` valid for `rows * row_len` pairs of
+    /// `cv` lanes (the first `NV * 16` of each read, 64-byte aligned), each of the first `NC`
+    /// column rows for `(rows - 1) * wq + 2 * row_len` bf16 reads, and `acc` for `NC` rows of
+    /// `NV * 16` floats, `ld` apart.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn block_bf16<const NV: usize, const NC: usize>(
+        band: &Band,
+        (acc, ld): (*mut f32, usize),
+        started: bool,
+    ) {
+        // SAFETY: the caller's contract bounds every pointer below; __m512i and __m512bh are
+        // the same 64 bytes.
+        unsafe {
+            let mut sums = [[_mm512_setzero_ps(); NV]; NC];
+            if started {
+                for (c, row) in sums.iter_mut().enumerate() {
+                    for (v, s) in row.iter_mut().enumerate() {
+                        *s = _mm512_loadu_ps(acc.add(c * ld + v * LANES));
+                    }
+                }
+            }
+            for oy in 0..band.rows {
+                let (g, xo) = (band.gyt.add(oy * band.row_len * band.cv), oy * band.wq);
+                for q in 0..band.row_len {
+                    let gp = g.add(q * band.cv);
+                    let gv: [__m512bh; NV] = std::array::from_fn(|v| {
+                        std::mem::transmute::<__m512, __m512bh>(_mm512_load_ps(gp.add(v * LANES)))
+                    });
+                    for (row, p) in sums.iter_mut().zip(&band.x) {
+                        let pair = (*p as *const u16).add(xo + 2 * q) as *const i32;
+                        let b = std::mem::transmute::<__m512i, __m512bh>(_mm512_set1_epi32(
+                            pair.read_unaligned(),
+                        ));
+                        for (s, &gv) in row.iter_mut().zip(&gv) {
+                            *s = _mm512_dpbf16_ps(*s, gv, b);
                         }
                     }
                 }

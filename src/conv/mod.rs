@@ -28,6 +28,7 @@ mod correlate;
 mod kernel;
 mod pack;
 mod packed;
+mod pairs;
 mod patches;
 mod run;
 mod winograd;
@@ -82,6 +83,19 @@ impl Isa {
             _ => false,
         }
     }
+}
+
+/// What a training pass's operands hold: f32 values, or bf16 values (f32s rounded to bf16, as
+/// [`with_products_in`]`(Precision::Bf16, ..)` rounds them), which the kernels may then
+/// multiply as bf16 pairs (AVX512_BF16), exactly.
+///
+/// [`Precision::Bf16`]: crate::precision::Precision::Bf16
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Operands {
+    /// Any f32 values.
+    F32,
+    /// bf16 values only: the bits past a bf16's are dropped where they are paired.
+    Bf16,
 }
 
 /// The activation fused after the bias.
@@ -152,6 +166,9 @@ pub struct PackedConv {
     winograd: Option<Vec<f32>>,
     /// The Winograd forms kept ([`Winograd::Off`] where it does not apply).
     form: Winograd,
+    /// The direct weights as bf16 pairs along the reduction (`[panel][pairs][mr]`), for
+    /// operands of bf16 values on AVX512_BF16 ([`PackedConv::with_operands`]).
+    pairs: Option<Vec<u32>>,
     bias: Vec<f32>,
 }
 
@@ -167,6 +184,7 @@ impl std::fmt::Debug for PackedConv {
             .field("activation", &self.activation)
             .field("winograd", &self.form)
             .field("direct", &!self.weights.is_empty())
+            .field("bf16_pairs", &self.pairs.is_some())
             .finish_non_exhaustive()
     }
 }

@@ -52,6 +52,7 @@ impl PackedConv {
             weights: pack_weights(weight, c_out, k, mr),
             winograd: None,
             form: Winograd::Off,
+            pairs: None,
             bias: padded_bias,
         })
     }
@@ -82,6 +83,26 @@ impl PackedConv {
         if form == Winograd::Only {
             self.weights = Vec::new();
         }
+        self
+    }
+
+    /// With [`Operands::Bf16`], the direct convolution multiplies bf16 pairs (AVX512_BF16) for
+    /// the calls of a direct form on inputs of bf16 values: both operands must then be bf16
+    /// values (rounded to it, [`with_products_in`](super::with_products_in)), whose products are
+    /// exact in f32, so the output is the f32 kernel's up to the order of its sums. Unchanged
+    /// with [`Operands::F32`], on other kernels, and on CPUs without AVX512_BF16. Winograd's form,
+    /// where a call takes it, stays f32.
+    pub fn with_operands(mut self, operands: Operands) -> Self {
+        if operands == Operands::F32
+            || self.isa != Isa::Avx512
+            || self.weights.is_empty()
+            || !super::pairs::available()
+        {
+            return self;
+        }
+        let (mr, _) = kernel::tile(self.isa);
+        let k = self.c_in * self.kernel[0] * self.kernel[1];
+        self.pairs = Some(super::pairs::pack_panels(&self.weights, k, mr));
         self
     }
 

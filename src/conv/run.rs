@@ -21,6 +21,8 @@ const AT_CALL_PANELS: usize = 2;
 thread_local! {
     /// Each thread's packed pixel panels, reused from call to call.
     static PANELS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// Each thread's pixel panels as bf16 pairs ([`PackedConv::with_operands`]).
+    static PAIRED: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
     /// Each thread's Winograd buffers (transformed input, transformed output, one panel of
     /// weights transformed at use).
     static WINOGRAD: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
@@ -121,6 +123,14 @@ impl PackedConv {
         // a short last block would reload and store the output tile for little arithmetic.
         let kc_budget = (PANEL_BYTES / (4 * nr)).max(1);
         let kc_max = k.div_ceil(k.div_ceil(kc_budget));
+        // bf16 pairs: every block but the last starts a pair (even), and the pairs kernel is
+        // the AVX-512 tile's.
+        let pairs = self.pairs.as_deref();
+        let kc_max = if pairs.is_some() {
+            kc_max.next_multiple_of(2)
+        } else {
+            kc_max
+        };
         let pixels = oh * ow;
         // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
         // tasks a thread on small maps, groups of output channels (each group packs its
@@ -148,6 +158,7 @@ impl PackedConv {
             && g.stride == 1
             && g.pad == 0
             && prologue.is_none()
+            && pairs.is_none()
             && per_group <= IN_PLACE_PANELS;
         let out_ptr = OutPtr(out);
         (0..blocks * groups).into_par_iter().for_each(|task| {
@@ -157,62 +168,91 @@ impl PackedConv {
             let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
             let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
             PANELS.with_borrow_mut(|buf| {
-                let n_panels = (p_end - p_start).div_ceil(nr);
-                buf.resize(kc_max * nr * n_panels, 0.0);
-                let mut k0 = 0;
-                while k0 < k {
-                    let kc = kc_max.min(k - k0);
-                    for (j, panel) in buf.chunks_exact_mut(kc_max * nr).take(n_panels).enumerate() {
-                        let p0 = p_start + j * nr;
-                        if in_place && p_end - p0 >= nr {
-                            continue;
-                        }
-                        pack_pixels(
-                            x,
-                            &g,
-                            p0,
-                            nr.min(p_end - p0),
-                            k0,
-                            kc,
-                            nr,
-                            block,
-                            self.isa,
-                            prologue,
-                            panel,
-                        );
+                PAIRED.with_borrow_mut(|paired| {
+                    let n_panels = (p_end - p_start).div_ceil(nr);
+                    buf.resize(kc_max * nr * n_panels, 0.0);
+                    let paired_len = kc_max / 2 * nr;
+                    if pairs.is_some() {
+                        paired.resize(paired_len * n_panels, 0);
                     }
-                    let last = k0 + kc == k;
-                    for (j, panel) in buf.chunks_exact(kc_max * nr).take(n_panels).enumerate() {
-                        let p0 = p_start + j * nr;
-                        let cols = nr.min(p_end - p0);
-                        let b = if in_place && cols == nr {
-                            (&x[k0 * pixels + p0..], pixels)
-                        } else {
-                            (&panel[..kc * nr], nr)
-                        };
-                        for i in i0..i1 {
-                            let a = &self.weights[i * k * mr + k0 * mr..][..kc * mr];
-                            let rows = mr.min(self.c_out - i * mr);
-                            let start = if k0 == 0 {
-                                kernel::Start::Bias(&self.bias[i * mr..][..mr])
-                            } else {
-                                kernel::Start::Accumulate
-                            };
-                            let act = if last {
-                                self.activation
-                            } else {
-                                Activation::Identity
-                            };
-                            // SAFETY: tile (i, p0) lies inside `out` when full; partial tiles
-                            // go through a local buffer. Tasks own disjoint tiles.
-                            unsafe {
-                                let c = out_ptr.get().add(i * mr * pixels + p0);
-                                self.tile(kc, a, b, c, pixels, rows, cols, start, act);
+                    let mut k0 = 0;
+                    while k0 < k {
+                        let kc = kc_max.min(k - k0);
+                        for (j, panel) in
+                            buf.chunks_exact_mut(kc_max * nr).take(n_panels).enumerate()
+                        {
+                            let p0 = p_start + j * nr;
+                            if in_place && p_end - p0 >= nr {
+                                continue;
+                            }
+                            pack_pixels(
+                                x,
+                                &g,
+                                p0,
+                                nr.min(p_end - p0),
+                                k0,
+                                kc,
+                                nr,
+                                block,
+                                self.isa,
+                                prologue,
+                                panel,
+                            );
+                            if pairs.is_some() {
+                                let dst = &mut paired[j * paired_len..][..paired_len];
+                                super::pairs::pair_rows(&panel[..kc * nr], kc, nr, dst);
                             }
                         }
+                        let last = k0 + kc == k;
+                        for (j, panel) in buf.chunks_exact(kc_max * nr).take(n_panels).enumerate() {
+                            let p0 = p_start + j * nr;
+                            let cols = nr.min(p_end - p0);
+                            let b = if in_place && cols == nr {
+                                (&x[k0 * pixels + p0..], pixels)
+                            } else {
+                                (&panel[..kc * nr], nr)
+                            };
+                            for i in i0..i1 {
+                                let rows = mr.min(self.c_out - i * mr);
+                                let start = if k0 == 0 {
+                                    kernel::Start::Bias(&self.bias[i * mr..][..mr])
+                                } else {
+                                    kernel::Start::Accumulate
+                                };
+                                let act = if last {
+                                    self.activation
+                                } else {
+                                    Activation::Identity
+                                };
+                                // SAFETY: tile (i, p0) lies inside `out` when full; partial tiles
+                                // go through a local buffer. Tasks own disjoint tiles. A bf16 form
+                                // is made only for the AVX-512 tile on AVX512_BF16.
+                                unsafe {
+                                    let c = out_ptr.get().add(i * mr * pixels + p0);
+                                    if let Some(pw) = pairs {
+                                        let (kp, kcp) = (k.div_ceil(2), kc.div_ceil(2));
+                                        let a = &pw[(i * kp + k0 / 2) * mr..][..kcp * mr];
+                                        let b = &paired[j * paired_len..][..kcp * nr];
+                                        let tile = (c, pixels);
+                                        super::pairs::tile(
+                                            kcp,
+                                            a,
+                                            b,
+                                            tile,
+                                            (rows, cols),
+                                            start,
+                                            act,
+                                        );
+                                    } else {
+                                        let a = &self.weights[i * k * mr + k0 * mr..][..kc * mr];
+                                        self.tile(kc, a, b, c, pixels, rows, cols, start, act);
+                                    }
+                                }
+                            }
+                        }
+                        k0 += kc;
                     }
-                    k0 += kc;
-                }
+                });
             });
         });
     }

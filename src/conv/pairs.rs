@@ -1,0 +1,435 @@
+//! A GEMM of bf16 values as bf16 pairs, for the training passes that run as GEMMs
+//! ([`super::patches::matmul`]) when their operands are bf16 ([`super::Operands::Bf16`]): each
+//! f32 lane of an AVX512_BF16 `VDPBF16PS` multiplies two neighbours along the reduction and adds
+//! both products to its f32 sum, twice the multiply-adds of an f32 FMA per instruction. The
+//! left operand is packed into panels of `MR` rows, the right one, block by block of the
+//! reduction, into panels of `NR` columns, both as pairs of the reduction's neighbours (an odd
+//! last one paired with zero). The products of bf16 values are exact in f32, so the result is
+//! the f32 GEMM's up to the order of its sums.
+
+use rayon::prelude::*;
+
+use super::kernel::Start;
+use super::patches::View;
+use super::{Activation, kernel};
+
+/// Rows of a tile (a broadcast each).
+const MR: usize = 8;
+/// Columns of a tile: three vectors of 16 f32 lanes.
+const NR: usize = 48;
+/// Pairs of the reduction per block: a right-hand panel (`KC x NR` pairs, 24 KiB) stays in
+/// the L1 cache while every left-hand panel streams past it.
+const KC: usize = 128;
+/// Column panels a task packs and computes at a time.
+const PANELS_PER_TASK: usize = 4;
+
+/// Whether this CPU runs [`matmul`] (AVX-512F with AVX512_BF16).
+pub(super) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The bf16 bits of a value already rounded to bf16 (its f32 bits' top half).
+fn bits(v: f32) -> u32 {
+    v.to_bits() >> 16
+}
+
+/// One pair: `lo` in the low half, `hi` in the high one.
+fn pair(lo: f32, hi: f32) -> u32 {
+    bits(lo) | bits(hi) << 16
+}
+
+/// `lhs` (`m x depth`) as panels of `MR` rows: `[panel][pairs][MR]`, rows past `m` zero.
+/// Row-major weights pair neighbours of a row, transposed ones (the input gradient's) two rows
+/// of `MR` contiguous values: both in passes the compiler vectorises.
+fn pack_lhs(lhs: &View, m: usize, depth: usize) -> Vec<u32> {
+    let pairs = depth.div_ceil(2);
+    let (rs, cs) = (lhs.row_stride, lhs.col_stride);
+    let mut packed = vec![0u32; m.div_ceil(MR) * pairs * MR];
+    packed
+        .par_chunks_mut(pairs * MR)
+        .enumerate()
+        .for_each(|(p, panel)| {
+            let (i0, rows) = (p * MR, MR.min(m - p * MR));
+            if cs == 1 {
+                for r in 0..rows {
+                    let row = &lhs.data[(i0 + r) * rs..][..depth];
+                    let (whole, last) = row.split_at(depth / 2 * 2);
+                    for (t, two) in whole.chunks_exact(2).enumerate() {
+                        panel[t * MR + r] = pair(two[0], two[1]);
+                    }
+                    if let [v] = last {
+                        panel[(pairs - 1) * MR + r] = bits(*v);
+                    }
+                }
+                return;
+            }
+            for (t, dst) in panel.chunks_exact_mut(MR).enumerate() {
+                let d = 2 * t;
+                let lo = |r: usize| lhs.data[(i0 + r) * rs + d * cs];
+                let hi = |r: usize| {
+                    if d + 1 < depth {
+                        lhs.data[(i0 + r) * rs + (d + 1) * cs]
+                    } else {
+                        0.0
+                    }
+                };
+                for (r, o) in dst.iter_mut().take(rows).enumerate() {
+                    *o = pair(lo(r), hi(r));
+                }
+            }
+        });
+    packed
+}
+
+/// Panels `[panel][k][mr]` of f32 values (packed weights, or a block of packed pixels) as
+/// `[panel][pairs][mr]` bf16 pairs of neighbours along `k`, an odd last one paired with zero.
+pub(super) fn pack_panels(panels: &[f32], k: usize, mr: usize) -> Vec<u32> {
+    let pairs = k.div_ceil(2);
+    let mut packed = vec![0u32; panels.len() / (k * mr).max(1) * pairs * mr];
+    packed
+        .par_chunks_mut(pairs * mr)
+        .zip(panels.par_chunks(k * mr))
+        .for_each(|(dst, src)| pair_rows(src, k, mr, dst));
+    packed
+}
+
+/// Rows `[k][width]` of f32 values as `[ceil(k / 2)][width]` bf16 pairs of neighbouring rows.
+pub(super) fn pair_rows(src: &[f32], k: usize, width: usize, dst: &mut [u32]) {
+    for (t, out) in dst[..k.div_ceil(2) * width]
+        .chunks_exact_mut(width)
+        .enumerate()
+    {
+        let lo = &src[2 * t * width..][..width];
+        match src.get((2 * t + 1) * width..(2 * t + 2) * width) {
+            Some(hi) if 2 * t + 1 < k => {
+                for ((o, &a), &b) in out.iter_mut().zip(lo).zip(hi) {
+                    *o = pair(a, b);
+                }
+            }
+            _ => {
+                for (o, &a) in out.iter_mut().zip(lo) {
+                    *o = bits(a);
+                }
+            }
+        }
+    }
+}
+
+/// Columns `c0 .. c0 + cols` of `rhs` over the pairs `t0 .. t0 + kc` of the reduction into
+/// `dst` as `[kc][NR]`, columns past `cols` zero.
+fn pack_rhs(
+    rhs: &View,
+    depth: usize,
+    (t0, kc): (usize, usize),
+    (c0, cols): (usize, usize),
+    dst: &mut [u32],
+) {
+    for (t, row) in dst[..kc * NR].chunks_exact_mut(NR).enumerate() {
+        let d = 2 * (t0 + t);
+        let lo = &rhs.data[d * rhs.row_stride + c0 * rhs.col_stride..];
+        let hi =
+            (d + 1 < depth).then(|| &rhs.data[(d + 1) * rhs.row_stride + c0 * rhs.col_stride..]);
+        if rhs.col_stride == 1 {
+            // Rows contiguous along the columns (patches, gradients): one pass the compiler
+            // vectorises.
+            let lo = &lo[..cols];
+            match hi {
+                Some(hi) => {
+                    for ((o, &a), &b) in row.iter_mut().zip(lo).zip(&hi[..cols]) {
+                        *o = pair(a, b);
+                    }
+                }
+                None => {
+                    for (o, &a) in row.iter_mut().zip(lo) {
+                        *o = bits(a);
+                    }
+                }
+            }
+        } else {
+            for (j, o) in row.iter_mut().take(cols).enumerate() {
+                let b = hi.map_or(0.0, |hi| hi[j * rhs.col_stride]);
+                *o = pair(lo[j * rhs.col_stride], b);
+            }
+        }
+        row[cols..].fill(0);
+    }
+}
+
+/// The output that tasks writing disjoint tiles of it share.
+#[derive(Clone, Copy)]
+struct Out(*mut f32);
+// SAFETY: each task writes its own columns of the output, never another's.
+unsafe impl Send for Out {}
+unsafe impl Sync for Out {}
+
+impl Out {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// `dst = lhs * rhs` (`dst += lhs * rhs` with `accumulate`) of bf16 values: `lhs` is `m x
+/// depth`, `rhs` `depth x n`, `dst` row-major `m x n`; every operand value must be bf16 (an f32
+/// whose low 16 bits are zero, as [`super::bf16::rounded`] makes them: other bits are dropped).
+/// Requires [`available`]; the caller checks the bounds, as [`super::patches::matmul`] does.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn matmul(
+    dst: &mut [f32],
+    m: usize,
+    n: usize,
+    depth: usize,
+    lhs: View,
+    rhs: View,
+    accumulate: bool,
+) {
+    assert!(available(), "the bf16 pairs GEMM needs AVX512_BF16");
+    assert!(dst.len() == m * n);
+    let pairs = depth.div_ceil(2);
+    let a = pack_lhs(&lhs, m, depth);
+    let col_panels = n.div_ceil(NR);
+    let row_panels = m.div_ceil(MR);
+    // Tasks of a few column panels by a group of row panels: at least four a thread where the
+    // product has them (small maps have few columns: their rows split too).
+    let want = 4 * rayon::current_num_threads();
+    let col_tasks = col_panels.div_ceil(PANELS_PER_TASK);
+    let groups = want.div_ceil(col_tasks).clamp(1, row_panels);
+    let per_group = row_panels.div_ceil(groups);
+    let groups = row_panels.div_ceil(per_group);
+    let out = Out(dst.as_mut_ptr());
+    (0..col_tasks * groups).into_par_iter().for_each(|task| {
+        let (ct, grp) = (task % col_tasks, task / col_tasks);
+        let panels = ct * PANELS_PER_TASK..((ct + 1) * PANELS_PER_TASK).min(col_panels);
+        let rows = grp * per_group..((grp + 1) * per_group).min(row_panels);
+        let mut b = vec![0u32; PANELS_PER_TASK * KC * NR];
+        let mut t0 = 0;
+        while t0 < pairs {
+            let kc = KC.min(pairs - t0);
+            for (j, panel) in panels.clone().enumerate() {
+                let c0 = panel * NR;
+                pack_rhs(
+                    &rhs,
+                    depth,
+                    (t0, kc),
+                    (c0, NR.min(n - c0)),
+                    &mut b[j * KC * NR..],
+                );
+            }
+            let start = if t0 == 0 && !accumulate {
+                Start::Bias(&[0.0; MR])
+            } else {
+                Start::Accumulate
+            };
+            for (j, panel) in panels.clone().enumerate() {
+                let (c0, cols) = (panel * NR, NR.min(n - panel * NR));
+                let bp = &b[j * KC * NR..][..kc * NR];
+                for i in rows.clone() {
+                    let ap = &a[(i * pairs + t0) * MR..][..kc * MR];
+                    let r = MR.min(m - i * MR);
+                    // SAFETY: the tile (i, panel) lies inside `dst` (`r` rows, `cols` columns
+                    // from row i * MR, column c0; rows `n` apart); tasks own disjoint columns
+                    // or rows of it; AVX512_BF16 is there (asserted above).
+                    unsafe {
+                        let c = out.get().add(i * MR * n + c0);
+                        tile(kc, ap, bp, (c, n), (r, cols), start, Activation::Identity);
+                    }
+                }
+            }
+            t0 += kc;
+        }
+    });
+}
+
+/// One tile, `rows x cols` of at most `MR x NR` (the AVX-512 f32 kernel's tile), through a
+/// local copy where it is partial: `C (+)= A^T B` over `kc` pairs, `act` applied to the
+/// stored sums.
+///
+/// # Safety
+/// `c` valid for `rows` rows of `cols` floats, `ldc` apart; `a` and `b` hold `kc` rows of `MR`
+/// and `NR` pairs; a bias holds `MR` values; AVX512_BF16 there ([`available`]).
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn tile(
+    kc: usize,
+    a: &[u32],
+    b: &[u32],
+    (c, ldc): (*mut f32, usize),
+    (rows, cols): (usize, usize),
+    start: Start,
+    act: Activation,
+) {
+    debug_assert!(a.len() >= kc * MR && b.len() >= kc * NR);
+    // SAFETY: the caller's contract; partial tiles go through `local`.
+    unsafe {
+        if rows == MR && cols == NR {
+            kernel(kc, a.as_ptr(), b.as_ptr(), (c, ldc), start, act);
+            return;
+        }
+        let mut local = [0f32; MR * NR];
+        if let Start::Accumulate = start {
+            for r in 0..rows {
+                std::ptr::copy_nonoverlapping(c.add(r * ldc), local.as_mut_ptr().add(r * NR), cols);
+            }
+        }
+        kernel(
+            kc,
+            a.as_ptr(),
+            b.as_ptr(),
+            (local.as_mut_ptr(), NR),
+            start,
+            act,
+        );
+        for r in 0..rows {
+            std::ptr::copy_nonoverlapping(local.as_ptr().add(r * NR), c.add(r * ldc), cols);
+        }
+    }
+}
+
+/// The `MR x NR` tile `C (+)= A^T B` over `kc` pairs: `a` `[kc][MR]` pairs (one broadcast per
+/// row), `b` `[kc][NR]` pairs (three loads), 24 f32 accumulators started from the bias or from
+/// `C`, `act` applied in registers on the way out.
+///
+/// # Safety
+/// `a` and `b` hold `kc` rows, `c` is valid for `MR` rows of `NR` floats `ldc` apart, a bias
+/// holds `MR` values, and the CPU has AVX-512F and AVX512_BF16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn kernel(
+    kc: usize,
+    a: *const u32,
+    b: *const u32,
+    (c, ldc): (*mut f32, usize),
+    start: Start,
+    act: Activation,
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's contract bounds every pointer; __m512i and __m512bh are the same
+    // 64 bytes.
+    unsafe {
+        let as_bh = |v: __m512i| std::mem::transmute::<__m512i, __m512bh>(v);
+        let mut acc = [[_mm512_setzero_ps(); 3]; MR];
+        for (r, row) in acc.iter_mut().enumerate() {
+            for (v, x) in row.iter_mut().enumerate() {
+                *x = match start {
+                    Start::Bias(bias) => _mm512_set1_ps(bias[r]),
+                    Start::Accumulate => _mm512_loadu_ps(c.add(r * ldc + v * 16)),
+                };
+            }
+        }
+        let (mut a, mut b) = (a, b);
+        for _ in 0..kc {
+            let bv: [__m512bh; 3] =
+                std::array::from_fn(|v| as_bh(_mm512_loadu_si512(b.add(v * 16) as *const _)));
+            for (r, row) in acc.iter_mut().enumerate() {
+                let av = as_bh(_mm512_set1_epi32(*a.add(r) as i32));
+                for (x, &bv) in row.iter_mut().zip(&bv) {
+                    *x = _mm512_dpbf16_ps(*x, av, bv);
+                }
+            }
+            a = a.add(MR);
+            b = b.add(NR);
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (v, x) in row.iter().enumerate() {
+                _mm512_storeu_ps(c.add(r * ldc + v * 16), kernel::act512(act, *x));
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn kernel(
+    _: usize,
+    _: *const u32,
+    _: *const u32,
+    _: (*mut f32, usize),
+    _: Start,
+    _: Activation,
+) {
+    unreachable!("the bf16 pairs kernel needs AVX512_BF16")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Seeded values rounded to bf16.
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(0x9e37_79b9) | 1;
+        let v: Vec<f32> = (0..len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                (state >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
+            })
+            .collect();
+        super::super::bf16::rounded(&v)
+    }
+
+    #[test]
+    fn pairs_match_the_direct_sums_across_blocks_edges_and_strides() {
+        if !available() {
+            eprintln!("skipped: no AVX512_BF16 here");
+            return;
+        }
+        // Several reduction blocks with an odd depth, partial row and column panels, a
+        // transposed left operand (the input gradient's weights) and a strided right one.
+        for (m, n, depth, transposed, accumulate) in [
+            (19, 101, 2 * KC * 2 + 37, false, false),
+            (8, 48, 2, true, true),
+            (3, 7, 1, false, true),
+            (64, 200, 513, true, false),
+        ] {
+            let a = values(m * depth, 1);
+            let b = values(depth * n * 2, 2);
+            let lhs = if transposed {
+                View {
+                    data: &a,
+                    row_stride: 1,
+                    col_stride: m,
+                }
+            } else {
+                View {
+                    data: &a,
+                    row_stride: depth,
+                    col_stride: 1,
+                }
+            };
+            // Every other column of a 2n-wide matrix.
+            let rhs = View {
+                data: &b,
+                row_stride: 2 * n,
+                col_stride: 2,
+            };
+            let start = values(m * n, 3);
+            let mut got = start.clone();
+            matmul(&mut got, m, n, depth, lhs, rhs, accumulate);
+            for i in 0..m {
+                for j in 0..n {
+                    let mut want = if accumulate {
+                        start[i * n + j] as f64
+                    } else {
+                        0.0
+                    };
+                    for d in 0..depth {
+                        let l = a[i * lhs.row_stride + d * lhs.col_stride] as f64;
+                        want += l * b[d * rhs.row_stride + j * rhs.col_stride] as f64;
+                    }
+                    let e = (got[i * n + j] as f64 - want).abs();
+                    assert!(
+                        e < 1e-4,
+                        "{m}x{n}x{depth}: ({i}, {j}) {} against {want}",
+                        got[i * n + j]
+                    );
+                }
+            }
+        }
+    }
+}
