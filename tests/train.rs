@@ -8,6 +8,7 @@ use usv_vision::Error;
 use usv_vision::dehaze::{Dehaze, GanDehazer, Generator};
 use usv_vision::device::select_device;
 use usv_vision::imageio::load_rgb;
+use usv_vision::precision::Precision;
 use usv_vision::train::data::PairedDataset;
 use usv_vision::train::{TrainConfig, Trainer};
 
@@ -83,6 +84,57 @@ fn training_runs_resumes_exactly_and_writes_pytorch_named_weights() {
         plot.pixels().any(|p| p.0 == [220, 50, 47]),
         "generator curve drawn"
     );
+}
+
+#[test]
+fn a_bf16_run_trains_apart_from_f32_and_resumes_exactly_in_bf16() {
+    let _one = one_trainer();
+    let (dir, data, device) = tiny_training_set("train-bf16");
+    let bf16 = TrainConfig {
+        precision: Precision::Bf16,
+        ..config()
+    };
+    let mut straight = Trainer::new(bf16.clone(), None, &device).unwrap();
+    for _ in 0..2 {
+        straight.epoch(&data, |_| {}).unwrap();
+    }
+    let mut first = Trainer::new(bf16.clone(), None, &device).unwrap();
+    first.epoch(&data, |_| {}).unwrap();
+    let ckpt = dir.join("bf16.ckpt.safetensors");
+    first.save_checkpoint(&ckpt).unwrap();
+    drop(first);
+    let mut resumed = Trainer::resume(&ckpt, None, &device).unwrap();
+    assert_eq!(
+        resumed.config.precision,
+        Precision::Bf16,
+        "the checkpoint keeps it"
+    );
+    resumed.epoch(&data, |_| {}).unwrap();
+    assert_eq!(
+        resumed.history, straight.history,
+        "resumed bf16 losses differ from an uninterrupted run"
+    );
+    let diff = max_abs_diff(
+        &generator_values(&straight, false),
+        &generator_values(&resumed, false),
+    );
+    assert!(diff == 0.0, "resumed bf16 weights differ by {diff}");
+    // The same seed in f32: the products' rounding moves the losses from the first step on,
+    // a little.
+    let mut f32_run = Trainer::new(config(), None, &device).unwrap();
+    f32_run.epoch(&data, |_| {}).unwrap();
+    let (a, b) = (f32_run.history[0].g, straight.history[0].g);
+    assert!(
+        a != b && ((a - b) / a).abs() < 0.05,
+        "step 1's generator loss: f32 {a}, bf16 {b}"
+    );
+    // bf16 trains on the CPU core only.
+    let ndarray = select_device("ndarray").unwrap();
+    let err = match Trainer::new(bf16, None, &ndarray) {
+        Ok(_) => panic!("a bf16 trainer on ndarray"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("flex"), "{err}");
 }
 
 #[test]
