@@ -505,6 +505,50 @@ mod avx512 {
         }
     }
 
+    /// A block's sums: zero, or (`started`) the `NC` rows of `NV` vectors at `acc`, `ld` apart.
+    ///
+    /// # Safety
+    /// AVX-512F must be there; with `started`, `acc` valid for those reads.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn start_sums<const NV: usize, const NC: usize>(
+        (acc, ld): (*mut f32, usize),
+        started: bool,
+    ) -> [[__m512; NV]; NC] {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let mut sums = [[_mm512_setzero_ps(); NV]; NC];
+            if started {
+                for (c, row) in sums.iter_mut().enumerate() {
+                    for (v, s) in row.iter_mut().enumerate() {
+                        *s = _mm512_loadu_ps(acc.add(c * ld + v * LANES));
+                    }
+                }
+            }
+            sums
+        }
+    }
+
+    /// Writes a block's sums back to `acc` (rows `ld` apart).
+    ///
+    /// # Safety
+    /// AVX-512F must be there; `acc` valid for `NC` rows of `NV` vectors, `ld` apart.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn store_sums<const NV: usize, const NC: usize>(
+        (acc, ld): (*mut f32, usize),
+        sums: &[[__m512; NV]; NC],
+    ) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            for (c, row) in sums.iter().enumerate() {
+                for (v, s) in row.iter().enumerate() {
+                    _mm512_storeu_ps(acc.add(c * ld + v * LANES), *s);
+                }
+            }
+        }
+    }
+
     /// `acc[c][v] (+)= sum over the band's pixels of gyt[p][v] * x[c][p]`: `NV` vectors of
     /// output channels by `NC` columns, in registers.
     ///
@@ -520,14 +564,7 @@ mod avx512 {
     ) {
         // SAFETY: the caller's contract bounds every pointer below.
         unsafe {
-            let mut sums = [[_mm512_setzero_ps(); NV]; NC];
-            if started {
-                for (c, row) in sums.iter_mut().enumerate() {
-                    for (v, s) in row.iter_mut().enumerate() {
-                        *s = _mm512_loadu_ps(acc.add(c * ld + v * LANES));
-                    }
-                }
-            }
+            let mut sums = start_sums::<NV, NC>((acc, ld), started);
             for oy in 0..band.rows {
                 let (g, xo) = (band.gyt.add(oy * band.row_len * band.cv), oy * band.wq);
                 for ox in 0..band.row_len {
@@ -542,11 +579,7 @@ mod avx512 {
                     }
                 }
             }
-            for (c, row) in sums.iter().enumerate() {
-                for (v, s) in row.iter().enumerate() {
-                    _mm512_storeu_ps(acc.add(c * ld + v * LANES), *s);
-                }
-            }
+            store_sums((acc, ld), &sums);
         }
     }
 
@@ -568,14 +601,7 @@ mod avx512 {
         // SAFETY: the caller's contract bounds every pointer below; __m512i and __m512bh are
         // the same 64 bytes.
         unsafe {
-            let mut sums = [[_mm512_setzero_ps(); NV]; NC];
-            if started {
-                for (c, row) in sums.iter_mut().enumerate() {
-                    for (v, s) in row.iter_mut().enumerate() {
-                        *s = _mm512_loadu_ps(acc.add(c * ld + v * LANES));
-                    }
-                }
-            }
+            let mut sums = start_sums::<NV, NC>((acc, ld), started);
             for oy in 0..band.rows {
                 let (g, xo) = (band.gyt.add(oy * band.row_len * band.cv), oy * band.wq);
                 for q in 0..band.row_len {
@@ -594,11 +620,7 @@ mod avx512 {
                     }
                 }
             }
-            for (c, row) in sums.iter().enumerate() {
-                for (v, s) in row.iter().enumerate() {
-                    _mm512_storeu_ps(acc.add(c * ld + v * LANES), *s);
-                }
-            }
+            store_sums((acc, ld), &sums);
         }
     }
 }
