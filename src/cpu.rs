@@ -206,8 +206,9 @@ pub(crate) fn bf16_products() -> bool {
 }
 
 /// Runs `f` on the first thread of rayon's pool (at once where the caller is that thread),
-/// with the caller's [`with_burn_operations`] and [`with_bf16_products`] choices: a step's serial work between its parallel
-/// passes then shares the cores with the pool's other threads only, where from a thread outside
+/// with the caller's [`with_burn_operations`] and
+/// [`with_products_in`](crate::conv::with_products_in) choices: a step's serial work between its
+/// parallel passes then shares the cores with the pool's other threads only, where from a thread outside
 /// the pool it would compete with all of them as they look for work (measured: a training step
 /// 0.90-0.94x its time so, BENCHMARKS.md). Always the same thread, because a BatchNorm's running
 /// statistics (burn's `RunningState`) keep one pending update per thread and average them when
