@@ -86,12 +86,12 @@ impl PackedConv {
         self
     }
 
-    /// With [`Operands::Bf16`], the direct convolution multiplies bf16 pairs (AVX512_BF16) for
-    /// the calls of a direct form on inputs of bf16 values: both operands must then be bf16
-    /// values (rounded to it, [`with_products_in`]), whose products are
-    /// exact in f32, so the output is the f32 kernel's up to the order of its sums. Unchanged
-    /// with [`Operands::F32`], on other kernels, and on CPUs without AVX512_BF16. Winograd's form,
-    /// where a call takes it, stays f32.
+    /// With [`Operands::Bf16`], the direct convolution multiplies bf16 pairs (AVX512_BF16):
+    /// the weights and every input must then hold bf16 values (rounded to it, as
+    /// [`with_products_in`] rounds them), whose products are exact in f32, so the output is the
+    /// f32 kernel's up to the order of its sums. Unchanged with [`Operands::F32`], on other
+    /// kernels, and on CPUs without AVX512_BF16. Winograd's form, where a call takes it, stays
+    /// f32.
     pub fn with_operands(mut self, operands: Operands) -> Self {
         if operands == Operands::F32
             || self.isa != Isa::Avx512
