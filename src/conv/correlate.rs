@@ -141,9 +141,10 @@ fn phase_planes<T: Copy + Default + Send + Sync>(
     phases
 }
 
-/// The top half of a bf16 value's f32 bits: exact for values rounded to bf16.
+/// The bf16 bits of `v` rounded to nearest, ties to even (exact for a bf16 value: the top
+/// half of its f32 bits).
 fn bf16_bits(v: f32) -> u32 {
-    v.to_bits() >> 16
+    super::bf16::round(v).to_bits() >> 16
 }
 
 impl Layout {

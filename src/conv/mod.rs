@@ -166,9 +166,14 @@ pub struct PackedConv {
     winograd: Option<Vec<f32>>,
     /// The Winograd forms kept ([`Winograd::Off`] where it does not apply).
     form: Winograd,
-    /// The direct weights as bf16 pairs along the reduction (`[panel][pairs][mr]`), for
-    /// operands of bf16 values on AVX512_BF16 ([`PackedConv::with_operands`]).
-    pairs: Option<Vec<u32>>,
+    /// Whether every call multiplies in bf16 ([`PackedConv::with_operands`]); calls inside
+    /// [`with_products_in`]`(Precision::Bf16, ..)` do too.
+    ///
+    /// [`Precision::Bf16`]: crate::precision::Precision::Bf16
+    bf16: bool,
+    /// The direct weights as bf16 pairs along the reduction (`[panel][pairs][mr]`), made at the
+    /// first call in bf16 on AVX512_BF16.
+    pairs: std::sync::OnceLock<Vec<u32>>,
     bias: Vec<f32>,
 }
 
@@ -184,7 +189,7 @@ impl std::fmt::Debug for PackedConv {
             .field("activation", &self.activation)
             .field("winograd", &self.form)
             .field("direct", &!self.weights.is_empty())
-            .field("bf16_pairs", &self.pairs.is_some())
+            .field("bf16", &self.bf16)
             .finish_non_exhaustive()
     }
 }

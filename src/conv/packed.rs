@@ -52,7 +52,8 @@ impl PackedConv {
             weights: pack_weights(weight, c_out, k, mr),
             winograd: None,
             form: Winograd::Off,
-            pairs: None,
+            bf16: false,
+            pairs: std::sync::OnceLock::new(),
             bias: padded_bias,
         })
     }
@@ -86,24 +87,39 @@ impl PackedConv {
         self
     }
 
-    /// With [`Operands::Bf16`], the direct convolution multiplies bf16 pairs (AVX512_BF16):
-    /// the weights and every input must then hold bf16 values (rounded to it, as
-    /// [`with_products_in`] rounds them), whose products are exact in f32, so the output is the
-    /// f32 kernel's up to the order of its sums. Unchanged with [`Operands::F32`], on other
-    /// kernels, and on CPUs without AVX512_BF16. Winograd's form, where a call takes it, stays
-    /// f32.
+    /// With [`Operands::Bf16`], every call multiplies in bf16, as calls inside
+    /// [`with_products_in`]`(Precision::Bf16, ..)` do: on AVX512_BF16 the direct convolution
+    /// rounds its weights and input pixels to bf16 (to nearest, ties to even) as it packs them
+    /// into pairs and sums the products in f32; on inputs and weights already rounded to bf16
+    /// that is the f32 kernel's output up to the order of its sums. Other kernels, CPUs without
+    /// AVX512_BF16, and Winograd's form where a call takes it compute in f32.
+    ///
+    /// [`Precision::Bf16`]: crate::precision::Precision::Bf16
     pub fn with_operands(mut self, operands: Operands) -> Self {
-        if operands == Operands::F32
-            || self.isa != Isa::Avx512
-            || self.weights.is_empty()
-            || !super::pairs::available()
+        self.bf16 = operands == Operands::Bf16;
+        self
+    }
+
+    /// The direct weights as bf16 pairs where this call multiplies in bf16 and can
+    /// ([`PackedConv::with_operands`]): made once, at the first such call.
+    pub(super) fn pairs_for_call(&self) -> Option<&[u32]> {
+        let bf16 = self.bf16 || crate::cpu::bf16_products();
+        if !bf16 || self.isa != Isa::Avx512 || self.weights.is_empty() || !super::pairs::available()
         {
-            return self;
+            return None;
         }
         let (mr, _) = kernel::tile(self.isa);
         let k = self.c_in * self.kernel[0] * self.kernel[1];
-        self.pairs = Some(super::pairs::pack_panels(&self.weights, k, mr));
-        self
+        Some(
+            self.pairs
+                .get_or_init(|| super::pairs::pack_panels(&self.weights, k, mr)),
+        )
+    }
+
+    /// Whether the direct convolution multiplies bf16 pairs where it runs in bf16: its kernel
+    /// is the AVX-512 one and the CPU has AVX512_BF16.
+    pub fn pairs_available(&self) -> bool {
+        self.isa == Isa::Avx512 && super::pairs::available()
     }
 
     /// The weights in PyTorch's layout (`[c_out][c_in][kh][kw]`, any folded BatchNorm included),

@@ -36,9 +36,10 @@ pub(super) fn available() -> bool {
     }
 }
 
-/// The bf16 bits of a value already rounded to bf16 (its f32 bits' top half).
+/// The bf16 bits of `v` rounded to nearest, ties to even (exact for a bf16 value: its f32
+/// bits' top half).
 fn bits(v: f32) -> u32 {
-    v.to_bits() >> 16
+    super::bf16::round(v).to_bits() >> 16
 }
 
 /// One pair: `lo` in the low half, `hi` in the high one.
@@ -177,8 +178,8 @@ impl Out {
 }
 
 /// `dst = lhs * rhs` (`dst += lhs * rhs` with `accumulate`) of bf16 values: `lhs` is `m x
-/// depth`, `rhs` `depth x n`, `dst` row-major `m x n`; every operand value must be bf16 (an f32
-/// whose low 16 bits are zero, as [`super::bf16::rounded`] makes them: other bits are dropped).
+/// depth`, `rhs` `depth x n`, `dst` row-major `m x n`, each operand value rounded to bf16 as it
+/// is packed (exact for bf16 values, as [`super::bf16::rounded`] makes them).
 /// Requires [`available`]; the caller checks the bounds, as [`super::patches::matmul`] does.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn matmul(

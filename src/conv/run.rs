@@ -21,7 +21,7 @@ const AT_CALL_PANELS: usize = 2;
 thread_local! {
     /// Each thread's packed pixel panels, reused from call to call.
     static PANELS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-    /// Each thread's pixel panels as bf16 pairs ([`PackedConv::with_operands`]).
+    /// Each thread's pixel panels as bf16 pairs (calls in bf16, [`PackedConv::with_operands`]).
     static PAIRED: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
     /// Each thread's Winograd buffers (transformed input, transformed output, one panel of
     /// weights transformed at use).
@@ -125,7 +125,7 @@ impl PackedConv {
         let kc_max = k.div_ceil(k.div_ceil(kc_budget));
         // bf16 pairs: every block but the last starts a pair (even), and the pairs kernel is
         // the AVX-512 tile's.
-        let pairs = self.pairs.as_deref();
+        let pairs = self.pairs_for_call();
         let kc_max = if pairs.is_some() {
             kc_max.next_multiple_of(2)
         } else {

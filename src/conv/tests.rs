@@ -168,8 +168,12 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
                     PackedConv::new(&wt, [c_out, c_in, k, k], Some(&b), stride, pad, act, isa)
                         .unwrap()
                         .with_operands(Operands::Bf16);
-                assert_eq!(conv.pairs.is_some(), paired && isa == Isa::Avx512);
                 let (got, _, _) = conv.forward(&x, 1, h, w).unwrap();
+                assert_eq!(
+                    conv.pairs.get().is_some(),
+                    paired && isa == Isa::Avx512 && !conv.takes_winograd(h, w),
+                    "the pairs ran where they can"
+                );
                 let want = direct(
                     &x,
                     [c_in, h, w],
@@ -184,6 +188,37 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
                 let case = (c_in, h, w, c_out, k, stride, pad);
                 assert_close(&got, &want, || {
                     format!("bf16 {isa:?} {act:?} case {case:?}")
+                });
+                // Inference in bf16 (`with_products_in`): f32 values, rounded as they are
+                // packed into pairs, give the same sums; elsewhere f32 on them as they are.
+                let (xf, wf) = (
+                    random(&mut rng, c_in * h * w, 2.0),
+                    random(&mut rng, c_out * c_in * k * k, 0.5),
+                );
+                let plain =
+                    PackedConv::new(&wf, [c_out, c_in, k, k], Some(&b), stride, pad, act, isa)
+                        .unwrap();
+                let got = with_products_in(crate::precision::Precision::Bf16, || {
+                    plain.forward(&xf, 1, h, w).unwrap().0
+                });
+                let (xr, wr) = if paired && isa == Isa::Avx512 {
+                    (bf16(&xf), bf16(&wf))
+                } else {
+                    (xf.clone(), wf.clone())
+                };
+                let want = direct(
+                    &xr,
+                    [c_in, h, w],
+                    &wr,
+                    [c_out, k, k],
+                    &b,
+                    stride,
+                    pad,
+                    act,
+                    None,
+                );
+                assert_close(&got, &want, || {
+                    format!("bf16 in call {isa:?} {act:?} case {case:?}")
                 });
             }
         }
