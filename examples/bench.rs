@@ -56,8 +56,8 @@ struct Args {
     /// crate's convolution core, `usv_vision::conv`).
     #[arg(long)]
     unfused: bool,
-    /// Float type (f16 on wgpu only; bf16 for `train-step` on the CPU core: its convolutions
-    /// multiply in bf16, as PyTorch's CPU autocast).
+    /// Float type (f16 on wgpu only; bf16 on the CPU core: the convolutions multiply in bf16,
+    /// as PyTorch's CPU autocast, in inference and in `train-step`).
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     precision: Precision,
     /// `train-step` on burn's own operations (convolutions, BatchNorms, LeakyReLUs) instead of
@@ -180,13 +180,14 @@ fn build(
             let model = Yolov5Config::preset(preset)?.init(device)?;
             let model = cast(if args.unfused { model } else { model.fuse() }, p, device)?;
             let published = if preset == "n" { 4.5e9 } else { 16.5e9 };
-            let f: Forward = Box::new(move |x| read(model.forward(p.apply(x))?.into_data()));
+            let f: Forward =
+                Box::new(move |x| read(p.run(|| model.forward(p.apply(x)))?.into_data()));
             (f, published * area / (640.0 * 640.0))
         }
         Model::Generator => {
             let g = GeneratorConfig::new().init(device);
             let g = cast(if args.unfused { g } else { g.for_inference() }, p, device)?;
-            let f: Forward = Box::new(move |x| read(g.forward(p.apply(x))?.into_data()));
+            let f: Forward = Box::new(move |x| read(p.run(|| g.forward(p.apply(x)))?.into_data()));
             (f, generator_flops(area))
         }
         Model::TrainStep => {
@@ -219,7 +220,7 @@ fn build(
             let d = DiscriminatorConfig::new().init(device)?;
             let flops = discriminator_flops(&d, (h, w));
             let d = cast(d, p, device)?;
-            let f: Forward = Box::new(move |x| read(d.forward(p.apply(x))?.into_data()));
+            let f: Forward = Box::new(move |x| read(p.run(|| d.forward(p.apply(x)))?.into_data()));
             (f, flops)
         }
     })

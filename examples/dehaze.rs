@@ -3,6 +3,7 @@
 //! ```text
 //! cargo run --release --example dehaze -- --method gan|dcp|contrast|none [--weights W.safetensors] \
 //!     [--device cpu] [--resize-mode margin|reference|pad] [--flatten-seam LINES] [--side-by-side] \
+//!     [--precision f32|bf16] \
 //!     --output DIR IMAGE...
 //! ```
 
@@ -16,6 +17,7 @@ use usv_vision::device::Backend;
 use usv_vision::fsutil::write_png;
 use usv_vision::imageio::load_rgb;
 use usv_vision::metrics::flatten_seam;
+use usv_vision::precision::Precision;
 use usv_vision::{Error, Result};
 
 mod support;
@@ -44,6 +46,10 @@ struct Args {
     /// Also write DIR/<stem>.compare.png (input | output).
     #[arg(long)]
     side_by_side: bool,
+    /// Float type: f32, or bf16 on the CPU core (the convolutions multiply in bf16, as
+    /// PyTorch's CPU autocast; f16 on wgpu).
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    precision: Precision,
     /// Output directory: DIR/<stem>.png per image.
     #[arg(long)]
     output: PathBuf,
@@ -63,7 +69,8 @@ fn run(args: &Args) -> Result<()> {
         DehazeMethod::Gan => args.device.device()?,
         _ => burn::tensor::Device::flex(),
     };
-    let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
+    let mut dehazer =
+        Dehazer::load(method, args.weights.as_deref(), &device)?.with_precision(args.precision)?;
     dehazer.set_resize_mode(args.resize_mode);
     let bar = support::files_bar(args.images.len());
     let outputs = support::output_paths(&args.output, &args.images, ".png")?;

@@ -3,7 +3,7 @@
 //! ```text
 //! cargo run --release --example detect -- --weights weights/yolov5s.safetensors \
 //!     [--img-size 640] [--conf 0.25] [--iou 0.45] [--device cpu] [--json OUT.json] \
-//!     [--annotate DIR] IMAGE...
+//!     [--annotate DIR] [--precision f32|bf16] IMAGE...
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -15,6 +15,7 @@ use usv_vision::annotate::draw_detections;
 use usv_vision::device::Backend;
 use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::imageio::load_rgb;
+use usv_vision::precision::Precision;
 use usv_vision::yolo::{Detection, Detector, Letterbox};
 use usv_vision::{Error, Result};
 
@@ -48,6 +49,10 @@ struct Args {
     /// Write DIR/<stem>.png with labelled boxes for each image.
     #[arg(long)]
     annotate: Option<PathBuf>,
+    /// Float type: f32, or bf16 on the CPU core (the convolutions multiply in bf16, as
+    /// PyTorch's CPU autocast; f16 on wgpu).
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    precision: Precision,
     /// Images to run on.
     #[arg(required = true)]
     images: Vec<PathBuf>,
@@ -75,7 +80,7 @@ fn run(args: &Args) -> Result<()> {
     }
     support::ensure_yolov5s("detect", &args.weights)?;
     let device = args.device.device()?;
-    let mut detector = Detector::load(&args.weights, &device)?;
+    let mut detector = Detector::load(&args.weights, &device)?.with_precision(args.precision)?;
     detector.config.letterbox = Letterbox::auto(args.img_size);
     detector.config.nms.conf_threshold = args.conf;
     detector.config.nms.iou_threshold = args.iou;

@@ -4,7 +4,7 @@
 //! ```text
 //! cargo run --release --example evaluate -- --data DIR --method none|dcp|gan|contrast [--weights W] \
 //!     [--detector weights/yolov5s.safetensors] [--device cpu] [--json OUT.json] [--samples OUT.png]
-//!     [--resize-mode margin|reference|pad] [--edge-shift]
+//!     [--resize-mode margin|reference|pad] [--edge-shift] [--precision f32|bf16]
 //! ```
 //! Each output is also scored for a band along its edges (`metrics::border_seam`), and with
 //! `--edge-shift` for how much it depends on where the frame ends (`metrics::edge_shift`).
@@ -22,6 +22,7 @@ use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::metrics::{
     SEAM_SPAN, Side, SsimWindow, border_seam, cut_side, edge_shift, mse, psnr, ssim,
 };
+use usv_vision::precision::Precision;
 use usv_vision::train::data::{PairedDataset, parse_range};
 use usv_vision::yolo::{Detection, Detector};
 use usv_vision::{Error, Result};
@@ -66,6 +67,10 @@ struct Args {
     /// 64 px in turn and dehazed again (four more runs a frame; `metrics::edge_shift`).
     #[arg(long)]
     edge_shift: bool,
+    /// Float type: f32, or bf16 on the CPU core (the convolutions multiply in bf16, as
+    /// PyTorch's CPU autocast; f16 on wgpu).
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    precision: Precision,
 }
 
 #[derive(Serialize)]
@@ -121,14 +126,15 @@ fn run(args: &Args) -> Result<()> {
     if method == DehazeMethod::Gan && args.weights.is_none() {
         return Err(Error::InvalidInput("--method gan needs --weights".into()));
     }
-    let mut dehazer = Dehazer::load(method, args.weights.as_deref(), &device)?;
+    let mut dehazer =
+        Dehazer::load(method, args.weights.as_deref(), &device)?.with_precision(args.precision)?;
     dehazer.set_resize_mode(args.resize_mode);
     let detector = args
         .detector
         .as_ref()
         .map(|w| {
             support::ensure_yolov5s("evaluate", w)?;
-            Detector::load(w, &device)
+            Detector::load(w, &device)?.with_precision(args.precision)
         })
         .transpose()?;
     // Three distances: the first, middle and last pair (the vessel approaches as N grows).

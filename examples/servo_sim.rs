@@ -8,7 +8,7 @@
 //!     [--drop-frames FRACTION] [--frozen-frames FRACTION] [--latency SECONDS|measured]
 //!     [--distractor none|crossing|anchored] [--false-boxes PER_FRAME] [--thrust-left FRACTION]
 //!     [--thrust-right FRACTION] [--current MPS]
-//!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S] [--cue DEG]
+//!     [--gyro-bias DEG_PER_S] [--gyro-noise DEG_PER_S] [--cue DEG] [--precision f32|bf16]
 //! ```
 //!
 //! With no arguments: fog at 150 m visibility, the paper's pipeline (the GAN dehazer of
@@ -27,6 +27,7 @@ use usv_vision::fsutil::{write_atomic, write_png};
 use usv_vision::haze::Weather;
 use usv_vision::pipeline::Pipeline;
 use usv_vision::plot::{Chart, Figure, Series};
+use usv_vision::precision::Precision;
 use usv_vision::sim::{
     Distractor, Faults, FrameRecord, Latency, ScenarioConfig, SimOutcome, TargetCue, run,
 };
@@ -119,6 +120,10 @@ struct Args {
     /// the first boat it sees.
     #[arg(long, default_value_t = TargetCue::DEFAULT_TOLERANCE_DEG)]
     cue: f32,
+    /// Float type: f32, or bf16 on the CPU core (the convolutions multiply in bf16, as
+    /// PyTorch's CPU autocast; f16 on wgpu).
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    precision: Precision,
 }
 
 fn labelled(img: &RgbImage, label: &str) -> RgbImage {
@@ -260,8 +265,8 @@ fn run_sim(args: &Args) -> Result<()> {
         .weights
         .clone()
         .unwrap_or_else(|| support::default_generator(weather));
-    let dehazer = Dehazer::load(method, Some(&weights), &device)?;
-    let detector = Detector::load(&args.detector, &device)?;
+    let dehazer = Dehazer::load(method, Some(&weights), &device)?.with_precision(args.precision)?;
+    let detector = Detector::load(&args.detector, &device)?.with_precision(args.precision)?;
     let mut config = ScenarioConfig::random(weather, args.visibility, args.seed);
     config.max_time_s = args.max_time;
     config.faults = Faults {

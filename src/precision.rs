@@ -1,7 +1,8 @@
 //! The float type a model computes in: f32 everywhere, or f16 on wgpu, where it halves the
 //! weights' and activations' memory and, on GPUs with fast half-precision arithmetic, the
-//! time. The CPU backends infer in f32: burn-ndarray has no f16. Training on the CPU core can
-//! also multiply in bf16 ([`Precision::Bf16`]), as PyTorch's CPU autocast does.
+//! time. The CPU backends infer in f32 (burn-ndarray has no f16), or, on the CPU core, with
+//! their convolutions multiplying in bf16 ([`Precision::Bf16`]), in training and inference, as
+//! PyTorch's CPU autocast does.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{DType, Device, Tensor};
@@ -19,7 +20,9 @@ pub enum Precision {
     F16,
     /// f32 tensors whose convolutions multiply in bf16: their operands rounded to bf16 (8 bits
     /// of mantissa), the products summed in f32, as PyTorch's CPU autocast does; on the CPU
-    /// core, in training only so far ([`Precision::check_training`]).
+    /// core (burn-flex) only ([`crate::conv::with_products_in`]). In inference the direct
+    /// convolutions take it on CPUs with AVX512_BF16 (`VDPBF16PS`); Winograd's layers and other
+    /// CPUs compute in f32.
     Bf16,
 }
 
@@ -34,17 +37,17 @@ impl Precision {
 
     /// Whether `device` computes in this precision: f16 is refused on the CPU backends, and on
     /// a wgpu adapter without f16 shaders ([`crate::device::Adapter::require_f16`]), here
-    /// rather than at the first shader compilation.
+    /// rather than at the first shader compilation; bf16 everywhere but on the CPU core
+    /// (burn-flex).
     pub fn check(self, device: &Device) -> Result<()> {
         match self {
             Precision::F32 => return Ok(()),
+            Precision::Bf16 if *device == Device::flex() => return Ok(()),
             Precision::Bf16 => {
                 return Err(Error::Unsupported {
                     device: format!("{device:?}"),
-                    feature: "bf16 inference".into(),
-                    reason: "bf16 is a training precision so far (train_dehazer --precision \
-                             bf16, on the CPU core); infer in f32"
-                        .into(),
+                    feature: "bf16 products".into(),
+                    reason: "bf16 runs on the CPU core, on the flex backend only; use f32".into(),
                 });
             }
             Precision::F16 => {}
@@ -69,19 +72,26 @@ impl Precision {
     }
 
     /// Whether a model trains on `device` in this precision: f32 everywhere, bf16 on the CPU
-    /// core (burn-flex), f16 nowhere.
+    /// core (burn-flex, [`Precision::check`]), f16 nowhere.
     pub fn check_training(self, device: &Device) -> Result<()> {
-        let refused = match self {
-            Precision::F32 => return Ok(()),
-            Precision::Bf16 if *device == Device::flex() => return Ok(()),
-            Precision::Bf16 => "bf16 training runs on the CPU core, on the flex backend only",
-            Precision::F16 => "training runs in f32, or in bf16 on the CPU core",
-        };
-        Err(Error::Unsupported {
-            device: format!("{device:?}"),
-            feature: format!("{self} training"),
-            reason: refused.into(),
-        })
+        if self == Precision::F16 {
+            return Err(Error::Unsupported {
+                device: format!("{device:?}"),
+                feature: "f16 training".into(),
+                reason: "training runs in f32, or in bf16 on the CPU core".into(),
+            });
+        }
+        self.check(device)
+    }
+
+    /// Runs `f` in this precision's products: [`crate::conv::with_products_in`] for bf16, `f`
+    /// as it is otherwise (so that an f32 model called inside a bf16 region keeps it).
+    pub fn run<R>(self, f: impl FnOnce() -> R) -> R {
+        if self == Precision::Bf16 {
+            crate::conv::with_products_in(self, f)
+        } else {
+            f()
+        }
     }
 
     /// `x` in this precision (a no-op when it is already).
@@ -231,8 +241,12 @@ mod tests {
         assert!(Precision::F32.check(&cpu).is_ok());
         let err = Precision::F16.check(&cpu).unwrap_err().to_string();
         assert!(err.contains("wgpu only"), "{err}");
-        let err = Precision::Bf16.check(&cpu).unwrap_err().to_string();
-        assert!(err.contains("training precision"), "{err}");
+        assert!(Precision::Bf16.check(&cpu).is_ok());
+        let ndarray = crate::device::select_device("ndarray");
+        if let Ok(ndarray) = ndarray {
+            let err = Precision::Bf16.check(&ndarray).unwrap_err().to_string();
+            assert!(err.contains("flex"), "{err}");
+        }
         assert!(Precision::Bf16.check_training(&cpu).is_ok());
         assert!(Precision::F32.check_training(&cpu).is_ok());
         assert!(Precision::F16.check_training(&cpu).is_err());

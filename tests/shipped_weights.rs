@@ -117,3 +117,50 @@ fn shipped_generators_score_as_recorded_on_held_out_frames() {
         }
     }
 }
+
+/// Issue #18's bound on bf16 inference: each shipped generator's bf16 output within 2 levels
+/// of its f32 output on 99 % of the pixels of a held-out hazy frame of its condition (where
+/// ../shared is beside the clone; measured: all of them). On a land photo, far from what they
+/// were trained on, the sand generator stretches the differences most: 98.5 % measured, 98 %
+/// held.
+#[test]
+fn bf16_outputs_stay_within_two_levels_of_f32_on_99_percent_of_pixels() {
+    use usv_vision::precision::Precision;
+    let device = select_device("cpu").unwrap();
+    for (name, dir) in CONDITIONS {
+        let mut frames = vec![(load_rgb(fixture("yolo/images/giraffe.png")).unwrap(), 0.98)];
+        if let Some(data) = shared_data() {
+            let path = data.join(format!("{dir}/Hazed/255_indoor_hazy.jpg"));
+            frames.push((load_rgb(path).unwrap(), 0.99));
+        }
+        let f32 = GanDehazer::load(shipped(name), &device).unwrap();
+        let bf16 = GanDehazer::load(shipped(name), &device)
+            .unwrap()
+            .with_precision(Precision::Bf16)
+            .unwrap();
+        assert_eq!(bf16.precision(), Precision::Bf16);
+        let mut shares = Vec::new();
+        for (frame, bound) in &frames {
+            let (a, b) = (f32.dehaze(frame).unwrap(), bf16.dehaze(frame).unwrap());
+            let pixels = a.as_raw().len() / 3;
+            let pairs = || a.as_raw().chunks_exact(3).zip(b.as_raw().chunks_exact(3));
+            let close = pairs()
+                .filter(|(p, q)| p.iter().zip(*q).all(|(x, y)| x.abs_diff(*y) <= 2))
+                .count();
+            let differ = pairs().filter(|(p, q)| p != q).count();
+            let share = close as f64 / pixels as f64;
+            shares.push((share, *bound));
+            eprintln!(
+                "{name} {}x{}: {:.4} of the pixels within 2 levels of f32's, {:.4} differ at all",
+                frame.width(),
+                frame.height(),
+                share,
+                differ as f64 / pixels as f64
+            );
+        }
+        assert!(
+            shares.iter().all(|&(s, bound)| s >= bound),
+            "{name}: (share within 2 levels, bound) {shares:?}"
+        );
+    }
+}

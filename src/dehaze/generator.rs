@@ -165,10 +165,12 @@ pub struct Generator {
     pub input_pools: [AvgPool2d; 4],
     /// LeakyReLU slope after `conv_refin`.
     pub refine_slope: f64,
-    /// Whether this is the f16 form ([`Generator::with_precision`]): [`F16_LAYERS`] in f16,
-    /// the rest in f32. Otherwise every layer computes in the input's float type.
+    /// The precision [`Generator::with_precision`] made it in: f16 is the mixed form,
+    /// [`F16_LAYERS`] in f16 and the rest in f32; bf16 runs each forward pass with the
+    /// convolutions' products in bf16 ([`Precision::run`]). Otherwise (f32) every layer computes
+    /// in the input's float type.
     #[module(skip)]
-    pub mixed_f16: bool,
+    pub precision: Precision,
 }
 
 fn conv3x3_bias(c_in: usize, c_out: usize, device: &Device) -> FusedConv {
@@ -227,7 +229,7 @@ impl GeneratorConfig {
             refout: conv3x3_bias(20, 3, device),
             input_pools: [pool(2), pool(4), pool(8), pool(16)],
             refine_slope: self.refine_slope,
-            mixed_f16: false,
+            precision: Precision::F32,
         }
     }
 }
@@ -257,8 +259,10 @@ impl Generator {
     /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32). The f16 form takes
     /// it in any float type and returns f32.
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
-        let features = self.trunk(x.clone(), Tail::Refinement)?;
-        self.forward_tail(Tail::Refinement, features, x)
+        self.precision.run(|| {
+            let features = self.trunk(x.clone(), Tail::Refinement)?;
+            self.forward_tail(Tail::Refinement, features, x)
+        })
     }
 
     /// Everything before `tail`: the features it starts from, of a `[B, 3, H, W]` batch in
@@ -266,7 +270,10 @@ impl Generator {
     pub(crate) fn trunk(&self, x: Tensor<4>, tail: Tail) -> Result<Tensor<4>> {
         check_image_batch(&x, "the generator")?;
         let x = self.entering(Precision::F32, x);
-        let x0 = max_pool(&self.pool0, self.conv0.forward(x.clone()));
+        // The stem reads the frame's levels, which bf16 would round by up to a quarter of one:
+        // in f32 whatever the caller's products (as YOLOv5's stem).
+        let stem = crate::conv::with_products_in(Precision::F32, || self.conv0.forward(x.clone()));
+        let x0 = max_pool(&self.pool0, stem);
         let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
         let x2 = self.trans_block2.forward(
             self.dense_block2
@@ -329,7 +336,7 @@ impl Generator {
     /// `t` in the f16 form's `precision` for the layers it enters: f16 for [`F16_LAYERS`],
     /// f32 for the rest (a no-op in one precision).
     fn entering(&self, precision: Precision, t: Tensor<4>) -> Tensor<4> {
-        if self.mixed_f16 {
+        if self.precision == Precision::F16 {
             precision.apply(t)
         } else {
             t
@@ -338,22 +345,18 @@ impl Generator {
 
     /// The precision [`Generator::with_precision`] made it in: f16 for the mixed form.
     pub fn precision(&self) -> Precision {
-        if self.mixed_f16 {
-            Precision::F16
-        } else {
-            Precision::F32
-        }
+        self.precision
     }
 
     /// The generator in `precision`: in f16 (wgpu), the mixed form, [`F16_LAYERS`] in f16
-    /// and the rest in f32 as in an autocast, each part's inputs cast on the way in.
-    /// `cast`'s checks and its care for clones hold ([`precision::cast_except`]).
+    /// and the rest in f32 as in an autocast, each part's inputs cast on the way in; in bf16
+    /// (the CPU core), f32 tensors with the convolutions multiplying in bf16 at each forward
+    /// pass. `cast`'s checks and its care for clones hold ([`precision::cast_except`]).
     pub fn with_precision(self, precision: Precision, device: &Device) -> Result<Generator> {
-        let mixed_f16 = precision == Precision::F16;
         let generator =
             precision::cast_except(self, precision, device, |path| !in_f16_layers(path))?;
         Ok(Generator {
-            mixed_f16,
+            precision,
             ..generator
         })
     }

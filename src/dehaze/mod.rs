@@ -172,9 +172,9 @@ impl GanDehazer {
         Ok(Self::new(Generator::load(weights, device)?, device))
     }
 
-    /// The generator in `precision` (f16 on wgpu only: an error on the CPU backends); frames
-    /// go in as f32, the generator casts them where its layers need, and the results are
-    /// read back as f32.
+    /// The generator in `precision` (f16 on wgpu only, bf16 on the CPU core only: an error
+    /// elsewhere); frames go in as f32, the generator casts them where its layers need, and
+    /// the results are read back as f32.
     pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
         self.generator = self.generator.with_precision(precision, &self.device)?;
         Ok(self)
@@ -284,6 +284,15 @@ impl Dehazer {
                 })?;
                 Dehazer::Gan(Box::new(GanDehazer::load(w, device)?))
             }
+        })
+    }
+
+    /// The GAN in `precision` ([`GanDehazer::with_precision`]); the other methods have no
+    /// network and compute as they do in any precision.
+    pub fn with_precision(self, precision: Precision) -> Result<Self> {
+        Ok(match self {
+            Dehazer::Gan(gan) => Dehazer::Gan(Box::new(gan.with_precision(precision)?)),
+            other => other,
         })
     }
 

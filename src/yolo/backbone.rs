@@ -92,7 +92,12 @@ impl Backbone {
 
     /// Runs the backbone on a `[B, 3, H, W]` batch (H and W multiples of 32).
     pub fn forward(&self, x: Tensor<4>) -> BackboneFeatures {
-        let x = self.down1.forward(self.stem.forward(x));
+        // The stem reads the frame itself, whose levels bf16 would round by up to a quarter
+        // of one: in f32 whatever the caller's products (a hazy frame's vessel is a few levels
+        // above the fog; measured: twice the confidence error on the dataset's hazy frames).
+        let f32 = crate::precision::Precision::F32;
+        let x = crate::conv::with_products_in(f32, || self.stem.forward(x));
+        let x = self.down1.forward(x);
         let x = self.down2.forward(self.stage1.forward(x));
         let c3 = self.stage2.forward(x);
         let c4 = self.stage3.forward(self.down3.forward(c3.clone()));

@@ -63,8 +63,9 @@ impl Detector {
         }
     }
 
-    /// The network in `precision` (f16 on wgpu only: an error on the CPU backends); frames are
-    /// converted to it and the predictions read back as f32.
+    /// The network in `precision` (f16 on wgpu only, bf16 on the CPU core only: an error
+    /// elsewhere); frames are converted to it and the predictions read back as f32. In bf16 the
+    /// tensors stay f32 and the convolutions multiply in bf16 ([`Precision::Bf16`]).
     pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
         self.model = precision::cast(self.model, precision, &self.device)?;
         self.precision = precision;
@@ -101,8 +102,8 @@ impl Detector {
         // The network refuses sides that are not multiples of 32 (a fixed size that is not).
         let x = self.precision.apply(image_to_tensor(&boxed, &self.device));
         let rows = self
-            .model
-            .forward(x)?
+            .precision
+            .run(|| self.model.forward(x))?
             .try_into_vec_as::<f32>()
             .map_err(|e| Error::Readback(format!("{e:?}")))?;
         Ok((rows, info))

@@ -46,7 +46,12 @@ impl Yolov5 {
     /// The raw per-level head maps (before the sigmoid) for a `[B, 3, H, W]` batch in [0, 1].
     pub fn forward_raw(&self, x: Tensor<4>) -> Result<[Tensor<4>; 3]> {
         check_image_batch(&x, "YOLOv5")?;
-        Ok(self.head.forward_raw(self.features(x)?))
+        let features = self.features(x)?;
+        // The head's 1x1 convolutions regress the boxes: in f32 whatever the caller's products.
+        let f32 = crate::precision::Precision::F32;
+        Ok(crate::conv::with_products_in(f32, || {
+            self.head.forward_raw(features)
+        }))
     }
 
     /// The decoded predictions `[B, rows, nc + 5]` (boxes as centre, size in input pixels;

@@ -355,6 +355,16 @@ pub fn check_detections(
     goldens: &Path,
     images: &Path,
 ) -> usize {
+    check_detections_within(detector, goldens, images, (0.99, 1e-3))
+}
+
+/// [`check_detections`] with each golden's best match held to `(min_iou, max_confidence_diff)`.
+pub fn check_detections_within(
+    detector: &usv_vision::yolo::Detector,
+    goldens: &Path,
+    images: &Path,
+    (min_iou, max_confidence_diff): (f32, f32),
+) -> usize {
     use usv_vision::imageio::load_rgb;
     use usv_vision::yolo::Letterbox;
     let golden: DetectGoldens =
@@ -405,12 +415,12 @@ pub fn check_detections(
                 .unwrap_or_else(|| panic!("{}: no detection of class {}", g.image, want.class_id));
             let overlap = iou(&best.bbox, &want.bbox);
             assert!(
-                overlap >= 0.99,
+                overlap >= min_iou,
                 "{}: {want:?} best IoU {overlap}: {best:?}",
                 g.image
             );
             assert!(
-                (best.confidence - want.confidence).abs() <= 1e-3,
+                (best.confidence - want.confidence).abs() <= max_confidence_diff,
                 "{}: confidence {} vs {}",
                 g.image,
                 best.confidence,
