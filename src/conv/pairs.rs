@@ -11,7 +11,8 @@ use rayon::prelude::*;
 
 use super::kernel::Start;
 use super::patches::View;
-use super::{Activation, kernel};
+
+use super::{Activation, OutPtr, kernel};
 
 /// Rows of a tile (a broadcast each).
 const MR: usize = 8;
@@ -164,19 +165,6 @@ fn pack_rhs(
     }
 }
 
-/// The output that tasks writing disjoint tiles of it share.
-#[derive(Clone, Copy)]
-struct Out(*mut f32);
-// SAFETY: each task writes its own columns of the output, never another's.
-unsafe impl Send for Out {}
-unsafe impl Sync for Out {}
-
-impl Out {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
 /// `dst = lhs * rhs` (`dst += lhs * rhs` with `accumulate`) of bf16 values: `lhs` is `m x
 /// depth`, `rhs` `depth x n`, `dst` row-major `m x n`, each operand value rounded to bf16 as it
 /// is packed (exact for bf16 values, as [`super::bf16::rounded`] makes them).
@@ -204,7 +192,7 @@ pub(super) fn matmul(
     let groups = want.div_ceil(col_tasks).clamp(1, row_panels);
     let per_group = row_panels.div_ceil(groups);
     let groups = row_panels.div_ceil(per_group);
-    let out = Out(dst.as_mut_ptr());
+    let out = OutPtr(dst.as_mut_ptr());
     (0..col_tasks * groups).into_par_iter().for_each(|task| {
         let (ct, grp) = (task % col_tasks, task / col_tasks);
         let panels = ct * PANELS_PER_TASK..((ct + 1) * PANELS_PER_TASK).min(col_panels);

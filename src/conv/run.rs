@@ -28,20 +28,6 @@ thread_local! {
     static WINOGRAD: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
 }
 
-/// A raw pointer to the output that tasks writing disjoint tiles share.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: every task writes its own rows x columns of the output, never another's.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// Through a method, so closures capture the whole (Sync) wrapper, not its raw field.
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
 impl PackedConv {
     /// Convolves one image `x` (`[c_in][h][w]`) into `out` (`[c_out][oh][ow]`).
     pub fn forward_image(&self, x: &[f32], h: usize, w: usize, out: &mut [f32]) -> Result<()> {
