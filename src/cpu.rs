@@ -154,8 +154,8 @@ pub fn trains_on_core<const D: usize>(x: &Tensor<D>) -> bool {
         && !TRAINING.get().burn_only
 }
 
-/// How this thread trains: the choices of [`with_burn_operations`] and
-/// [`with_products_in`](crate::conv::with_products_in).
+/// How this thread runs the core's operations: the choices of [`with_burn_operations`] (in
+/// training) and [`with_products_in`](crate::conv::with_products_in).
 #[derive(Clone, Copy)]
 struct Training {
     burn_only: bool,
@@ -194,13 +194,13 @@ pub fn with_burn_operations<R>(f: impl FnOnce() -> R) -> R {
     with_training(|t| t.burn_only = true, f)
 }
 
-/// Runs `f` with the core's training convolutions on this thread multiplying in bf16 or not
-/// (the flag under [`with_products_in`](crate::conv::with_products_in)).
+/// Runs `f` with the core's convolutions on this thread multiplying in bf16 or not (the flag
+/// under [`with_products_in`](crate::conv::with_products_in)).
 pub(crate) fn with_bf16_products<R>(on: bool, f: impl FnOnce() -> R) -> R {
     with_training(|t| t.bf16_products = on, f)
 }
 
-/// Whether this thread's training convolutions multiply in bf16 ([`with_bf16_products`]).
+/// Whether this thread's convolutions on the core multiply in bf16 ([`with_bf16_products`]).
 pub(crate) fn bf16_products() -> bool {
     TRAINING.get().bf16_products
 }

@@ -25,12 +25,15 @@ use crate::cpu::host::{self, contiguous, flex, values};
 use crate::cpu::trains_on_core;
 use crate::precision::Precision;
 
-/// Runs `f` with the core's training convolutions on this thread (and on the pool's thread a
+/// Runs `f` with the core's convolutions on this thread (and on the pool's thread a training
 /// step runs on, [`crate::cpu::on_pool`]) multiplying in `precision`: [`Precision::Bf16`]
 /// rounds each convolution's operands (input, weights, output gradient) to bf16 and sums the
 /// products in f32, as PyTorch's CPU autocast does; the tensors, the master weights, the bias
-/// and every other operation stay f32. F32 and F16 leave them f32 (the trainer refuses f16
-/// first, [`Precision::check_training`]).
+/// and every other operation stay f32. In training every convolution on the core does so; in
+/// inference the packed direct convolutions where the CPU has AVX512_BF16
+/// ([`PackedConv::with_operands`]). F32 and F16 leave them f32 (the trainer refuses f16 first,
+/// [`Precision::check_training`]); a model made in f32 and called inside it multiplies in bf16
+/// too ([`Precision::run`] leaves the caller's choice alone for f32).
 pub fn with_products_in<R>(precision: Precision, f: impl FnOnce() -> R) -> R {
     crate::cpu::with_bf16_products(precision == Precision::Bf16, f)
 }
