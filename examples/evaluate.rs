@@ -89,6 +89,8 @@ struct Summary<'a> {
     edge_shift: Option<f64>,
     /// The GAN's resize mode (`margin`, `reference` or `pad`; `-` for the other methods).
     resize_mode: &'a str,
+    /// What the networks' convolutions multiplied in (`f32`, `bf16`).
+    precision: &'a str,
     /// Per frame, for checking a subset later.
     frames: &'a [Row],
 }
@@ -213,6 +215,7 @@ fn run(args: &Args) -> Result<()> {
             .map(|r| r.edge_shift)
             .try_fold(0f64, |m, e| e.map(|e| m.max(e))),
         resize_mode: dehazer.resize_mode().map_or("-", ResizeMode::name),
+        precision: args.precision.name(),
         frames: &rows,
     };
     let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}%", v * 100.0));

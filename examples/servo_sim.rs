@@ -333,7 +333,10 @@ fn run_sim(args: &Args) -> Result<()> {
     for e in &outcome.events {
         eprintln!("event: {e:?}");
     }
-    let report = support::Report::new(&outcome, &config, method);
+    let report = support::Report {
+        precision: args.precision.name().into(),
+        ..support::Report::new(&outcome, &config, method)
+    };
     println!("{}", report.line());
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&report).expect("plain data serialises");

@@ -55,9 +55,10 @@ impl Precision {
         if crate::device::is_cpu(device) {
             return Err(Error::Device {
                 name: format!("{device:?}"),
-                reason: "f16 runs on wgpu only: the CPU convolution core computes in f32 and \
+                reason:
+                    "f16 runs on wgpu only: the CPU convolution core computes in f32 or bf16 and \
                          burn-ndarray has no f16"
-                    .into(),
+                        .into(),
             });
         }
         match crate::device::adapter(device) {

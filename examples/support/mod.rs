@@ -204,6 +204,14 @@ pub struct Report {
     /// cue, or a run made before there was one).
     #[serde(default)]
     pub cue_deg: Option<f32>,
+    /// What the convolutions multiplied in (`f32`, `bf16`; absent from runs made before the
+    /// choice existed: f32).
+    #[serde(default = "f32_name")]
+    pub precision: String,
+}
+
+fn f32_name() -> String {
+    "f32".into()
 }
 
 impl Report {
@@ -230,6 +238,7 @@ impl Report {
             mean_stage_ms: outcome.mean_times,
             faults: config.faults,
             cue_deg: config.cue.map(|c| c.tolerance_deg),
+            precision: f32_name(),
         }
     }
 
