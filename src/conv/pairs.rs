@@ -1,17 +1,18 @@
-//! A GEMM of bf16 values as bf16 pairs, for the training passes that run as GEMMs
-//! ([`super::patches::matmul`]) when their operands are bf16 ([`super::Operands::Bf16`]): each
-//! f32 lane of an AVX512_BF16 `VDPBF16PS` multiplies two neighbours along the reduction and adds
-//! both products to its f32 sum, twice the multiply-adds of an f32 FMA per instruction. The
-//! left operand is packed into panels of `MR` rows, the right one, block by block of the
-//! reduction, into panels of `NR` columns, both as pairs of the reduction's neighbours (an odd
-//! last one paired with zero). The products of bf16 values are exact in f32, so the result is
-//! the f32 GEMM's up to the order of its sums.
+//! bf16 pairs on AVX512_BF16: each f32 lane of a `VDPBF16PS` multiplies two neighbours along
+//! the reduction and adds both products to its f32 sum, twice the multiply-adds of an f32 FMA
+//! per instruction. Here are the `MR x NR` tile kernel (the AVX-512 f32 kernel's tile, with its
+//! bias start and fused activation), the packing of f32 rows into pairs (rounded to nearest
+//! even: exact for bf16 values), which the packed convolution uses for its weights and pixel
+//! panels, and a GEMM for the training passes that run as GEMMs ([`super::patches::matmul`])
+//! on bf16 operands ([`super::Operands::Bf16`]): the left operand packed into panels of `MR`
+//! rows, the right one, block by block of the reduction, into panels of `NR` columns (an odd
+//! last row of the reduction paired with zero). The products of bf16 values are exact in f32,
+//! so the result is the f32 GEMM's up to the order of its sums.
 
 use rayon::prelude::*;
 
 use super::kernel::Start;
 use super::patches::View;
-
 use super::{Activation, OutPtr, kernel};
 
 /// Rows of a tile (a broadcast each).
