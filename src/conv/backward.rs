@@ -10,7 +10,7 @@
 use rayon::prelude::*;
 
 use super::correlate;
-use super::patches::{Patches, View, col2im, product};
+use super::patches::{Patches, View, col2im, matmul};
 use super::*;
 
 /// Maps of fewer output pixels than this run a wide layer's training passes as GEMMs against
@@ -121,7 +121,7 @@ pub fn weight_grad(
             col_stride: pixels,
         };
         let threads = rayon::current_num_threads();
-        product(
+        matmul(
             operands,
             &mut dw,
             (c_out, k, pixels),
@@ -187,7 +187,7 @@ fn weight_grad_by_tap(
                     row_stride: 1,
                     col_stride: plane,
                 };
-                product(operands, &mut dw, (c_out, g.c_in, rows), lhs, rhs, i > 0, 1);
+                matmul(operands, &mut dw, (c_out, g.c_in, rows), lhs, rhs, i > 0, 1);
             }
             dw
         })
@@ -244,7 +244,7 @@ pub fn patch_forward(
             row_stride: pixels,
             col_stride: 1,
         };
-        product(
+        matmul(
             operands,
             out,
             (c_out, pixels, k),
@@ -334,7 +334,7 @@ pub fn input_grad(
         let threads = rayon::current_num_threads();
         if pointwise {
             let dx = &mut dx[i * plane..][..plane];
-            product(
+            matmul(
                 operands,
                 dx,
                 (k, pixels, c_out),
@@ -345,7 +345,7 @@ pub fn input_grad(
             );
             continue;
         }
-        product(
+        matmul(
             operands,
             &mut cols,
             (k, pixels, c_out),
@@ -471,7 +471,7 @@ mod tests {
     fn the_gradients_match_the_direct_sums_for_every_layer_shape() {
         eprintln!(
             "bf16 weight gradients: {}",
-            if correlate::available_bf16() {
+            if super::super::pairs::available() {
                 "bf16 pairs (AVX512_BF16), and so are the GEMMs"
             } else {
                 "f32 values (no AVX512_BF16 here)"

@@ -21,6 +21,13 @@ pub fn round(v: f32) -> f32 {
     f32::from_bits(bits.wrapping_add(0x7fff + lsb) & 0xffff_0000)
 }
 
+/// The bf16 bits of `v` rounded to nearest, ties to even (exact for a bf16 value: the top half
+/// of its f32 bits).
+#[inline(always)]
+pub fn bits(v: f32) -> u32 {
+    round(v).to_bits() >> 16
+}
+
 /// `values` rounded to bf16 ([`round`]), over threads, into a buffer written once (never
 /// zeroed first: this pass runs over every operand of a bf16 step).
 pub fn rounded(values: &[f32]) -> Vec<f32> {

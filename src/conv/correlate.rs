@@ -141,12 +141,6 @@ fn phase_planes<T: Copy + Default + Send + Sync>(
     phases
 }
 
-/// The bf16 bits of `v` rounded to nearest, ties to even (exact for a bf16 value: the top
-/// half of its f32 bits).
-fn bf16_bits(v: f32) -> u32 {
-    super::bf16::round(v).to_bits() >> 16
-}
-
 impl Layout {
     fn new(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize, form: Form) -> Layout {
         let s = g.stride;
@@ -156,7 +150,7 @@ impl Layout {
         let phases = match form {
             Form::F32 => Phases::F32(phase_planes(x, g, n, (phase_len, wq), |v| v)),
             Form::Bf16 => Phases::Bf16(phase_planes(x, g, n, (phase_len, wq), |v| {
-                bf16_bits(v) as u16
+                super::bf16::bits(v) as u16
             })),
         };
         let (oh, ow) = (g.oh(), g.ow());
@@ -176,16 +170,14 @@ impl Layout {
                 Form::Bf16 => {
                     let mut t = crate::cpu::zeros(pixels * cv);
                     transpose(src, c_out, pixels, &mut t, cv);
-                    // Pixels (2q, 2q + 1) of each row as one pair: low half the first.
+                    // SAFETY: u32 and f32 have one size and alignment; the pairs' bits fill
+                    // the f32 slots the kernel loads as bf16 lanes.
+                    let dst = unsafe {
+                        std::slice::from_raw_parts_mut(dst.as_mut_ptr() as *mut u32, dst.len())
+                    };
+                    // Pixels (2q, 2q + 1) of each output row as one pair, the first low.
                     for (pairs, row) in dst.chunks_exact_mut(row_len * cv).zip(t.chunks(ow * cv)) {
-                        for (q, pair) in pairs.chunks_exact_mut(cv).enumerate() {
-                            let first = &row[2 * q * cv..][..cv];
-                            let second = row.get((2 * q + 1) * cv..(2 * q + 2) * cv);
-                            for (c, p) in pair.iter_mut().enumerate() {
-                                let hi = second.map_or(0, |r| bf16_bits(r[c]));
-                                *p = f32::from_bits(bf16_bits(first[c]) | hi << 16);
-                            }
-                        }
+                        super::pairs::pair_rows(row, ow, cv, pairs);
                     }
                 }
             });
@@ -256,19 +248,6 @@ pub(super) fn available() -> bool {
     }
 }
 
-/// Whether [`weight_grad_bf16`] multiplies bf16 pairs on this CPU (AVX512_BF16), rather than
-/// the f32 values.
-pub(super) fn available_bf16() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        available() && std::arch::is_x86_feature_detected!("avx512bf16")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 /// The weight gradient that tasks writing disjoint elements of it share.
 #[derive(Clone, Copy)]
 struct Shared(*mut f32);
@@ -295,8 +274,8 @@ pub(super) fn weight_grad(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: 
 }
 
 /// [`weight_grad`] of operands whose values are bf16 (rounded to it), multiplied as bf16 pairs
-/// where [`available_bf16`], as f32 values elsewhere: the same products, exact in f32, summed
-/// in f32 in another order.
+/// where the CPU has AVX512_BF16 ([`super::pairs::available`]), as f32 values elsewhere: the
+/// same products, exact in f32, summed in f32 in another order.
 pub(super) fn weight_grad_bf16(
     x: &[f32],
     gy: &[f32],
@@ -304,7 +283,7 @@ pub(super) fn weight_grad_bf16(
     n: usize,
     c_out: usize,
 ) -> Vec<f32> {
-    let form = if available_bf16() {
+    let form = if super::pairs::available() {
         Form::Bf16
     } else {
         Form::F32
@@ -376,7 +355,7 @@ fn correlate(x: &[f32], gy: &[f32], g: &Geometry, n: usize, c_out: usize, form: 
                     };
                     let acc = sums[(block - first) * cols * WIDE..].as_mut_ptr();
                     // SAFETY: AVX-512F is there (asserted above), and AVX512_BF16 for bf16
-                    // (`available_bf16`). The gradient's band holds `rows * row_len` pixels
+                    // (`pairs::available`). The gradient's band holds `rows * row_len` pixels
                     // (pairs) of `cv` floats from `gyt`, `nv` vectors of them inside the row;
                     // each column row holds `(rows - 1) * wq + 2 * row_len` values from its
                     // pointer at most (the phase plane's `hq >= oh + (kh - 1) / s` rows, `wq >=

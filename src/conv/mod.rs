@@ -85,16 +85,17 @@ impl Isa {
     }
 }
 
-/// What a training pass's operands hold: f32 values, or bf16 values (f32s rounded to bf16, as
-/// [`with_products_in`]`(Precision::Bf16, ..)` rounds them), which the kernels may then
-/// multiply as bf16 pairs (AVX512_BF16), exactly.
+/// What a convolution's operands are multiplied as: f32 values, or bf16 values (f32s rounded to
+/// bf16, as [`with_products_in`]`(Precision::Bf16, ..)` rounds them), which the kernels may
+/// then multiply as bf16 pairs (AVX512_BF16), exactly.
 ///
 /// [`Precision::Bf16`]: crate::precision::Precision::Bf16
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Operands {
     /// Any f32 values.
     F32,
-    /// bf16 values only: the bits past a bf16's are dropped where they are paired.
+    /// bf16 values: where the kernels pair them, other values are rounded to bf16 (to nearest,
+    /// ties to even); the f32 kernels take them as they are, so the caller rounds them first.
     Bf16,
 }
 

@@ -116,12 +116,6 @@ impl PackedConv {
         )
     }
 
-    /// Whether the direct convolution multiplies bf16 pairs where it runs in bf16: its kernel
-    /// is the AVX-512 one and the CPU has AVX512_BF16.
-    pub fn pairs_available(&self) -> bool {
-        self.isa == Isa::Avx512 && super::pairs::available()
-    }
-
     /// The weights in PyTorch's layout (`[c_out][c_in][kh][kw]`, any folded BatchNorm included),
     /// exactly as packed, from the direct form; `None` when only the Winograd form is kept.
     pub fn direct_weights(&self) -> Option<Vec<f32>> {

@@ -11,6 +11,7 @@
 
 use rayon::prelude::*;
 
+use super::bf16::bits;
 use super::kernel::Start;
 use super::patches::View;
 use super::{Activation, OutPtr, kernel};
@@ -36,12 +37,6 @@ pub(super) fn available() -> bool {
     {
         false
     }
-}
-
-/// The bf16 bits of `v` rounded to nearest, ties to even (exact for a bf16 value: its f32
-/// bits' top half).
-fn bits(v: f32) -> u32 {
-    super::bf16::round(v).to_bits() >> 16
 }
 
 /// One pair: `lo` in the low half, `hi` in the high one.
@@ -169,7 +164,7 @@ fn pack_rhs(
 /// `dst = lhs * rhs` (`dst += lhs * rhs` with `accumulate`) of bf16 values: `lhs` is `m x
 /// depth`, `rhs` `depth x n`, `dst` row-major `m x n`, each operand value rounded to bf16 as it
 /// is packed (exact for bf16 values, as [`super::bf16::rounded`] makes them).
-/// Requires [`available`]; the caller checks the bounds, as [`super::patches::matmul`] does.
+/// Requires [`available`]; the bounds are [`super::patches::matmul`]'s to check (it calls this).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn matmul(
     dst: &mut [f32],

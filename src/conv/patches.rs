@@ -100,45 +100,22 @@ pub(super) struct View<'a> {
 
 impl View<'_> {
     /// Whether every element of a `rows x cols` matrix lies inside the slice.
-    pub(super) fn holds(&self, rows: usize, cols: usize) -> bool {
+    fn holds(&self, rows: usize, cols: usize) -> bool {
         rows == 0
             || cols == 0
             || (rows - 1) * self.row_stride + (cols - 1) * self.col_stride < self.data.len()
     }
 }
 
-/// [`matmul`] of `operands`: bf16 values as bf16 pairs where the CPU has AVX512_BF16
-/// ([`super::pairs`]), f32 values (and bf16 ones elsewhere) on the `gemm` crate.
+/// `dst = lhs * rhs` (`dst += lhs * rhs` with `accumulate`): `lhs` is `m x depth`, `rhs`
+/// `depth x n`, `dst` row-major `m x n`, over `threads` threads (the caller's own with 1).
+/// [`Operands::Bf16`](super::Operands::Bf16) values multiply as bf16 pairs where the CPU has
+/// AVX512_BF16 ([`super::pairs`]); f32 values (and bf16 ones elsewhere) on the `gemm` crate.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn product(
+pub(super) fn matmul(
     operands: super::Operands,
     dst: &mut [f32],
     (m, n, depth): (usize, usize, usize),
-    lhs: View,
-    rhs: View,
-    accumulate: bool,
-    threads: usize,
-) {
-    if operands == super::Operands::Bf16 && super::pairs::available() && m > 0 && n > 0 && depth > 0
-    {
-        assert!(
-            dst.len() == m * n && lhs.holds(m, depth) && rhs.holds(depth, n),
-            "a {m}x{depth} by {depth}x{n} product out of its slices' bounds"
-        );
-        super::pairs::matmul(dst, m, n, depth, lhs, rhs, accumulate);
-        return;
-    }
-    matmul(dst, m, n, depth, lhs, rhs, accumulate, threads);
-}
-
-/// `dst = lhs * rhs` (`dst += lhs * rhs` with `accumulate`): `lhs` is `m x depth`, `rhs`
-/// `depth x n`, `dst` row-major `m x n`, over `threads` threads (the caller's own with 1).
-#[allow(clippy::too_many_arguments)]
-pub(super) fn matmul(
-    dst: &mut [f32],
-    m: usize,
-    n: usize,
-    depth: usize,
     lhs: View,
     rhs: View,
     accumulate: bool,
@@ -155,6 +132,10 @@ pub(super) fn matmul(
         if !accumulate {
             dst.fill(0.0);
         }
+        return;
+    }
+    if operands == super::Operands::Bf16 && super::pairs::available() {
+        super::pairs::matmul(dst, m, n, depth, lhs, rhs, accumulate);
         return;
     }
     let parallelism = if threads > 1 {
