@@ -381,6 +381,12 @@ impl Trainer {
     /// One optimisation step of D then G on a batch of pairs.
     pub fn step(&mut self, pairs: &[&Pair], rng: &mut Rng) -> Result<StepLosses> {
         let samples = pairs.iter().map(|p| sample(&self.config, p, rng)).collect();
+        self.step_on_pool(samples, rng)
+    }
+
+    /// [`Trainer::step_on`] on the pool's first thread ([`crate::cpu::on_pool`]), its
+    /// convolutions multiplying in the run's precision.
+    fn step_on_pool(&mut self, samples: Vec<Sample>, rng: &mut Rng) -> Result<StepLosses> {
         let precision = self.config.precision;
         with_products_in(precision, || {
             crate::cpu::on_pool(|| self.step_on(samples, rng))
@@ -539,10 +545,7 @@ impl Trainer {
                 }
             });
             for batch in batches {
-                let precision = self.config.precision;
-                let losses = with_products_in(precision, || {
-                    crate::cpu::on_pool(|| self.step_on(batch, &mut rng))
-                })?;
+                let losses = self.step_on_pool(batch, &mut rng)?;
                 on_step(&losses);
             }
             Ok(())
