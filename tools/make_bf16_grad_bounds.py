@@ -16,15 +16,12 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(__file__))
-import dehaze_reference as R  # noqa: E402
 import make_grad_goldens as G  # noqa: E402
 
 
 def main(out):
     os.makedirs(out, exist_ok=True)
-    torch.manual_seed(0)
-    nets = {"generator": R.seed_model(R.Generator()).train(),
-            "discriminator": R.seed_model(R.Discriminator()).train()}
+    nets = G.seeded_nets()
     cases = []
     for case, net, fn, inputs, prefixes in G.CASES:
         _, f32 = G.gradients(case, nets[net], fn, inputs, prefixes, torch.float32)

@@ -104,11 +104,17 @@ def gradients(case, net, fn, inputs, prefixes, dtype, bf16_autocast=False):
     return list(y.shape), out
 
 
+def seeded_nets():
+    """The generator and the discriminator with dehaze_reference.py's seeded weights, in
+    training mode, by the cases' net names."""
+    torch.manual_seed(0)
+    return {"generator": R.seed_model(R.Generator()).train(),
+            "discriminator": R.seed_model(R.Discriminator()).train()}
+
+
 def main(out):
     os.makedirs(out, exist_ok=True)
-    torch.manual_seed(0)
-    nets = {"generator": R.seed_model(R.Generator()).train(),
-            "discriminator": R.seed_model(R.Discriminator()).train()}
+    nets = seeded_nets()
     blob, cases = [], []
     offset = 0
     for case, net, fn, inputs, prefixes in CASES:
