@@ -5,14 +5,17 @@
 //! ```text
 //! cargo run --release --example bench -- --model yolov5n|yolov5s|generator|discriminator|train-step
 //!     --size WxH [--device cpu|flex|ndarray|wgpu] [--runs N] [--unfused] [--precision f32|f16|bf16]
-//!     [--burn-ops]
+//!     [--burn-ops] [--layers]
 //! ```
 //!
-//! Prints one line ending in `median_ms=<m> min_ms=<m> gflops=<g>` (achieved GFLOP/s). The
+//! Prints one line with `median_ms=<m> min_ms=<m> gflops=<g>` (achieved GFLOP/s). The
 //! FLOP counts: YOLOv5 as ultralytics reports them at 640x640 (n 4.5, s 16.5 GFLOP), the
 //! generator as measured for issue #6 at 512x384 (77 GFLOP), both scaled by the pixel count
 //! (every layer is a convolution over the frame); the discriminator counted layer by layer; a
-//! training step as three times the forward passes of G (once) and of D (three times).
+//! training step as three times the forward passes of G (once) and of D (three times). The line
+//! ends with the peak of the multiply-add the run's convolutions are built on (`peak_unit=f32`:
+//! `VFMADD231PS`; `bf16`: `VDPBF16PS`), measured in the same process before the runs, and the
+//! run's fraction of it (`of_peak`); `--layers` adds one line per convolution layer shape.
 
 use std::cell::RefCell;
 use std::time::Instant;
@@ -22,6 +25,8 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::{Parser, ValueEnum};
 use image::RgbImage;
+use usv_vision::conv::peak::{self, Unit};
+use usv_vision::conv::profile;
 use usv_vision::cpu::with_burn_operations;
 use usv_vision::dehaze::{Discriminator, DiscriminatorConfig, GeneratorConfig};
 use usv_vision::device::Backend;
@@ -64,6 +69,10 @@ struct Args {
     /// the core's (the path to compare with).
     #[arg(long)]
     burn_ops: bool,
+    /// After the result line, one line per convolution layer shape of the CPU core: its path,
+    /// calls and milliseconds per run, GFLOP/s (the timed runs, not the warm-ups).
+    #[arg(long)]
+    layers: bool,
 }
 
 /// The models `--model` times.
@@ -246,9 +255,22 @@ fn bench(args: &Args) -> Result<()> {
     let (forward, flops) = build(args, precision, &device, (h, w))?;
     // The generator and discriminator take [-1, 1], YOLOv5 [0, 1]; timing does not care.
     let input = || Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
+    // The peak of the multiply-add the convolutions run on, measured before the runs.
+    let unit = match precision {
+        Precision::Bf16 => Unit::Bf16,
+        _ => Unit::F32,
+    };
+    let threads = rayon::current_num_threads();
+    let (unit, peak) = match peak::gflops(unit, threads) {
+        Some(p) => (unit, Some(p)),
+        None => (Unit::F32, peak::gflops(Unit::F32, threads)),
+    };
     let mut last: Option<Vec<f32>> = None;
     let mut times = Vec::with_capacity(args.runs);
     for run in 0..args.runs + 2 {
+        if run == 2 && args.layers {
+            profile::start();
+        }
         let x = input();
         // Make sure the input exists before the clock starts.
         let _ = x.clone().slice([0..1, 0..1, 0..1, 0..1]).into_data();
@@ -278,8 +300,17 @@ fn bench(args: &Args) -> Result<()> {
     } else {
         (times[times.len() / 2 - 1] + times[times.len() / 2]) / 2.0
     };
+    let gflops = flops / (median / 1e3) / 1e9;
+    // The peak's fields, where the CPU has the instruction.
+    let of_peak = peak.map_or(String::new(), |p| {
+        format!(
+            " peak_unit={} peak_gflops={p:.1} of_peak={:.2}",
+            unit.name(),
+            gflops / p
+        )
+    });
     println!(
-        "model={} size={w}x{h} device={} precision={} fused={} runs={} threads={} gflop={:.2} peak_rss_mib={:.0} median_ms={median:.1} min_ms={:.1} gflops={:.1}",
+        "model={} size={w}x{h} device={} precision={} fused={} runs={} threads={} gflop={:.2} peak_rss_mib={:.0} median_ms={median:.1} min_ms={:.1} gflops={gflops:.1}{of_peak}",
         args.model,
         args.device,
         args.precision,
@@ -289,8 +320,25 @@ fn bench(args: &Args) -> Result<()> {
         flops / 1e9,
         peak_rss_mib(),
         times[0],
-        flops / (median / 1e3) / 1e9
     );
+    if args.layers {
+        for l in profile::stop() {
+            let ms = l.seconds * 1e3 / args.runs as f64;
+            println!(
+                "layer {}->{} k{}x{} s{} @{}x{} path={:?} calls_per_run={} ms_per_run={ms:.3} gflops={:.1}",
+                l.c_in,
+                l.c_out,
+                l.kernel[0],
+                l.kernel[1],
+                l.stride,
+                l.input[0],
+                l.input[1],
+                l.path,
+                l.calls / args.runs,
+                l.flop * l.calls as f64 / l.seconds / 1e9
+            );
+        }
+    }
     Ok(())
 }
 

@@ -2,55 +2,77 @@
 """BENCHMARKS.md's table from the log of tools/bench.sh (standard library only).
 
 Rows: model x backend x size -> median ms (the median of the alternating invocations'
-medians), GFLOP/s, fraction of the sgemm peak (the mean of the `sgemm_peak_gflops` lines
-tools/sgemm_peak.py logged in the same session; 305 GFLOP/s, this machine's usual figure, for
-a log without them), ratio to ONNX Runtime measured in the same session, peak memory of the
-process."""
+medians), GFLOP/s, fraction of the peak of the multiply-add the row ran on (`of_peak`: the
+peak measured by examples/bench in the same process, f32 FMA or bf16 pairs; for logs without
+it, the mean `sgemm_peak_gflops` of tools/sgemm_peak.py), ratio to ONNX Runtime and to
+OpenVINO bf16 measured in the same session, peak memory of the process."""
 import re
 import statistics
 import sys
 from collections import defaultdict
 
-SGEMM_PEAK = 305.0
-peaks = []
-ORT_MODEL = {"yolov5s-640.onnx": ("yolov5s", "640x640"),
-             "dehaze-generator-zero-weights.onnx": ("generator", "512x384")}
+sgemm = []
+ONNX_MODEL = {"yolov5s-640.onnx": "yolov5s", "dehaze-generator-zero-weights.onnx": "generator"}
 
-ours, ort = defaultdict(list), defaultdict(list)
+ours, peers = defaultdict(list), defaultdict(list)
 for line in open(sys.argv[1]):
     kv = dict(re.findall(r"(\w+)=([^\s]+)", line))
     if "sgemm_peak_gflops" in kv:
-        peaks.append(float(kv["sgemm_peak_gflops"]))
+        sgemm.append(float(kv["sgemm_peak_gflops"]))
         continue
     if "median_ms" not in kv:
         continue
-    if line.startswith("ort "):
-        name, chw = line.split()[1:3]
-        model, size = ORT_MODEL[name]
-        ort[(model, size)].append((float(kv["median_ms"]), float(kv["process_peak_mib"]), 10))
+    words = line.split()
+    if words[0] in ("ort", "openvino"):
+        name, chw = words[1:3]
+        c, h, w = chw.split("x")
+        backend = "ONNX Runtime f32" if words[0] == "ort" else f"OpenVINO {words[3]}"
+        peers[(ONNX_MODEL[name], f"{w}x{h}", backend)].append(
+            (float(kv["median_ms"]), float(kv["process_peak_mib"])))
     else:
         unfused = kv.get("fused", "true") == "false" and kv["model"] != "discriminator"
-        backend = kv["device"] + (" f16" if kv.get("precision") == "f16" else "")
+        precision = kv.get("precision", "f32")
+        backend = kv["device"] + ("" if precision == "f32" else f" {precision}")
         backend += " (checkpoint form, burn ops)" if unfused else ""
         ours[(kv["model"], kv["size"], backend)].append(
-            (float(kv["median_ms"]), float(kv["gflops"]), float(kv["gflop"]), float(kv["process_peak_mib"]), int(kv["runs"])))
+            (float(kv["median_ms"]), float(kv["gflop"]),
+             float(kv.get("process_peak_mib", kv["peak_rss_mib"])), int(kv["runs"]),
+             float(kv["peak_gflops"]) if "peak_gflops" in kv else None, kv.get("peak_unit", "")))
 
-if peaks:
-    SGEMM_PEAK = statistics.mean(peaks)
-    print(f"sgemm peak this session: {SGEMM_PEAK:.0f} GFLOP/s (mean of {len(peaks)}: " + ", ".join(f"{p:.0f}" for p in peaks) + ")\n")
-print("| model | backend | size | median ms | GFLOP/s | of sgemm peak | vs ONNX Runtime | peak memory (MiB) | invocations x runs |")
-print("|---|---|---|---|---|---|---|---|---|")
-for (model, size) in sorted({(m, s) for (m, s, _) in ours} | set(ort)):
-    if (model, size) in ort:
-        rows = ort[(model, size)]
-        ms = statistics.median(r[0] for r in rows)
-        print(f"| {model} | ONNX Runtime (CPU) | {size} | {ms:.1f} | | | 1.00x | {max(r[1] for r in rows):.0f} | {len(rows)} x 10 |")
+if sgemm:
+    print(f"sgemm (numpy's BLAS) this session: " + ", ".join(f"{p:.0f}" for p in sgemm) + " GFLOP/s\n")
+
+
+def median_ms(rows):
+    return statistics.median(r[0] for r in rows)
+
+
+print("| model | backend | size | median ms | GFLOP/s | of peak | vs ONNX Runtime f32 | vs OpenVINO bf16 | peak memory (MiB) | invocations x runs |")
+print("|---|---|---|---|---|---|---|---|---|---|")
+for (model, size) in sorted({(m, s) for (m, s, _) in ours} | {(m, s) for (m, s, _) in peers}):
+    ort = peers.get((model, size, "ONNX Runtime f32"))
+    ov = peers.get((model, size, "OpenVINO bf16"))
+
+    def ratios(ms):
+        return (f"{ms / median_ms(ort):.2f}x" if ort else "",
+                f"{ms / median_ms(ov):.2f}x" if ov else "")
+
+    for (m, s, backend), rows in sorted(peers.items()):
+        if (m, s) == (model, size):
+            ms = median_ms(rows)
+            vs_ort, vs_ov = ratios(ms)
+            print(f"| {m} | {backend} | {s} | {ms:.1f} | | | {vs_ort} | {vs_ov} | {max(r[1] for r in rows):.0f} | {len(rows)} invocations |")
     for (m, s, backend), rows in sorted(ours.items()):
         if (m, s) != (model, size):
             continue
-        ms = statistics.median(r[0] for r in rows)
-        gflops = rows[0][2] / (ms / 1e3)
-        ratio = ""
-        if (m, s) in ort:
-            ratio = f"{ms / statistics.median(r[0] for r in ort[(m, s)]):.2f}x"
-        print(f"| {m} | {backend} | {s} | {ms:.1f} | {gflops:.1f} | {gflops / SGEMM_PEAK:.0%} | {ratio} | {max(r[3] for r in rows):.0f} | {len(rows)} x {rows[0][4]} |")
+        ms = median_ms(rows)
+        gflops = rows[0][1] / (ms / 1e3)
+        peaks = [r[4] for r in rows if r[4]]
+        if peaks:
+            of_peak = f"{gflops / statistics.median(peaks):.0%} ({rows[0][5]})"
+        elif sgemm:
+            of_peak = f"{gflops / statistics.mean(sgemm):.0%} (sgemm)"
+        else:
+            of_peak = ""
+        vs_ort, vs_ov = ratios(ms)
+        print(f"| {m} | {backend} | {s} | {ms:.1f} | {gflops:.1f} | {of_peak} | {vs_ort} | {vs_ov} | {max(r[2] for r in rows):.0f} | {len(rows)} x {rows[0][3]} |")

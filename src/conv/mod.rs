@@ -19,6 +19,8 @@
 //! gradients, for training) work on host slices and name no burn type; `adapter` is the burn
 //! side for inference (from `Conv2d` and `BatchNorm`, tensors in and out, weights shared with
 //! burn's modules) and `autodiff` for training (the core as an operation of burn's autodiff).
+//! For benchmarks, [`profile`] records each call's wall time by layer shape and path, and
+//! [`peak`] measures the peak rate of the multiply-adds the kernels are built on.
 
 mod adapter;
 mod autodiff;
@@ -30,6 +32,8 @@ mod pack;
 mod packed;
 mod pairs;
 mod patches;
+pub mod peak;
+pub mod profile;
 mod run;
 mod winograd;
 

@@ -94,6 +94,36 @@ impl PackedConv {
     /// # Safety
     /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output.
     unsafe fn compute(&self, x: &[f32], g: &Geometry, prologue: Option<Prologue>, out: *mut f32) {
+        let layer = || profile::LayerTime {
+            c_in: self.c_in,
+            c_out: self.c_out,
+            kernel: self.kernel,
+            stride: self.stride,
+            input: [g.h, g.w],
+            path: match (self.takes_winograd(g.h, g.w), self.pairs_for_call()) {
+                (true, _) => profile::Path::Winograd,
+                (false, Some(_)) => profile::Path::DirectBf16,
+                (false, None) => profile::Path::Direct,
+            },
+            calls: 0,
+            seconds: 0.0,
+            flop: 2.0 * (self.c_out * g.k() * g.oh() * g.ow()) as f64,
+        };
+        // SAFETY: the caller's contract, forwarded.
+        profile::timed(layer, || unsafe { self.compute_path(x, g, prologue, out) })
+    }
+
+    /// [`Self::compute`] by the path the call takes.
+    ///
+    /// # Safety
+    /// As for [`Self::compute`].
+    unsafe fn compute_path(
+        &self,
+        x: &[f32],
+        g: &Geometry,
+        prologue: Option<Prologue>,
+        out: *mut f32,
+    ) {
         if self.takes_winograd(g.h, g.w) {
             let at_call = self.winograd_at_call(g);
             let u = self.winograd.as_deref().or(at_call.as_deref());

@@ -1,0 +1,143 @@
+//! Where a forward pass spends its convolution time: wall time per layer shape and path,
+//! recorded while [`start`] is in effect (`bench --layers`). Off, it costs one relaxed atomic
+//! load per convolution.
+
+use std::collections::BTreeMap;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// The path a convolution took.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Path {
+    /// The direct convolution on f32 products (packed panels, or a 1x1 layer read in place).
+    Direct,
+    /// The direct convolution on bf16 pairs (AVX512_BF16).
+    DirectBf16,
+    /// Winograd's F(4x4, 3x3).
+    Winograd,
+}
+
+/// One layer shape's record: every call of that shape and path, summed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LayerTime {
+    /// Input channels.
+    pub c_in: usize,
+    /// Output channels.
+    pub c_out: usize,
+    /// Kernel height and width.
+    pub kernel: [usize; 2],
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Input height and width.
+    pub input: [usize; 2],
+    /// The path the calls took.
+    pub path: Path,
+    /// Calls recorded.
+    pub calls: usize,
+    /// Their wall time in seconds, summed (each call's threads included).
+    pub seconds: f64,
+    /// The direct convolution's multiply-adds of one call, times two.
+    pub flop: f64,
+}
+
+type Key = (usize, usize, [usize; 2], usize, [usize; 2], Path);
+
+static ON: AtomicBool = AtomicBool::new(false);
+static TIMES: Mutex<BTreeMap<Key, (usize, f64, f64)>> = Mutex::new(BTreeMap::new());
+
+/// Starts recording (clearing what an earlier recording left).
+pub fn start() {
+    TIMES.lock().unwrap_or_else(|e| e.into_inner()).clear();
+    ON.store(true, Ordering::Relaxed);
+}
+
+/// Stops recording and returns the records, the costliest first.
+pub fn stop() -> Vec<LayerTime> {
+    ON.store(false, Ordering::Relaxed);
+    let times = std::mem::take(&mut *TIMES.lock().unwrap_or_else(|e| e.into_inner()));
+    let mut out: Vec<LayerTime> = times
+        .into_iter()
+        .map(
+            |((c_in, c_out, kernel, stride, input, path), (calls, seconds, flop))| LayerTime {
+                c_in,
+                c_out,
+                kernel,
+                stride,
+                input,
+                path,
+                calls,
+                seconds,
+                flop,
+            },
+        )
+        .collect();
+    out.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+    out
+}
+
+/// Runs `f`, the call of one convolution described by `layer` (its `calls`, `seconds` and
+/// `flop` fields unused), timing it while recording is on.
+pub(super) fn timed<R>(layer: impl FnOnce() -> LayerTime, f: impl FnOnce() -> R) -> R {
+    if !ON.load(Ordering::Relaxed) {
+        return f();
+    }
+    let t = Instant::now();
+    let r = f();
+    let seconds = t.elapsed().as_secs_f64();
+    let l = layer();
+    let key = (l.c_in, l.c_out, l.kernel, l.stride, l.input, l.path);
+    let mut times = TIMES.lock().unwrap_or_else(|e| e.into_inner());
+    let entry = times.entry(key).or_insert((0, 0.0, l.flop));
+    entry.0 += 1;
+    entry.1 += seconds;
+    r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::{Activation, Isa, PackedConv};
+
+    #[test]
+    fn recording_counts_each_call_of_a_shape_and_nothing_when_off() {
+        // A shape no other test uses: records of concurrent tests stay apart.
+        let (c_in, c_out, h, w) = (5, 7, 13, 11);
+        let weight: Vec<f32> = (0..c_out * c_in * 9).map(|i| i as f32 * 1e-3).collect();
+        let conv = PackedConv::new(
+            &weight,
+            [c_out, c_in, 3, 3],
+            None,
+            2,
+            1,
+            Activation::Identity,
+            Isa::detect(),
+        )
+        .unwrap();
+        let x = vec![0.5f32; c_in * h * w];
+        let ours = |records: &[LayerTime]| {
+            records
+                .iter()
+                .filter(|l| (l.c_in, l.c_out, l.input) == (c_in, c_out, [h, w]))
+                .cloned()
+                .collect::<Vec<_>>()
+        };
+        conv.forward(&x, 1, h, w).unwrap();
+        start();
+        conv.forward(&x, 1, h, w).unwrap();
+        conv.forward(&x, 1, h, w).unwrap();
+        let recorded = ours(&stop());
+        conv.forward(&x, 1, h, w).unwrap();
+        assert_eq!(recorded.len(), 1, "{recorded:?}");
+        let l = &recorded[0];
+        assert_eq!(
+            (l.kernel, l.stride, l.path, l.calls),
+            ([3, 3], 2, Path::Direct, 2)
+        );
+        assert!(l.seconds > 0.0);
+        // 7 x (5 x 3 x 3) multiply-adds for each of the 7 x 6 output pixels.
+        assert_eq!(l.flop, 2.0 * (7 * 45 * 7 * 6) as f64);
+        start();
+        assert!(ours(&stop()).is_empty(), "a call after stop was recorded");
+    }
+}
