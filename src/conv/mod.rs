@@ -26,6 +26,7 @@ mod adapter;
 mod autodiff;
 mod backward;
 mod bf16;
+mod broadcast;
 mod correlate;
 mod kernel;
 mod pack;
@@ -193,6 +194,9 @@ pub struct PackedConv {
     /// The direct weights as bf16 pairs along the reduction (`[panel][pairs][mr]`), made at the
     /// first call in bf16 on AVX512_BF16.
     pairs: std::sync::OnceLock<Vec<u32>>,
+    /// The direct weights with output channels along the vector (`[c_out / 32][k][32]`), made
+    /// at the first call that takes that path (`conv::broadcast`).
+    channel_major: std::sync::OnceLock<Vec<f32>>,
     bias: Vec<f32>,
 }
 

@@ -54,6 +54,7 @@ impl PackedConv {
             form: Winograd::Off,
             bf16: false,
             pairs: std::sync::OnceLock::new(),
+            channel_major: std::sync::OnceLock::new(),
             bias: padded_bias,
         })
     }

@@ -12,6 +12,9 @@ use std::time::Instant;
 pub enum Path {
     /// The direct convolution on f32 products (packed panels, or a 1x1 layer read in place).
     Direct,
+    /// The direct convolution with output channels along the vector, input pixels broadcast
+    /// (no packing: wide maps, strides 1 and 2, AVX-512).
+    Broadcast,
     /// The direct convolution on bf16 pairs (AVX512_BF16).
     DirectBf16,
     /// Winograd's F(4x4, 3x3).

@@ -103,6 +103,7 @@ impl PackedConv {
             path: match (self.takes_winograd(g.h, g.w), self.pairs_for_call()) {
                 (true, _) => profile::Path::Winograd,
                 (false, Some(_)) => profile::Path::DirectBf16,
+                _ if self.takes_broadcast(g, prologue.is_some(), false) => profile::Path::Broadcast,
                 (false, None) => profile::Path::Direct,
             },
             calls: 0,
@@ -129,6 +130,12 @@ impl PackedConv {
             let u = self.winograd.as_deref().or(at_call.as_deref());
             // SAFETY: the caller's contract, forwarded.
             unsafe { self.compute_winograd(x, g, prologue, out, u) };
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if self.takes_broadcast(g, prologue.is_some(), self.pairs_for_call().is_some()) {
+            // SAFETY: the caller's contract, forwarded.
+            unsafe { self.compute_broadcast(x, g, out) };
             return;
         }
         let (oh, ow) = (g.oh(), g.ow());

@@ -1,0 +1,373 @@
+//! The direct convolution turned around, for AVX-512 at strides 1 and 2: output channels along
+//! the vector, each input pixel broadcast from the image where it lies. A tile is 12 output
+//! pixels of one row x 32 output channels (24 accumulators); per reduction step it loads two
+//! weight vectors and broadcasts 12 input values, so nothing is packed per call: the packed
+//! path copies each input value `kh * kw / stride^2` times into its panels, which on yolov5s's
+//! stem and first stride-2 layers costs as much as their products (BENCHMARKS.md). The tile is
+//! transposed in registers on the way out, into the NCHW output.
+//!
+//! Tiles whose window leaves the image (the borders) read a copy of their window with the
+//! padding written as zeros; a row's last tile, where 12 does not divide the width, overlaps
+//! the one before it (the same pixels computed twice, by the same task). Each accumulator sums
+//! its products in the packed path's order (`c`, `ky`, `kx`), from the bias, with the same
+//! fused multiply-adds and epilogue, so the output is the packed path's, bit for bit.
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use super::*;
+
+/// Output pixels of a tile (consecutive, in one row).
+const PX: usize = 12;
+/// Output channels of a tile: two vectors.
+const CH: usize = 32;
+
+thread_local! {
+    /// Each thread's copy of a border tile's window.
+    static WINDOW: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// The direct weights reordered for this path: `[c_out / 32][k][32]`.
+pub(super) fn pack_channel_major(weights: &[f32], c_out: usize, k: usize, mr: usize) -> Vec<f32> {
+    let mut packed = vec![0.0; c_out * k];
+    for (b, block) in packed.chunks_exact_mut(k * CH).enumerate() {
+        for co in b * CH..b * CH + CH {
+            let panel = &weights[co / mr * k * mr..][..k * mr];
+            for kk in 0..k {
+                block[kk * CH + co % CH] = panel[kk * mr + co % mr];
+            }
+        }
+    }
+    packed
+}
+
+impl PackedConv {
+    /// Whether a call on `g` takes this path: AVX-512, f32 products, no prologue, whole blocks
+    /// of 32 output channels, a kernel larger than 1x1 at stride 1 or 2 (whose packing copies
+    /// each input value several times) or a pointwise one with a long reduction (whose
+    /// packing is a copy, so only the kernel's rate can pay), wide output rows (a pointwise
+    /// layer's: all its pixels).
+    pub(super) fn takes_broadcast(&self, g: &Geometry, prologue: bool, pairs: bool) -> bool {
+        #[cfg(test)]
+        if tests::PACKED_ONLY.get() {
+            return false;
+        }
+        cfg!(target_arch = "x86_64")
+            && self.isa == Isa::Avx512
+            && !prologue
+            && !pairs
+            && !self.weights.is_empty()
+            && self.c_out.is_multiple_of(CH)
+            && (g.kh * g.kw > 1 && (g.stride == 1 || g.stride == 2)
+                || g.is_pointwise() && g.c_in >= MIN_POINTWISE_CHANNELS)
+            && g.flattened().ow() >= MIN_BROADCAST_WIDTH
+    }
+
+    /// [`Self::compute`] by this path.
+    ///
+    /// # Safety
+    /// As for [`Self::compute`], with [`Self::takes_broadcast`] true for `g`.
+    #[cfg(target_arch = "x86_64")]
+    pub(super) unsafe fn compute_broadcast(&self, x: &[f32], g: &Geometry, out: *mut f32) {
+        // A pointwise layer's pixels are one long row: its tiles run across the image's rows.
+        let g = &g.flattened();
+        let (mr, _) = kernel::tile(self.isa);
+        let k = g.k();
+        let weights = self
+            .channel_major
+            .get_or_init(|| pack_channel_major(&self.weights, self.c_out, k, mr));
+        let (oh, ow) = (g.oh(), g.ow());
+        let blocks = self.c_out / CH;
+        // Step k's offset from a window's first value, in the image and in a copy.
+        let span = (PX - 1) * g.stride + g.kw;
+        let offsets = |cs: usize, rs: usize| -> Vec<usize> {
+            (0..k)
+                .map(|kk| {
+                    let (c, r) = (kk / (g.kh * g.kw), kk % (g.kh * g.kw));
+                    c * cs + r / g.kw * rs + r % g.kw
+                })
+                .collect()
+        };
+        let (in_image, in_copy) = (offsets(g.h * g.w, g.w), offsets(g.kh * span, span));
+        let threads = rayon::current_num_threads();
+        // Rows in chunks, at least four tasks a thread; on short maps, groups of channel blocks.
+        let chunk = (oh / (4 * threads)).max(1);
+        let chunks = oh.div_ceil(chunk);
+        let groups = (4 * threads).div_ceil(chunks).clamp(1, blocks);
+        let per_group = blocks.div_ceil(groups);
+        let groups = blocks.div_ceil(per_group);
+        let out_ptr = OutPtr(out);
+        (0..chunks * groups).into_par_iter().for_each(|task| {
+            let (rc, grp) = (task % chunks, task / chunks);
+            let (b0, b1) = (grp * per_group, ((grp + 1) * per_group).min(blocks));
+            WINDOW.with_borrow_mut(|window| {
+                let rows = rc * chunk..((rc + 1) * chunk).min(oh);
+                let tiles = rows.flat_map(|oy| (0..ow.div_ceil(PX)).map(move |t| (oy, t)));
+                // SAFETY: the tile's rows and pixels lie in `out`, and this task owns them;
+                // the window reads stay in `x` or in `window`.
+                let mut run = |b: usize, (oy, t): (usize, usize)| unsafe {
+                    // The last tile of a row overlaps the one before it.
+                    let ox0 = (t * PX).min(ow - PX);
+                    let (src, copied) = self.tile_input(x, g, (oy, ox0), window);
+                    let offsets = if copied { &in_copy } else { &in_image };
+                    let tile = TileAt {
+                        out: out_ptr.get().add(b * CH * oh * ow + oy * ow + ox0),
+                        plane: oh * ow,
+                    };
+                    let w = &weights[b * k * CH..][..k * CH];
+                    let bias = &self.bias[b * CH..][..CH];
+                    if g.stride == 1 {
+                        tile_kernel::<1>(src, offsets, w, bias, self.activation, tile);
+                    } else {
+                        tile_kernel::<2>(src, offsets, w, bias, self.activation, tile);
+                    }
+                };
+                // Each tile's window is read once, for every block of the group in turn.
+                for tile in tiles {
+                    (b0..b1).for_each(|b| run(b, tile));
+                }
+            });
+        });
+    }
+
+    /// Where tile `(oy, ox0)` reads its window: its first value, in the image itself when the
+    /// window lies inside it, else in `window`, a copy (`[c_in][kh][span]`) with the padding as
+    /// zeros; and whether it is that copy.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile_input(
+        &self,
+        x: &[f32],
+        g: &Geometry,
+        (oy, ox0): (usize, usize),
+        window: &mut Vec<f32>,
+    ) -> (*const f32, bool) {
+        use std::arch::x86_64::*;
+        let (s, pad) = (g.stride as isize, g.pad as isize);
+        let (h, w) = (g.h as isize, g.w as isize);
+        let span = (PX - 1) * g.stride + g.kw;
+        let (iy0, ix0) = (oy as isize * s - pad, ox0 as isize * s - pad);
+        if iy0 >= 0 && iy0 + g.kh as isize <= h && ix0 >= 0 && ix0 + span as isize <= w {
+            // SAFETY: the window's first value lies inside the image (checked above).
+            let at = unsafe { x.as_ptr().add(iy0 as usize * g.w + ix0 as usize) };
+            return (at, false);
+        }
+        let rows = g.c_in * g.kh;
+        window.resize(rows * span, 0.0);
+        for (r, dst) in window.chunks_exact_mut(span).take(rows).enumerate() {
+            let (c, ky) = (r / g.kh, (r % g.kh) as isize);
+            let iy = iy0 + ky;
+            if iy < 0 || iy >= h {
+                dst.fill(0.0);
+                continue;
+            }
+            let src = x[(c * g.h + iy as usize) * g.w..][..g.w].as_ptr();
+            for (half, d) in dst.chunks_mut(16).enumerate() {
+                let col = ix0 + 16 * half as isize;
+                // SAFETY: the masked load reads only the row's elements, the masked store only
+                // `d`'s.
+                unsafe {
+                    let v =
+                        _mm512_maskz_loadu_ps(pack::lanes(-col, w - col), src.wrapping_offset(col));
+                    _mm512_mask_storeu_ps(d.as_mut_ptr(), pack::lanes(0, d.len() as isize), v);
+                }
+            }
+        }
+        (window.as_ptr(), true)
+    }
+}
+
+/// The narrowest output rows this path takes. Measured on yolov5s's stride-2 layers
+/// (BENCHMARKS.md): it wins at 80 pixels and wider, and loses at 40 and 20, where the wide
+/// layers' windows (128 and more channels) no longer stay in L1 across the reduction.
+const MIN_BROADCAST_WIDTH: usize = 64;
+/// The fewest input channels a pointwise layer takes this path with. Measured on yolov5s's
+/// 1x1 layers: faster from 256 on, even at 128, slower at 32 and 64, where the epilogue's
+/// transposes weigh against a short reduction.
+const MIN_POINTWISE_CHANNELS: usize = 192;
+
+/// Where a tile's outputs go: channel `o`'s 12 pixels at `out + o * plane`.
+#[derive(Clone, Copy)]
+struct TileAt {
+    out: *mut f32,
+    plane: usize,
+}
+
+/// One tile: 12 output pixels (input columns `S` apart) x 32 channels, over the reduction of a
+/// window at `x` (step k reads `x + offsets[k]`), from the bias, with `act` on the way out.
+///
+/// # Safety
+/// The window and the tile's outputs must be in bounds; the CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile_kernel<const S: usize>(
+    x: *const f32,
+    offsets: &[usize],
+    weights: &[f32],
+    bias: &[f32],
+    act: Activation,
+    tile: TileAt,
+) {
+    use std::arch::x86_64::*;
+    debug_assert!(weights.len() >= offsets.len() * CH && bias.len() >= CH);
+    // SAFETY: the caller's contract bounds every pointer.
+    unsafe {
+        let mut acc = [
+            [_mm512_loadu_ps(bias.as_ptr()); PX],
+            [_mm512_loadu_ps(bias.as_ptr().add(16)); PX],
+        ];
+        let mut wp = weights.as_ptr();
+        for &off in offsets {
+            let (w0, w1) = (_mm512_loadu_ps(wp), _mm512_loadu_ps(wp.add(16)));
+            wp = wp.add(CH);
+            let px = x.add(off);
+            let [lo, hi] = &mut acc;
+            for (p, (lo, hi)) in lo.iter_mut().zip(hi.iter_mut()).enumerate() {
+                let v = _mm512_set1_ps(*px.add(S * p));
+                *lo = _mm512_fmadd_ps(w0, v, *lo);
+                *hi = _mm512_fmadd_ps(w1, v, *hi);
+            }
+        }
+        let store = pack::lanes(0, PX as isize);
+        for (half, vectors) in acc.iter().enumerate() {
+            let mut m = [_mm512_setzero_ps(); 16];
+            for (p, v) in vectors.iter().enumerate() {
+                m[p] = kernel::act512(act, *v);
+            }
+            transpose16(&mut m);
+            for (o, v) in m.iter().enumerate() {
+                _mm512_mask_storeu_ps(tile.out.add((half * 16 + o) * tile.plane), store, *v);
+            }
+        }
+    }
+}
+
+/// Transposes 16 vectors of 16 lanes in registers: lane j of vector i moves to lane i of
+/// vector j.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn transpose16(m: &mut [std::arch::x86_64::__m512; 16]) {
+    use std::arch::x86_64::*;
+    // Pairs of rows interleaved by 32 bits, then groups of four by 64: u[4g + j] holds, in
+    // its 128-bit lane l, column j + 4l of rows 4g .. 4g + 4.
+    let mut u = [_mm512_setzero_ps(); 16];
+    for g in 0..4 {
+        let r = &m[4 * g..4 * g + 4];
+        let t0 = _mm512_castps_pd(_mm512_unpacklo_ps(r[0], r[1]));
+        let t1 = _mm512_castps_pd(_mm512_unpackhi_ps(r[0], r[1]));
+        let t2 = _mm512_castps_pd(_mm512_unpacklo_ps(r[2], r[3]));
+        let t3 = _mm512_castps_pd(_mm512_unpackhi_ps(r[2], r[3]));
+        u[4 * g] = _mm512_castpd_ps(_mm512_unpacklo_pd(t0, t2));
+        u[4 * g + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(t0, t2));
+        u[4 * g + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(t1, t3));
+        u[4 * g + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(t1, t3));
+    }
+    // Then the four groups' 128-bit lanes gathered per column.
+    for j in 0..4 {
+        let s0 = _mm512_shuffle_f32x4::<0x44>(u[j], u[4 + j]);
+        let s1 = _mm512_shuffle_f32x4::<0xEE>(u[j], u[4 + j]);
+        let s2 = _mm512_shuffle_f32x4::<0x44>(u[8 + j], u[12 + j]);
+        let s3 = _mm512_shuffle_f32x4::<0xEE>(u[8 + j], u[12 + j]);
+        m[j] = _mm512_shuffle_f32x4::<0x88>(s0, s2);
+        m[j + 4] = _mm512_shuffle_f32x4::<0xDD>(s0, s2);
+        m[j + 8] = _mm512_shuffle_f32x4::<0x88>(s1, s3);
+        m[j + 12] = _mm512_shuffle_f32x4::<0xDD>(s1, s3);
+    }
+}
+
+#[cfg(test)]
+pub(super) mod tests {
+    use super::*;
+    use std::cell::Cell;
+
+    thread_local! {
+        /// Makes this thread's calls take the packed path (the reference of the test below).
+        pub(in crate::conv) static PACKED_ONLY: Cell<bool> = const { Cell::new(false) };
+    }
+
+    #[test]
+    fn the_transpose_moves_lane_j_of_vector_i_to_lane_i_of_vector_j() {
+        if !Isa::Avx512.supported() {
+            return;
+        }
+        use std::arch::x86_64::*;
+        let values: Vec<f32> = (0..256).map(|v| v as f32).collect();
+        let mut out = [0f32; 256];
+        // SAFETY: AVX-512F is present (checked above); loads and stores of 256 floats.
+        unsafe {
+            let mut m: [__m512; 16] =
+                std::array::from_fn(|i| _mm512_loadu_ps(values[16 * i..].as_ptr()));
+            transpose16(&mut m);
+            for (i, v) in m.iter().enumerate() {
+                _mm512_storeu_ps(out[16 * i..].as_mut_ptr(), *v);
+            }
+        }
+        for i in 0..16 {
+            for j in 0..16 {
+                assert_eq!(
+                    out[16 * j + i],
+                    values[16 * i + j],
+                    "lane {j} of vector {i}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn it_gives_the_packed_paths_output_bit_for_bit() {
+        if !Isa::Avx512.supported() {
+            return;
+        }
+        // (c_in, h, w, c_out, k, stride, pad): yolov5s's stem and stride-2 layers, stride-1
+        // layers, widths that leave an overlapping last tile, borders on every side.
+        let cases = [
+            (3, 30, 130, 32, 6, 2, 2),
+            (16, 17, 129, 64, 3, 2, 1),
+            (5, 9, 70, 32, 3, 1, 1),
+            (3, 21, 140, 64, 7, 2, 3),
+            (9, 8, 68, 32, 5, 1, 0),
+            (24, 10, 130, 96, 3, 2, 1),
+            (200, 7, 11, 64, 1, 1, 0), // pointwise: tiles across rows, an overlapping last one
+        ];
+        let mut rng = crate::rng::Rng::new(11);
+        for &(c_in, h, w, c_out, k, stride, pad) in &cases {
+            for act in [Activation::Identity, Activation::Silu] {
+                let r = |n: usize, rng: &mut crate::rng::Rng| -> Vec<f32> {
+                    (0..n).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()
+                };
+                let x = r(c_in * h * w, &mut rng);
+                let wt = r(c_out * c_in * k * k, &mut rng);
+                let b = r(c_out, &mut rng);
+                let conv = PackedConv::new(
+                    &wt,
+                    [c_out, c_in, k, k],
+                    Some(&b),
+                    stride,
+                    pad,
+                    act,
+                    Isa::Avx512,
+                )
+                .unwrap();
+                let g = conv.geometry(h, w).unwrap();
+                assert!(
+                    conv.takes_broadcast(&g, false, false),
+                    "case {c_in} {h}x{w} k{k}"
+                );
+                let (ours, ..) = conv.forward(&x, 1, h, w).unwrap();
+                PACKED_ONLY.set(true);
+                let (packed, ..) = conv.forward(&x, 1, h, w).unwrap();
+                PACKED_ONLY.set(false);
+                assert!(
+                    ours.iter()
+                        .zip(&packed)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "case {c_in} {h}x{w} -> {c_out} k{k} s{stride} {act:?}: outputs differ"
+                );
+            }
+        }
+    }
+}
