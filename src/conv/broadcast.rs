@@ -7,8 +7,9 @@
 //! transposed in registers on the way out, into the NCHW output.
 //!
 //! Tiles whose window leaves the image (the borders) read a copy of their window with the
-//! padding written as zeros; a row's last tile, where 12 does not divide the width, overlaps
-//! the one before it (the same pixels computed twice, by the same task). Each accumulator sums
+//! padding written as zeros; a row's last tile, where 12 does not divide the width, is 4 or 8
+//! pixels wide, overlapping the one before it by what is left (the same pixels computed
+//! twice, by the same task). Each accumulator sums
 //! its products in the packed path's order (`c`, `ky`, `kx`), from the bias, with the same
 //! fused multiply-adds and epilogue, so the output is the packed path's, bit for bit.
 
@@ -44,10 +45,10 @@ pub(super) fn pack_channel_major(weights: &[f32], c_out: usize, k: usize, mr: us
 
 impl PackedConv {
     /// Whether a call on `g` takes this path: AVX-512, f32 products, no prologue, whole blocks
-    /// of 32 output channels, a kernel larger than 1x1 at stride 1 or 2 (whose packing copies
-    /// each input value several times) or a pointwise one with a long reduction (whose
-    /// packing is a copy, so only the kernel's rate can pay), wide output rows (a pointwise
-    /// layer's: all its pixels).
+    /// of 32 output channels, output rows of 16 pixels and more (a pointwise layer's: all its
+    /// pixels), and either a kernel larger than 1x1 at stride 1 or 2 (whose packing copies
+    /// each input value several times) with a window that fits L1, or a pointwise kernel with
+    /// a long reduction (whose packing is a copy, so only the kernel's rate can pay).
     pub(super) fn takes_broadcast(&self, g: &Geometry, prologue: bool, pairs: bool) -> bool {
         #[cfg(test)]
         if tests::PACKED_ONLY.get() {
@@ -59,7 +60,9 @@ impl PackedConv {
             && !pairs
             && !self.weights.is_empty()
             && self.c_out.is_multiple_of(CH)
-            && (g.kh * g.kw > 1 && (g.stride == 1 || g.stride == 2)
+            && (g.kh * g.kw > 1
+                && (g.stride == 1 || g.stride == 2)
+                && g.c_in * g.kh * WINDOW_ROW_BYTES <= L1_WINDOW
                 || g.is_pointwise() && g.c_in >= MIN_POINTWISE_CHANNELS)
             && g.flattened().ow() >= MIN_BROADCAST_WIDTH
     }
@@ -103,13 +106,11 @@ impl PackedConv {
             let (b0, b1) = (grp * per_group, ((grp + 1) * per_group).min(blocks));
             WINDOW.with_borrow_mut(|window| {
                 let rows = rc * chunk..((rc + 1) * chunk).min(oh);
-                let tiles = rows.flat_map(|oy| (0..ow.div_ceil(PX)).map(move |t| (oy, t)));
+                let tiles = rows.flat_map(|oy| row_tiles(ow).map(move |t| (oy, t)));
                 // SAFETY: the tile's rows and pixels lie in `out`, and this task owns them;
                 // the window reads stay in `x` or in `window`.
-                let mut run = |b: usize, (oy, t): (usize, usize)| unsafe {
-                    // The last tile of a row overlaps the one before it.
-                    let ox0 = (t * PX).min(ow - PX);
-                    let (src, copied) = self.tile_input(x, g, (oy, ox0), window);
+                let mut run = |b: usize, (oy, (ox0, npx)): (usize, (usize, usize))| unsafe {
+                    let (src, copied) = self.tile_input(x, g, (oy, ox0, npx), window);
                     let offsets = if copied { &in_copy } else { &in_image };
                     let tile = TileAt {
                         out: out_ptr.get().add(b * CH * oh * ow + oy * ow + ox0),
@@ -117,10 +118,14 @@ impl PackedConv {
                     };
                     let w = &weights[b * k * CH..][..k * CH];
                     let bias = &self.bias[b * CH..][..CH];
-                    if g.stride == 1 {
-                        tile_kernel::<1>(src, offsets, w, bias, self.activation, tile);
-                    } else {
-                        tile_kernel::<2>(src, offsets, w, bias, self.activation, tile);
+                    let act = self.activation;
+                    match (g.stride, npx) {
+                        (1, 4) => tile_kernel::<1, 4>(src, offsets, w, bias, act, tile),
+                        (1, 8) => tile_kernel::<1, 8>(src, offsets, w, bias, act, tile),
+                        (1, _) => tile_kernel::<1, PX>(src, offsets, w, bias, act, tile),
+                        (_, 4) => tile_kernel::<2, 4>(src, offsets, w, bias, act, tile),
+                        (_, 8) => tile_kernel::<2, 8>(src, offsets, w, bias, act, tile),
+                        _ => tile_kernel::<2, PX>(src, offsets, w, bias, act, tile),
                     }
                 };
                 // Each tile's window is read once, for every block of the group in turn.
@@ -143,15 +148,17 @@ impl PackedConv {
         &self,
         x: &[f32],
         g: &Geometry,
-        (oy, ox0): (usize, usize),
+        (oy, ox0, npx): (usize, usize, usize),
         window: &mut Vec<f32>,
     ) -> (*const f32, bool) {
         use std::arch::x86_64::*;
         let (s, pad) = (g.stride as isize, g.pad as isize);
         let (h, w) = (g.h as isize, g.w as isize);
+        // A copy is as wide as a whole tile's window, the offsets' layout for every width.
         let span = (PX - 1) * g.stride + g.kw;
         let (iy0, ix0) = (oy as isize * s - pad, ox0 as isize * s - pad);
-        if iy0 >= 0 && iy0 + g.kh as isize <= h && ix0 >= 0 && ix0 + span as isize <= w {
+        let reach = ((npx - 1) * g.stride + g.kw) as isize;
+        if iy0 >= 0 && iy0 + g.kh as isize <= h && ix0 >= 0 && ix0 + reach <= w {
             // SAFETY: the window's first value lies inside the image (checked above).
             let at = unsafe { x.as_ptr().add(iy0 as usize * g.w + ix0 as usize) };
             return (at, false);
@@ -181,14 +188,29 @@ impl PackedConv {
     }
 }
 
-/// The narrowest output rows this path takes. Measured on yolov5s's stride-2 layers
-/// (BENCHMARKS.md): it wins at 80 pixels and wider, and loses at 40 and 20, where the wide
-/// layers' windows (128 and more channels) no longer stay in L1 across the reduction.
-const MIN_BROADCAST_WIDTH: usize = 64;
+/// The narrowest output rows this path takes (a tile and a narrow last one).
+const MIN_BROADCAST_WIDTH: usize = 16;
+/// Bytes a tile reads of one input row: its 12 pixels at stride 2 span two cache lines.
+const WINDOW_ROW_BYTES: usize = 128;
+/// The most bytes of input rows a tile's window may span (`c_in * kh` rows), so that its
+/// reduction reads them from L1 (48 KiB here). Measured on yolov5s's stride-2 layers
+/// (BENCHMARKS.md): 128 input channels (48 KiB) about even with the packed path, 256 slower.
+const L1_WINDOW: usize = 48 * 1024;
 /// The fewest input channels a pointwise layer takes this path with. Measured on yolov5s's
 /// 1x1 layers: faster from 256 on, even at 128, slower at 32 and 64, where the epilogue's
 /// transposes weigh against a short reduction.
 const MIN_POINTWISE_CHANNELS: usize = 192;
+
+/// The tiles of an output row `ow` wide (at least 12): `(first column, width)`, 12 wide but
+/// the last, as narrow as 4 or 8 allow, overlapping the one before it where that leaves out
+/// a few columns.
+fn row_tiles(ow: usize) -> impl Iterator<Item = (usize, usize)> + Clone {
+    let full = ow / PX;
+    let last = (ow % PX).next_multiple_of(4).min(PX);
+    (0..full)
+        .map(|t| (t * PX, PX))
+        .chain((last > 0).then_some((ow - last, last)))
+}
 
 /// Where a tile's outputs go: channel `o`'s 12 pixels at `out + o * plane`.
 #[derive(Clone, Copy)]
@@ -197,14 +219,14 @@ struct TileAt {
     plane: usize,
 }
 
-/// One tile: 12 output pixels (input columns `S` apart) x 32 channels, over the reduction of a
+/// One tile: `NPX` (at most 12) output pixels (input columns `S` apart) x 32 channels, over the reduction of a
 /// window at `x` (step k reads `x + offsets[k]`), from the bias, with `act` on the way out.
 ///
 /// # Safety
 /// The window and the tile's outputs must be in bounds; the CPU must have AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn tile_kernel<const S: usize>(
+unsafe fn tile_kernel<const S: usize, const NPX: usize>(
     x: *const f32,
     offsets: &[usize],
     weights: &[f32],
@@ -217,8 +239,8 @@ unsafe fn tile_kernel<const S: usize>(
     // SAFETY: the caller's contract bounds every pointer.
     unsafe {
         let mut acc = [
-            [_mm512_loadu_ps(bias.as_ptr()); PX],
-            [_mm512_loadu_ps(bias.as_ptr().add(16)); PX],
+            [_mm512_loadu_ps(bias.as_ptr()); NPX],
+            [_mm512_loadu_ps(bias.as_ptr().add(16)); NPX],
         ];
         let mut wp = weights.as_ptr();
         for &off in offsets {
@@ -232,7 +254,7 @@ unsafe fn tile_kernel<const S: usize>(
                 *hi = _mm512_fmadd_ps(w1, v, *hi);
             }
         }
-        let store = pack::lanes(0, PX as isize);
+        let store = pack::lanes(0, NPX as isize);
         for (half, vectors) in acc.iter().enumerate() {
             let mut m = [_mm512_setzero_ps(); 16];
             for (p, v) in vectors.iter().enumerate() {
@@ -323,7 +345,8 @@ pub(super) mod tests {
             return;
         }
         // (c_in, h, w, c_out, k, stride, pad): yolov5s's stem and stride-2 layers, stride-1
-        // layers, widths that leave an overlapping last tile, borders on every side.
+        // layers, rows that leave last tiles of 4, 8 and 12 (overlapping), borders on every
+        // side.
         let cases = [
             (3, 30, 130, 32, 6, 2, 2),
             (16, 17, 129, 64, 3, 2, 1),
@@ -331,7 +354,9 @@ pub(super) mod tests {
             (3, 21, 140, 64, 7, 2, 3),
             (9, 8, 68, 32, 5, 1, 0),
             (24, 10, 130, 96, 3, 2, 1),
-            (200, 7, 11, 64, 1, 1, 0), // pointwise: tiles across rows, an overlapping last one
+            (128, 40, 40, 32, 3, 2, 1), // rows of 20: a last tile of 8
+            (4, 12, 50, 32, 3, 2, 1),   // rows of 25: a last tile of 4 over 3 columns again
+            (200, 7, 11, 64, 1, 1, 0),  // pointwise: tiles across rows
         ];
         let mut rng = crate::rng::Rng::new(11);
         for &(c_in, h, w, c_out, k, stride, pad) in &cases {
