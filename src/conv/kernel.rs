@@ -28,7 +28,9 @@ pub enum Start<'a> {
 
 /// Computes one tile, or its first `cols` columns (rounded up to whole vectors: a last,
 /// partial panel of pixels or Winograd tiles costs only the vectors it fills). `a` holds
-/// `kc * MR` packed weights, `b` `kc` rows of `NR` pixels, `ldb` apart (`NR` when packed; a 1x1
+/// `kc * MR` packed weights and `next` the next call's (prefetched as this one runs, never
+/// read; null for none: on small maps the weights are the larger stream and come from
+/// memory, BENCHMARKS.md), `b` `kc` rows of `NR` pixels, `ldb` apart (`NR` when packed; a 1x1
 /// convolution's input plane size when read in place), `c` the tile's top-left output with rows
 /// `ldc` apart; the MR x (those columns) outputs are written, after `act` (in registers on
 /// AVX-512; over the stored tile elsewhere), and the columns past them left as they were.
@@ -40,7 +42,7 @@ pub enum Start<'a> {
 pub unsafe fn run(
     isa: Isa,
     kc: usize,
-    a: &[f32],
+    (a, next): (&[f32], *const f32),
     (b, ldb): (&[f32], usize),
     (c, ldc): (*mut f32, usize),
     cols: usize,
@@ -62,17 +64,17 @@ pub unsafe fn run(
             Isa::Avx512 => {
                 // The activation is applied in registers.
                 let _ = match cols.div_ceil(16) {
-                    1 => avx512::<1>(kc, ap, bp, ldb, c, ldc, start, act),
-                    2 => avx512::<2>(kc, ap, bp, ldb, c, ldc, start, act),
-                    _ => avx512::<3>(kc, ap, bp, ldb, c, ldc, start, act),
+                    1 => avx512::<1>(kc, (ap, next), bp, ldb, c, ldc, start, act),
+                    2 => avx512::<2>(kc, (ap, next), bp, ldb, c, ldc, start, act),
+                    _ => avx512::<3>(kc, (ap, next), bp, ldb, c, ldc, start, act),
                 };
                 return;
             }
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => match cols.div_ceil(8) {
-                1 => avx2::<1>(kc, ap, bp, ldb, c, ldc, start, act) * 8,
-                2 => avx2::<2>(kc, ap, bp, ldb, c, ldc, start, act) * 8,
-                _ => avx2::<3>(kc, ap, bp, ldb, c, ldc, start, act) * 8,
+                1 => avx2::<1>(kc, (ap, next), bp, ldb, c, ldc, start, act) * 8,
+                2 => avx2::<2>(kc, (ap, next), bp, ldb, c, ldc, start, act) * 8,
+                _ => avx2::<3>(kc, (ap, next), bp, ldb, c, ldc, start, act) * 8,
             },
             _ => {
                 portable(kc, a, (b, ldb), c, ldc, start);
@@ -144,7 +146,7 @@ macro_rules! vector_kernel {
         #[allow(clippy::too_many_arguments)]
         unsafe fn $name<const NV: usize>(
             kc: usize,
-            a: *const f32,
+            (a, next): (*const f32, *const f32),
             b: *const f32,
             ldb: usize,
             c: *mut f32,
@@ -172,8 +174,12 @@ macro_rules! vector_kernel {
                         }
                     }
                 }
-                let (mut a, mut b) = (a, b);
+                let (mut a, mut b, mut next) = (a, b, next);
                 for _ in 0..kc {
+                    if !next.is_null() {
+                        _mm_prefetch::<_MM_HINT_T0>(next as *const i8);
+                        next = next.wrapping_add(MR);
+                    }
                     let mut bv = [$zero(); NV];
                     for (v, x) in bv.iter_mut().enumerate() {
                         *x = $load(b.add(v * L));

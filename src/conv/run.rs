@@ -267,7 +267,15 @@ impl PackedConv {
                                             act,
                                         );
                                     } else {
-                                        let a = &self.weights[i * k * mr + k0 * mr..][..kc * mr];
+                                        let at = |i: usize| i * k * mr + k0 * mr;
+                                        let a = &self.weights[at(i)..][..kc * mr];
+                                        // The next panel's weights, fetched as these run.
+                                        let next = if i + 1 < i1 {
+                                            self.weights[at(i + 1)..].as_ptr()
+                                        } else {
+                                            std::ptr::null()
+                                        };
+                                        let a = (a, next);
                                         self.tile(kc, a, b, c, pixels, rows, cols, start, act);
                                     }
                                 }
@@ -372,7 +380,7 @@ impl PackedConv {
                     } else {
                         kernel::Start::Accumulate
                     };
-                    let mut gemm = |point: usize, i: usize, a: &[f32]| {
+                    let mut gemm = |point: usize, i: usize, a: (&[f32], *const f32)| {
                         let b = &v[point * kc_max * nr..][..kc * nr];
                         let at = (point * m_rows + (i - i0) * mr) * nr;
                         // SAFETY: the tile lies inside `m` (sized above); the ISA was checked
@@ -394,10 +402,18 @@ impl PackedConv {
                     match u {
                         // Each point's block of inputs stays in L1 while the weights stream.
                         Some(u) => {
+                            let at =
+                                |i: usize, point: usize| ((i * POINTS + point) * c_in + k0) * mr;
                             for point in 0..POINTS {
                                 for i in i0..i1 {
-                                    let a = &u[((i * POINTS + point) * c_in + k0) * mr..];
-                                    gemm(point, i, &a[..kc * mr]);
+                                    let a = &u[at(i, point)..][..kc * mr];
+                                    // The next GEMM's weights, fetched as these run.
+                                    let next = match (i + 1 < i1, point + 1 < POINTS) {
+                                        (true, _) => u[at(i + 1, point)..].as_ptr(),
+                                        (false, true) => u[at(i0, point + 1)..].as_ptr(),
+                                        (false, false) => std::ptr::null(),
+                                    };
+                                    gemm(point, i, (a, next));
                                 }
                             }
                         }
@@ -413,7 +429,8 @@ impl PackedConv {
                                     panel_u,
                                 );
                                 for point in 0..POINTS {
-                                    gemm(point, i, &panel_u[point * kc * mr..][..kc * mr]);
+                                    let a = &panel_u[point * kc * mr..][..kc * mr];
+                                    gemm(point, i, (a, std::ptr::null()));
                                 }
                             }
                         }
@@ -447,7 +464,8 @@ impl PackedConv {
     }
 
     /// One tile of `rows x cols` outputs at `c` (rows `ldc` apart), through a local buffer
-    /// when it is smaller than the kernel's tile.
+    /// when it is smaller than the kernel's tile; `a` the weights and the next call's (to
+    /// prefetch, or null), as [`kernel::run`] takes them.
     ///
     /// # Safety
     /// `c` must address `rows` rows of `cols` floats, `ldc` apart.
@@ -455,7 +473,7 @@ impl PackedConv {
     unsafe fn tile(
         &self,
         kc: usize,
-        a: &[f32],
+        a: (&[f32], *const f32),
         b: (&[f32], usize),
         c: *mut f32,
         ldc: usize,

@@ -372,7 +372,7 @@ fn a_narrow_tile_computes_its_vectors_and_leaves_the_rest() {
                 kernel::run(
                     isa,
                     kc,
-                    &a,
+                    (&a, std::ptr::null()),
                     (&b, nr),
                     (c.as_mut_ptr(), nr),
                     cols,
