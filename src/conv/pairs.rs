@@ -216,14 +216,28 @@ pub(super) fn matmul(
                 let (c0, cols) = (panel * NR, NR.min(n - panel * NR));
                 let bp = &b[j * KC * NR..][..kc * NR];
                 for i in rows.clone() {
-                    let ap = &a[(i * pairs + t0) * MR..][..kc * MR];
+                    let at = |i: usize| (i * pairs + t0) * MR;
+                    let ap = &a[at(i)..][..kc * MR];
+                    let next = if i + 1 < rows.end {
+                        a[at(i + 1)..].as_ptr()
+                    } else {
+                        std::ptr::null()
+                    };
                     let r = MR.min(m - i * MR);
                     // SAFETY: the tile (i, panel) lies inside `dst` (`r` rows, `cols` columns
                     // from row i * MR, column c0; rows `n` apart); tasks own disjoint columns
                     // or rows of it; AVX512_BF16 is there (asserted above).
                     unsafe {
                         let c = out.get().add(i * MR * n + c0);
-                        tile(kc, ap, bp, (c, n), (r, cols), start, Activation::Identity);
+                        tile(
+                            kc,
+                            (ap, next),
+                            bp,
+                            (c, n),
+                            (r, cols),
+                            start,
+                            Activation::Identity,
+                        );
                     }
                 }
             }
@@ -234,7 +248,8 @@ pub(super) fn matmul(
 
 /// One tile, `rows x cols` of at most `MR x NR` (the AVX-512 f32 kernel's tile), through a
 /// local copy where it is partial: `C (+)= A^T B` over `kc` pairs, `act` applied to the
-/// stored sums.
+/// stored sums; the next call's weights `next` prefetched as it runs (null for none), as the
+/// f32 kernel does.
 ///
 /// # Safety
 /// `c` valid for `rows` rows of `cols` floats, `ldc` apart; `a` and `b` hold `kc` rows of `MR`
@@ -242,7 +257,7 @@ pub(super) fn matmul(
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn tile(
     kc: usize,
-    a: &[u32],
+    (a, next): (&[u32], *const u32),
     b: &[u32],
     (c, ldc): (*mut f32, usize),
     (rows, cols): (usize, usize),
@@ -253,7 +268,7 @@ pub(super) unsafe fn tile(
     // SAFETY: the caller's contract; partial tiles go through `local`.
     unsafe {
         if rows == MR && cols == NR {
-            kernel(kc, a.as_ptr(), b.as_ptr(), (c, ldc), start, act);
+            kernel(kc, (a.as_ptr(), next), b.as_ptr(), (c, ldc), start, act);
             return;
         }
         let mut local = [0f32; MR * NR];
@@ -264,7 +279,7 @@ pub(super) unsafe fn tile(
         }
         kernel(
             kc,
-            a.as_ptr(),
+            (a.as_ptr(), next),
             b.as_ptr(),
             (local.as_mut_ptr(), NR),
             start,
@@ -287,7 +302,7 @@ pub(super) unsafe fn tile(
 #[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn kernel(
     kc: usize,
-    a: *const u32,
+    (a, next): (*const u32, *const u32),
     b: *const u32,
     (c, ldc): (*mut f32, usize),
     start: Start,
@@ -307,8 +322,12 @@ unsafe fn kernel(
                 };
             }
         }
-        let (mut a, mut b) = (a, b);
+        let (mut a, mut b, mut next) = (a, b, next);
         for _ in 0..kc {
+            if !next.is_null() {
+                _mm_prefetch::<_MM_HINT_T0>(next as *const i8);
+                next = next.wrapping_add(MR);
+            }
             let bv: [__m512bh; 3] =
                 std::array::from_fn(|v| as_bh(_mm512_loadu_si512(b.add(v * 16) as *const _)));
             for (r, row) in acc.iter_mut().enumerate() {
@@ -331,7 +350,7 @@ unsafe fn kernel(
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn kernel(
     _: usize,
-    _: *const u32,
+    _: (*const u32, *const u32),
     _: *const u32,
     _: (*mut f32, usize),
     _: Start,

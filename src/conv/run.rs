@@ -254,12 +254,18 @@ impl PackedConv {
                                     let c = out_ptr.get().add(i * mr * pixels + p0);
                                     if let Some(pw) = pairs {
                                         let (kp, kcp) = (k.div_ceil(2), kc.div_ceil(2));
-                                        let a = &pw[(i * kp + k0 / 2) * mr..][..kcp * mr];
+                                        let at = |i: usize| (i * kp + k0 / 2) * mr;
+                                        let a = &pw[at(i)..][..kcp * mr];
+                                        let next = if i + 1 < i1 {
+                                            pw[at(i + 1)..].as_ptr()
+                                        } else {
+                                            std::ptr::null()
+                                        };
                                         let b = &paired[j * paired_len..][..kcp * nr];
                                         let tile = (c, pixels);
                                         super::pairs::tile(
                                             kcp,
-                                            a,
+                                            (a, next),
                                             b,
                                             tile,
                                             (rows, cols),
