@@ -44,7 +44,8 @@ pub(super) fn pack_channel_major(weights: &[f32], c_out: usize, k: usize, mr: us
 }
 
 impl PackedConv {
-    /// Whether a call on `g` takes this path: AVX-512, f32 products, no prologue, whole blocks
+    /// Whether a call on `g` takes this path: AVX-512, f32 products (in bf16, `pairs`, only for
+    /// layers of at most [`F32_IN_BF16_CHANNELS`] input channels), no prologue, whole blocks
     /// of 32 output channels, output rows of 16 pixels and more (a pointwise layer's: all its
     /// pixels), and either a kernel larger than 1x1 at stride 1 or 2 (whose packing copies
     /// each input value several times) with a window that fits L1, or a pointwise kernel with
@@ -57,7 +58,7 @@ impl PackedConv {
         cfg!(target_arch = "x86_64")
             && self.isa == Isa::Avx512
             && !prologue
-            && !pairs
+            && (!pairs || g.c_in <= F32_IN_BF16_CHANNELS)
             && !self.weights.is_empty()
             && self.c_out.is_multiple_of(CH)
             && (g.kh * g.kw > 1
@@ -187,6 +188,11 @@ impl PackedConv {
         (window.as_ptr(), true)
     }
 }
+
+/// The most input channels of a layer that keeps this f32 path in bf16: its products are few
+/// for its input, so pairing the input costs more than the products save (measured on
+/// yolov5s's 32 -> 64 stride-2 layer at 320x320: 3.5 ms in bf16 pairs, 2.6 ms here).
+const F32_IN_BF16_CHANNELS: usize = 32;
 
 /// The narrowest output rows this path takes (a tile and a narrow last one).
 const MIN_BROADCAST_WIDTH: usize = 16;

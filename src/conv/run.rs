@@ -94,49 +94,65 @@ impl PackedConv {
     /// # Safety
     /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output.
     unsafe fn compute(&self, x: &[f32], g: &Geometry, prologue: Option<Prologue>, out: *mut f32) {
+        let path = self.path(g, prologue.is_some());
         let layer = || profile::LayerTime {
             c_in: self.c_in,
             c_out: self.c_out,
             kernel: self.kernel,
             stride: self.stride,
             input: [g.h, g.w],
-            path: match (self.takes_winograd(g.h, g.w), self.pairs_for_call()) {
-                (true, _) => profile::Path::Winograd,
-                (false, Some(_)) => profile::Path::DirectBf16,
-                _ if self.takes_broadcast(g, prologue.is_some(), false) => profile::Path::Broadcast,
-                (false, None) => profile::Path::Direct,
-            },
+            path,
             calls: 0,
             seconds: 0.0,
             flop: 2.0 * (self.c_out * g.k() * g.oh() * g.ow()) as f64,
         };
         // SAFETY: the caller's contract, forwarded.
-        profile::timed(layer, || unsafe { self.compute_path(x, g, prologue, out) })
+        profile::timed(layer, || unsafe {
+            self.compute_path(path, x, g, prologue, out)
+        })
     }
 
-    /// [`Self::compute`] by the path the call takes.
+    /// The path a call on `g` (with a prologue or not) takes.
+    fn path(&self, g: &Geometry, prologue: bool) -> profile::Path {
+        let pairs = self.pairs_for_call().is_some();
+        if self.takes_winograd(g.h, g.w) {
+            profile::Path::Winograd
+        } else if self.takes_broadcast(g, prologue, pairs) {
+            profile::Path::Broadcast
+        } else if pairs {
+            profile::Path::DirectBf16
+        } else {
+            profile::Path::Direct
+        }
+    }
+
+    /// [`Self::compute`] by `path`.
     ///
     /// # Safety
-    /// As for [`Self::compute`].
+    /// As for [`Self::compute`], with `path` [`Self::path`]'s for the call.
     unsafe fn compute_path(
         &self,
+        path: profile::Path,
         x: &[f32],
         g: &Geometry,
         prologue: Option<Prologue>,
         out: *mut f32,
     ) {
-        if self.takes_winograd(g.h, g.w) {
-            let at_call = self.winograd_at_call(g);
-            let u = self.winograd.as_deref().or(at_call.as_deref());
-            // SAFETY: the caller's contract, forwarded.
-            unsafe { self.compute_winograd(x, g, prologue, out, u) };
-            return;
-        }
-        #[cfg(target_arch = "x86_64")]
-        if self.takes_broadcast(g, prologue.is_some(), self.pairs_for_call().is_some()) {
-            // SAFETY: the caller's contract, forwarded.
-            unsafe { self.compute_broadcast(x, g, out) };
-            return;
+        match path {
+            profile::Path::Winograd => {
+                let at_call = self.winograd_at_call(g);
+                let u = self.winograd.as_deref().or(at_call.as_deref());
+                // SAFETY: the caller's contract, forwarded.
+                unsafe { self.compute_winograd(x, g, prologue, out, u) };
+                return;
+            }
+            #[cfg(target_arch = "x86_64")]
+            profile::Path::Broadcast => {
+                // SAFETY: the caller's contract, forwarded.
+                unsafe { self.compute_broadcast(x, g, out) };
+                return;
+            }
+            _ => {}
         }
         let (oh, ow) = (g.oh(), g.ow());
         let g = g.flattened();
