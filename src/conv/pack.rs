@@ -269,7 +269,15 @@ unsafe fn pack_avx512(
                     // from the borders): a straight copy, masked only at the run's tail.
                     let src = plane.offset(iy * w + first);
                     if kx == 0 {
-                        _mm_prefetch::<_MM_HINT_T0>(src.wrapping_offset(ahead) as *const i8);
+                        // Every line of the same run of the next block: a 1x1 layer's rows
+                        // lie a plane apart, too many streams for the hardware's prefetcher.
+                        let mut at = 0;
+                        while at < run.len as isize {
+                            _mm_prefetch::<_MM_HINT_T0>(
+                                src.wrapping_offset(ahead + at) as *const i8
+                            );
+                            at += 16;
+                        }
                     }
                     let act = |v| match act {
                         Some((scale, shift)) => {
