@@ -114,10 +114,12 @@ impl PackedConv {
 
     /// The path a call on `g` (with a prologue or not) takes.
     fn path(&self, g: &Geometry, prologue: bool) -> profile::Path {
-        let pairs = self.pairs_for_call().is_some();
         if self.takes_winograd(g.h, g.w) {
-            profile::Path::Winograd
-        } else if self.takes_broadcast(g, prologue, pairs) {
+            return profile::Path::Winograd;
+        }
+        // Only now: asking for the pairs makes them, which a Winograd layer never reads.
+        let pairs = self.pairs_for_call().is_some();
+        if self.takes_broadcast(g, prologue, pairs) {
             profile::Path::Broadcast
         } else if pairs {
             profile::Path::DirectBf16
