@@ -367,12 +367,10 @@ pub(super) mod tests {
         let mut rng = crate::rng::Rng::new(11);
         for &(c_in, h, w, c_out, k, stride, pad) in &cases {
             for act in [Activation::Identity, Activation::Silu] {
-                let r = |n: usize, rng: &mut crate::rng::Rng| -> Vec<f32> {
-                    (0..n).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()
-                };
-                let x = r(c_in * h * w, &mut rng);
-                let wt = r(c_out * c_in * k * k, &mut rng);
-                let b = r(c_out, &mut rng);
+                use crate::conv::tests::random;
+                let x = random(&mut rng, c_in * h * w, 1.0);
+                let wt = random(&mut rng, c_out * c_in * k * k, 1.0);
+                let b = random(&mut rng, c_out, 1.0);
                 let conv = PackedConv::new(
                     &wt,
                     [c_out, c_in, k, k],

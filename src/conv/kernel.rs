@@ -89,6 +89,12 @@ pub unsafe fn run(
     }
 }
 
+/// The start of the next call's weights at `at` in `weights` (null for none), for a kernel
+/// to prefetch as it runs.
+pub(super) fn ahead<T>(weights: &[T], at: Option<usize>) -> *const T {
+    at.map_or(std::ptr::null(), |at| weights[at..].as_ptr())
+}
+
 /// `exp(x)` on 16 lanes: the same reduction and polynomial as `cpu::exp_poly`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]

@@ -218,11 +218,7 @@ pub(super) fn matmul(
                 for i in rows.clone() {
                     let at = |i: usize| (i * pairs + t0) * MR;
                     let ap = &a[at(i)..][..kc * MR];
-                    let next = if i + 1 < rows.end {
-                        a[at(i + 1)..].as_ptr()
-                    } else {
-                        std::ptr::null()
-                    };
+                    let next = super::kernel::ahead(&a, (i + 1 < rows.end).then(|| at(i + 1)));
                     let r = MR.min(m - i * MR);
                     // SAFETY: the tile (i, panel) lies inside `dst` (`r` rows, `cols` columns
                     // from row i * MR, column c0; rows `n` apart); tasks own disjoint columns

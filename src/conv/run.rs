@@ -274,11 +274,8 @@ impl PackedConv {
                                         let (kp, kcp) = (k.div_ceil(2), kc.div_ceil(2));
                                         let at = |i: usize| (i * kp + k0 / 2) * mr;
                                         let a = &pw[at(i)..][..kcp * mr];
-                                        let next = if i + 1 < i1 {
-                                            pw[at(i + 1)..].as_ptr()
-                                        } else {
-                                            std::ptr::null()
-                                        };
+                                        let next =
+                                            kernel::ahead(pw, (i + 1 < i1).then(|| at(i + 1)));
                                         let b = &paired[j * paired_len..][..kcp * nr];
                                         let tile = (c, pixels);
                                         super::pairs::tile(
@@ -294,11 +291,8 @@ impl PackedConv {
                                         let at = |i: usize| i * k * mr + k0 * mr;
                                         let a = &self.weights[at(i)..][..kc * mr];
                                         // The next panel's weights, fetched as these run.
-                                        let next = if i + 1 < i1 {
-                                            self.weights[at(i + 1)..].as_ptr()
-                                        } else {
-                                            std::ptr::null()
-                                        };
+                                        let next = (i + 1 < i1).then(|| at(i + 1));
+                                        let next = kernel::ahead(&self.weights, next);
                                         let a = (a, next);
                                         self.tile(kc, a, b, c, pixels, rows, cols, start, act);
                                     }
@@ -433,10 +427,11 @@ impl PackedConv {
                                     let a = &u[at(i, point)..][..kc * mr];
                                     // The next GEMM's weights, fetched as these run.
                                     let next = match (i + 1 < i1, point + 1 < POINTS) {
-                                        (true, _) => u[at(i + 1, point)..].as_ptr(),
-                                        (false, true) => u[at(i0, point + 1)..].as_ptr(),
-                                        (false, false) => std::ptr::null(),
+                                        (true, _) => Some(at(i + 1, point)),
+                                        (false, true) => Some(at(i0, point + 1)),
+                                        (false, false) => None,
                                     };
+                                    let next = kernel::ahead(u, next);
                                     gemm(point, i, (a, next));
                                 }
                             }

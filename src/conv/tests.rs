@@ -82,7 +82,8 @@ fn isas() -> Vec<Isa> {
         .collect()
 }
 
-fn random(rng: &mut Rng, n: usize, scale: f32) -> Vec<f32> {
+/// `n` values uniform in `[-scale, scale)`.
+pub(super) fn random(rng: &mut Rng, n: usize, scale: f32) -> Vec<f32> {
     (0..n)
         .map(|_| rng.uniform(-1.0, 1.0) as f32 * scale)
         .collect()
