@@ -9,9 +9,9 @@
 //! Tiles whose window leaves the image (the borders) read a copy of their window with the
 //! padding written as zeros; a row's last tile, where 12 does not divide the width, is 4 or 8
 //! pixels wide, overlapping the one before it by what is left (the same pixels computed
-//! twice, by the same task). Each accumulator sums
-//! its products in the packed path's order (`c`, `ky`, `kx`), from the bias, with the same
-//! fused multiply-adds and epilogue, so the output is the packed path's, bit for bit.
+//! twice, by the same task). Each accumulator sums its products in the packed path's order
+//! (`c`, `ky`, `kx`), from the bias, with the same fused multiply-adds and epilogue, so the
+//! output is the packed path's, bit for bit.
 
 use std::cell::RefCell;
 
