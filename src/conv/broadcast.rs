@@ -320,6 +320,7 @@ pub(super) mod tests {
     #[test]
     fn the_transpose_moves_lane_j_of_vector_i_to_lane_i_of_vector_j() {
         if !Isa::Avx512.supported() {
+            println!("skipped: the transpose is AVX-512's and this CPU has no AVX-512F");
             return;
         }
         use std::arch::x86_64::*;
@@ -348,8 +349,10 @@ pub(super) mod tests {
     #[test]
     fn it_gives_the_packed_paths_output_bit_for_bit() {
         if !Isa::Avx512.supported() {
+            println!("skipped: the broadcast path is AVX-512's and this CPU has no AVX-512F");
             return;
         }
+        println!("the AVX-512 broadcast kernel against the packed AVX-512 path");
         // (c_in, h, w, c_out, k, stride, pad): yolov5s's stem and stride-2 layers, stride-1
         // layers, rows that leave last tiles of 4, 8 and 12 (overlapping), borders on every
         // side.
