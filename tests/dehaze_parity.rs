@@ -21,7 +21,7 @@ use usv_vision::weights::Family;
 pub fn seeded_generator() -> PathBuf {
     static PATH: OnceLock<PathBuf> = OnceLock::new();
     PATH.get_or_init(|| {
-        let path = scratch("seeded-generator").join("generator.safetensors");
+        let path = shared_scratch("seeded-generator").join("generator.safetensors");
         let device = select_device("cpu").unwrap();
         write_seeded(
             &GeneratorConfig::new().init(&device),

@@ -199,7 +199,13 @@ fn parity(precision: Precision) {
         Family::Discriminator,
         precision.name(),
     );
-    let d = Discriminator::load(path, &config, &device).unwrap().train();
+    let d = Discriminator::load(&path, &config, &device)
+        .unwrap()
+        .train();
+    // Both seeded files are loaded: their folder (one per precision and process) goes.
+    if let Some(dir) = path.parent() {
+        let _ = std::fs::remove_dir_all(dir);
+    }
     let tracked = crate::conv::TRACKED.load(std::sync::atomic::Ordering::Relaxed);
     assert_eq!(golden.cases.len(), 5, "the script's cases");
     for case in &golden.cases {

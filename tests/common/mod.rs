@@ -29,12 +29,51 @@ pub fn yolov5s_weights() -> PathBuf {
     p
 }
 
-/// A fresh scratch directory for one test.
-pub fn scratch(name: &str) -> PathBuf {
+/// A fresh scratch directory for one test, removed when it goes out of scope, unless the test
+/// is failing (then it stays, to be looked at): runs would otherwise leave hundreds of MB each.
+pub fn scratch(name: &str) -> Scratch {
     let d = std::env::temp_dir().join(format!("usv-vision-test-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
+    Scratch(d)
+}
+
+/// A directory for files a whole test process shares (written once, read by several tests):
+/// one per name, reused by every run instead of one per process, so none piles up.
+pub fn shared_scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("usv-vision-test-shared-{name}"));
+    std::fs::create_dir_all(&d).unwrap();
     d
+}
+
+/// A test's scratch directory ([`scratch`]).
+pub struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for Scratch {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.0.as_os_str()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
 }
 
 /// The deterministic input `tools/make_yolo_goldens.py` feeds the reference.
@@ -256,7 +295,7 @@ pub fn tiny_dataset(dir: &Path) {
 
 /// Where each training test starts: a scratch folder `name` holding [`tiny_dataset`] under
 /// `data/`, that data set opened whole, and the CPU device.
-pub fn tiny_training_set(name: &str) -> (PathBuf, usv_vision::train::data::PairedDataset, Device) {
+pub fn tiny_training_set(name: &str) -> (Scratch, usv_vision::train::data::PairedDataset, Device) {
     let dir = scratch(name);
     tiny_dataset(&dir.join("data"));
     let data = usv_vision::train::data::PairedDataset::open(&dir.join("data"), None, None).unwrap();
