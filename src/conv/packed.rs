@@ -101,12 +101,17 @@ impl PackedConv {
         self
     }
 
+    /// Whether this call multiplies in bf16 pairs where it runs direct: a bf16 call on
+    /// AVX512_BF16 with the direct weights kept. Asking makes no pairs.
+    pub(super) fn pairs_apply(&self) -> bool {
+        let bf16 = self.bf16 || crate::cpu::bf16_products();
+        bf16 && self.isa == Isa::Avx512 && !self.weights.is_empty() && super::pairs::available()
+    }
+
     /// The direct weights as bf16 pairs where this call multiplies in bf16 and can
     /// ([`PackedConv::with_operands`]): made once, at the first such call.
     pub(super) fn pairs_for_call(&self) -> Option<&[u32]> {
-        let bf16 = self.bf16 || crate::cpu::bf16_products();
-        if !bf16 || self.isa != Isa::Avx512 || self.weights.is_empty() || !super::pairs::available()
-        {
+        if !self.pairs_apply() {
             return None;
         }
         let (mr, _) = kernel::tile(self.isa);

@@ -117,8 +117,9 @@ impl PackedConv {
         if self.takes_winograd(g.h, g.w) {
             return profile::Path::Winograd;
         }
-        // Only now: asking for the pairs makes them, which a Winograd layer never reads.
-        let pairs = self.pairs_for_call().is_some();
+        // Whether pairs would run, without making them: a layer on another path never reads
+        // them (the packed path makes them at its first bf16 call).
+        let pairs = self.pairs_apply();
         if self.takes_broadcast(g, prologue, pairs) {
             profile::Path::Broadcast
         } else if pairs {

@@ -26,6 +26,7 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
         (5, 3, 4, 3, 7, 2, 3),
         (200, 8, 13, 20, 1, 1, 0),
         (29, 10, 9, 13, 3, 1, 1),
+        (16, 20, 40, 32, 3, 2, 1), // few input channels: the f32 broadcast path, no pairs
     ];
     let mut rng = Rng::new(8);
     let bf16 = crate::conv::bf16::rounded;
@@ -40,10 +41,14 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
                         .unwrap()
                         .with_operands(Operands::Bf16);
                 let (got, _, _) = conv.forward(&x, 1, h, w).unwrap();
+                let g = conv.geometry(h, w).unwrap();
                 assert_eq!(
                     conv.pairs.get().is_some(),
-                    paired && isa == Isa::Avx512 && !conv.takes_winograd(h, w),
-                    "the pairs ran where they can"
+                    paired
+                        && isa == Isa::Avx512
+                        && !conv.takes_winograd(h, w)
+                        && !conv.takes_broadcast(&g, false, true),
+                    "the pairs ran where they can, and were made nowhere else"
                 );
                 let want = direct(
                     &x,
@@ -72,7 +77,9 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
                 let got = with_products_in(crate::precision::Precision::Bf16, || {
                     plain.forward(&xf, 1, h, w).unwrap().0
                 });
-                let (xr, wr) = if paired && isa == Isa::Avx512 {
+                // Layers on the f32 broadcast path take the values as they are.
+                let broadcast = conv.takes_broadcast(&g, false, true);
+                let (xr, wr) = if paired && isa == Isa::Avx512 && !broadcast {
                     (bf16(&xf), bf16(&wf))
                 } else {
                     (xf.clone(), wf.clone())
