@@ -264,10 +264,16 @@ mod tests {
         let g = crate::dehaze::GeneratorConfig::new()
             .init(&device)
             .for_inference();
-        let lazy = |g: &crate::dehaze::Generator| !g.res41.conv1.conv.weight.is_initialized();
+        // A direct form, a Winograd-only one, and one with its output norm folded in.
+        let lazy = |g: &crate::dehaze::Generator| {
+            let dense = &g.dense_block1.layers[0];
+            [&g.res41.conv1.conv, &dense.conv2.conv, &dense.conv1.conv]
+                .iter()
+                .all(|c| !c.weight.is_initialized())
+        };
         assert!(
             lazy(&g),
-            "the inference form shares this weight with its packed copy"
+            "the inference form shares these weights with their packed copies"
         );
         let g = cast(g, Precision::F32, &device).unwrap();
         assert!(lazy(&g), "a cast to f32 rebuilt it");

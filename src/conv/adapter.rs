@@ -244,14 +244,28 @@ impl PackedSource for CoreConv {
 
 /// Makes `conv`'s weight a lazy parameter rebuilt from the packed copy `owner.packed()`
 /// when it is read (by a forward off the CPU core, or a record): an inference form then holds
-/// its weights once, not twice. Left as it is without a packed copy, where the copy cannot give
-/// the weight back exactly (the Winograd-only form), or does not hold the same shape. Only for
-/// convolutions whose weight is what was packed (no BatchNorm folded in at packing).
+/// its weights once, not twice. From the direct form the rebuilt weight is the original bit
+/// for bit; from the Winograd-only form, to float rounding ([`PackedConv::weights`]). Left as
+/// it is without a packed copy, or where the copy does not hold the same shape. Only for
+/// convolutions whose weight is what was packed (see [`share_folded_weight`] for the others).
 pub fn share_weight<S: PackedSource>(
     conv: &mut burn::nn::conv::Conv2d,
     owner: Option<&std::sync::Arc<S>>,
 ) {
     share_weight_rows(conv, owner, 0);
+}
+
+/// [`share_weight`] for a convolution packed with an output BatchNorm folded in, whose
+/// per-output-channel `scale` multiplied the packed weights: the rebuilt weight divides it
+/// out again, to float rounding. Left as it is where a scale is zero or not finite.
+pub fn share_folded_weight<S: PackedSource>(
+    conv: &mut burn::nn::conv::Conv2d,
+    owner: Option<&std::sync::Arc<S>>,
+    scale: &[f32],
+) {
+    if scale.iter().all(|s| s.is_finite() && *s != 0.0) {
+        share_rows(conv, owner, 0, Some(scale.to_vec()));
+    }
 }
 
 /// [`share_weight`] from the output channels `first..` of the packed copy: for a convolution
@@ -261,25 +275,38 @@ pub fn share_weight_rows<S: PackedSource>(
     owner: Option<&std::sync::Arc<S>>,
     first: usize,
 ) {
+    share_rows(conv, owner, first, None);
+}
+
+fn share_rows<S: PackedSource>(
+    conv: &mut burn::nn::conv::Conv2d,
+    owner: Option<&std::sync::Arc<S>>,
+    first: usize,
+    folded_scale: Option<Vec<f32>>,
+) {
     let Some(owner) = owner else {
         return;
     };
     let packed = owner.packed();
     let dims = conv.weight.lazy_shape().dims::<4>();
     let fits = dims[1..] == [packed.c_in, packed.kernel[0], packed.kernel[1]]
-        && first + dims[0] <= packed.c_out;
-    if packed.weights.is_empty() || !fits {
+        && first + dims[0] <= packed.c_out
+        && folded_scale.as_ref().is_none_or(|s| s.len() == dims[0]);
+    if !fits {
         return;
     }
     let owner = std::sync::Arc::clone(owner);
     let rebuild = move |device: &Device, require_grad: bool| {
-        let mut weight = owner
-            .packed()
-            .direct_weights()
-            .expect("the direct form is kept (checked when shared)");
+        let mut weight = owner.packed().weights();
         let k = dims[1] * dims[2] * dims[3];
         weight.truncate((first + dims[0]) * k);
         weight.drain(..first * k);
+        if let Some(scale) = &folded_scale {
+            for (row, &s) in weight.chunks_exact_mut(k).zip(scale) {
+                row.iter_mut()
+                    .for_each(|v| *v = (*v as f64 / s as f64) as f32);
+            }
+        }
         let t = Tensor::<4>::from_data(TensorData::new(weight, dims), device);
         if require_grad { t.require_grad() } else { t }
     };

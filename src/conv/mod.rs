@@ -40,8 +40,8 @@ mod winograd;
 
 pub(crate) use adapter::PACKED_FITS;
 pub use adapter::{
-    CoreConv, PackedSource, batch_norm_affine, batch_norm_scale_shift, conv2d, share_weight,
-    share_weight_rows,
+    CoreConv, PackedSource, batch_norm_affine, batch_norm_scale_shift, conv2d, share_folded_weight,
+    share_weight, share_weight_rows,
 };
 pub(crate) use autodiff::conv2d_weights_trained;
 /// Convolutions recorded on the core's autodiff operation (tests' proof that it ran).

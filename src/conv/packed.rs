@@ -141,6 +141,22 @@ impl PackedConv {
         Some(weight)
     }
 
+    /// The weights in PyTorch's layout (any folded BatchNorm included): exactly as packed from
+    /// the direct form ([`Self::direct_weights`]), or, where only the Winograd form is kept,
+    /// back from it to float rounding ([`winograd::untransform_weights`]).
+    pub fn weights(&self) -> Vec<f32> {
+        match (self.direct_weights(), &self.winograd) {
+            (Some(weight), _) => weight,
+            (None, Some(u)) => {
+                let (mr, _) = kernel::tile(self.isa);
+                winograd::untransform_weights(u, self.c_out, self.c_in, mr)
+            }
+            (None, None) => {
+                unreachable!("a packed convolution keeps the direct or the Winograd form")
+            }
+        }
+    }
+
     /// The convolutions `parts` as one, their output channels one after the other: the same
     /// input, kernel, stride, padding, activation and kernel ISA, each with its direct weights.
     /// Convolutions that read the same input then read (and pack) it once. `None` when the

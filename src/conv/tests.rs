@@ -332,28 +332,75 @@ fn winograd_applies_to_3x3_stride_1_padding_1_only() {
 }
 
 #[test]
-fn a_shared_weight_is_rebuilt_exactly_from_the_packed_copy() {
+fn a_shared_weight_is_rebuilt_from_the_packed_copy() {
     use burn::nn::conv::Conv2dConfig;
     let device = Device::flex();
-    for (winograd, shared) in [
+    let conv3x3 = || {
+        Conv2dConfig::new([5, 11], [3, 3])
+            .with_padding(burn::nn::PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .init(&device)
+    };
+    let values =
+        |conv: &burn::nn::conv::Conv2d| conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
+    // Bit for bit from the direct form; to float rounding from the Winograd form alone.
+    for (winograd, exact) in [
         (Winograd::Off, true),
         (Winograd::Both, true),
         (Winograd::Only, false),
         (Winograd::Lazy, true),
     ] {
-        let mut conv = Conv2dConfig::new([5, 11], [3, 3])
-            .with_padding(burn::nn::PaddingConfig2d::Explicit(1, 1, 1, 1))
-            .init(&device);
-        let original = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
+        let mut conv = conv3x3();
+        let original = values(&conv);
         let packed = PackedConv::from_conv2d(&conv, Activation::Identity)
             .unwrap()
             .with_winograd(winograd);
         share_weight(&mut conv, Some(&std::sync::Arc::new(CoreConv::new(packed))));
-        assert_eq!(!conv.weight.is_initialized(), shared, "{winograd:?}");
+        assert!(!conv.weight.is_initialized(), "{winograd:?}");
         assert_eq!(conv.weight.lazy_shape().dims::<4>(), [11, 5, 3, 3]);
-        let rebuilt = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
-        assert_eq!(rebuilt, original, "{winograd:?}");
+        let rebuilt = values(&conv);
+        if exact {
+            assert_eq!(rebuilt, original, "{winograd:?}");
+        } else {
+            assert_within(&rebuilt, &original, 1e-6);
+            assert_ne!(rebuilt, vec![0.0; rebuilt.len()]);
+        }
     }
+    // With an output norm folded in, its scale divided out again; a zero scale keeps the weight.
+    let scale: Vec<f32> = (0..11).map(|c| 0.3 + 0.17 * c as f32).collect();
+    let shift = vec![0.5f32; 11];
+    for (scale, shared) in [
+        (scale.clone(), true),
+        ([vec![0.0], scale[1..].to_vec()].concat(), false),
+    ] {
+        let mut conv = conv3x3();
+        let original = values(&conv);
+        let weight = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
+        let packed = PackedConv::new_folded(
+            &weight,
+            [11, 5, 3, 3],
+            None,
+            Some((&scale, &shift)),
+            1,
+            1,
+            Activation::Identity,
+        )
+        .unwrap()
+        .with_winograd(Winograd::Only);
+        share_folded_weight(&mut conv, Some(&std::sync::Arc::new(packed)), &scale);
+        assert_eq!(!conv.weight.is_initialized(), shared);
+        assert_within(&values(&conv), &original, 1e-6);
+    }
+}
+
+/// `got` within `tol` of `want`, relative to `want`'s largest magnitude (weights are far
+/// below 1, where [`assert_close`] measures against 1).
+fn assert_within(got: &[f32], want: &[f32], tol: f32) {
+    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let worst = got
+        .iter()
+        .zip(want)
+        .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+    assert!(worst <= tol * scale, "off by {worst} at a scale of {scale}");
 }
 
 #[test]

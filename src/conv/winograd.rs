@@ -59,6 +59,60 @@ pub fn transform_weights(weight: &[f32], c_out: usize, c_in: usize, mr: usize) -
     u
 }
 
+/// `H`, the least-squares left inverse of `G` (`(G^T G)^-1 G^T`, so `H G = I`): weights back
+/// from their transform.
+fn g_left_inverse() -> [[f64; ALPHA]; 3] {
+    let mut gtg = [[0f64; 3]; 3];
+    for (a, row) in gtg.iter_mut().enumerate() {
+        for (b, v) in row.iter_mut().enumerate() {
+            *v = G.iter().map(|g| g[a] * g[b]).sum();
+        }
+    }
+    // The inverse of the symmetric 3x3 by its cofactors.
+    let c = |i: usize, j: usize| {
+        let (r0, r1) = ((i + 1) % 3, (i + 2) % 3);
+        let (c0, c1) = ((j + 1) % 3, (j + 2) % 3);
+        gtg[r0][c0] * gtg[r1][c1] - gtg[r0][c1] * gtg[r1][c0]
+    };
+    let det: f64 = (0..3).map(|j| gtg[0][j] * c(0, j)).sum();
+    let mut h = [[0f64; ALPHA]; 3];
+    for (a, row) in h.iter_mut().enumerate() {
+        for (i, v) in row.iter_mut().enumerate() {
+            *v = (0..3).map(|b| c(b, a) / det * G[i][b]).sum();
+        }
+    }
+    h
+}
+
+/// [`transform_weights`] undone: `[c_out][c_in][3][3]` weights from `[panel][point][c_in][mr]`,
+/// `g = H U H^T` in f64. `U` holds the transform rounded to f32, so these are the original
+/// weights to float rounding, not bit for bit.
+pub fn untransform_weights(u: &[f32], c_out: usize, c_in: usize, mr: usize) -> Vec<f32> {
+    debug_assert!(u.len() >= c_out.div_ceil(mr) * POINTS * c_in * mr);
+    let h = g_left_inverse();
+    let mut weight = vec![0f32; c_out * c_in * 9];
+    for co in 0..c_out {
+        let (p, r) = (co / mr, co % mr);
+        for ci in 0..c_in {
+            let at = |i: usize, j: usize| u[((p * POINTS + i * ALPHA + j) * c_in + ci) * mr + r];
+            // H U: 3 x 6, then (H U) H^T: 3 x 3.
+            let mut hu = [[0f64; ALPHA]; 3];
+            for (a, row) in hu.iter_mut().enumerate() {
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = (0..ALPHA).map(|i| h[a][i] * at(i, j) as f64).sum();
+                }
+            }
+            let g = &mut weight[(co * c_in + ci) * 9..][..9];
+            for a in 0..3 {
+                for b in 0..3 {
+                    g[a * 3 + b] = (0..ALPHA).map(|j| hu[a][j] * h[b][j]).sum::<f64>() as f32;
+                }
+            }
+        }
+    }
+    weight
+}
+
 /// `G` applied to three values (a column, then a row, of a kernel), in f32: the transform of
 /// [`transform_weight_panel`].
 #[inline(always)]

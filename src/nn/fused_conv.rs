@@ -14,7 +14,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::conv::{
     Activation, CoreConv, PACKED_FITS, PackedConv, Winograd, batch_norm_affine, conv2d_trained,
-    share_weight,
+    share_folded_weight, share_weight,
 };
 use crate::cpu::on_core;
 use crate::nn::batch_norm_act;
@@ -71,9 +71,10 @@ impl FusedConv {
     }
 
     /// Packs the unit for the CPU core with `prologue` applied as the input is packed and
-    /// `norm` folded into the weights, its 3x3 stride-1 form in `winograd`. Where nothing is
-    /// folded in, the burn weight is rebuilt from the copy when read, so the weights are held
-    /// once. Left unpacked off burn-flex and where the core does not apply (groups, dilation,
+    /// `norm` folded into the weights, its 3x3 stride-1 form in `winograd`. The burn weight is
+    /// then rebuilt from the copy when read, so the weights are held once (bit for bit from the
+    /// direct form, to float rounding where a norm is folded in or only the Winograd form is
+    /// kept: [`share_folded_weight`], [`PackedConv::weights`]). Left unpacked off burn-flex and where the core does not apply (groups, dilation,
     /// unequal strides or paddings).
     pub fn pack(
         mut self,
@@ -81,10 +82,22 @@ impl FusedConv {
         norm: Option<&BatchNorm>,
         winograd: Winograd,
     ) -> Self {
+        // A norm that cannot be folded (off the CPU backend) leaves the unit unpacked.
+        let folded = match norm.map(batch_norm_affine) {
+            Some(None) => {
+                self.packed = None;
+                return self;
+            }
+            Some(Some(folded)) => Some(folded),
+            None => None,
+        };
+        let folded_ref = folded.as_ref().map(|(s, t)| (s.as_slice(), t.as_slice()));
         self.packed =
-            Self::packed_copy(&self.conv, prologue, norm, self.activation, winograd).map(Arc::new);
-        if norm.is_none() {
-            share_weight(&mut self.conv, self.packed.as_ref());
+            Self::packed_copy(&self.conv, prologue, folded_ref, self.activation, winograd)
+                .map(Arc::new);
+        match &folded {
+            None => share_weight(&mut self.conv, self.packed.as_ref()),
+            Some((scale, _)) => share_folded_weight(&mut self.conv, self.packed.as_ref(), scale),
         }
         self
     }
@@ -92,17 +105,10 @@ impl FusedConv {
     fn packed_copy(
         conv: &Conv2d,
         prologue: Prologue,
-        norm: Option<&BatchNorm>,
+        folded: Option<(&[f32], &[f32])>,
         activation: Activation,
         winograd: Winograd,
     ) -> Option<CoreConv> {
-        // A norm that cannot be folded (off the CPU backend) leaves the unit unpacked.
-        let folded = norm.map(batch_norm_affine);
-        let folded = match &folded {
-            Some(Some((s, t))) => Some((s.as_slice(), t.as_slice())),
-            Some(None) => return None,
-            None => None,
-        };
         let core = CoreConv::new(
             PackedConv::from_conv2d_folded(conv, folded, activation)?.with_winograd(winograd),
         );
