@@ -6,7 +6,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::{Device, Tensor};
 
 use crate::conv::{Activation, Winograd};
-use crate::nn::{FusedConv, Projection, Prologue};
+use crate::nn::{FusedConv, Projection, Prologue, in_place};
 use crate::ops::{add_relu_inference, upsample2};
 
 fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -48,10 +48,19 @@ impl BottleneckBlock {
 
     /// `cat(x, conv2(relu(conv1(relu(x)))))`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some(y) = self.in_bands(&x) {
+            return y;
+        }
         let y = self
             .conv2
             .forward(self.conv1.forward_with(Prologue::Relu, None, x.clone()));
         Tensor::cat(vec![x, y], 1)
+    }
+
+    /// The block in one buffer, in bands of rows, on the CPU core ([`in_place::bottleneck`]),
+    /// where it is packed.
+    fn in_bands(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
+        in_place::bottleneck(self.conv1.packed()?, self.conv2.packed()?, x)
     }
 }
 
@@ -114,5 +123,38 @@ impl BasicResBlock {
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let y = self.conv2.forward(self.conv1.forward(x.clone()));
         add_relu_inference(&x, y)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// The block in bands (8 rows with their halos, so 6 output rows each, the last band
+    /// short), in one band, and in burn's operations: the same values to float rounding.
+    #[test]
+    fn the_bottleneck_in_bands_is_the_block() {
+        let device = Device::flex();
+        device.seed(11);
+        let block = BottleneckBlock::new(6, 4, &device);
+        let x = Tensor::<4>::random([2, 6, 21, 13], Distribution::Normal(0.0, 1.0), &device);
+        let want = block.forward(x.clone());
+        let packed = block.for_inference(Winograd::Only);
+        let (c1, c2) = (
+            packed.conv1.packed().unwrap(),
+            packed.conv2.packed().unwrap(),
+        );
+        let eight_rows = 8 * 4 * c1.c_out() * 13;
+        for band_bytes in [eight_rows, usize::MAX / 2] {
+            let got = in_place::bottleneck_in_bands(c1, c2, &x, band_bytes).unwrap();
+            assert_eq!(got.dims(), [2, 10, 21, 13]);
+            let diff: f32 = (got - want.clone()).abs().max().into_scalar();
+            assert!(diff < 1e-4, "{band_bytes} bytes a band: off by {diff}");
+        }
+        assert!(
+            packed.in_bands(&x).is_some(),
+            "the packed block runs in bands"
+        );
     }
 }

@@ -88,6 +88,75 @@ pub fn dense_block(layers: &[Option<[&CoreConv; 2]>], x: &Tensor<4>) -> Option<T
     ))
 }
 
+/// The most bytes of a band of the bottleneck's 1x1 output ([`bottleneck`]): over the whole
+/// map, at the decoder's half resolution, it would be the generator's largest buffer.
+const BAND_BYTES: usize = 8 << 20;
+
+/// The generator's bottleneck, `cat(x, conv2(conv1(x)))` with conv1 a 1x1 and conv2 a 3x3 of
+/// stride 1 and padding 1, in one output buffer (`x` copied into its leading channels, conv2's
+/// output after them), a band of rows at a time: conv1's wide output (four times conv2's
+/// channels) is made for one band and a row of halo each side, never for the whole map. The
+/// same values as the burn form to float rounding (a band's Winograd tiles start at its first
+/// row); `None` where the convolutions are not of that shape.
+pub fn bottleneck(conv1: &CoreConv, conv2: &CoreConv, x: &Tensor<4>) -> Option<Tensor<4>> {
+    bottleneck_in_bands(conv1, conv2, x, BAND_BYTES)
+}
+
+/// [`bottleneck`] with bands of conv1's output of at most `band_bytes` (8 rows at least).
+pub(crate) fn bottleneck_in_bands(
+    conv1: &CoreConv,
+    conv2: &CoreConv,
+    x: &Tensor<4>,
+    band_bytes: usize,
+) -> Option<Tensor<4>> {
+    let [n, c, h, w] = x.dims();
+    let g1 = conv1.packed().geometry(h, w).ok()?;
+    let pointwise = (g1.kh, g1.kw, g1.stride, g1.pad) == (1, 1, 1, 0);
+    if !on_core(x) || !pointwise || !conv2.packed().winograd_applies() {
+        return None;
+    }
+    if conv1.c_in() != c || conv2.c_in() != conv1.c_out() {
+        return None;
+    }
+    let (hw, mid_c, c_out) = (h * w, conv1.c_out(), conv2.c_out());
+    let total = c + c_out;
+    // Rows of a band with its halos: a multiple of Winograd's 4-row tiles.
+    let rows = (band_bytes / (4 * mid_c * w).max(1)).max(8) / 4 * 4;
+    let mut out = vec![0f32; n * total * hw];
+    with_host_values(x, |v| {
+        let mut band = Vec::new();
+        for (dst, src) in out.chunks_exact_mut(total * hw).zip(v.chunks_exact(c * hw)) {
+            dst[..c * hw].copy_from_slice(src);
+            let (image, y) = dst.split_at_mut(c * hw);
+            if rows >= h {
+                let (mid, _, _) = conv1.forward_host(image, 1, h, w).expect(PACKED_FITS);
+                conv2.forward_image(&mid, h, w, y).expect(PACKED_FITS);
+                continue;
+            }
+            // Bands of `rows - 2` output rows, each read with a row of halo on both sides.
+            let step = rows - 2;
+            for r0 in (0..h).step_by(step) {
+                let r1 = (r0 + step).min(h);
+                let (a0, a1) = (r0.saturating_sub(1), (r1 + 1).min(h));
+                band.clear();
+                for plane in image.chunks_exact(hw) {
+                    band.extend_from_slice(&plane[a0 * w..a1 * w]);
+                }
+                let (mid, _, _) = conv1.forward_host(&band, 1, a1 - a0, w).expect(PACKED_FITS);
+                let (ys, _, _) = conv2.forward_host(&mid, 1, a1 - a0, w).expect(PACKED_FITS);
+                let (skip, len) = ((r0 - a0) * w, (r1 - r0) * w);
+                for (plane, band) in y.chunks_exact_mut(hw).zip(ys.chunks_exact((a1 - a0) * w)) {
+                    plane[r0 * w..r1 * w].copy_from_slice(&band[skip..skip + len]);
+                }
+            }
+        }
+    })?;
+    Some(Tensor::from_data(
+        TensorData::new(out, [n, total, h, w]),
+        &x.device(),
+    ))
+}
+
 /// What the Detect decode needs of its head: anchors per level, values per anchor, the
 /// levels' strides and anchors.
 #[derive(Clone, Debug)]
