@@ -131,7 +131,7 @@ mod tests {
     use super::*;
     use burn::tensor::Distribution;
 
-    /// The block in bands (8 rows with their halos, so 6 output rows each, the last band
+    /// The block in bands (10 rows: 8 output rows and a row of halo each side, the last band
     /// short), in one band, and in burn's operations: the same values to float rounding.
     #[test]
     fn the_bottleneck_in_bands_is_the_block() {
@@ -140,7 +140,7 @@ mod tests {
         let block = BottleneckBlock::new(6, 4, &device);
         let x = Tensor::<4>::random([2, 6, 21, 13], Distribution::Normal(0.0, 1.0), &device);
         let want = block.forward(x.clone());
-        let packed = block.for_inference(Winograd::Only);
+        let packed = block.for_inference(Winograd::Lazy);
         let (c1, c2) = (
             packed.conv1.packed().unwrap(),
             packed.conv2.packed().unwrap(),

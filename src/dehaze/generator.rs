@@ -14,7 +14,7 @@ use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
 use crate::conv::{Activation, Winograd};
 use crate::error::Result;
-use crate::nn::{FusedConv, Prologue, check_image_batch, leaky_relu_act};
+use crate::nn::{FusedConv, Prologue, check_image_batch, in_place, leaky_relu_act};
 use crate::ops::{avg_pool, max_pool, tanh_inference};
 use crate::precision::{self, Precision};
 use crate::weights::{Family, TorchNames, WeightsFile};
@@ -311,9 +311,20 @@ impl Generator {
     ) -> Result<Tensor<4>> {
         let x = self.entering(Precision::F32, x);
         let refin = self.decoder_stages(tail, Tail::Refinement, features, &x);
+        if let Some(y) = self.refinement_in_bands(&refin, &x) {
+            return Ok(y);
+        }
         let refin = self.conv_refin.forward(Tensor::cat(vec![refin, x], 1));
         let refin = leaky_relu_act(refin, self.refine_slope);
         Ok(tanh_inference(self.refout.forward(refin)))
+    }
+
+    /// The refinement on the CPU core, in bands of rows ([`in_place::refinement`]), where it
+    /// is packed.
+    fn refinement_in_bands(&self, features: &Tensor<4>, x: &Tensor<4>) -> Option<Tensor<4>> {
+        let slope = self.refine_slope as f32;
+        let (refin, refout) = (self.conv_refin.packed()?, self.refout.packed()?);
+        in_place::refinement(refin, refout, slope, features, x)
     }
 
     /// The decoder's stages at 1/4 and 1/2 of the input's resolution that lie between the
@@ -366,46 +377,43 @@ impl Generator {
     /// equal [`Generator::forward`]'s to float rounding; off burn-flex it changes nothing.
     /// [`super::GanDehazer`] uses it.
     ///
-    /// The 3x3 convolutions at 1/8 of the input's resolution and finer, and the encoder's
-    /// (whose weights are small), run Winograd's F(4x4, 3x3) only: 4x fewer multiply-adds on
-    /// most of the network's arithmetic, for 4x those weights' memory. The wide decoder layers
-    /// at 1/16 and 1/32 (res3x, res4x, dense_block4/5: most of the 3x3 weights, a small part of
-    /// the arithmetic) keep their direct weights only, transformed for Winograd at each call on
-    /// maps of 16 tiles and more ([`Winograd::Lazy`]): at the frame sizes the crate serves those
-    /// maps are about one panel of tiles, which reads each weight once anyway, and transformed
-    /// weights held there would cost several times the file's size (BENCHMARKS.md). Where the packed copy holds a convolution's weights exactly, its burn
-    /// weight is rebuilt from it when read, so the form holds those weights once.
+    /// Every 3x3 convolution keeps its direct weights only and runs Winograd's F(4x4, 3x3) on
+    /// maps of 16 tiles and more, its weights transformed at each call ([`Winograd::Lazy`]:
+    /// once per call on maps of several panels of tiles, a panel at a time in L2 on smaller
+    /// ones). Transformed weights held for good would be four times the 3x3 weights, a fifth
+    /// of the form's peak memory, for a few percent of its time (BENCHMARKS.md). Each burn
+    /// weight is rebuilt from the packed copy when read, so the form holds its weights once.
     pub fn for_inference(self) -> Self {
-        let (near, far) = (Winograd::Only, Winograd::Lazy);
+        let lazy = Winograd::Lazy;
         Generator {
             conv0: self.conv0.pack(Prologue::None, None, Winograd::Off),
-            conv_refin: self.conv_refin.pack(Prologue::None, None, near),
-            refout: self.refout.pack(Prologue::None, None, near),
-            dense_block1: self.dense_block1.for_inference(near),
+            conv_refin: self.conv_refin.pack(Prologue::None, None, lazy),
+            refout: self.refout.pack(Prologue::None, None, lazy),
+            dense_block1: self.dense_block1.for_inference(lazy),
             trans_block1: self.trans_block1.for_inference(),
-            dense_block2: self.dense_block2.for_inference(near),
+            dense_block2: self.dense_block2.for_inference(lazy),
             trans_block2: self.trans_block2.for_inference(),
-            dense_block3: self.dense_block3.for_inference(near),
+            dense_block3: self.dense_block3.for_inference(lazy),
             trans_block3: self.trans_block3.for_inference(),
-            res31: self.res31.for_inference(far),
-            res32: self.res32.for_inference(far),
-            dense_block4: self.dense_block4.for_inference(far),
+            res31: self.res31.for_inference(lazy),
+            res32: self.res32.for_inference(lazy),
+            dense_block4: self.dense_block4.for_inference(lazy),
             trans_block4: self.trans_block4.for_inference(),
-            res41: self.res41.for_inference(far),
-            res42: self.res42.for_inference(far),
-            dense_block5: self.dense_block5.for_inference(far),
+            res41: self.res41.for_inference(lazy),
+            res42: self.res42.for_inference(lazy),
+            dense_block5: self.dense_block5.for_inference(lazy),
             trans_block5: self.trans_block5.for_inference(),
-            res51: self.res51.for_inference(near),
-            res52: self.res52.for_inference(near),
-            dense_block6: self.dense_block6.for_inference(near),
+            res51: self.res51.for_inference(lazy),
+            res52: self.res52.for_inference(lazy),
+            dense_block6: self.dense_block6.for_inference(lazy),
             trans_block6: self.trans_block6.for_inference(),
-            res61: self.res61.for_inference(near),
-            res62: self.res62.for_inference(near),
-            dense_block7: self.dense_block7.for_inference(near),
+            res61: self.res61.for_inference(lazy),
+            res62: self.res62.for_inference(lazy),
+            dense_block7: self.dense_block7.for_inference(lazy),
             trans_block7: self.trans_block7.for_inference(),
-            res71: self.res71.for_inference(near),
-            res72: self.res72.for_inference(near),
-            dense_block8: self.dense_block8.for_inference(near),
+            res71: self.res71.for_inference(lazy),
+            res72: self.res72.for_inference(lazy),
+            dense_block8: self.dense_block8.for_inference(lazy),
             trans_block8: self.trans_block8.for_inference(),
             ..self
         }
@@ -433,6 +441,36 @@ impl Generator {
 mod tests {
     use super::*;
     use burn::tensor::Distribution;
+
+    /// The refinement in bands of 12 rows (8 output rows and the two layers' halos, the last
+    /// band short) and over the whole frame, against burn's operations: the same values to
+    /// float rounding.
+    #[test]
+    fn the_refinement_in_bands_is_the_two_layers() {
+        let device = Device::flex();
+        device.seed(5);
+        let (refin, refout) = (conv3x3_bias(19, 20, &device), conv3x3_bias(20, 3, &device));
+        let features =
+            Tensor::<4>::random([2, 16, 19, 11], Distribution::Normal(0.0, 1.0), &device);
+        let x = Tensor::<4>::random([2, 3, 19, 11], Distribution::Default, &device);
+        let slope = 0.2;
+        let y = refin.forward(Tensor::cat(vec![features.clone(), x.clone()], 1));
+        let want = tanh_inference(refout.forward(leaky_relu_act(y, slope)));
+        let (refin, refout) = (
+            refin.pack(Prologue::None, None, Winograd::Lazy),
+            refout.pack(Prologue::None, None, Winograd::Lazy),
+        );
+        let (c1, c2) = (refin.packed().unwrap(), refout.packed().unwrap());
+        let eight_rows = 8 * 4 * 20 * 11;
+        for band_bytes in [eight_rows, usize::MAX / 2] {
+            let got =
+                in_place::refinement_in_bands(c1, c2, slope as f32, (&features, &x), band_bytes)
+                    .unwrap();
+            assert_eq!(got.dims(), [2, 3, 19, 11]);
+            let diff: f32 = (got - want.clone()).abs().max().into_scalar();
+            assert!(diff < 1e-5, "{band_bytes} bytes a band: off by {diff}");
+        }
+    }
 
     #[test]
     fn every_tail_on_its_trunk_is_the_whole_generator() {

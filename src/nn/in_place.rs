@@ -8,7 +8,9 @@
 use burn::tensor::{Tensor, TensorData};
 
 use crate::conv::{CoreConv, PACKED_FITS};
-use crate::cpu::{add_in_place, on_core, sigmoid_in_place, with_host_values};
+use crate::cpu::{
+    add_in_place, leaky_relu_in_place, on_core, sigmoid_in_place, tanh_in_place, with_host_values,
+};
 
 /// One bottleneck of a C3: its two convolutions and whether it adds its input back.
 pub type Bottleneck<'a> = (&'a CoreConv, &'a CoreConv, bool);
@@ -88,73 +90,154 @@ pub fn dense_block(layers: &[Option<[&CoreConv; 2]>], x: &Tensor<4>) -> Option<T
     ))
 }
 
-/// The most bytes of a band of the bottleneck's 1x1 output ([`bottleneck`]): over the whole
-/// map, at the decoder's half resolution, it would be the generator's largest buffer.
+/// The most bytes of one stage's output over a band of rows ([`chain_in_bands`]).
 const BAND_BYTES: usize = 8 << 20;
 
-/// The generator's bottleneck, `cat(x, conv2(conv1(x)))` with conv1 a 1x1 and conv2 a 3x3 of
-/// stride 1 and padding 1, in one output buffer (`x` copied into its leading channels, conv2's
-/// output after them), a band of rows at a time: conv1's wide output (four times conv2's
-/// channels) is made for one band and a row of halo each side, never for the whole map. The
-/// same values as the burn form to float rounding (a band's Winograd tiles start at its first
-/// row); `None` where the convolutions are not of that shape.
+/// A stage of [`chain_in_bands`]: a convolution and what is applied to its output in place.
+pub type Stage<'a> = (&'a CoreConv, Option<&'a (dyn Fn(&mut [f32]) + Sync)>);
+
+/// The generator's bottleneck, `cat(x, conv2(conv1(x)))` with conv1 a 1x1 and conv2 a 3x3, in
+/// one output buffer (`x` copied into its leading channels, conv2's output after them), over
+/// bands of rows ([`chain_in_bands`]): conv1's wide output (four times conv2's channels) is
+/// never made for the whole map. `None` off the CPU backend or where the shapes do not chain.
 pub fn bottleneck(conv1: &CoreConv, conv2: &CoreConv, x: &Tensor<4>) -> Option<Tensor<4>> {
     bottleneck_in_bands(conv1, conv2, x, BAND_BYTES)
 }
 
-/// [`bottleneck`] with bands of conv1's output of at most `band_bytes` (8 rows at least).
+/// [`bottleneck`] with bands of at most `band_bytes` a stage.
 pub(crate) fn bottleneck_in_bands(
     conv1: &CoreConv,
     conv2: &CoreConv,
     x: &Tensor<4>,
     band_bytes: usize,
 ) -> Option<Tensor<4>> {
+    if !on_core(x) {
+        return None;
+    }
     let [n, c, h, w] = x.dims();
-    let g1 = conv1.packed().geometry(h, w).ok()?;
-    let pointwise = (g1.kh, g1.kw, g1.stride, g1.pad) == (1, 1, 1, 0);
-    if !on_core(x) || !pointwise || !conv2.packed().winograd_applies() {
-        return None;
-    }
-    if conv1.c_in() != c || conv2.c_in() != conv1.c_out() {
-        return None;
-    }
-    let (hw, mid_c, c_out) = (h * w, conv1.c_out(), conv2.c_out());
-    let total = c + c_out;
-    // Rows of a band with its halos: a multiple of Winograd's 4-row tiles.
-    let rows = (band_bytes / (4 * mid_c * w).max(1)).max(8) / 4 * 4;
+    let (hw, total) = (h * w, c + conv2.c_out());
     let mut out = vec![0f32; n * total * hw];
+    let stages: [Stage; 2] = [(conv1, None), (conv2, None)];
     with_host_values(x, |v| {
-        let mut band = Vec::new();
         for (dst, src) in out.chunks_exact_mut(total * hw).zip(v.chunks_exact(c * hw)) {
-            dst[..c * hw].copy_from_slice(src);
-            let (image, y) = dst.split_at_mut(c * hw);
-            if rows >= h {
-                let (mid, _, _) = conv1.forward_host(image, 1, h, w).expect(PACKED_FITS);
-                conv2.forward_image(&mid, h, w, y).expect(PACKED_FITS);
-                continue;
-            }
-            // Bands of `rows - 2` output rows, each read with a row of halo on both sides.
-            let step = rows - 2;
-            for r0 in (0..h).step_by(step) {
-                let r1 = (r0 + step).min(h);
-                let (a0, a1) = (r0.saturating_sub(1), (r1 + 1).min(h));
-                band.clear();
-                for plane in image.chunks_exact(hw) {
-                    band.extend_from_slice(&plane[a0 * w..a1 * w]);
-                }
-                let (mid, _, _) = conv1.forward_host(&band, 1, a1 - a0, w).expect(PACKED_FITS);
-                let (ys, _, _) = conv2.forward_host(&mid, 1, a1 - a0, w).expect(PACKED_FITS);
-                let (skip, len) = ((r0 - a0) * w, (r1 - r0) * w);
-                for (plane, band) in y.chunks_exact_mut(hw).zip(ys.chunks_exact((a1 - a0) * w)) {
-                    plane[r0 * w..r1 * w].copy_from_slice(&band[skip..skip + len]);
-                }
-            }
+            let (copy, y) = dst.split_at_mut(c * hw);
+            copy.copy_from_slice(src);
+            chain_in_bands(&[src], (h, w), &stages, y, band_bytes)?;
         }
-    })?;
+        Some(())
+    })??;
     Some(Tensor::from_data(
         TensorData::new(out, [n, total, h, w]),
         &x.device(),
     ))
+}
+
+/// The generator's refinement, `tanh(refout(leaky(conv_refin(cat(features, x)))))`, over
+/// bands of rows ([`chain_in_bands`]): neither the concatenation nor conv_refin's output is
+/// made for the whole map, the two largest buffers of a full-resolution frame. `None` off the
+/// CPU backend or where the shapes do not chain.
+pub fn refinement(
+    conv_refin: &CoreConv,
+    refout: &CoreConv,
+    slope: f32,
+    features: &Tensor<4>,
+    x: &Tensor<4>,
+) -> Option<Tensor<4>> {
+    refinement_in_bands(conv_refin, refout, slope, (features, x), BAND_BYTES)
+}
+
+/// [`refinement`] with bands of at most `band_bytes` a stage.
+pub(crate) fn refinement_in_bands(
+    conv_refin: &CoreConv,
+    refout: &CoreConv,
+    slope: f32,
+    (features, x): (&Tensor<4>, &Tensor<4>),
+    band_bytes: usize,
+) -> Option<Tensor<4>> {
+    let ([n, cf, h, w], [nx, cx, hx, wx]) = (features.dims(), x.dims());
+    if !on_core(features) || !on_core(x) || (n, h, w) != (nx, hx, wx) {
+        return None;
+    }
+    let hw = h * w;
+    let leaky = move |v: &mut [f32]| leaky_relu_in_place(v, slope);
+    let stages: [Stage; 2] = [(conv_refin, Some(&leaky)), (refout, Some(&tanh_in_place))];
+    let c_out = refout.c_out();
+    let mut out = vec![0f32; n * c_out * hw];
+    with_host_values(features, |f| {
+        with_host_values(x, |xv| {
+            let images = f.chunks_exact(cf * hw).zip(xv.chunks_exact(cx * hw));
+            for (dst, (f, xv)) in out.chunks_exact_mut(c_out * hw).zip(images) {
+                chain_in_bands(&[f, xv], (h, w), &stages, dst, band_bytes)?;
+            }
+            Some(())
+        })
+    })???;
+    Some(Tensor::from_data(
+        TensorData::new(out, [n, c_out, h, w]),
+        &x.device(),
+    ))
+}
+
+/// Stride-1 convolutions that keep the map's size (odd kernels, padding half the kernel), one
+/// after the other, each with its map, over one image whose channels are those of `inputs`
+/// one after the other (`[c][h][w]` each), into `out` (`[c_out][h][w]` of the last): a band
+/// of rows at a time, each band read with the rows the stages' kernels reach beyond it, so no
+/// stage's output is made for the whole map (a band of each at most `band_bytes`, 8 rows at
+/// least). The same values as the stages over the whole map to float rounding (a band's
+/// Winograd tiles start at its first row). `None` where the stages do not chain.
+pub(crate) fn chain_in_bands(
+    inputs: &[&[f32]],
+    (h, w): (usize, usize),
+    stages: &[Stage],
+    out: &mut [f32],
+    band_bytes: usize,
+) -> Option<()> {
+    let hw = h * w;
+    let mut c = inputs.iter().map(|v| v.len() / hw.max(1)).sum::<usize>();
+    let mut halo = 0;
+    let mut widest = 0;
+    for (conv, _) in stages {
+        let g = conv.packed().geometry(h, w).ok()?;
+        let same = g.stride == 1 && g.kh == g.kw && g.kh % 2 == 1 && g.pad == g.kh / 2;
+        if !same || conv.c_in() != c {
+            return None;
+        }
+        halo += g.pad;
+        c = conv.c_out();
+        widest = widest.max(c);
+    }
+    if out.len() != c * hw || inputs.iter().any(|v| v.len() % hw.max(1) != 0) {
+        return None;
+    }
+    // Rows of a band with its halos: a multiple of Winograd's 4-row tiles.
+    let rows = (band_bytes / (4 * widest * w).max(1)).max(8 + 2 * halo) / 4 * 4;
+    let step = if rows >= h { h } else { rows - 2 * halo };
+    let mut band = Vec::new();
+    for r0 in (0..h).step_by(step.max(1)) {
+        let r1 = (r0 + step).min(h);
+        let (a0, a1) = (r0.saturating_sub(halo), (r1 + halo).min(h));
+        band.clear();
+        for input in inputs {
+            for plane in input.chunks_exact(hw) {
+                band.extend_from_slice(&plane[a0 * w..a1 * w]);
+            }
+        }
+        let mut y: Option<Vec<f32>> = None;
+        for (conv, map) in stages {
+            let input = y.as_deref().unwrap_or(&band);
+            let (mut next, _, _) = conv.forward_host(input, 1, a1 - a0, w).expect(PACKED_FITS);
+            if let Some(map) = map {
+                map(&mut next);
+            }
+            y = Some(next);
+        }
+        let y = y?;
+        let (skip, len) = ((r0 - a0) * w, (r1 - r0) * w);
+        for (plane, rows) in out.chunks_exact_mut(hw).zip(y.chunks_exact((a1 - a0) * w)) {
+            plane[r0 * w..r1 * w].copy_from_slice(&rows[skip..skip + len]);
+        }
+    }
+    Some(())
 }
 
 /// What the Detect decode needs of its head: anchors per level, values per anchor, the

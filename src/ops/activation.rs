@@ -32,11 +32,7 @@ pub fn leaky_relu_inference<const D: usize>(x: Tensor<D>, slope: f64) -> Tensor<
     let slope32 = slope as f32;
     map_in_place(
         x,
-        move |values: &mut [f32]| {
-            values
-                .iter_mut()
-                .for_each(|v| *v = if *v >= 0.0 { *v } else { *v * slope32 })
-        },
+        move |values: &mut [f32]| crate::cpu::leaky_relu_in_place(values, slope32),
         move |x| burn::tensor::activation::leaky_relu(x, slope),
     )
 }
