@@ -27,6 +27,7 @@ pub(crate) fn exp_poly(x: f32) -> f32 {
     let n_bits = t.to_bits().wrapping_sub(SHIFT.to_bits());
     p * f32::from_bits(n_bits.wrapping_add(127) << 23)
 }
+
 /// LeakyReLU over a slice, in place (see
 /// [`leaky_relu_inference`](crate::ops::leaky_relu_inference)).
 pub fn leaky_relu_in_place(values: &mut [f32], slope: f32) {

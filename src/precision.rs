@@ -264,7 +264,7 @@ mod tests {
         let g = crate::dehaze::GeneratorConfig::new()
             .init(&device)
             .for_inference();
-        // A direct form, a Winograd-only one, and one with its output norm folded in.
+        // 3x3 layers (Winograd at each call) and a 1x1 with its output norm folded in.
         let lazy = |g: &crate::dehaze::Generator| {
             let dense = &g.dense_block1.layers[0];
             [&g.res41.conv1.conv, &dense.conv2.conv, &dense.conv1.conv]

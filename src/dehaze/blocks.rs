@@ -131,7 +131,7 @@ mod tests {
     use super::*;
     use burn::tensor::Distribution;
 
-    /// The block in bands (10 rows: 8 output rows and a row of halo each side, the last band
+    /// The block in bands (8 rows: 6 output rows and a row of halo each side, the last band
     /// short), in one band, and in burn's operations: the same values to float rounding.
     #[test]
     fn the_bottleneck_in_bands_is_the_block() {
@@ -145,8 +145,8 @@ mod tests {
             packed.conv1.packed().unwrap(),
             packed.conv2.packed().unwrap(),
         );
-        let eight_rows = 8 * 4 * c1.c_out() * 13;
-        for band_bytes in [eight_rows, usize::MAX / 2] {
+        let few_rows = 8 * 4 * c1.c_out() * 13;
+        for band_bytes in [few_rows, usize::MAX / 2] {
             let got = in_place::bottleneck_in_bands(c1, c2, &x, band_bytes).unwrap();
             assert_eq!(got.dims(), [2, 10, 21, 13]);
             let diff: f32 = (got - want.clone()).abs().max().into_scalar();

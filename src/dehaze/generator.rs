@@ -461,8 +461,8 @@ mod tests {
             refout.pack(Prologue::None, None, Winograd::Lazy),
         );
         let (c1, c2) = (refin.packed().unwrap(), refout.packed().unwrap());
-        let eight_rows = 8 * 4 * 20 * 11;
-        for band_bytes in [eight_rows, usize::MAX / 2] {
+        let few_rows = 8 * 4 * 20 * 11;
+        for band_bytes in [few_rows, usize::MAX / 2] {
             let got =
                 in_place::refinement_in_bands(c1, c2, slope as f32, (&features, &x), band_bytes)
                     .unwrap();

@@ -74,8 +74,8 @@ impl FusedConv {
     /// `norm` folded into the weights, its 3x3 stride-1 form in `winograd`. The burn weight is
     /// then rebuilt from the copy when read, so the weights are held once (bit for bit from the
     /// direct form, to float rounding where a norm is folded in or only the Winograd form is
-    /// kept: [`share_folded_weight`], [`PackedConv::weights`]). Left unpacked off burn-flex and where the core does not apply (groups, dilation,
-    /// unequal strides or paddings).
+    /// kept: [`share_folded_weight`], [`PackedConv::weights`]). Left unpacked off burn-flex and
+    /// where the core does not apply (groups, dilation, unequal strides or paddings).
     pub fn pack(
         mut self,
         prologue: Prologue,
