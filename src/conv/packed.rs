@@ -143,7 +143,7 @@ impl PackedConv {
 
     /// The weights in PyTorch's layout (any folded BatchNorm included): exactly as packed from
     /// the direct form ([`Self::direct_weights`]), or, where only the Winograd form is kept,
-    /// back from it to float rounding ([`winograd::untransform_weights`]).
+    /// back from it by `G`'s least-squares left inverse, to float rounding.
     pub fn weights(&self) -> Vec<f32> {
         match (self.direct_weights(), &self.winograd) {
             (Some(weight), _) => weight,

@@ -187,7 +187,7 @@ pub(crate) fn refinement_in_bands(
 /// stage's output is made for the whole map (a band of each at most `band_bytes`, 8 rows at
 /// least). The same values as the stages over the whole map to float rounding (a band's
 /// Winograd tiles start at its first row). `None` where the stages do not chain.
-pub(crate) fn chain_in_bands(
+pub fn chain_in_bands(
     inputs: &[&[f32]],
     (h, w): (usize, usize),
     stages: &[Stage],
