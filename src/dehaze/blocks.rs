@@ -156,5 +156,21 @@ mod tests {
             packed.in_bands(&x).is_some(),
             "the packed block runs in bands"
         );
+        // Shapes that do not chain are refused, not run: an output of the wrong size, an input
+        // of other channels, an empty map.
+        let image = vec![0.5f32; 6 * 21 * 13];
+        let stages: [in_place::Stage; 2] = [(c1, None), (c2, None)];
+        let mut y = vec![0f32; 4 * 21 * 13];
+        assert!(in_place::chain_in_bands(&[&image], (21, 13), &stages, &mut y, 1 << 20).is_some());
+        assert!(
+            in_place::chain_in_bands(&[&image], (21, 13), &stages, &mut y[1..], 1 << 20).is_none()
+        );
+        assert!(
+            in_place::chain_in_bands(&[&image[..5 * 21 * 13]], (21, 13), &stages, &mut y, 1 << 20)
+                .is_none()
+        );
+        assert!(in_place::chain_in_bands(&[&image], (0, 13), &stages, &mut y, 1 << 20).is_none());
+        let empty = Tensor::<4>::zeros([1, 6, 0, 13], &device);
+        assert!(in_place::bottleneck(c1, c2, &empty).is_none());
     }
 }

@@ -118,6 +118,9 @@ pub(crate) fn bottleneck_in_bands(
     }
     let [n, c, h, w] = x.dims();
     let (hw, total) = (h * w, c + conv2.c_out());
+    if hw * c == 0 {
+        return None;
+    }
     let mut out = vec![0f32; n * total * hw];
     let stages: [Stage; 2] = [(conv1, None), (conv2, None)];
     with_host_values(x, |v| {
@@ -157,7 +160,7 @@ pub(crate) fn refinement_in_bands(
     band_bytes: usize,
 ) -> Option<Tensor<4>> {
     let ([n, cf, h, w], [nx, cx, hx, wx]) = (features.dims(), x.dims());
-    if !on_core(features) || !on_core(x) || (n, h, w) != (nx, hx, wx) {
+    if !on_core(features) || !on_core(x) || (n, h, w) != (nx, hx, wx) || h * w * cf * cx == 0 {
         return None;
     }
     let hw = h * w;
@@ -186,7 +189,8 @@ pub(crate) fn refinement_in_bands(
 /// of rows at a time, each band read with the rows the stages' kernels reach beyond it, so no
 /// stage's output is made for the whole map (a band of each at most `band_bytes`, 8 rows at
 /// least). The same values as the stages over the whole map to float rounding (a band's
-/// Winograd tiles start at its first row). `None` where the stages do not chain.
+/// Winograd tiles start at its first row). `None` where the stages do not chain or the map is
+/// empty.
 pub fn chain_in_bands(
     inputs: &[&[f32]],
     (h, w): (usize, usize),
@@ -195,7 +199,10 @@ pub fn chain_in_bands(
     band_bytes: usize,
 ) -> Option<()> {
     let hw = h * w;
-    let mut c = inputs.iter().map(|v| v.len() / hw.max(1)).sum::<usize>();
+    if hw == 0 || inputs.iter().any(|v| v.len() % hw != 0) {
+        return None;
+    }
+    let mut c = inputs.iter().map(|v| v.len() / hw).sum::<usize>();
     let mut halo = 0;
     let mut widest = 0;
     for (conv, _) in stages {
@@ -208,7 +215,7 @@ pub fn chain_in_bands(
         c = conv.c_out();
         widest = widest.max(c);
     }
-    if out.len() != c * hw || inputs.iter().any(|v| v.len() % hw.max(1) != 0) {
+    if out.len() != c * hw {
         return None;
     }
     // Rows of a band with its halos: a multiple of Winograd's 4-row tiles.
