@@ -220,7 +220,15 @@ pub fn chain_in_bands(
     }
     // Rows of a band with its halos: a multiple of Winograd's 4-row tiles.
     let rows = (band_bytes / (4 * widest * w).max(1)).max(8 + 2 * halo) / 4 * 4;
-    let step = if rows >= h { h } else { rows - 2 * halo };
+    // Bands of about equal height (no sliver of a last band), each with its halos a whole
+    // number of tiles where that stays within `rows`.
+    let step = if rows >= h {
+        h
+    } else {
+        let most = rows - 2 * halo;
+        let even = h.div_ceil(h.div_ceil(most));
+        (even + 2 * halo).next_multiple_of(4).min(rows) - 2 * halo
+    };
     let mut band = Vec::new();
     for r0 in (0..h).step_by(step.max(1)) {
         let r1 = (r0 + step).min(h);
