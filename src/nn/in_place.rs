@@ -233,15 +233,31 @@ pub fn chain_in_bands(
     for r0 in (0..h).step_by(step.max(1)) {
         let r1 = (r0 + step).min(h);
         let (a0, a1) = (r0.saturating_sub(halo), (r1 + halo).min(h));
-        band.clear();
-        for input in inputs {
-            for plane in input.chunks_exact(hw) {
-                band.extend_from_slice(&plane[a0 * w..a1 * w]);
+        // One band over the whole map: a single input is read where it lies, and the last
+        // stage writes into `out` itself.
+        let whole = (a0, a1) == (0, h);
+        let first = match inputs {
+            [input] if whole => input,
+            _ => {
+                band.clear();
+                for input in inputs {
+                    for plane in input.chunks_exact(hw) {
+                        band.extend_from_slice(&plane[a0 * w..a1 * w]);
+                    }
+                }
+                &band[..]
             }
-        }
+        };
         let mut y: Option<Vec<f32>> = None;
-        for (conv, map) in stages {
-            let input = y.as_deref().unwrap_or(&band);
+        for (i, (conv, map)) in stages.iter().enumerate() {
+            let input = y.as_deref().unwrap_or(first);
+            if whole && i + 1 == stages.len() {
+                conv.forward_image(input, h, w, out).expect(PACKED_FITS);
+                if let Some(map) = map {
+                    map(out);
+                }
+                return Some(());
+            }
             let (mut next, _, _) = conv.forward_host(input, 1, a1 - a0, w).expect(PACKED_FITS);
             if let Some(map) = map {
                 map(&mut next);
