@@ -316,7 +316,7 @@ fn bench(args: &Args) -> Result<()> {
         args.precision,
         !args.unfused && !matches!(args.model, Model::Discriminator | Model::TrainStep),
         args.runs,
-        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        threads,
         flops / 1e9,
         peak_rss_mib(),
         times[0],
