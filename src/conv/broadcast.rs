@@ -225,8 +225,9 @@ struct TileAt {
     plane: usize,
 }
 
-/// One tile: `NPX` (at most 12) output pixels (input columns `S` apart) x 32 channels, over the reduction of a
-/// window at `x` (step k reads `x + offsets[k]`), from the bias, with `act` on the way out.
+/// One tile: `NPX` (at most 12) output pixels (input columns `S` apart) x 32 channels, over
+/// the reduction of a window at `x` (step k reads `x + offsets[k]`), from the bias, with `act`
+/// on the way out.
 ///
 /// # Safety
 /// The window and the tile's outputs must be in bounds; the CPU must have AVX-512F.

@@ -311,7 +311,7 @@ impl Generator {
     ) -> Result<Tensor<4>> {
         let x = self.entering(Precision::F32, x);
         let refin = self.decoder_stages(tail, Tail::Refinement, features, &x);
-        if let Some(y) = self.refinement_in_bands(&refin, &x) {
+        if let Some(y) = self.banded_refinement(&refin, &x) {
             return Ok(y);
         }
         let refin = self.conv_refin.forward(Tensor::cat(vec![refin, x], 1));
@@ -321,7 +321,7 @@ impl Generator {
 
     /// The refinement on the CPU core, in bands of rows ([`in_place::refinement`]), where it
     /// is packed.
-    fn refinement_in_bands(&self, features: &Tensor<4>, x: &Tensor<4>) -> Option<Tensor<4>> {
+    fn banded_refinement(&self, features: &Tensor<4>, x: &Tensor<4>) -> Option<Tensor<4>> {
         let slope = self.refine_slope as f32;
         let (refin, refout) = (self.conv_refin.packed()?, self.refout.packed()?);
         in_place::refinement(refin, refout, slope, features, x)
