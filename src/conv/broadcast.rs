@@ -189,10 +189,11 @@ impl PackedConv {
     }
 }
 
-/// The most input channels of a layer that keeps this f32 path in bf16: its products are few
-/// for its input, so pairing the input costs more than the products save (measured on
-/// yolov5s's 32 -> 64 stride-2 layer at 320x320: 3.5 ms in bf16 pairs, 2.6 ms here).
-const F32_IN_BF16_CHANNELS: usize = 32;
+/// The most input channels of a layer that keeps f32 products in bf16 (this path where it
+/// applies, else Winograd's or the packed one): its products are few for its input, so pairing
+/// the input costs about what the products save, and they hold the smallest boxes' accuracy
+/// (BENCHMARKS.md, "bf16 inference").
+pub(super) const F32_IN_BF16_CHANNELS: usize = 32;
 
 /// The narrowest output rows this path takes (a tile and a narrow last one).
 const MIN_BROADCAST_WIDTH: usize = 16;

@@ -6,6 +6,9 @@
 //! same micro-kernels: 4x fewer multiply-adds, which pays on maps of 16 tiles and more
 //! (BENCHMARKS.md), with its weights transformed at load time or, to hold no more memory, at each call.
 //! 1x1 stride-1 layers with few output channels read their input in place, unpacked.
+//! In bf16 on AVX512_BF16 the kernels multiply pairs of bf16 values (`pairs`): the layers
+//! larger than 1x1 read their input converted once into zero-padded planes of channel pairs,
+//! split into the stride's phases, with no patch panels (`planes`); Winograd's form stays f32.
 //! For training, [`conv2d_trained`] makes it an operation of burn's autodiff with its own
 //! backward pass ([`input_grad`], [`weight_grad`], [`bias_grad`]).
 //!
@@ -34,6 +37,7 @@ mod packed;
 mod pairs;
 mod patches;
 pub mod peak;
+mod planes;
 pub mod profile;
 mod run;
 mod winograd;
@@ -44,6 +48,7 @@ pub use adapter::{
     share_weight, share_weight_rows,
 };
 pub(crate) use autodiff::conv2d_weights_trained;
+pub(crate) use autodiff::keeping_winograd;
 /// Convolutions recorded on the core's autodiff operation (tests' proof that it ran).
 #[cfg(test)]
 pub(crate) use autodiff::tests::TRACKED;
@@ -194,6 +199,9 @@ pub struct PackedConv {
     /// The direct weights as bf16 pairs along the reduction (`[panel][pairs][mr]`), made at the
     /// first call in bf16 on AVX512_BF16.
     pairs: std::sync::OnceLock<Vec<u32>>,
+    /// The direct weights as bf16 pairs of neighbouring input channels at each tap
+    /// (`[panel][c_in / 2][taps][mr]`, `conv::planes`), made at the first call on that path.
+    plane_pairs: std::sync::OnceLock<Vec<u32>>,
     /// The direct weights with output channels along the vector (`[c_out / 32][k][32]`), made
     /// at the first call that takes that path (`conv::broadcast`).
     channel_major: std::sync::OnceLock<Vec<f32>>,

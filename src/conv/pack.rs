@@ -190,6 +190,11 @@ pub fn pack_pixels(
             let t_lo = t_lo.min(t_hi);
             out[..t_lo].fill(0.0);
             out[t_hi..].fill(0.0);
+            if t_lo == t_hi {
+                // Every lane in the padding (a kernel reaching two or more columns past the
+                // edge): no input column to start from.
+                continue;
+            }
             let start = (first + t_lo as isize * s) as usize;
             let mid = &mut out[t_lo..t_hi];
             if g.stride == 1 {

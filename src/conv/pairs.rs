@@ -17,9 +17,9 @@ use super::patches::View;
 use super::{Activation, OutPtr, kernel};
 
 /// Rows of a tile (a broadcast each).
-const MR: usize = 8;
+pub(super) const MR: usize = 8;
 /// Columns of a tile: three vectors of 16 f32 lanes.
-const NR: usize = 48;
+pub(super) const NR: usize = 48;
 /// Pairs of the reduction per block: a right-hand panel (`KC x NR` pairs, 24 KiB) stays in
 /// the L1 cache while every left-hand panel streams past it.
 const KC: usize = 128;
@@ -40,7 +40,8 @@ pub(super) fn available() -> bool {
 }
 
 /// One pair: `lo` in the low half, `hi` in the high one.
-fn pair(lo: f32, hi: f32) -> u32 {
+#[inline(always)]
+pub(super) fn pair(lo: f32, hi: f32) -> u32 {
     bits(lo) | bits(hi) << 16
 }
 
@@ -101,22 +102,175 @@ pub(super) fn pack_panels(panels: &[f32], k: usize, mr: usize) -> Vec<u32> {
 
 /// Rows `[k][width]` of f32 values as `[ceil(k / 2)][width]` bf16 pairs of neighbouring rows.
 pub(super) fn pair_rows(src: &[f32], k: usize, width: usize, dst: &mut [u32]) {
+    // SAFETY: `[u32]` and `[MaybeUninit<u32>]` have one layout, and only initialised values
+    // are written through it.
+    let dst = unsafe { &mut *(dst as *mut [u32] as *mut [std::mem::MaybeUninit<u32>]) };
     for (t, out) in dst[..k.div_ceil(2) * width]
         .chunks_exact_mut(width)
         .enumerate()
     {
-        let lo = &src[2 * t * width..][..width];
-        match src.get((2 * t + 1) * width..(2 * t + 2) * width) {
-            Some(hi) if 2 * t + 1 < k => {
-                for ((o, &a), &b) in out.iter_mut().zip(lo).zip(hi) {
-                    *o = pair(a, b);
-                }
+        let lo = Half::Values(&src[2 * t * width..][..width], None);
+        let hi = match src.get((2 * t + 1) * width..(2 * t + 2) * width) {
+            Some(hi) if 2 * t + 1 < k => Half::Values(hi, None),
+            _ => Half::Zero,
+        };
+        pair_run(lo, hi, out);
+    }
+}
+
+/// Input channels `k0 .. k0 + kc` (the reduction rows of a 1x1, stride-1 convolution) of pixels
+/// `p0 .. p0 + cols`, straight from the image `x` (`[c_in][pixels]`, `prologue` applied), as
+/// `[ceil(kc / 2)][nr]` pairs, lanes past `cols` zero: the pairs panel with no f32 panel first.
+/// The pixels `ahead` further on are prefetched.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn pair_channels(
+    x: &[f32],
+    pixels: usize,
+    (p0, cols): (usize, usize),
+    (k0, kc): (usize, usize),
+    prologue: Option<super::pack::Prologue>,
+    (nr, ahead): (usize, usize),
+    dst: &mut [u32],
+) {
+    let half = |c: usize| {
+        if c < k0 + kc {
+            let act = prologue.map(|p| (p.scale[c], p.shift[c]));
+            let row = &x[c * pixels + p0..][..cols];
+            // The same channel's pixels `ahead` on, fetched for the block that packs them.
+            #[cfg(target_arch = "x86_64")]
+            for line in (0..cols).step_by(16) {
+                use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+                let p = row.as_ptr().wrapping_add(ahead + line) as *const i8;
+                // SAFETY: a prefetch reads nothing and faults on no address.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(p) };
             }
-            _ => {
-                for (o, &a) in out.iter_mut().zip(lo) {
-                    *o = bits(a);
-                }
+            Half::Values(row, act)
+        } else {
+            Half::Zero
+        }
+    };
+    for (t, row) in dst[..kc.div_ceil(2) * nr].chunks_exact_mut(nr).enumerate() {
+        // SAFETY: `[u32]` and `[MaybeUninit<u32>]` have one layout, and only initialised
+        // values are written through it.
+        let row = unsafe { &mut *(row as *mut [u32] as *mut [std::mem::MaybeUninit<u32>]) };
+        let c = k0 + 2 * t;
+        pair_run(half(c), half(c + 1), &mut row[..cols]);
+        row[cols..].fill(std::mem::MaybeUninit::new(0));
+    }
+}
+
+/// One half of a run of pairs: values, with a prologue's `max(0, scale * v + shift)` applied
+/// first where one is given, or zeros.
+#[derive(Clone, Copy)]
+pub(super) enum Half<'a> {
+    /// Values (as many as the run), and the prologue's scale and shift, if any.
+    Values(&'a [f32], Option<(f32, f32)>),
+    /// Every other value (`2 n - 1` for a run of `n`: a stride-2 phase's row), and the
+    /// prologue's scale and shift, if any.
+    EveryOther(&'a [f32], Option<(f32, f32)>),
+    /// Zeros: the partner of an odd last channel or row.
+    Zero,
+}
+
+impl Half<'_> {
+    /// The `i`-th value, the prologue applied.
+    #[inline(always)]
+    fn at(self, i: usize) -> f32 {
+        match self {
+            Half::Values(v, None) => v[i],
+            Half::Values(v, Some((scale, shift))) => (scale * v[i] + shift).max(0.0),
+            Half::EveryOther(v, act) => Half::Values(&v[2 * i..], act).at(0),
+            Half::Zero => 0.0,
+        }
+    }
+}
+
+/// `dst[i] = pair(lo[i], hi[i])` over all of `dst` (each half holding at least as many values),
+/// rounded as [`bits`] rounds; 16 lanes at a time on AVX-512.
+pub(super) fn pair_run(lo: Half, hi: Half, dst: &mut [std::mem::MaybeUninit<u32>]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F, just checked.
+        unsafe { pair_run_avx512(lo, hi, dst) };
+        return;
+    }
+    for (i, d) in dst.iter_mut().enumerate() {
+        *d = std::mem::MaybeUninit::new(pair(lo.at(i), hi.at(i)));
+    }
+}
+
+/// [`pair_run`] on AVX-512F: the rounding of [`super::bf16::round`] on 16 lanes, a masked tail.
+///
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pair_run_avx512(lo: Half, hi: Half, dst: &mut [std::mem::MaybeUninit<u32>]) {
+    use std::arch::x86_64::*;
+    let n = dst.len();
+    for half in [lo, hi] {
+        let (len, need) = match half {
+            Half::Values(v, _) => (v.len(), n),
+            Half::EveryOther(v, _) => (v.len(), (2 * n).saturating_sub(1)),
+            Half::Zero => (0, 0),
+        };
+        assert!(len >= need, "a half of {len} values for {n} pairs");
+    }
+    // The top 16 bits of `v` rounded to nearest, ties to even (NaNs made quiet), in the low
+    // 16 bits of each lane.
+    let rounded = |v: __m512| {
+        let b = _mm512_castps_si512(v);
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(b), _mm512_set1_epi32(1));
+        let r = _mm512_add_epi32(_mm512_add_epi32(b, _mm512_set1_epi32(0x7fff)), lsb);
+        let quiet = _mm512_or_si512(b, _mm512_set1_epi32(0x0040_0000));
+        let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v);
+        _mm512_srli_epi32::<16>(_mm512_mask_mov_epi32(r, nan, quiet))
+    };
+    // SAFETY: every load and store is masked to the `n` values the asserts above bound.
+    unsafe {
+        let prologue = |x: __m512, act: Option<(f32, f32)>| match act {
+            None => x,
+            Some((scale, shift)) => _mm512_max_ps(
+                _mm512_fmadd_ps(x, _mm512_set1_ps(scale), _mm512_set1_ps(shift)),
+                _mm512_setzero_ps(),
+            ),
+        };
+        let evens = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+        let load = |half: Half, i: usize, mask: __mmask16| match half {
+            Half::Values(v, act) => prologue(_mm512_maskz_loadu_ps(mask, v.as_ptr().add(i)), act),
+            Half::EveryOther(v, act) => {
+                // Values 2i .. 2i + 32 (as many as remain), their even lanes.
+                let left = v.len() - 2 * i;
+                let first = |count: usize| {
+                    if count >= 16 {
+                        0xffff
+                    } else {
+                        (1u16 << count) - 1
+                    }
+                };
+                let a = _mm512_maskz_loadu_ps(first(left), v.as_ptr().add(2 * i));
+                let b = _mm512_maskz_loadu_ps(
+                    first(left.saturating_sub(16)),
+                    v.as_ptr().add(2 * i + 16),
+                );
+                prologue(_mm512_permutex2var_ps(a, evens, b), act)
             }
+            Half::Zero => _mm512_setzero_ps(),
+        };
+        let out = dst.as_mut_ptr() as *mut u32;
+        let mut i = 0;
+        while i < n {
+            let mask: __mmask16 = if n - i >= 16 {
+                0xffff
+            } else {
+                (1u16 << (n - i)) - 1
+            };
+            let pairs = _mm512_or_si512(
+                rounded(load(lo, i, mask)),
+                _mm512_slli_epi32::<16>(rounded(load(hi, i, mask))),
+            );
+            _mm512_mask_storeu_epi32(out.add(i) as *mut _, mask, pairs);
+            i += 16;
         }
     }
 }
@@ -264,7 +418,15 @@ pub(super) unsafe fn tile(
     // SAFETY: the caller's contract; partial tiles go through `local`.
     unsafe {
         if rows == MR && cols == NR {
-            kernel(kc, (a.as_ptr(), next), b.as_ptr(), (c, ldc), start, act);
+            let b = b.as_ptr();
+            kernel(
+                kc,
+                (a.as_ptr(), next),
+                |t| b.add(t * NR),
+                (c, ldc),
+                start,
+                act,
+            );
             return;
         }
         let mut local = [0f32; MR * NR];
@@ -273,10 +435,11 @@ pub(super) unsafe fn tile(
                 std::ptr::copy_nonoverlapping(c.add(r * ldc), local.as_mut_ptr().add(r * NR), cols);
             }
         }
+        let b = b.as_ptr();
         kernel(
             kc,
             (a.as_ptr(), next),
-            b.as_ptr(),
+            |t| b.add(t * NR),
             (local.as_mut_ptr(), NR),
             start,
             act,
@@ -288,18 +451,19 @@ pub(super) unsafe fn tile(
 }
 
 /// The `MR x NR` tile `C (+)= A^T B` over `kc` pairs: `a` `[kc][MR]` pairs (one broadcast per
-/// row), `b` `[kc][NR]` pairs (three loads), 24 f32 accumulators started from the bias or from
-/// `C`, `act` applied in registers on the way out.
+/// row), row `t` of `b` the `NR` pairs at `b_row(t)` (three loads: a packed panel's rows, or a
+/// tap's run of channel-pair planes), 24 f32 accumulators started from the bias or from `C`,
+/// `act` applied in registers on the way out.
 ///
 /// # Safety
-/// `a` and `b` hold `kc` rows, `c` is valid for `MR` rows of `NR` floats `ldc` apart, a bias
-/// holds `MR` values, and the CPU has AVX-512F and AVX512_BF16.
+/// `a` holds `kc` rows and each `b_row(t)` (`t < kc`) `NR` pairs, `c` is valid for `MR` rows of
+/// `NR` floats `ldc` apart, a bias holds `MR` values, and the CPU has AVX-512F and AVX512_BF16.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn kernel(
+pub(super) unsafe fn kernel(
     kc: usize,
     (a, next): (*const u32, *const u32),
-    b: *const u32,
+    b_row: impl Fn(usize) -> *const u32,
     (c, ldc): (*mut f32, usize),
     start: Start,
     act: Activation,
@@ -318,8 +482,9 @@ unsafe fn kernel(
                 };
             }
         }
-        let (mut a, mut b, mut next) = (a, b, next);
-        for _ in 0..kc {
+        let (mut a, mut next) = (a, next);
+        for t in 0..kc {
+            let b = b_row(t);
             if !next.is_null() {
                 _mm_prefetch::<_MM_HINT_T0>(next as *const i8);
                 next = next.wrapping_add(MR);
@@ -333,7 +498,6 @@ unsafe fn kernel(
                 }
             }
             a = a.add(MR);
-            b = b.add(NR);
         }
         for (r, row) in acc.iter().enumerate() {
             for (v, x) in row.iter().enumerate() {
@@ -344,10 +508,10 @@ unsafe fn kernel(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel(
+pub(super) unsafe fn kernel(
     _: usize,
     _: (*const u32, *const u32),
-    _: *const u32,
+    _: impl Fn(usize) -> *const u32,
     _: (*mut f32, usize),
     _: Start,
     _: Activation,

@@ -17,6 +17,9 @@ pub enum Path {
     Broadcast,
     /// The direct convolution on bf16 pairs (AVX512_BF16).
     DirectBf16,
+    /// The direct convolution on bf16 pairs read from channel-pair planes, unpacked (stride 1,
+    /// AVX512_BF16).
+    Planes,
     /// Winograd's F(4x4, 3x3).
     Winograd,
 }

@@ -113,7 +113,10 @@ impl PackedConv {
     }
 
     /// The path a call on `g` (with a prologue or not) takes.
-    fn path(&self, g: &Geometry, prologue: bool) -> profile::Path {
+    pub(super) fn path(&self, g: &Geometry, prologue: bool) -> profile::Path {
+        if self.planes_apply(g) {
+            return profile::Path::Planes;
+        }
         if self.takes_winograd(g.h, g.w) {
             return profile::Path::Winograd;
         }
@@ -149,6 +152,11 @@ impl PackedConv {
                 unsafe { self.compute_winograd(x, g, prologue, out, u) };
                 return;
             }
+            profile::Path::Planes => {
+                // SAFETY: the caller's contract, forwarded; `path` checked `planes_apply`.
+                unsafe { self.compute_planes(x, g, prologue, out) };
+                return;
+            }
             #[cfg(target_arch = "x86_64")]
             profile::Path::Broadcast => {
                 // SAFETY: the caller's contract, forwarded.
@@ -168,10 +176,13 @@ impl PackedConv {
         // bf16 pairs: every block but the last starts a pair (even), and the pairs kernel is
         // the AVX-512 tile's.
         let pairs = self.pairs_for_call();
-        let kc_max = if pairs.is_some() {
-            kc_max.next_multiple_of(2)
-        } else {
-            kc_max
+        // A 1x1, stride-1 layer in bf16 pairs its pixels straight from the input rows: no f32
+        // panel, so blocks twice as deep fill the same L1 budget.
+        let pair_rows_in_place = pairs.is_some() && g.kh * g.kw == 1 && g.stride == 1 && g.pad == 0;
+        let kc_max = match (pairs.is_some(), pair_rows_in_place) {
+            (true, true) => k.div_ceil(k.div_ceil(2 * kc_budget)).next_multiple_of(2),
+            (true, false) => kc_max.next_multiple_of(2),
+            (false, _) => kc_max,
         };
         let pixels = oh * ow;
         // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
@@ -212,7 +223,9 @@ impl PackedConv {
             PANELS.with_borrow_mut(|buf| {
                 PAIRED.with_borrow_mut(|paired| {
                     let n_panels = (p_end - p_start).div_ceil(nr);
-                    buf.resize(kc_max * nr * n_panels, 0.0);
+                    if !pair_rows_in_place {
+                        buf.resize(kc_max * nr * n_panels, 0.0);
+                    }
                     let paired_len = kc_max / 2 * nr;
                     if pairs.is_some() {
                         paired.resize(paired_len * n_panels, 0);
@@ -220,13 +233,26 @@ impl PackedConv {
                     let mut k0 = 0;
                     while k0 < k {
                         let kc = kc_max.min(k - k0);
-                        for (j, panel) in
-                            buf.chunks_exact_mut(kc_max * nr).take(n_panels).enumerate()
-                        {
+                        for j in 0..n_panels {
                             let p0 = p_start + j * nr;
                             if in_place && p_end - p0 >= nr {
                                 continue;
                             }
+                            if pair_rows_in_place {
+                                let dst = &mut paired[j * paired_len..][..paired_len];
+                                let cols = (p0, nr.min(p_end - p0));
+                                super::pairs::pair_channels(
+                                    x,
+                                    pixels,
+                                    cols,
+                                    (k0, kc),
+                                    prologue,
+                                    (nr, block),
+                                    dst,
+                                );
+                                continue;
+                            }
+                            let panel = &mut buf[j * kc_max * nr..][..kc_max * nr];
                             pack_pixels(
                                 x,
                                 &g,
@@ -246,13 +272,15 @@ impl PackedConv {
                             }
                         }
                         let last = k0 + kc == k;
-                        for (j, panel) in buf.chunks_exact(kc_max * nr).take(n_panels).enumerate() {
+                        for j in 0..n_panels {
                             let p0 = p_start + j * nr;
                             let cols = nr.min(p_end - p0);
                             let b = if in_place && cols == nr {
                                 (&x[k0 * pixels + p0..], pixels)
+                            } else if pairs.is_some() {
+                                (&[][..], nr)
                             } else {
-                                (&panel[..kc * nr], nr)
+                                (&buf[j * kc_max * nr..][..kc * nr], nr)
                             };
                             for i in i0..i1 {
                                 let rows = mr.min(self.c_out - i * mr);

@@ -26,7 +26,11 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
         (5, 3, 4, 3, 7, 2, 3),
         (200, 8, 13, 20, 1, 1, 0),
         (29, 10, 9, 13, 3, 1, 1),
+        (40, 30, 50, 20, 3, 1, 1), // planes: tiles across rows, a partial channel panel
+        (37, 9, 11, 8, 5, 1, 2),   // an odd channel count: the last paired with zeros
         (16, 20, 40, 32, 3, 2, 1), // few input channels: the f32 broadcast path, no pairs
+        (41, 15, 14, 10, 5, 2, 2), // planes at stride 2, odd sizes: phases of unequal length
+        (48, 16, 20, 16, 3, 2, 1),
     ];
     let mut rng = Rng::new(8);
     let bf16 = crate::conv::bf16::rounded;
@@ -40,16 +44,25 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
                     PackedConv::new(&wt, [c_out, c_in, k, k], Some(&b), stride, pad, act, isa)
                         .unwrap()
                         .with_operands(Operands::Bf16);
-                let (got, _, _) = conv.forward(&x, 1, h, w).unwrap();
                 let g = conv.geometry(h, w).unwrap();
+                let path = conv.path(&g, false);
+                let (got, _, _) = conv.forward(&x, 1, h, w).unwrap();
+                let pairs_can = paired && isa == Isa::Avx512;
+                let planes = pairs_can && stride <= 2 && k > 1 && c_in > 32;
+                assert_eq!(
+                    path == profile::Path::Planes,
+                    planes,
+                    "layers larger than 1x1 at strides 1 and 2 run on planes in bf16"
+                );
                 assert_eq!(
                     conv.pairs.get().is_some(),
-                    paired
-                        && isa == Isa::Avx512
+                    pairs_can
+                        && !planes
                         && !conv.takes_winograd(h, w)
                         && !conv.takes_broadcast(&g, false, true),
                     "the pairs ran where they can, and were made nowhere else"
                 );
+                assert_eq!(conv.plane_pairs.get().is_some(), planes);
                 let want = direct(
                     &x,
                     [c_in, h, w],
@@ -78,8 +91,8 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
                     plain.forward(&xf, 1, h, w).unwrap().0
                 });
                 // Layers on the f32 broadcast path take the values as they are.
-                let broadcast = conv.takes_broadcast(&g, false, true);
-                let (xr, wr) = if paired && isa == Isa::Avx512 && !broadcast {
+                let broadcast = !planes && conv.takes_broadcast(&g, false, true);
+                let (xr, wr) = if pairs_can && !broadcast {
                     (bf16(&xf), bf16(&wf))
                 } else {
                     (xf.clone(), wf.clone())
@@ -101,4 +114,91 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
             }
         }
     }
+}
+
+#[test]
+fn planes_apply_the_prologue_then_round_and_keep_the_padding_zero() {
+    if !(Isa::Avx512.supported() && super::pairs::available()) {
+        eprintln!("skipped: no AVX512_BF16 here (the planes run on its pairs)");
+        return;
+    }
+    let mut rng = Rng::new(81);
+    let bf16 = crate::conv::bf16::rounded;
+    // An odd channel count (the last paired with zeros) and a map several tiles wide.
+    let (c_in, h, w, c_out) = (35, 21, 37, 17);
+    let x = random(&mut rng, c_in * h * w, 2.0);
+    let wt = bf16(&random(&mut rng, c_out * c_in * 9, 0.5));
+    let b = random(&mut rng, c_out, 1.0);
+    let scale = random(&mut rng, c_in, 1.5);
+    let shift = random(&mut rng, c_in, 1.0);
+    let conv = PackedConv::new(
+        &wt,
+        [c_out, c_in, 3, 3],
+        Some(&b),
+        1,
+        1,
+        Activation::Silu,
+        Isa::Avx512,
+    )
+    .unwrap()
+    .with_operands(Operands::Bf16);
+    let g = conv.geometry(h, w).unwrap();
+    assert_eq!(conv.path(&g, true), profile::Path::Planes);
+    let prologue = super::pack::Prologue {
+        scale: &scale,
+        shift: &shift,
+    };
+    let (got, _, _) = conv.forward_with(&x, 1, h, w, Some(prologue)).unwrap();
+    // The prologue in f32 (a fused multiply-add, as the kernels), then bf16's rounding.
+    let pre: Vec<f32> = x
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let c = i / (h * w);
+            v.mul_add(scale[c], shift[c]).max(0.0)
+        })
+        .collect();
+    let want = direct(
+        &bf16(&pre),
+        [c_in, h, w],
+        &wt,
+        [c_out, 3, 3],
+        &b,
+        1,
+        1,
+        Activation::Silu,
+        None,
+    );
+    assert_close(&got, &want, || "planes with a prologue".into());
+}
+
+#[test]
+fn keeping_winograd_keeps_its_f32_form_in_bf16_and_planes_run_elsewhere() {
+    if !(Isa::Avx512.supported() && super::pairs::available()) {
+        eprintln!("skipped: no AVX512_BF16 here (bf16 calls run the f32 paths)");
+        return;
+    }
+    let mut rng = Rng::new(82);
+    let wt = random(&mut rng, 40 * 40 * 9, 0.5);
+    let conv = PackedConv::new(
+        &wt,
+        [40, 40, 3, 3],
+        None,
+        1,
+        1,
+        Activation::Relu,
+        Isa::Avx512,
+    )
+    .unwrap()
+    .with_winograd(Winograd::Lazy)
+    .with_operands(Operands::Bf16);
+    let (large, small) = (conv.geometry(32, 32).unwrap(), conv.geometry(8, 8).unwrap());
+    assert!(conv.takes_winograd(32, 32) && !conv.takes_winograd(8, 8));
+    assert_eq!(conv.path(&large, false), profile::Path::Planes);
+    crate::conv::keeping_winograd(|| {
+        assert_eq!(conv.path(&large, false), profile::Path::Winograd);
+        // A map too small for Winograd's form still runs bf16 on planes.
+        assert_eq!(conv.path(&small, false), profile::Path::Planes);
+    });
+    assert_eq!(conv.path(&large, false), profile::Path::Planes);
 }

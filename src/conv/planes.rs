@@ -1,0 +1,347 @@
+//! Stride-1 convolutions in bf16 read from channel-pair planes (AVX512_BF16), with no patch
+//! panels: each call converts its input once into planes of bf16 pairs of neighbouring
+//! channels, zero-padded, rows `w + 2 pad` apart. Output positions are then laid out with that
+//! row stride too, so for every kernel tap a run of positions reads its input pairs as one
+//! contiguous vector, a tap's offset away. The pairs kernel's `8 x 48` tile runs over the whole
+//! reduction in its registers; the positions past a row's end (`2 pad` of every `w + 2 pad`) are
+//! computed and dropped as the tile is scattered into the output rows.
+//!
+//! This is what makes bf16 pay on the 3x3 layers: the packed path copies every input value nine
+//! times into panels and pairs them in a second pass, which costs more than the bf16 products
+//! save (BENCHMARKS.md).
+
+use rayon::prelude::*;
+
+use super::pack::Prologue;
+use super::pairs::{Half, MR, NR, pair_run};
+use super::{Geometry, OutPtr, PackedConv, kernel};
+
+/// Column tiles a task computes, for every output-channel panel of its group, at a time.
+const TILES_PER_BLOCK: usize = 4;
+
+/// The input of one call as planes of bf16 pairs (channel `2 i` in the low half of pair `i`,
+/// `2 i + 1` in the high half, zero past `c_in`), zero-padded and split into the convolution's
+/// `stride x stride` phases: `[c_in / 2][phase row][phase column][rows][row]`, where phase
+/// `(a, b)` holds the padded input's values at `(stride * i + a, stride * j + b)`. A tap `(ky,
+/// kx)` then reads phase `(ky % stride, kx % stride)` shifted by `(ky / stride, kx / stride)`:
+/// a contiguous run for contiguous output positions at any stride. Phases lie `phase` values
+/// apart, a tile's reach of zeros after the last.
+struct Planes {
+    data: Vec<u32>,
+    /// Values from one phase plane to the next.
+    phase: usize,
+    /// Values from one row of a phase to the next.
+    row: usize,
+}
+
+/// `x` (`[c_in][h][w]`, `prologue` applied) as [`Planes`] for `g`'s kernel and stride.
+fn planes(x: &[f32], g: &Geometry, prologue: Option<Prologue>) -> Planes {
+    let (h, w, pad, s) = (g.h, g.w, g.pad, g.stride);
+    let (row, rows) = ((w + 2 * pad).div_ceil(s), (h + 2 * pad).div_ceil(s));
+    // Phases an odd number of cache lines apart (16 values a line), so a tile's rows of
+    // neighbouring phases and pairs do not share L1 sets.
+    let phase = (rows * row).next_multiple_of(16) | 16;
+    let n_pairs = g.c_in.div_ceil(2);
+    let n_phases = n_pairs * s * s;
+    // A tile at the last positions reads up to a row and a vector past its phase's end.
+    let reach = NR + g.kw + (g.kh - 1) * row;
+    let len = n_phases * phase + reach;
+    let mut data = Vec::with_capacity(len);
+    data.spare_capacity_mut()
+        .par_chunks_mut(s * s * phase)
+        .take(n_pairs)
+        .enumerate()
+        .for_each(|(p, phases)| {
+            let channel = |c: usize| {
+                if c < g.c_in {
+                    let act = prologue.map(|p| (p.scale[c], p.shift[c]));
+                    Half::Values(&x[c * h * w..][..h * w], act)
+                } else {
+                    Half::Zero
+                }
+            };
+            let halves = (channel(2 * p), channel(2 * p + 1));
+            fill_phases(phases, phase, halves, g, (rows, row));
+        });
+    data.spare_capacity_mut()[n_phases * phase..len].fill(std::mem::MaybeUninit::new(0));
+    // SAFETY: `fill_phases` wrote every value of each phase's `phase` (its padding too), the
+    // line above the tail.
+    unsafe { data.set_len(len) };
+    Planes { data, phase, row }
+}
+
+/// The `stride x stride` phases (`phase` values each) of the pairs of channels `lo` and `hi`
+/// (`h x w` values each) as `rows` rows of `row`: zeros where the padding lies, zeros after the
+/// rows. Input row by input row, so each row is read from memory once for all its phases.
+fn fill_phases<'a>(
+    phases: &mut [std::mem::MaybeUninit<u32>],
+    phase: usize,
+    (lo, hi): (Half<'a>, Half<'a>),
+    g: &Geometry,
+    (rows, row): (usize, usize),
+) {
+    let (h, w, pad, s) = (g.h, g.w, g.pad, g.stride);
+    let zero = std::mem::MaybeUninit::new(0);
+    // Phase column b's columns that lie inside the input: j in j0 .. j1, input column
+    // s j + b - pad from x0.
+    let columns = |b: usize| {
+        let j0 = pad.saturating_sub(b).div_ceil(s).min(row);
+        let j1 = (w + pad).saturating_sub(b).div_ceil(s).clamp(j0, row);
+        (j0, j1, (s * j0 + b).saturating_sub(pad))
+    };
+    // Strides past 2 gather every s-th value of a row first (in L1, a row at a time).
+    let (mut lo_buf, mut hi_buf) = (Vec::new(), Vec::new());
+    for i in 0..rows {
+        for a in 0..s {
+            let y = (s * i + a).wrapping_sub(pad);
+            for b in 0..s {
+                let dst = &mut phases[(a * s + b) * phase + i * row..][..row];
+                if y >= h {
+                    dst.fill(zero);
+                    continue;
+                }
+                let (j0, j1, x0) = columns(b);
+                dst[..j0].fill(zero);
+                dst[j1..].fill(zero);
+                let at = (y * w + x0, j1 - j0, s);
+                pair_run(
+                    row_of(lo, at, &mut lo_buf),
+                    row_of(hi, at, &mut hi_buf),
+                    &mut dst[j0..j1],
+                );
+            }
+        }
+    }
+    for p in phases.chunks_exact_mut(phase) {
+        p[rows * row..].fill(zero);
+    }
+}
+
+/// The `n` values of `half` from `start`, `s` apart: in place at strides 1 and 2, else
+/// gathered into `buf`.
+#[inline(always)]
+fn row_of<'b>(
+    half: Half<'b>,
+    (start, n, s): (usize, usize, usize),
+    buf: &'b mut Vec<f32>,
+) -> Half<'b> {
+    match half {
+        Half::Values(v, act) if s == 1 => Half::Values(&v[start..][..n], act),
+        Half::Values(v, act) if s == 2 => {
+            Half::EveryOther(&v[start..][..(2 * n).saturating_sub(1)], act)
+        }
+        Half::Values(v, act) => {
+            buf.clear();
+            buf.extend((0..n).map(|t| v[start + s * t]));
+            Half::Values(&buf[..], act)
+        }
+        other => other,
+    }
+}
+
+/// The direct weights (`[panel][c_in * taps][mr]`, the packed layout) as pairs of neighbouring
+/// input channels at one tap: `[panel][c_in / 2][taps][mr]`, a last odd channel paired with zero.
+pub(super) fn pack_weights(weights: &[f32], c_in: usize, taps: usize) -> Vec<u32> {
+    let k = c_in * taps;
+    let n_pairs = c_in.div_ceil(2);
+    let mut packed = vec![0u32; weights.len() / (k * MR).max(1) * n_pairs * taps * MR];
+    packed
+        .par_chunks_mut(n_pairs * taps * MR)
+        .zip(weights.par_chunks(k * MR))
+        .for_each(|(dst, src)| {
+            for (step, out) in dst.chunks_exact_mut(MR).enumerate() {
+                let (p, tap) = (step / taps, step % taps);
+                let lo = &src[(2 * p * taps + tap) * MR..][..MR];
+                let hi = (2 * p + 1 < c_in).then(|| &src[((2 * p + 1) * taps + tap) * MR..][..MR]);
+                for (r, o) in out.iter_mut().enumerate() {
+                    *o = super::pairs::pair(lo[r], hi.map_or(0.0, |hi| hi[r]));
+                }
+            }
+        });
+    packed
+}
+
+/// Prefetches into L2 the `NR` pairs at each offset from `base` (three cache lines each).
+#[inline(always)]
+fn fetch_ahead(base: *const u32, offsets: &[usize]) {
+    #[cfg(target_arch = "x86_64")]
+    for &o in offsets {
+        use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
+        let p = base.wrapping_add(o) as *const i8;
+        // SAFETY: a prefetch reads nothing and faults on no address.
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T1>(p);
+            _mm_prefetch::<_MM_HINT_T1>(p.wrapping_add(64));
+            _mm_prefetch::<_MM_HINT_T1>(p.wrapping_add(128));
+        }
+    }
+}
+
+/// A stretch of a tile's positions that lie in one output row.
+#[derive(Clone, Copy, Default)]
+struct Segment {
+    /// First lane in the tile.
+    lane: usize,
+    /// First output pixel (`y * ow + x`).
+    pixel: usize,
+    len: usize,
+}
+
+/// The segments of the tile of positions `q0 .. q0 + cols` (rows `row` apart, `ow` of each
+/// valid) into `out`; returns how many.
+fn segments(q0: usize, cols: usize, row: usize, ow: usize, out: &mut [Segment; NR]) -> usize {
+    let (mut q, end, mut n) = (q0, q0 + cols, 0);
+    while q < end {
+        let (y, x) = (q / row, q % row);
+        if x < ow {
+            let len = (ow - x).min(end - q);
+            out[n] = Segment {
+                lane: q - q0,
+                pixel: y * ow + x,
+                len,
+            };
+            n += 1;
+            q += len;
+        } else {
+            q += row - x;
+        }
+    }
+    n
+}
+
+impl PackedConv {
+    /// Whether a call on `g` runs on channel-pair planes: bf16 pairs apply, a kernel larger
+    /// than 1x1 (a 1x1 layer's pairs come straight from its input rows, `pairs::pair_channels`)
+    /// at stride 1 or 2, and more input channels than the layers that keep f32 products
+    /// ([`super::broadcast::F32_IN_BF16_CHANNELS`]); not where a call takes Winograd's form
+    /// inside [`super::keeping_winograd`].
+    pub(super) fn planes_apply(&self, g: &Geometry) -> bool {
+        self.pairs_apply()
+            && self.stride <= 2
+            && g.kh * g.kw > 1
+            && g.c_in > super::broadcast::F32_IN_BF16_CHANNELS
+            && !(crate::cpu::f32_winograd() && self.takes_winograd(g.h, g.w))
+    }
+
+    /// The weights as [`pack_weights`] makes them, once, at the first call on planes.
+    fn plane_weights(&self) -> &[u32] {
+        let taps = self.kernel[0] * self.kernel[1];
+        self.plane_pairs
+            .get_or_init(|| pack_weights(&self.weights, self.c_in, taps))
+    }
+
+    /// [`Self::compute`] on channel-pair planes: tasks of a few column tiles x a group of
+    /// output-channel panels.
+    ///
+    /// # Safety
+    /// As for [`Self::compute`], with [`Self::planes_apply`] true for `g`.
+    pub(super) unsafe fn compute_planes(
+        &self,
+        x: &[f32],
+        g: &Geometry,
+        prologue: Option<Prologue>,
+        out: *mut f32,
+    ) {
+        let weights = self.plane_weights();
+        let planes = planes(x, g, prologue);
+        let (oh, ow) = (g.oh(), g.ow());
+        let row = planes.row;
+        let taps = g.kh * g.kw;
+        let steps = g.c_in.div_ceil(2) * taps;
+        // Each step's offset into the planes from a tile's first position.
+        let offsets: Vec<usize> = (0..steps)
+            .map(|s| {
+                let (p, (ky, kx)) = (s / taps, (s % taps / g.kw, s % g.kw));
+                let st = g.stride;
+                let phase = (p * st + ky % st) * st + kx % st;
+                phase * planes.phase + (ky / st) * row + kx / st
+            })
+            .collect();
+        let positions = (oh - 1) * row + ow;
+        let tiles = positions.div_ceil(NR);
+        let blocks = tiles.div_ceil(TILES_PER_BLOCK);
+        let co_panels = self.c_out.div_ceil(MR);
+        let want = 4 * rayon::current_num_threads();
+        let groups = want.div_ceil(blocks).clamp(1, co_panels);
+        let per_group = co_panels.div_ceil(groups);
+        let groups = co_panels.div_ceil(per_group);
+        let pixels = oh * ow;
+        let out = OutPtr(out);
+        (0..blocks * groups).into_par_iter().for_each(|task| {
+            let (blk, grp) = (task % blocks, task / blocks);
+            let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+            let mut segs = [Segment::default(); NR];
+            for t in blk * TILES_PER_BLOCK..((blk + 1) * TILES_PER_BLOCK).min(tiles) {
+                let q0 = t * NR;
+                let n_segs = segments(q0, NR.min(positions - q0), row, ow, &mut segs);
+                let base = planes.data[q0..].as_ptr();
+                // The next tile's rows of the planes, fetched into L2 a share per panel as
+                // this tile's panels run (its first panel would otherwise wait on each row
+                // from memory: too many streams for the hardware's prefetchers).
+                let share = steps.div_ceil(i1 - i0);
+                for i in i0..i1 {
+                    let ahead = (i - i0) * share..((i - i0 + 1) * share).min(steps);
+                    fetch_ahead(base.wrapping_add(NR), &offsets[ahead]);
+                    let at = |i: usize| i * steps * MR;
+                    let a = &weights[at(i)..][..steps * MR];
+                    let next = kernel::ahead(weights, (i + 1 < i1).then(|| at(i + 1)));
+                    let rows = MR.min(self.c_out - i * MR);
+                    let start = kernel::Start::Bias(&self.bias[i * MR..][..MR]);
+                    let b_row = |s: usize| {
+                        // SAFETY: every offset from `base` reads NR values inside the planes
+                        // (their tail covers a tile's reach).
+                        unsafe { base.add(*offsets.get_unchecked(s)) }
+                    };
+                    if rows == MR && n_segs == 1 && segs[0].len == NR {
+                        // A whole tile inside one output row: stored in place.
+                        // SAFETY: `a` holds `steps` rows of MR pairs; the tile's MR channels
+                        // x NR pixels lie in `out`, owned by this task; AVX512_BF16 is there
+                        // (`planes_apply`).
+                        unsafe {
+                            let c = out.get().add(i * MR * pixels + segs[0].pixel);
+                            let a = (a.as_ptr(), next);
+                            super::pairs::kernel(
+                                steps,
+                                a,
+                                b_row,
+                                (c, pixels),
+                                start,
+                                self.activation,
+                            );
+                        }
+                        continue;
+                    }
+                    let mut local = std::mem::MaybeUninit::<[f32; MR * NR]>::uninit();
+                    // SAFETY: as above, into `local`, one tile.
+                    unsafe {
+                        let c = (local.as_mut_ptr() as *mut f32, NR);
+                        super::pairs::kernel(
+                            steps,
+                            (a.as_ptr(), next),
+                            b_row,
+                            c,
+                            start,
+                            self.activation,
+                        );
+                    }
+                    // SAFETY: the kernel wrote the whole tile.
+                    let local = unsafe { local.assume_init() };
+                    for (r, tile_row) in local.chunks_exact(NR).take(rows).enumerate() {
+                        let channel = (i * MR + r) * pixels;
+                        for s in &segs[..n_segs] {
+                            // SAFETY: the segment's pixels lie in output channel `i * MR + r`,
+                            // which this task owns for these positions.
+                            unsafe {
+                                std::ptr::copy_nonoverlapping(
+                                    tile_row.as_ptr().add(s.lane),
+                                    out.get().add(channel + s.pixel),
+                                    s.len,
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    }
+}
