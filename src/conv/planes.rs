@@ -259,10 +259,18 @@ impl PackedConv {
             .collect();
         let positions = (oh - 1) * row + ow;
         let tiles = positions.div_ceil(NR);
-        let blocks = tiles.div_ceil(TILES_PER_BLOCK);
         let co_panels = self.c_out.div_ceil(MR);
-        let want = 4 * rayon::current_num_threads();
-        let groups = want.div_ceil(blocks).clamp(1, co_panels);
+        // Blocks of at most TILES_PER_BLOCK tiles, balanced; on small maps as many a thread
+        // (or one thread waits on the last), then groups of output channels for at least four
+        // tasks a thread, a whole number each.
+        let threads = rayon::current_num_threads();
+        let mut blocks = tiles.div_ceil(TILES_PER_BLOCK);
+        if blocks < 8 * threads {
+            blocks = blocks.next_multiple_of(threads).min(tiles);
+        }
+        let per_block = tiles.div_ceil(blocks);
+        let blocks = tiles.div_ceil(per_block);
+        let groups = (4 * threads).div_ceil(blocks).clamp(1, co_panels);
         let per_group = co_panels.div_ceil(groups);
         let groups = co_panels.div_ceil(per_group);
         let pixels = oh * ow;
@@ -271,7 +279,7 @@ impl PackedConv {
             let (blk, grp) = (task % blocks, task / blocks);
             let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
             let mut segs = [Segment::default(); NR];
-            for t in blk * TILES_PER_BLOCK..((blk + 1) * TILES_PER_BLOCK).min(tiles) {
+            for t in blk * per_block..((blk + 1) * per_block).min(tiles) {
                 let q0 = t * NR;
                 let n_segs = segments(q0, NR.min(positions - q0), row, ow, &mut segs);
                 let base = planes.data[q0..].as_ptr();
