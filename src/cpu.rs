@@ -169,13 +169,12 @@ pub fn trains_on_core<const D: usize>(x: &Tensor<D>) -> bool {
 struct Training {
     burn_only: bool,
     bf16_products: bool,
-    f32_winograd: bool,
 }
 
 thread_local! {
     /// This thread's [`Training`] choices, set for the closures that make them.
     static TRAINING: std::cell::Cell<Training> = const {
-        std::cell::Cell::new(Training { burn_only: false, bf16_products: false, f32_winograd: false })
+        std::cell::Cell::new(Training { burn_only: false, bf16_products: false })
     };
 }
 
@@ -213,18 +212,6 @@ pub(crate) fn with_bf16_products<R>(on: bool, f: impl FnOnce() -> R) -> R {
 /// Whether this thread's convolutions on the core multiply in bf16 ([`with_bf16_products`]).
 pub(crate) fn bf16_products() -> bool {
     TRAINING.get().bf16_products
-}
-
-/// Runs `f` with the core's 3x3 stride-1 convolutions on this thread keeping Winograd's f32
-/// form where a call takes it, bf16 products or not (the flag under
-/// [`crate::conv::keeping_winograd`]).
-pub(crate) fn with_f32_winograd<R>(f: impl FnOnce() -> R) -> R {
-    with_training(|t| t.f32_winograd = true, f)
-}
-
-/// Whether this thread's bf16 convolutions keep Winograd's f32 form ([`with_f32_winograd`]).
-pub(crate) fn f32_winograd() -> bool {
-    TRAINING.get().f32_winograd
 }
 
 /// Runs `f` on the first thread of rayon's pool (at once where the caller is that thread),

@@ -20,10 +20,9 @@ pub enum Precision {
     F16,
     /// f32 tensors whose convolutions multiply in bf16: their operands rounded to bf16 (8 bits
     /// of mantissa), the products summed in f32, as PyTorch's CPU autocast does; on the CPU
-    /// core (burn-flex) only ([`crate::conv::with_products_in`]). In inference the
-    /// convolutions take it on CPUs with AVX512_BF16 (`VDPBF16PS`), the 3x3 layers direct
-    /// rather than by Winograd's f32 form; those of at most 32 input channels keep their f32
-    /// Winograd or broadcast paths, and other CPUs compute in f32.
+    /// core (burn-flex) only ([`crate::conv::with_products_in`]). In inference the direct
+    /// convolutions take it on CPUs with AVX512_BF16 (`VDPBF16PS`); Winograd's layers, those of
+    /// at most 32 input channels on the broadcast path, and other CPUs compute in f32.
     Bf16,
 }
 

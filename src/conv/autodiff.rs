@@ -38,14 +38,6 @@ pub fn with_products_in<R>(precision: Precision, f: impl FnOnce() -> R) -> R {
     crate::cpu::with_bf16_products(precision == Precision::Bf16, f)
 }
 
-/// Runs `f` with the 3x3 stride-1 convolutions on this thread keeping Winograd's f32 form in
-/// bf16 calls where they have it, rather than multiplying in bf16 on channel-pair planes: for a
-/// network whose output is an image (the dehazer), where bf16's rounding in those layers moves
-/// too many output levels (BENCHMARKS.md, "bf16 inference").
-pub(crate) fn keeping_winograd<R>(f: impl FnOnce() -> R) -> R {
-    crate::cpu::with_f32_winograd(f)
-}
-
 /// What this thread's training convolutions multiply ([`with_products_in`]).
 fn operands() -> Operands {
     if crate::cpu::bf16_products() {

@@ -48,7 +48,6 @@ pub use adapter::{
     share_weight, share_weight_rows,
 };
 pub(crate) use autodiff::conv2d_weights_trained;
-pub(crate) use autodiff::keeping_winograd;
 /// Convolutions recorded on the core's autodiff operation (tests' proof that it ran).
 #[cfg(test)]
 pub(crate) use autodiff::tests::TRACKED;

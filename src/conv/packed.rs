@@ -94,10 +94,10 @@ impl PackedConv {
     /// rounds its weights and input pixels to bf16 (to nearest, ties to even) as it packs them
     /// into pairs and sums the products in f32; on inputs and weights already rounded to bf16
     /// that is the f32 kernel's output up to the order of its sums. Layers larger than 1x1 at
-    /// strides 1 and 2 with more than 32 input channels then run direct on channel-pair planes,
-    /// never Winograd's form (bf16 in its domain would lose too much). Other kernels, CPUs
-    /// without AVX512_BF16, and the layers of at most 32 input channels where Winograd's form
-    /// or the broadcast path takes them compute in f32.
+    /// strides 1 and 2 with more than 32 input channels run so on channel-pair planes, with no
+    /// patch panels. Winograd's form where a call takes it (bf16 in its domain would lose too
+    /// much), other kernels, CPUs without AVX512_BF16, and the layers of at most 32 input
+    /// channels where the broadcast path takes them compute in f32.
     ///
     /// [`Precision::Bf16`]: crate::precision::Precision::Bf16
     pub fn with_operands(mut self, operands: Operands) -> Self {

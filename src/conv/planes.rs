@@ -213,14 +213,15 @@ impl PackedConv {
     /// Whether a call on `g` runs on channel-pair planes: bf16 pairs apply, a kernel larger
     /// than 1x1 (a 1x1 layer's pairs come straight from its input rows, `pairs::pair_channels`)
     /// at stride 1 or 2, and more input channels than the layers that keep f32 products
-    /// ([`super::broadcast::F32_IN_BF16_CHANNELS`]); not where a call takes Winograd's form
-    /// inside [`super::keeping_winograd`].
+    /// ([`super::broadcast::F32_IN_BF16_CHANNELS`]); not where a call takes Winograd's form,
+    /// which stays f32: bf16 products there would move detections across the confidence
+    /// threshold and the dehazer's output levels (BENCHMARKS.md, "bf16 on channel-pair planes").
     pub(super) fn planes_apply(&self, g: &Geometry) -> bool {
         self.pairs_apply()
             && self.stride <= 2
             && g.kh * g.kw > 1
             && g.c_in > super::broadcast::F32_IN_BF16_CHANNELS
-            && !(crate::cpu::f32_winograd() && self.takes_winograd(g.h, g.w))
+            && !self.takes_winograd(g.h, g.w)
     }
 
     /// The weights as [`pack_weights`] makes them, once, at the first call on planes.

@@ -259,13 +259,9 @@ impl Generator {
     /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32). The f16 form takes
     /// it in any float type and returns f32.
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
-        // In bf16 its 3x3 stride-1 layers keep Winograd's f32 form: bf16 products there move
-        // too many of the output's levels (BENCHMARKS.md, "bf16 inference").
-        crate::conv::keeping_winograd(|| {
-            self.precision.run(|| {
-                let features = self.trunk(x.clone(), Tail::Refinement)?;
-                self.forward_tail(Tail::Refinement, features, x)
-            })
+        self.precision.run(|| {
+            let features = self.trunk(x.clone(), Tail::Refinement)?;
+            self.forward_tail(Tail::Refinement, features, x)
         })
     }
 

@@ -173,7 +173,7 @@ fn planes_apply_the_prologue_then_round_and_keep_the_padding_zero() {
 }
 
 #[test]
-fn keeping_winograd_keeps_its_f32_form_in_bf16_and_planes_run_elsewhere() {
+fn winograds_form_stays_f32_in_bf16_and_smaller_maps_run_on_planes() {
     if !(Isa::Avx512.supported() && super::pairs::available()) {
         eprintln!("skipped: no AVX512_BF16 here (bf16 calls run the f32 paths)");
         return;
@@ -194,11 +194,6 @@ fn keeping_winograd_keeps_its_f32_form_in_bf16_and_planes_run_elsewhere() {
     .with_operands(Operands::Bf16);
     let (large, small) = (conv.geometry(32, 32).unwrap(), conv.geometry(8, 8).unwrap());
     assert!(conv.takes_winograd(32, 32) && !conv.takes_winograd(8, 8));
-    assert_eq!(conv.path(&large, false), profile::Path::Planes);
-    crate::conv::keeping_winograd(|| {
-        assert_eq!(conv.path(&large, false), profile::Path::Winograd);
-        // A map too small for Winograd's form still runs bf16 on planes.
-        assert_eq!(conv.path(&small, false), profile::Path::Planes);
-    });
-    assert_eq!(conv.path(&large, false), profile::Path::Planes);
+    assert_eq!(conv.path(&large, false), profile::Path::Winograd);
+    assert_eq!(conv.path(&small, false), profile::Path::Planes);
 }
