@@ -6,9 +6,10 @@
 //! same micro-kernels: 4x fewer multiply-adds, which pays on maps of 16 tiles and more
 //! (BENCHMARKS.md), with its weights transformed at load time or, to hold no more memory, at each call.
 //! 1x1 stride-1 layers with few output channels read their input in place, unpacked.
-//! In bf16 on AVX512_BF16 the kernels multiply pairs of bf16 values (`pairs`): the layers
-//! larger than 1x1 read their input converted once into zero-padded planes of channel pairs,
-//! split into the stride's phases, with no patch panels (`planes`); Winograd's form stays f32.
+//! In bf16 on AVX512_BF16 the kernels multiply pairs of bf16 values (`pairs`): 1x1 layers pair
+//! their input rows as they pack them, stride-1 layers larger than 1x1 read their input
+//! converted once into zero-padded planes of channel pairs, with no patch panels (`planes`);
+//! Winograd's form stays f32.
 //! For training, [`conv2d_trained`] makes it an operation of burn's autodiff with its own
 //! backward pass ([`input_grad`], [`weight_grad`], [`bias_grad`]).
 //!

@@ -93,11 +93,11 @@ impl PackedConv {
     /// [`with_products_in`]`(Precision::Bf16, ..)` do: on AVX512_BF16 the direct convolution
     /// rounds its weights and input pixels to bf16 (to nearest, ties to even) as it packs them
     /// into pairs and sums the products in f32; on inputs and weights already rounded to bf16
-    /// that is the f32 kernel's output up to the order of its sums. Layers larger than 1x1 at
-    /// strides 1 and 2 with more than 32 input channels run so on channel-pair planes, with no
-    /// patch panels. Winograd's form where a call takes it (bf16 in its domain would lose too
-    /// much), other kernels, CPUs without AVX512_BF16, and the layers of at most 32 input
-    /// channels where the broadcast path takes them compute in f32.
+    /// that is the f32 kernel's output up to the order of its sums. Stride-1 layers larger than
+    /// 1x1 with more than 32 input channels run so on channel-pair planes, with no patch panels.
+    /// Winograd's form where a call takes it (bf16 in its domain would lose too much), other
+    /// kernels, CPUs without AVX512_BF16, and the layers of at most 32 input channels where the
+    /// broadcast path takes them compute in f32.
     ///
     /// [`Precision::Bf16`]: crate::precision::Precision::Bf16
     pub fn with_operands(mut self, operands: Operands) -> Self {

@@ -165,9 +165,6 @@ pub(super) fn pair_channels(
 pub(super) enum Half<'a> {
     /// Values (as many as the run), and the prologue's scale and shift, if any.
     Values(&'a [f32], Option<(f32, f32)>),
-    /// Every other value (`2 n - 1` for a run of `n`: a stride-2 phase's row), and the
-    /// prologue's scale and shift, if any.
-    EveryOther(&'a [f32], Option<(f32, f32)>),
     /// Zeros: the partner of an odd last channel or row.
     Zero,
 }
@@ -179,7 +176,6 @@ impl Half<'_> {
         match self {
             Half::Values(v, None) => v[i],
             Half::Values(v, Some((scale, shift))) => (scale * v[i] + shift).max(0.0),
-            Half::EveryOther(v, act) => Half::Values(&v[2 * i..], act).at(0),
             Half::Zero => 0.0,
         }
     }
@@ -211,7 +207,6 @@ unsafe fn pair_run_avx512(lo: Half, hi: Half, dst: &mut [std::mem::MaybeUninit<u
     for half in [lo, hi] {
         let (len, need) = match half {
             Half::Values(v, _) => (v.len(), n),
-            Half::EveryOther(v, _) => (v.len(), (2 * n).saturating_sub(1)),
             Half::Zero => (0, 0),
         };
         assert!(len >= need, "a half of {len} values for {n} pairs");
@@ -235,26 +230,8 @@ unsafe fn pair_run_avx512(lo: Half, hi: Half, dst: &mut [std::mem::MaybeUninit<u
                 _mm512_setzero_ps(),
             ),
         };
-        let evens = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
         let load = |half: Half, i: usize, mask: __mmask16| match half {
             Half::Values(v, act) => prologue(_mm512_maskz_loadu_ps(mask, v.as_ptr().add(i)), act),
-            Half::EveryOther(v, act) => {
-                // Values 2i .. 2i + 32 (as many as remain), their even lanes.
-                let left = v.len() - 2 * i;
-                let first = |count: usize| {
-                    if count >= 16 {
-                        0xffff
-                    } else {
-                        (1u16 << count) - 1
-                    }
-                };
-                let a = _mm512_maskz_loadu_ps(first(left), v.as_ptr().add(2 * i));
-                let b = _mm512_maskz_loadu_ps(
-                    first(left.saturating_sub(16)),
-                    v.as_ptr().add(2 * i + 16),
-                );
-                prologue(_mm512_permutex2var_ps(a, evens, b), act)
-            }
             Half::Zero => _mm512_setzero_ps(),
         };
         let out = dst.as_mut_ptr() as *mut u32;

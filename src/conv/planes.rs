@@ -6,9 +6,9 @@
 //! reduction in its registers; the positions past a row's end (`2 pad` of every `w + 2 pad`) are
 //! computed and dropped as the tile is scattered into the output rows.
 //!
-//! This is what makes bf16 pay on the 3x3 layers: the packed path copies every input value nine
-//! times into panels and pairs them in a second pass, which costs more than the bf16 products
-//! save (BENCHMARKS.md).
+//! The packed path copies every input value nine times into a 3x3 layer's panels before it pairs
+//! them; the planes hold each once. They take the layers Winograd's f32 form does not: maps too
+//! small for it (BENCHMARKS.md, "bf16 on channel-pair planes").
 
 use rayon::prelude::*;
 
@@ -19,39 +19,34 @@ use super::{Geometry, OutPtr, PackedConv, kernel};
 /// Column tiles a task computes, for every output-channel panel of its group, at a time.
 const TILES_PER_BLOCK: usize = 4;
 
-/// The input of one call as planes of bf16 pairs (channel `2 i` in the low half of pair `i`,
-/// `2 i + 1` in the high half, zero past `c_in`), zero-padded and split into the convolution's
-/// `stride x stride` phases: `[c_in / 2][phase row][phase column][rows][row]`, where phase
-/// `(a, b)` holds the padded input's values at `(stride * i + a, stride * j + b)`. A tap `(ky,
-/// kx)` then reads phase `(ky % stride, kx % stride)` shifted by `(ky / stride, kx / stride)`:
-/// a contiguous run for contiguous output positions at any stride. Phases lie `phase` values
-/// apart, a tile's reach of zeros after the last.
+/// The input of one call as planes of bf16 pairs: `[c_in / 2][h + 2 pad][w + 2 pad]` (channel
+/// `2 i` in the low half of plane `i`, `2 i + 1` in the high half, zero past `c_in`), planes
+/// `plane` values apart, a tile's reach of zeros after the last.
 struct Planes {
     data: Vec<u32>,
-    /// Values from one phase plane to the next.
-    phase: usize,
-    /// Values from one row of a phase to the next.
+    /// Values from one plane to the next.
+    plane: usize,
+    /// Values from one padded row to the next.
     row: usize,
 }
 
-/// `x` (`[c_in][h][w]`, `prologue` applied) as [`Planes`] for `g`'s kernel and stride.
+/// `x` (`[c_in][h][w]`, `prologue` applied) as [`Planes`] for `g`'s kernel.
 fn planes(x: &[f32], g: &Geometry, prologue: Option<Prologue>) -> Planes {
-    let (h, w, pad, s) = (g.h, g.w, g.pad, g.stride);
-    let (row, rows) = ((w + 2 * pad).div_ceil(s), (h + 2 * pad).div_ceil(s));
-    // Phases an odd number of cache lines apart (16 values a line), so a tile's rows of
-    // neighbouring phases and pairs do not share L1 sets.
-    let phase = (rows * row).next_multiple_of(16) | 16;
-    let n_pairs = g.c_in.div_ceil(2);
-    let n_phases = n_pairs * s * s;
-    // A tile at the last positions reads up to a row and a vector past its phase's end.
+    let (h, w, pad) = (g.h, g.w, g.pad);
+    let (row, rows) = (w + 2 * pad, h + 2 * pad);
+    // Planes an odd number of cache lines apart (16 values a line), so a tile's rows of
+    // neighbouring planes do not share L1 sets.
+    let plane = (rows * row).next_multiple_of(16) | 16;
+    let n_planes = g.c_in.div_ceil(2);
+    // A tile at the last positions reads up to a row and a vector past its plane's end.
     let reach = NR + g.kw + (g.kh - 1) * row;
-    let len = n_phases * phase + reach;
+    let len = n_planes * plane + reach;
     let mut data = Vec::with_capacity(len);
     data.spare_capacity_mut()
-        .par_chunks_mut(s * s * phase)
-        .take(n_pairs)
+        .par_chunks_mut(plane)
+        .take(n_planes)
         .enumerate()
-        .for_each(|(p, phases)| {
+        .for_each(|(p, dst)| {
             let channel = |c: usize| {
                 if c < g.c_in {
                     let act = prologue.map(|p| (p.scale[c], p.shift[c]));
@@ -61,82 +56,38 @@ fn planes(x: &[f32], g: &Geometry, prologue: Option<Prologue>) -> Planes {
                 }
             };
             let halves = (channel(2 * p), channel(2 * p + 1));
-            fill_phases(phases, phase, halves, g, (rows, row));
+            fill_plane(dst, halves, (h, w, pad), row);
         });
-    data.spare_capacity_mut()[n_phases * phase..len].fill(std::mem::MaybeUninit::new(0));
-    // SAFETY: `fill_phases` wrote every value of each phase's `phase` (its padding too), the
-    // line above the tail.
+    data.spare_capacity_mut()[n_planes * plane..len].fill(std::mem::MaybeUninit::new(0));
+    // SAFETY: `fill_plane` wrote every value of each plane (its padding too), the line above
+    // the tail.
     unsafe { data.set_len(len) };
-    Planes { data, phase, row }
+    Planes { data, plane, row }
 }
 
-/// The `stride x stride` phases (`phase` values each) of the pairs of channels `lo` and `hi`
-/// (`h x w` values each) as `rows` rows of `row`: zeros where the padding lies, zeros after the
-/// rows. Input row by input row, so each row is read from memory once for all its phases.
-fn fill_phases<'a>(
-    phases: &mut [std::mem::MaybeUninit<u32>],
-    phase: usize,
+/// One plane of the pairs of channels `lo` and `hi` (`h x w` values each) as rows of `row`:
+/// zero padding around them, zeros after them.
+fn fill_plane<'a>(
+    plane: &mut [std::mem::MaybeUninit<u32>],
     (lo, hi): (Half<'a>, Half<'a>),
-    g: &Geometry,
-    (rows, row): (usize, usize),
+    (h, w, pad): (usize, usize, usize),
+    row: usize,
 ) {
-    let (h, w, pad, s) = (g.h, g.w, g.pad, g.stride);
     let zero = std::mem::MaybeUninit::new(0);
-    // Phase column b's columns that lie inside the input: j in j0 .. j1, input column
-    // s j + b - pad from x0.
-    let columns = |b: usize| {
-        let j0 = pad.saturating_sub(b).div_ceil(s).min(row);
-        let j1 = (w + pad).saturating_sub(b).div_ceil(s).clamp(j0, row);
-        (j0, j1, (s * j0 + b).saturating_sub(pad))
+    let rows = |half: Half<'a>, y: usize| -> Half<'a> {
+        match half {
+            Half::Values(v, act) => Half::Values(&v[y * w..][..w], act),
+            Half::Zero => Half::Zero,
+        }
     };
-    // Strides past 2 gather every s-th value of a row first (in L1, a row at a time).
-    let (mut lo_buf, mut hi_buf) = (Vec::new(), Vec::new());
-    for i in 0..rows {
-        for a in 0..s {
-            let y = (s * i + a).wrapping_sub(pad);
-            for b in 0..s {
-                let dst = &mut phases[(a * s + b) * phase + i * row..][..row];
-                if y >= h {
-                    dst.fill(zero);
-                    continue;
-                }
-                let (j0, j1, x0) = columns(b);
-                dst[..j0].fill(zero);
-                dst[j1..].fill(zero);
-                let at = (y * w + x0, j1 - j0, s);
-                pair_run(
-                    row_of(lo, at, &mut lo_buf),
-                    row_of(hi, at, &mut hi_buf),
-                    &mut dst[j0..j1],
-                );
-            }
-        }
+    plane[..pad * row].fill(zero);
+    for y in 0..h {
+        let dst = &mut plane[(pad + y) * row..][..row];
+        dst[..pad].fill(zero);
+        dst[pad + w..].fill(zero);
+        pair_run(rows(lo, y), rows(hi, y), &mut dst[pad..pad + w]);
     }
-    for p in phases.chunks_exact_mut(phase) {
-        p[rows * row..].fill(zero);
-    }
-}
-
-/// The `n` values of `half` from `start`, `s` apart: in place at strides 1 and 2, else
-/// gathered into `buf`.
-#[inline(always)]
-fn row_of<'b>(
-    half: Half<'b>,
-    (start, n, s): (usize, usize, usize),
-    buf: &'b mut Vec<f32>,
-) -> Half<'b> {
-    match half {
-        Half::Values(v, act) if s == 1 => Half::Values(&v[start..][..n], act),
-        Half::Values(v, act) if s == 2 => {
-            Half::EveryOther(&v[start..][..(2 * n).saturating_sub(1)], act)
-        }
-        Half::Values(v, act) => {
-            buf.clear();
-            buf.extend((0..n).map(|t| v[start + s * t]));
-            Half::Values(&buf[..], act)
-        }
-        other => other,
-    }
+    plane[(pad + h) * row..].fill(zero);
 }
 
 /// The direct weights (`[panel][c_in * taps][mr]`, the packed layout) as pairs of neighbouring
@@ -210,15 +161,16 @@ fn segments(q0: usize, cols: usize, row: usize, ow: usize, out: &mut [Segment; N
 }
 
 impl PackedConv {
-    /// Whether a call on `g` runs on channel-pair planes: bf16 pairs apply, a kernel larger
-    /// than 1x1 (a 1x1 layer's pairs come straight from its input rows, `pairs::pair_channels`)
-    /// at stride 1 or 2, and more input channels than the layers that keep f32 products
-    /// ([`super::broadcast::F32_IN_BF16_CHANNELS`]); not where a call takes Winograd's form,
-    /// which stays f32: bf16 products there would move detections across the confidence
-    /// threshold and the dehazer's output levels (BENCHMARKS.md, "bf16 on channel-pair planes").
+    /// Whether a call on `g` runs on channel-pair planes: bf16 pairs apply, stride 1, a kernel
+    /// larger than 1x1 (a 1x1 layer's pairs come straight from its input rows,
+    /// `pairs::pair_channels`), more input channels than the layers that keep f32 products
+    /// ([`super::broadcast::F32_IN_BF16_CHANNELS`]), and not where a call takes Winograd's form,
+    /// which stays f32 (BENCHMARKS.md, "bf16 on channel-pair planes": bf16 products there, and
+    /// stride-2 layers on planes, moved detections and the dehazer's output levels past the
+    /// issue's bounds).
     pub(super) fn planes_apply(&self, g: &Geometry) -> bool {
         self.pairs_apply()
-            && self.stride <= 2
+            && self.stride == 1
             && g.kh * g.kw > 1
             && g.c_in > super::broadcast::F32_IN_BF16_CHANNELS
             && !self.takes_winograd(g.h, g.w)
@@ -252,10 +204,8 @@ impl PackedConv {
         // Each step's offset into the planes from a tile's first position.
         let offsets: Vec<usize> = (0..steps)
             .map(|s| {
-                let (p, (ky, kx)) = (s / taps, (s % taps / g.kw, s % g.kw));
-                let st = g.stride;
-                let phase = (p * st + ky % st) * st + kx % st;
-                phase * planes.phase + (ky / st) * row + kx / st
+                let (p, tap) = (s / taps, s % taps);
+                p * planes.plane + (tap / g.kw) * row + tap % g.kw
             })
             .collect();
         let positions = (oh - 1) * row + ow;

@@ -29,8 +29,7 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
         (40, 30, 50, 20, 3, 1, 1), // planes: tiles across rows, a partial channel panel
         (37, 9, 11, 8, 5, 1, 2),   // an odd channel count: the last paired with zeros
         (16, 20, 40, 32, 3, 2, 1), // few input channels: the f32 broadcast path, no pairs
-        (41, 15, 14, 10, 5, 2, 2), // planes at stride 2, odd sizes: phases of unequal length
-        (48, 16, 20, 16, 3, 2, 1),
+        (41, 15, 14, 10, 5, 2, 2),
     ];
     let mut rng = Rng::new(8);
     let bf16 = crate::conv::bf16::rounded;
@@ -48,11 +47,11 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
                 let path = conv.path(&g, false);
                 let (got, _, _) = conv.forward(&x, 1, h, w).unwrap();
                 let pairs_can = paired && isa == Isa::Avx512;
-                let planes = pairs_can && stride <= 2 && k > 1 && c_in > 32;
+                let planes = pairs_can && stride == 1 && k > 1 && c_in > 32;
                 assert_eq!(
                     path == profile::Path::Planes,
                     planes,
-                    "layers larger than 1x1 at strides 1 and 2 run on planes in bf16"
+                    "stride-1 layers larger than 1x1 run on planes in bf16"
                 );
                 assert_eq!(
                     conv.pairs.get().is_some(),
