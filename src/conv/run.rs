@@ -14,9 +14,6 @@ const WINOGRAD_KC: usize = 128;
 /// Output channels, in panels, of one Winograd task: its transformed outputs (as large as the
 /// input block with 8-channel panels) share the L2 cache with that block.
 const WINOGRAD_GROUP_PANELS: usize = 16;
-/// Panels of tiles from which [`Winograd::Lazy`] transforms its weights once per call rather
-/// than once per panel.
-const AT_CALL_PANELS: usize = 2;
 
 thread_local! {
     /// Each thread's packed pixel panels, reused from call to call.
@@ -333,27 +330,6 @@ impl PackedConv {
                 });
             });
         });
-    }
-
-    /// The lazy form's weights transformed once for this call, where its map has several
-    /// panels of tiles: each panel's tasks would transform them again ([`Winograd::Lazy`] keeps
-    /// a weight panel's transform in L2 for the single panel of a small map, where the whole
-    /// transform, four times the weights, would stream from memory). The same f32 arithmetic as
-    /// at use, so the same output.
-    fn winograd_at_call(&self, g: &Geometry) -> Option<Vec<f32>> {
-        let (mr, nr) = kernel::tile(self.isa);
-        let (th, tw) = winograd::tiles(g.h, g.w);
-        if self.form != Winograd::Lazy || (th * tw).div_ceil(nr) < AT_CALL_PANELS {
-            return None;
-        }
-        let (c_in, k) = (self.c_in, 9 * self.c_in);
-        let per_panel = winograd::POINTS * c_in * mr;
-        let mut u = vec![0.0; self.c_out.div_ceil(mr) * per_panel];
-        u.par_chunks_mut(per_panel).enumerate().for_each(|(i, u)| {
-            let panel = &self.weights[i * k * mr..][..k * mr];
-            winograd::transform_weight_panel(panel, mr, (0, c_in), u);
-        });
-        Some(u)
     }
 
     /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u` (`None`:

@@ -116,59 +116,66 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
 }
 
 #[test]
-fn planes_apply_the_prologue_then_round_and_keep_the_padding_zero() {
+fn bf16_pairs_apply_the_prologue_then_round_and_keep_the_padding_zero() {
     if !(Isa::Avx512.supported() && super::pairs::available()) {
-        eprintln!("skipped: no AVX512_BF16 here (the planes run on its pairs)");
+        eprintln!("skipped: no AVX512_BF16 here (no pairs run)");
         return;
     }
     let mut rng = Rng::new(81);
     let bf16 = crate::conv::bf16::rounded;
-    // An odd channel count (the last paired with zeros) and a map several tiles wide.
-    let (c_in, h, w, c_out) = (35, 21, 37, 17);
-    let x = random(&mut rng, c_in * h * w, 2.0);
-    let wt = bf16(&random(&mut rng, c_out * c_in * 9, 0.5));
-    let b = random(&mut rng, c_out, 1.0);
-    let scale = random(&mut rng, c_in, 1.5);
-    let shift = random(&mut rng, c_in, 1.0);
-    let conv = PackedConv::new(
-        &wt,
-        [c_out, c_in, 3, 3],
-        Some(&b),
-        1,
-        1,
-        Activation::Silu,
-        Isa::Avx512,
-    )
-    .unwrap()
-    .with_operands(Operands::Bf16);
-    let g = conv.geometry(h, w).unwrap();
-    assert_eq!(conv.path(&g, true), profile::Path::Planes);
-    let prologue = super::pack::Prologue {
-        scale: &scale,
-        shift: &shift,
-    };
-    let (got, _, _) = conv.forward_with(&x, 1, h, w, Some(prologue)).unwrap();
-    // The prologue in f32 (a fused multiply-add, as the kernels), then bf16's rounding.
-    let pre: Vec<f32> = x
-        .iter()
-        .enumerate()
-        .map(|(i, &v)| {
-            let c = i / (h * w);
-            v.mul_add(scale[c], shift[c]).max(0.0)
-        })
-        .collect();
-    let want = direct(
-        &bf16(&pre),
-        [c_in, h, w],
-        &wt,
-        [c_out, 3, 3],
-        &b,
-        1,
-        1,
-        Activation::Silu,
-        None,
-    );
-    assert_close(&got, &want, || "planes with a prologue".into());
+    // An odd channel count (the last paired with zeros) and a map several tiles wide: a 3x3
+    // layer on planes, a 1x1 one pairing its input rows in place (reduction blocks of 128 pairs,
+    // the last short).
+    for (c_in, k, path) in [
+        (35, 3, profile::Path::Planes),
+        (301, 1, profile::Path::DirectBf16),
+    ] {
+        let (h, w, c_out, pad) = (21, 37, 17, k / 2);
+        let x = random(&mut rng, c_in * h * w, 2.0);
+        let wt = bf16(&random(&mut rng, c_out * c_in * k * k, 0.5));
+        let b = random(&mut rng, c_out, 1.0);
+        let scale = random(&mut rng, c_in, 1.5);
+        let shift = random(&mut rng, c_in, 1.0);
+        let conv = PackedConv::new(
+            &wt,
+            [c_out, c_in, k, k],
+            Some(&b),
+            1,
+            pad,
+            Activation::Silu,
+            Isa::Avx512,
+        )
+        .unwrap()
+        .with_operands(Operands::Bf16);
+        let g = conv.geometry(h, w).unwrap();
+        assert_eq!(conv.path(&g, true), path);
+        let prologue = super::pack::Prologue {
+            scale: &scale,
+            shift: &shift,
+        };
+        let (got, _, _) = conv.forward_with(&x, 1, h, w, Some(prologue)).unwrap();
+        // The prologue in f32 (a fused multiply-add, as the kernels), then bf16's rounding.
+        let pre: Vec<f32> = x
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let c = i / (h * w);
+                v.mul_add(scale[c], shift[c]).max(0.0)
+            })
+            .collect();
+        let want = direct(
+            &bf16(&pre),
+            [c_in, h, w],
+            &wt,
+            [c_out, k, k],
+            &b,
+            1,
+            pad,
+            Activation::Silu,
+            None,
+        );
+        assert_close(&got, &want, || format!("{path:?} with a prologue"));
+    }
 }
 
 #[test]

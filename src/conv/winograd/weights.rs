@@ -1,7 +1,14 @@
-//! Winograd's weight transform `U = G g G^T`, made once at load time or a panel at a time at
-//! use ([`crate::conv::Winograd::Lazy`]), and its inverse.
+//! Winograd's weight transform `U = G g G^T`, made once at load time, or at use
+//! ([`crate::conv::Winograd::Lazy`]: once a call, or a panel at a time), and its inverse.
+
+use rayon::prelude::*;
 
 use super::{ALPHA, Lanes, POINTS};
+use crate::conv::{Geometry, PackedConv, Winograd, kernel};
+
+/// Panels of tiles from which [`Winograd::Lazy`] transforms its weights once per call rather
+/// than once per panel.
+const AT_CALL_PANELS: usize = 2;
 
 /// `G`: the weight transform's rows.
 const G: [[f64; 3]; ALPHA] = [
@@ -149,5 +156,28 @@ fn weight_panel<const MR: usize>(panel: &[f32], k0: usize, kc: usize, out: &mut 
                 out[((i * ALPHA + j) * kc + kk) * MR..][..MR].copy_from_slice(v);
             }
         }
+    }
+}
+
+impl PackedConv {
+    /// The lazy form's weights transformed once for this call, where its map has several
+    /// panels of tiles: each panel's tasks would transform them again ([`Winograd::Lazy`] keeps
+    /// a weight panel's transform in L2 for the single panel of a small map, where the whole
+    /// transform, four times the weights, would stream from memory). The same f32 arithmetic as
+    /// at use, so the same output.
+    pub(in crate::conv) fn winograd_at_call(&self, g: &Geometry) -> Option<Vec<f32>> {
+        let (mr, nr) = kernel::tile(self.isa);
+        let (th, tw) = super::tiles(g.h, g.w);
+        if self.form != Winograd::Lazy || (th * tw).div_ceil(nr) < AT_CALL_PANELS {
+            return None;
+        }
+        let (c_in, k) = (self.c_in, 9 * self.c_in);
+        let per_panel = POINTS * c_in * mr;
+        let mut u = vec![0.0; self.c_out.div_ceil(mr) * per_panel];
+        u.par_chunks_mut(per_panel).enumerate().for_each(|(i, u)| {
+            let panel = &self.weights[i * k * mr..][..k * mr];
+            transform_weight_panel(panel, mr, (0, c_in), u);
+        });
+        Some(u)
     }
 }
