@@ -117,8 +117,7 @@ fn bf16_pairs_match_a_direct_convolution_of_the_rounded_values() {
 
 #[test]
 fn bf16_pairs_apply_the_prologue_then_round_and_keep_the_padding_zero() {
-    if !(Isa::Avx512.supported() && super::pairs::available()) {
-        eprintln!("skipped: no AVX512_BF16 here (no pairs run)");
+    if !pairs_run_here() {
         return;
     }
     let mut rng = Rng::new(81);
@@ -180,8 +179,7 @@ fn bf16_pairs_apply_the_prologue_then_round_and_keep_the_padding_zero() {
 
 #[test]
 fn winograds_form_stays_f32_in_bf16_and_smaller_maps_run_on_planes() {
-    if !(Isa::Avx512.supported() && super::pairs::available()) {
-        eprintln!("skipped: no AVX512_BF16 here (bf16 calls run the f32 paths)");
+    if !pairs_run_here() {
         return;
     }
     let mut rng = Rng::new(82);
@@ -202,4 +200,13 @@ fn winograds_form_stays_f32_in_bf16_and_smaller_maps_run_on_planes() {
     assert!(conv.takes_winograd(32, 32) && !conv.takes_winograd(8, 8));
     assert_eq!(conv.path(&large, false), profile::Path::Winograd);
     assert_eq!(conv.path(&small, false), profile::Path::Planes);
+}
+
+/// Whether this CPU runs the bf16 pairs (AVX-512 with AVX512_BF16); says so where it does not.
+fn pairs_run_here() -> bool {
+    let here = Isa::Avx512.supported() && super::pairs::available();
+    if !here {
+        eprintln!("skipped: no AVX512_BF16 here (bf16 calls run the f32 paths)");
+    }
+    here
 }
