@@ -189,10 +189,10 @@ impl PackedConv {
     }
 }
 
-/// The most input channels of a layer that keeps f32 products in bf16 (this path where it
-/// applies, else Winograd's or the packed one): its products are few for its input, so pairing
-/// the input costs about what the products save, and they hold the smallest boxes' accuracy
-/// (BENCHMARKS.md, "bf16 inference").
+/// The most input channels of a layer that, in bf16, keeps this f32 path where it applies and
+/// never runs on channel-pair planes (`conv::planes`): its products are few for its input, so
+/// pairing the input costs about what the products save, and in f32 they hold the smallest
+/// boxes' accuracy (BENCHMARKS.md, "bf16 inference").
 pub(super) const F32_IN_BF16_CHANNELS: usize = 32;
 
 /// The narrowest output rows this path takes (a tile and a narrow last one).

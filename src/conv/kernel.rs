@@ -95,6 +95,31 @@ pub(super) fn ahead<T>(weights: &[T], at: Option<usize>) -> *const T {
     at.map_or(std::ptr::null(), |at| weights[at..].as_ptr())
 }
 
+/// [`prefetch`] into L1 (all levels).
+#[cfg(target_arch = "x86_64")]
+pub(super) const INTO_L1: i32 = std::arch::x86_64::_MM_HINT_T0;
+/// [`prefetch`] into L2 (and beyond), not L1.
+#[cfg(target_arch = "x86_64")]
+pub(super) const INTO_L2: i32 = std::arch::x86_64::_MM_HINT_T1;
+#[cfg(not(target_arch = "x86_64"))]
+pub(super) const INTO_L1: i32 = 0;
+#[cfg(not(target_arch = "x86_64"))]
+pub(super) const INTO_L2: i32 = 0;
+
+/// Asks for the cache lines of the `bytes` from `p` (`HINT`: [`INTO_L1`] or [`INTO_L2`]); a
+/// hint only, on any address (nothing where the CPU has no prefetch instruction).
+#[inline(always)]
+pub(super) fn prefetch<const HINT: i32>(p: *const impl Sized, bytes: usize) {
+    #[cfg(target_arch = "x86_64")]
+    for line in (0..bytes).step_by(64) {
+        let at = (p as *const i8).wrapping_add(line);
+        // SAFETY: a prefetch reads nothing and faults on no address.
+        unsafe { std::arch::x86_64::_mm_prefetch::<HINT>(at) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (p, bytes);
+}
+
 /// `exp(x)` on 16 lanes: the same reduction and polynomial as `cpu::exp_poly`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]

@@ -102,10 +102,7 @@ pub(super) fn pack_panels(panels: &[f32], k: usize, mr: usize) -> Vec<u32> {
 
 /// Rows `[k][width]` of f32 values as `[ceil(k / 2)][width]` bf16 pairs of neighbouring rows.
 pub(super) fn pair_rows(src: &[f32], k: usize, width: usize, dst: &mut [u32]) {
-    // SAFETY: `[u32]` and `[MaybeUninit<u32>]` have one layout, and only initialised values
-    // are written through it.
-    let dst = unsafe { &mut *(dst as *mut [u32] as *mut [std::mem::MaybeUninit<u32>]) };
-    for (t, out) in dst[..k.div_ceil(2) * width]
+    for (t, out) in uninit(dst)[..k.div_ceil(2) * width]
         .chunks_exact_mut(width)
         .enumerate()
     {
@@ -133,26 +130,18 @@ pub(super) fn pair_channels(
     dst: &mut [u32],
 ) {
     let half = |c: usize| {
-        if c < k0 + kc {
-            let act = prologue.map(|p| (p.scale[c], p.shift[c]));
-            let row = &x[c * pixels + p0..][..cols];
-            // The same channel's pixels `ahead` on, fetched for the block that packs them.
-            #[cfg(target_arch = "x86_64")]
-            for line in (0..cols).step_by(16) {
-                use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
-                let p = row.as_ptr().wrapping_add(ahead + line) as *const i8;
-                // SAFETY: a prefetch reads nothing and faults on no address.
-                unsafe { _mm_prefetch::<_MM_HINT_T0>(p) };
-            }
-            Half::Values(row, act)
-        } else {
-            Half::Zero
+        if c >= k0 + kc {
+            return Half::Zero;
         }
+        let row = &x[c * pixels + p0..][..cols];
+        // The same channel's pixels `ahead` on, fetched for the block that packs them.
+        kernel::prefetch::<{ kernel::INTO_L1 }>(row.as_ptr().wrapping_add(ahead), 4 * cols);
+        Half::channel(row, prologue, c)
     };
-    for (t, row) in dst[..kc.div_ceil(2) * nr].chunks_exact_mut(nr).enumerate() {
-        // SAFETY: `[u32]` and `[MaybeUninit<u32>]` have one layout, and only initialised
-        // values are written through it.
-        let row = unsafe { &mut *(row as *mut [u32] as *mut [std::mem::MaybeUninit<u32>]) };
+    for (t, row) in uninit(dst)[..kc.div_ceil(2) * nr]
+        .chunks_exact_mut(nr)
+        .enumerate()
+    {
         let c = k0 + 2 * t;
         pair_run(half(c), half(c + 1), &mut row[..cols]);
         row[cols..].fill(std::mem::MaybeUninit::new(0));
@@ -169,7 +158,23 @@ pub(super) enum Half<'a> {
     Zero,
 }
 
-impl Half<'_> {
+/// `dst` as slots to write: only initialised values are ever written through it.
+fn uninit(dst: &mut [u32]) -> &mut [std::mem::MaybeUninit<u32>] {
+    // SAFETY: `[u32]` and `[MaybeUninit<u32>]` have one layout, and a `MaybeUninit` slot is
+    // only written with an initialised value here.
+    unsafe { &mut *(dst as *mut [u32] as *mut [std::mem::MaybeUninit<u32>]) }
+}
+
+impl<'a> Half<'a> {
+    /// Input channel `c`'s values, with `prologue`'s scale and shift for that channel.
+    pub(super) fn channel(
+        values: &'a [f32],
+        prologue: Option<super::pack::Prologue>,
+        c: usize,
+    ) -> Self {
+        Half::Values(values, prologue.map(|p| (p.scale[c], p.shift[c])))
+    }
+
     /// The `i`-th value, the prologue applied.
     #[inline(always)]
     fn at(self, i: usize) -> f32 {

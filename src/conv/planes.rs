@@ -49,8 +49,7 @@ fn planes(x: &[f32], g: &Geometry, prologue: Option<Prologue>) -> Planes {
         .for_each(|(p, dst)| {
             let channel = |c: usize| {
                 if c < g.c_in {
-                    let act = prologue.map(|p| (p.scale[c], p.shift[c]));
-                    Half::Values(&x[c * h * w..][..h * w], act)
+                    Half::channel(&x[c * h * w..][..h * w], prologue, c)
                 } else {
                     Half::Zero
                 }
@@ -112,19 +111,11 @@ pub(super) fn pack_weights(weights: &[f32], c_in: usize, taps: usize) -> Vec<u32
     packed
 }
 
-/// Prefetches into L2 the `NR` pairs at each offset from `base` (three cache lines each).
+/// Prefetches into L2 the `NR` pairs at each offset from `base`.
 #[inline(always)]
 fn fetch_ahead(base: *const u32, offsets: &[usize]) {
-    #[cfg(target_arch = "x86_64")]
     for &o in offsets {
-        use std::arch::x86_64::{_MM_HINT_T1, _mm_prefetch};
-        let p = base.wrapping_add(o) as *const i8;
-        // SAFETY: a prefetch reads nothing and faults on no address.
-        unsafe {
-            _mm_prefetch::<_MM_HINT_T1>(p);
-            _mm_prefetch::<_MM_HINT_T1>(p.wrapping_add(64));
-            _mm_prefetch::<_MM_HINT_T1>(p.wrapping_add(128));
-        }
+        kernel::prefetch::<{ kernel::INTO_L2 }>(base.wrapping_add(o), 4 * NR);
     }
 }
 

@@ -272,13 +272,6 @@ impl PackedConv {
                         for j in 0..n_panels {
                             let p0 = p_start + j * nr;
                             let cols = nr.min(p_end - p0);
-                            let b = if in_place && cols == nr {
-                                (&x[k0 * pixels + p0..], pixels)
-                            } else if pairs.is_some() {
-                                (&[][..], nr)
-                            } else {
-                                (&buf[j * kc_max * nr..][..kc * nr], nr)
-                            };
                             for i in i0..i1 {
                                 let rows = mr.min(self.c_out - i * mr);
                                 let start = if k0 == 0 {
@@ -314,6 +307,11 @@ impl PackedConv {
                                             act,
                                         );
                                     } else {
+                                        let b = if in_place && cols == nr {
+                                            (&x[k0 * pixels + p0..], pixels)
+                                        } else {
+                                            (&buf[j * kc_max * nr..][..kc * nr], nr)
+                                        };
                                         let at = |i: usize| i * k * mr + k0 * mr;
                                         let a = &self.weights[at(i)..][..kc * mr];
                                         // The next panel's weights, fetched as these run.
