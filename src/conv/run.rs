@@ -8,21 +8,11 @@ use rayon::prelude::*;
 use super::pack::{Prologue, pack_pixels};
 use super::*;
 
-/// Input channels of one block of a Winograd reduction: the block's transformed input, 36
-/// points x 128 channels x one panel of tiles (884 KiB with 48 tiles), stays in the L2 cache.
-const WINOGRAD_KC: usize = 128;
-/// Output channels, in panels, of one Winograd task: its transformed outputs (as large as the
-/// input block with 8-channel panels) share the L2 cache with that block.
-const WINOGRAD_GROUP_PANELS: usize = 16;
-
 thread_local! {
     /// Each thread's packed pixel panels, reused from call to call.
     static PANELS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     /// Each thread's pixel panels as bf16 pairs (calls in bf16, [`PackedConv::with_operands`]).
     static PAIRED: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
-    /// Each thread's Winograd buffers (transformed input, transformed output, one panel of
-    /// weights transformed at use).
-    static WINOGRAD: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
 }
 
 impl PackedConv {
@@ -326,161 +316,6 @@ impl PackedConv {
                         k0 += kc;
                     }
                 });
-            });
-        });
-    }
-
-    /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u` (`None`:
-    /// transformed here from the direct ones, a panel at a time): tasks of one panel of tiles x
-    /// a group of output channels; per block of input channels, the block's tiles are
-    /// transformed, then the 36 point GEMMs accumulate into the group's transformed outputs,
-    /// which the last step transforms into the image with bias and activation.
-    ///
-    /// # Safety
-    /// As for [`Self::compute`].
-    unsafe fn compute_winograd(
-        &self,
-        x: &[f32],
-        g: &Geometry,
-        prologue: Option<Prologue>,
-        out: *mut f32,
-        u: Option<&[f32]>,
-    ) {
-        use winograd::POINTS;
-        const ZERO: [f32; 8] = [0.0; 8];
-        let (h, w) = (g.h, g.w);
-        let (mr, nr) = kernel::tile(self.isa);
-        let (th, tw) = winograd::tiles(h, w);
-        let n_tiles = th * tw;
-        let c_in = self.c_in;
-        let kc_max = c_in.div_ceil(c_in.div_ceil(WINOGRAD_KC));
-        let panels = n_tiles.div_ceil(nr);
-        let co_panels = self.c_out.div_ceil(mr);
-        let want = 2 * rayon::current_num_threads();
-        let groups = want
-            .div_ceil(panels)
-            .max(co_panels.div_ceil(WINOGRAD_GROUP_PANELS))
-            .clamp(1, co_panels);
-        let per_group = co_panels.div_ceil(groups);
-        let groups = co_panels.div_ceil(per_group);
-        let out_ptr = OutPtr(out);
-        (0..panels * groups).into_par_iter().for_each(|task| {
-            let (pn, grp) = (task / groups, task % groups);
-            let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
-            let t0 = pn * nr;
-            // A last, partial panel's GEMMs run only the vectors its tiles fill.
-            let tiles = nr.min(n_tiles - t0);
-            let mut runs = [winograd::Run::default(); 64];
-            let mut n_runs = 0;
-            for run in winograd::runs(tw, t0, tiles) {
-                runs[n_runs] = run;
-                n_runs += 1;
-            }
-            let runs = &runs[..n_runs];
-            let m_rows = (i1 - i0) * mr;
-            WINOGRAD.with_borrow_mut(|[v, m, panel_u]| {
-                // Lanes of no tile (a last, partial panel) hold whatever an earlier call left:
-                // finite, lane-independent in the GEMMs, and never transformed back.
-                v.resize(v.len().max(POINTS * kc_max * nr), 0.0);
-                m.resize(m.len().max(POINTS * m_rows * nr + 16), 0.0);
-                let mut k0 = 0;
-                while k0 < c_in {
-                    let kc = kc_max.min(c_in - k0);
-                    winograd::transform_input(
-                        x,
-                        (h, w),
-                        runs,
-                        (k0, kc, kc_max),
-                        nr,
-                        self.isa,
-                        prologue,
-                        v,
-                    );
-                    let start = if k0 == 0 {
-                        kernel::Start::Bias(&ZERO[..mr])
-                    } else {
-                        kernel::Start::Accumulate
-                    };
-                    let mut gemm = |point: usize, i: usize, a: (&[f32], *const f32)| {
-                        let b = &v[point * kc_max * nr..][..kc * nr];
-                        let at = (point * m_rows + (i - i0) * mr) * nr;
-                        // SAFETY: the tile lies inside `m` (sized above); the ISA was checked
-                        // when the weights were packed.
-                        unsafe {
-                            let c = m.as_mut_ptr().add(at);
-                            kernel::run(
-                                self.isa,
-                                kc,
-                                a,
-                                (b, nr),
-                                (c, nr),
-                                tiles,
-                                start,
-                                Activation::Identity,
-                            );
-                        }
-                    };
-                    match u {
-                        // Each point's block of inputs stays in L1 while the weights stream.
-                        Some(u) => {
-                            let at =
-                                |i: usize, point: usize| ((i * POINTS + point) * c_in + k0) * mr;
-                            for point in 0..POINTS {
-                                for i in i0..i1 {
-                                    let a = &u[at(i, point)..][..kc * mr];
-                                    // The next GEMM's weights, fetched as these run.
-                                    let next = match (i + 1 < i1, point + 1 < POINTS) {
-                                        (true, _) => Some(at(i + 1, point)),
-                                        (false, true) => Some(at(i0, point + 1)),
-                                        (false, false) => None,
-                                    };
-                                    let next = kernel::ahead(u, next);
-                                    gemm(point, i, (a, next));
-                                }
-                            }
-                        }
-                        // A panel's weights, transformed, stay in L2 for its 36 GEMMs.
-                        None => {
-                            let k = 9 * c_in;
-                            panel_u.resize(POINTS * kc_max * mr, 0.0);
-                            for i in i0..i1 {
-                                winograd::transform_weight_panel(
-                                    &self.weights[i * k * mr..][..k * mr],
-                                    mr,
-                                    (k0, kc),
-                                    panel_u,
-                                );
-                                for point in 0..POINTS {
-                                    let a = &panel_u[point * kc * mr..][..kc * mr];
-                                    gemm(point, i, (a, std::ptr::null()));
-                                }
-                            }
-                        }
-                    }
-                    k0 += kc;
-                }
-                let co0 = i0 * mr;
-                let rows = (i1 * mr).min(self.c_out) - co0;
-                let image = winograd::OutImage {
-                    ptr: out_ptr.get(),
-                    h,
-                    w,
-                };
-                // SAFETY: `out` holds the whole output (the caller's contract); this task owns
-                // its tiles of channels co0 .. co0 + rows.
-                unsafe {
-                    winograd::transform_output(
-                        m,
-                        m_rows,
-                        nr,
-                        runs,
-                        (co0, rows),
-                        &self.bias[co0..],
-                        self.activation,
-                        self.isa,
-                        image,
-                    )
-                };
             });
         });
     }

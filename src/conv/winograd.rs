@@ -20,6 +20,7 @@ const ALPHA: usize = 6;
 /// Points of the transformed domain: one GEMM each.
 pub const POINTS: usize = ALPHA * ALPHA;
 
+pub(super) mod call;
 mod weights;
 pub use weights::{transform_weight_panel, transform_weights, untransform_weights};
 

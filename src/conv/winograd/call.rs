@@ -1,0 +1,292 @@
+//! A call of Winograd's form: tasks of one panel of tiles x a group of output channels, the
+//! input transformed per task or, where groups share panels, once for all of them; the 36
+//! point GEMMs per block of the reduction; the output transform with bias and activation.
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use crate::conv::pack::Prologue;
+use crate::conv::{Activation, Geometry, OutPtr, PackedConv, kernel, winograd};
+
+/// Input channels of one block of a Winograd reduction: the block's transformed input, 36
+/// points x 128 channels x one panel of tiles (884 KiB with 48 tiles), stays in the L2 cache.
+const KC: usize = 128;
+/// Input channels of a block where a task has at most [`FEW_OUTPUTS`] output channels and
+/// the layer at least as many input channels: its transformed outputs are few, and the
+/// smaller input block keeps both in L2 (measured on yolov5s's and the generator's layers,
+/// BENCHMARKS.md); where they are many, re-reading them for each block costs more.
+const KC_FEW_OUTPUTS: usize = 32;
+/// See [`KC_FEW_OUTPUTS`].
+const FEW_OUTPUTS: usize = 64;
+/// Output channels, in panels, of one task: its transformed outputs (as large as the input
+/// block with 8-channel panels) share the L2 cache with that block.
+const GROUP_PANELS: usize = 16;
+/// The most bytes of a call's transformed input made once for all its tasks.
+const SHARED_BYTES: usize = 8 << 20;
+
+thread_local! {
+    /// Each thread's buffers (transformed input, transformed output, one panel of weights
+    /// transformed at use).
+    static BUFFERS: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
+    /// The calling thread's transformed input shared by a call's tasks.
+    static SHARED_INPUT: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// How a call splits its work.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(in crate::conv) struct Plan {
+    /// Panels of `nr` tiles.
+    pub panels: usize,
+    /// Groups of output-channel panels (tasks: `panels x groups`).
+    pub groups: usize,
+    /// Output-channel panels of a group (the last may have fewer).
+    pub per_group: usize,
+    /// Input channels of a reduction block (the last may have fewer).
+    pub kc_max: usize,
+    /// Whether the input is transformed once for all the groups (several groups, and the
+    /// whole transformed input within [`SHARED_BYTES`]) rather than by each task.
+    pub share: bool,
+}
+
+impl Plan {
+    /// The plan for `n_tiles` tiles, `c_in -> c_out` channels and the kernel's `(mr, nr)`
+    /// tile, on the current thread pool: at least two tasks a thread where the channels allow.
+    pub(in crate::conv) fn new(
+        n_tiles: usize,
+        c_in: usize,
+        c_out: usize,
+        (mr, nr): (usize, usize),
+    ) -> Plan {
+        let panels = n_tiles.div_ceil(nr);
+        let co_panels = c_out.div_ceil(mr);
+        let want = 2 * rayon::current_num_threads();
+        let groups = want
+            .div_ceil(panels)
+            .max(co_panels.div_ceil(GROUP_PANELS))
+            .clamp(1, co_panels);
+        let per_group = co_panels.div_ceil(groups);
+        let groups = co_panels.div_ceil(per_group);
+        let few = per_group * mr <= FEW_OUTPUTS && c_in >= FEW_OUTPUTS;
+        #[cfg(test)]
+        let few = few && !tests::PER_TASK.get();
+        let kc = if few { KC_FEW_OUTPUTS } else { KC };
+        let kc_max = c_in.div_ceil(c_in.div_ceil(kc));
+        let bytes = panels * c_in.div_ceil(kc_max) * winograd::POINTS * kc_max * nr * 4;
+        let share = groups > 1 && bytes <= SHARED_BYTES;
+        #[cfg(test)]
+        let share = share && !tests::PER_TASK.get();
+        Plan {
+            panels,
+            groups,
+            per_group,
+            kc_max,
+            share,
+        }
+    }
+}
+
+impl PackedConv {
+    /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u` (`None`:
+    /// transformed here from the direct ones, a panel at a time): tasks of one panel of tiles x
+    /// a group of output channels; per block of input channels, the block's tiles are
+    /// transformed, then the 36 point GEMMs accumulate into the group's transformed outputs,
+    /// which the last step transforms into the image with bias and activation.
+    ///
+    /// # Safety
+    /// As for [`Self::compute`].
+    pub(in crate::conv) unsafe fn compute_winograd(
+        &self,
+        x: &[f32],
+        g: &Geometry,
+        prologue: Option<Prologue>,
+        out: *mut f32,
+        u: Option<&[f32]>,
+    ) {
+        use winograd::POINTS;
+        const ZERO: [f32; 8] = [0.0; 8];
+        let (h, w) = (g.h, g.w);
+        let (mr, nr) = kernel::tile(self.isa);
+        let (th, tw) = winograd::tiles(h, w);
+        let n_tiles = th * tw;
+        let c_in = self.c_in;
+        let Plan {
+            panels,
+            groups,
+            per_group,
+            kc_max,
+            share,
+        } = Plan::new(n_tiles, c_in, self.c_out, (mr, nr));
+        let co_panels = self.c_out.div_ceil(mr);
+        // One panel's transformed input for one block of the reduction.
+        let block = POINTS * kc_max * nr;
+        let blocks = c_in.div_ceil(kc_max);
+        // A panel's runs (at most 48 tiles, so at most 48 runs) and its tiles: a last, partial
+        // panel's GEMMs run only the vectors its tiles fill.
+        let panel = |pn: usize| {
+            let t0 = pn * nr;
+            let tiles = nr.min(n_tiles - t0);
+            let mut runs = [winograd::Run::default(); 64];
+            let mut n_runs = 0;
+            for run in winograd::runs(tw, t0, tiles) {
+                runs[n_runs] = run;
+                n_runs += 1;
+            }
+            (runs, n_runs, tiles)
+        };
+        // Lanes of no tile (a last, partial panel) hold whatever an earlier call left: finite,
+        // lane-independent in the GEMMs, and never transformed back.
+        let transform = |pn: usize, b: usize, v: &mut [f32]| {
+            let (runs, n_runs, _) = panel(pn);
+            let k0 = b * kc_max;
+            let kc = kc_max.min(c_in - k0);
+            winograd::transform_input(
+                x,
+                (h, w),
+                &runs[..n_runs],
+                (k0, kc, kc_max),
+                nr,
+                self.isa,
+                prologue,
+                v,
+            );
+        };
+        // A shared transform is made in a buffer of the calling thread (a fresh one where a
+        // task of an outer call on this thread holds it).
+        SHARED_INPUT.with(|cell| {
+            let mut held = cell.try_borrow_mut();
+            let mut fresh = Vec::new();
+            let all: &mut Vec<f32> = match held.as_mut() {
+                Ok(held) => held,
+                Err(_) => &mut fresh,
+            };
+            let shared = share.then(|| {
+                all.resize(all.len().max(panels * blocks * block), 0.0);
+                all[..panels * blocks * block]
+                    .par_chunks_mut(block)
+                    .enumerate()
+                    .for_each(|(unit, v)| transform(unit / blocks, unit % blocks, v));
+                &all[..panels * blocks * block]
+            });
+            let out_ptr = OutPtr(out);
+            (0..panels * groups).into_par_iter().for_each(|task| {
+                let (pn, grp) = (task / groups, task % groups);
+                let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+                let (runs, n_runs, tiles) = panel(pn);
+                let runs = &runs[..n_runs];
+                let m_rows = (i1 - i0) * mr;
+                BUFFERS.with_borrow_mut(|[v, m, panel_u]| {
+                    v.resize(v.len().max(block), 0.0);
+                    m.resize(m.len().max(POINTS * m_rows * nr + 16), 0.0);
+                    let mut k0 = 0;
+                    while k0 < c_in {
+                        let kc = kc_max.min(c_in - k0);
+                        let v: &[f32] = match shared {
+                            Some(all) => &all[(pn * blocks + k0 / kc_max) * block..][..block],
+                            None => {
+                                transform(pn, k0 / kc_max, v);
+                                v
+                            }
+                        };
+                        let start = if k0 == 0 {
+                            kernel::Start::Bias(&ZERO[..mr])
+                        } else {
+                            kernel::Start::Accumulate
+                        };
+                        let mut gemm = |point: usize, i: usize, a: (&[f32], *const f32)| {
+                            let b = &v[point * kc_max * nr..][..kc * nr];
+                            let at = (point * m_rows + (i - i0) * mr) * nr;
+                            // SAFETY: the tile lies inside `m` (sized above); the ISA was checked
+                            // when the weights were packed.
+                            unsafe {
+                                let c = m.as_mut_ptr().add(at);
+                                kernel::run(
+                                    self.isa,
+                                    kc,
+                                    a,
+                                    (b, nr),
+                                    (c, nr),
+                                    tiles,
+                                    start,
+                                    Activation::Identity,
+                                );
+                            }
+                        };
+                        match u {
+                            // Each point's block of inputs stays in L1 while the weights stream.
+                            Some(u) => {
+                                let at = |i: usize, point: usize| {
+                                    ((i * POINTS + point) * c_in + k0) * mr
+                                };
+                                for point in 0..POINTS {
+                                    for i in i0..i1 {
+                                        let a = &u[at(i, point)..][..kc * mr];
+                                        // The next GEMM's weights, fetched as these run.
+                                        let next = match (i + 1 < i1, point + 1 < POINTS) {
+                                            (true, _) => Some(at(i + 1, point)),
+                                            (false, true) => Some(at(i0, point + 1)),
+                                            (false, false) => None,
+                                        };
+                                        let next = kernel::ahead(u, next);
+                                        gemm(point, i, (a, next));
+                                    }
+                                }
+                            }
+                            // A panel's weights, transformed, stay in L2 for its 36 GEMMs.
+                            None => {
+                                let k = 9 * c_in;
+                                panel_u.resize(POINTS * kc_max * mr, 0.0);
+                                for i in i0..i1 {
+                                    winograd::transform_weight_panel(
+                                        &self.weights[i * k * mr..][..k * mr],
+                                        mr,
+                                        (k0, kc),
+                                        panel_u,
+                                    );
+                                    for point in 0..POINTS {
+                                        let a = &panel_u[point * kc * mr..][..kc * mr];
+                                        gemm(point, i, (a, std::ptr::null()));
+                                    }
+                                }
+                            }
+                        }
+                        k0 += kc;
+                    }
+                    let co0 = i0 * mr;
+                    let rows = (i1 * mr).min(self.c_out) - co0;
+                    let image = winograd::OutImage {
+                        ptr: out_ptr.get(),
+                        h,
+                        w,
+                    };
+                    // SAFETY: `out` holds the whole output (the caller's contract); this task owns
+                    // its tiles of channels co0 .. co0 + rows.
+                    unsafe {
+                        winograd::transform_output(
+                            m,
+                            m_rows,
+                            nr,
+                            runs,
+                            (co0, rows),
+                            &self.bias[co0..],
+                            self.activation,
+                            self.isa,
+                            image,
+                        )
+                    };
+                });
+            });
+        });
+    }
+}
+
+#[cfg(test)]
+pub(in crate::conv) mod tests {
+    use std::cell::Cell;
+
+    thread_local! {
+        /// Makes this thread's calls transform their input in each task, in blocks of
+        /// [`super::KC`] channels (the reference of the test in `conv::tests::winograd`).
+        pub(in crate::conv) static PER_TASK: Cell<bool> = const { Cell::new(false) };
+    }
+}
