@@ -72,7 +72,8 @@ impl Plan {
         let few = few && !tests::PER_TASK.get();
         let kc = if few { KC_FEW_OUTPUTS } else { KC };
         let kc_max = c_in.div_ceil(c_in.div_ceil(kc));
-        let bytes = panels * c_in.div_ceil(kc_max) * winograd::POINTS * kc_max * nr * 4;
+        let bytes =
+            panels * c_in.div_ceil(kc_max) * winograd::POINTS * kc_max * nr * size_of::<f32>();
         let share = groups > 1 && bytes <= SHARED_BYTES;
         #[cfg(test)]
         let share = share && !tests::PER_TASK.get();
@@ -89,9 +90,10 @@ impl Plan {
 impl PackedConv {
     /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u` (`None`:
     /// transformed here from the direct ones, a panel at a time): tasks of one panel of tiles x
-    /// a group of output channels; per block of input channels, the block's tiles are
-    /// transformed, then the 36 point GEMMs accumulate into the group's transformed outputs,
-    /// which the last step transforms into the image with bias and activation.
+    /// a group of output channels ([`Plan`]); per block of input channels, the block's tiles
+    /// are transformed (by the task, or once for all the groups before the tasks start), then
+    /// the 36 point GEMMs accumulate into the group's transformed outputs, which the last step
+    /// transforms into the image with bias and activation.
     ///
     /// # Safety
     /// As for [`Self::compute`].
