@@ -136,26 +136,27 @@ impl<const N: usize> Lanes for [f32; N] {
 }
 
 /// Transforms input channels `k0 .. k0 + kc` of the image `x` (`[c_in][h][w]`) under the
-/// panel's runs into `v` as `[point][kc_stride][nr]`, the prologue (if any) applied to the
-/// image's values; lanes of no run are left as they are.
+/// panel's runs into `v` as `[kc][point][nr]` (a channel's 36 points together, so that its
+/// transform stores one run; the point GEMMs read their rows `POINTS * nr` apart), the
+/// prologue (if any) applied to the image's values; lanes of no run are left as they are.
 #[allow(clippy::too_many_arguments)]
 pub fn transform_input(
     x: &[f32],
     (h, w): (usize, usize),
     runs: &[Run],
-    (k0, kc, kc_stride): (usize, usize, usize),
+    (k0, kc): (usize, usize),
     nr: usize,
     isa: Isa,
     prologue: Option<Prologue>,
     v: &mut [f32],
 ) {
-    assert!(x.len() >= (k0 + kc) * h * w && v.len() >= POINTS * kc_stride * nr && kc <= kc_stride);
+    assert!(x.len() >= (k0 + kc) * h * w && v.len() >= POINTS * kc * nr);
     assert!(runs.iter().all(|r| r.len <= 16 && r.lane + r.len <= nr));
     #[cfg(target_arch = "x86_64")]
     if isa == Isa::Avx512 {
         // SAFETY: AVX-512F is present (checked when the convolution was packed); the sizes
         // were asserted above and the loads are masked to the image.
-        unsafe { avx512::transform_input(x, (h, w), runs, (k0, kc, kc_stride), nr, prologue, v) };
+        unsafe { avx512::transform_input(x, (h, w), runs, (k0, kc), nr, prologue, v) };
         return;
     }
     let _ = isa;
@@ -188,7 +189,7 @@ pub fn transform_input(
                 }
                 for (i, row) in cols.iter().enumerate() {
                     for (j, val) in bt(*row).into_iter().enumerate() {
-                        v[((i * ALPHA + j) * kc_stride + kk) * nr + run.lane + t] = val;
+                        v[(kk * POINTS + i * ALPHA + j) * nr + run.lane + t] = val;
                     }
                 }
             }
@@ -378,7 +379,7 @@ mod avx512 {
         x: &[f32],
         (h, w): (usize, usize),
         runs: &[Run],
-        (k0, kc, kc_stride): (usize, usize, usize),
+        (k0, kc): (usize, usize),
         nr: usize,
         prologue: Option<Prologue>,
         v: &mut [f32],
@@ -443,7 +444,7 @@ mod avx512 {
                         ));
                         let vt = bt([left, p0, p1, p2, p3, right].map(V));
                         for (j, t) in vt.into_iter().enumerate() {
-                            let dst = v.as_mut_ptr().add(((i * ALPHA + j) * kc_stride + kk) * nr);
+                            let dst = v.as_mut_ptr().add((kk * POINTS + i * ALPHA + j) * nr);
                             _mm512_mask_storeu_ps(dst.add(run.lane), store, t.0);
                         }
                     }

@@ -146,7 +146,7 @@ impl PackedConv {
                 x,
                 (h, w),
                 &runs[..n_runs],
-                (k0, kc, kc_max),
+                (k0, kc),
                 nr,
                 self.isa,
                 prologue,
@@ -196,7 +196,7 @@ impl PackedConv {
                             kernel::Start::Accumulate
                         };
                         let mut gemm = |point: usize, i: usize, a: (&[f32], *const f32)| {
-                            let b = &v[point * kc_max * nr..][..kc * nr];
+                            let b = &v[point * nr..][..(kc - 1) * POINTS * nr + nr];
                             let at = (point * m_rows + (i - i0) * mr) * nr;
                             // SAFETY: the tile lies inside `m` (sized above); the ISA was checked
                             // when the weights were packed.
@@ -206,7 +206,7 @@ impl PackedConv {
                                     self.isa,
                                     kc,
                                     a,
-                                    (b, nr),
+                                    (b, POINTS * nr),
                                     (c, nr),
                                     tiles,
                                     start,
