@@ -27,6 +27,10 @@
 
 #[macro_use]
 mod names;
+/// Scratch directories for the unit tests: the integration tests' own helper, shared.
+#[cfg(test)]
+#[path = "../tests/common/scratch.rs"]
+mod scratch;
 
 pub mod annotate;
 pub mod conv;

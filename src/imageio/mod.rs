@@ -114,8 +114,7 @@ mod tests {
 
     #[test]
     fn garbage_and_empty_files_name_the_file() {
-        let dir = std::env::temp_dir().join(format!("usv-img-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch("imageio");
         let junk = dir.join("junk.png");
         std::fs::write(&junk, b"\x89PNG\r\n\x1a\nnot really").unwrap();
         let e = load_rgb(&junk).unwrap_err().to_string();

@@ -131,7 +131,7 @@ mod tests {
         );
         // The rest of a torchvision VGG-16 may ride along unused.
         tensors.push(("features.12.weight".into(), vec![2], vec![0.0; 2]));
-        let dir = std::env::temp_dir().join(format!("usv-vgg-{}", std::process::id()));
+        let dir = crate::scratch::scratch("vgg");
         let path = dir.join("vgg.safetensors");
         write_safetensors(&path, &tensors, Default::default(), true).unwrap();
         let p = Perceptual::load(&path, &device).unwrap();

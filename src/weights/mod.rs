@@ -567,8 +567,7 @@ mod tests {
 
     #[test]
     fn truncated_file_is_rejected_at_open() {
-        let dir = std::env::temp_dir().join(format!("usv-weights-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch("weights");
         let path = dir.join("t.safetensors");
         let tensors = vec![("a".to_string(), vec![2, 3], vec![1.0f32; 6])];
         write_safetensors(&path, &tensors, HashMap::new(), true).unwrap();

@@ -8,6 +8,10 @@ use serde::Deserialize;
 use usv_vision::device::Backend;
 use usv_vision::yolo::Yolov5;
 
+#[path = "scratch.rs"]
+mod scratch_dir;
+pub use scratch_dir::{Scratch, scratch};
+
 /// The repository root.
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -29,51 +33,12 @@ pub fn yolov5s_weights() -> PathBuf {
     p
 }
 
-/// A fresh scratch directory for one test, removed when it goes out of scope, unless the test
-/// is failing (then it stays, to be looked at): runs would otherwise leave hundreds of MB each.
-pub fn scratch(name: &str) -> Scratch {
-    let d = std::env::temp_dir().join(format!("usv-vision-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    Scratch(d)
-}
-
 /// A directory for files a whole test process shares (written once, read by several tests):
 /// one per name, reused by every run instead of one per process, so none piles up.
 pub fn shared_scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("usv-vision-test-shared-{name}"));
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-/// A test's scratch directory ([`scratch`]).
-pub struct Scratch(PathBuf);
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for Scratch {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<std::ffi::OsStr> for Scratch {
-    fn as_ref(&self) -> &std::ffi::OsStr {
-        self.0.as_os_str()
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
 }
 
 /// The deterministic input `tools/make_yolo_goldens.py` feeds the reference.
