@@ -131,6 +131,9 @@ impl PackedConv {
                 };
                 // Each tile's window is read once, for every block of the group in turn.
                 for tile in tiles {
+                    if tile.1.0 == 0 {
+                        next_row_start(x, g, tile.0);
+                    }
                     (b0..b1).for_each(|b| run(b, tile));
                 }
             });
@@ -186,6 +189,24 @@ impl PackedConv {
             }
         }
         (window.as_ptr(), true)
+    }
+}
+
+/// Asks, as output row `oy` starts, for the input lines that the first tile of row `oy + 1`
+/// adds to its window (`stride` rows a channel), into L2: a row's first tile reads `c_in *
+/// kh` rows at once, which the hardware prefetcher cannot foresee, and the rest of each row
+/// it follows.
+fn next_row_start(x: &[f32], g: &Geometry, oy: usize) {
+    if oy + 1 >= g.oh() || g.kh * g.kw == 1 {
+        return;
+    }
+    let row0 = (oy * g.stride + g.kh) as isize - g.pad as isize;
+    let bytes = ((PX - 1) * g.stride + g.kw) * size_of::<f32>();
+    for row in row0.max(0)..(row0 + g.stride as isize).min(g.h as isize) {
+        for c in 0..g.c_in {
+            let at = x[(c * g.h + row as usize) * g.w..].as_ptr();
+            kernel::prefetch::<{ kernel::INTO_L2 }>(at, bytes);
+        }
     }
 }
 

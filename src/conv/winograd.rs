@@ -271,7 +271,7 @@ mod avx512 {
     //! pass of `B^T` or `A^T` is then plain vector arithmetic; the stride-4 moves between
     //! pixel columns and tile lanes are two rounds of two-source permutes.
 
-    use super::super::kernel::act512;
+    use super::super::kernel::{self, act512};
     use super::super::pack::lanes;
     use super::{ALPHA, Activation, Lanes, OutImage, POINTS, Prologue, Run, TILE, at, bt};
     use std::arch::x86_64::*;
@@ -370,6 +370,25 @@ mod avx512 {
         }
     }
 
+    /// Channels ahead of the one being transformed whose rows are asked for: each channel's
+    /// rows start new streams, which the hardware prefetcher cannot foresee, and the
+    /// transform otherwise waits on their first loads.
+    const CHANNELS_AHEAD: usize = 2;
+
+    /// Asks for the rows of `plane` (an `h x w` image) that the runs' tiles read, into L1.
+    fn ask_for_rows(plane: *const f32, (h, w): (isize, isize), runs: &[Run]) {
+        for run in runs {
+            let y0 = (run.ty * TILE) as isize - 1;
+            let col = ((run.tx * TILE) as isize - 1).max(0);
+            let end = ((run.tx + run.len) * TILE) as isize + 1;
+            let bytes = (end.min(w) - col) as usize * size_of::<f32>();
+            for iy in y0.max(0)..(y0 + ALPHA as isize).min(h) {
+                let at = plane.wrapping_offset(iy * w + col);
+                kernel::prefetch::<{ kernel::INTO_L1 }>(at, bytes);
+            }
+        }
+    }
+
     /// See [`super::transform_input`].
     ///
     /// # Safety
@@ -394,6 +413,13 @@ mod avx512 {
             for kk in 0..kc {
                 let ci = k0 + kk;
                 let plane = x.as_ptr().add(ci * (h * w) as usize);
+                if kk + CHANNELS_AHEAD < kc {
+                    ask_for_rows(
+                        plane.wrapping_add(CHANNELS_AHEAD * (h * w) as usize),
+                        (h, w),
+                        runs,
+                    );
+                }
                 let act =
                     prologue.map(|p| (_mm512_set1_ps(p.scale[ci]), _mm512_set1_ps(p.shift[ci])));
                 for run in runs {
