@@ -8,11 +8,17 @@ use rayon::prelude::*;
 use super::pack::{Prologue, pack_pixels};
 use super::*;
 
+/// The most bytes of a call's pixel panels packed once for all its groups of output channels.
+const SHARED_PANELS: usize = 8 << 20;
+
 thread_local! {
     /// Each thread's packed pixel panels, reused from call to call.
     static PANELS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     /// Each thread's pixel panels as bf16 pairs (calls in bf16, [`PackedConv::with_operands`]).
     static PAIRED: RefCell<Vec<u32>> = const { RefCell::new(Vec::new()) };
+    /// The calling thread's pixel panels packed once for all of a call's groups (f32, or bf16
+    /// pairs).
+    static SHARED: RefCell<(Vec<f32>, Vec<u32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
 impl PackedConv {
@@ -200,121 +206,195 @@ impl PackedConv {
             && prologue.is_none()
             && pairs.is_none()
             && per_group <= IN_PLACE_PANELS;
-        let out_ptr = OutPtr(out);
-        (0..blocks * groups).into_par_iter().for_each(|task| {
-            // Blocks vary fastest: each thread's half of the tasks holds every block, the
-            // short last one included, once per group.
-            let (blk, grp) = (task % blocks, task / blocks);
-            let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+        let paired_len = kc_max / 2 * nr;
+        // Block `blk`'s panels for the reduction block from `k0`, packed into `buf` (f32, each
+        // `kc_max * nr`) and, in bf16, paired into `paired` (each `paired_len`); full panels
+        // that the kernel reads in place are skipped.
+        let pack_block = |blk: usize, k0: usize, buf: &mut [f32], paired: &mut [u32]| {
             let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
-            PANELS.with_borrow_mut(|buf| {
-                PAIRED.with_borrow_mut(|paired| {
-                    let n_panels = (p_end - p_start).div_ceil(nr);
-                    if !pair_rows_in_place {
-                        buf.resize(kc_max * nr * n_panels, 0.0);
-                    }
-                    let paired_len = kc_max / 2 * nr;
-                    if pairs.is_some() {
-                        paired.resize(paired_len * n_panels, 0);
-                    }
-                    let mut k0 = 0;
-                    while k0 < k {
-                        let kc = kc_max.min(k - k0);
-                        for j in 0..n_panels {
-                            let p0 = p_start + j * nr;
-                            if in_place && p_end - p0 >= nr {
-                                continue;
+            let kc = kc_max.min(k - k0);
+            for j in 0..(p_end - p_start).div_ceil(nr) {
+                let p0 = p_start + j * nr;
+                if in_place && p_end - p0 >= nr {
+                    continue;
+                }
+                if pair_rows_in_place {
+                    let dst = &mut paired[j * paired_len..][..paired_len];
+                    let cols = (p0, nr.min(p_end - p0));
+                    super::pairs::pair_channels(
+                        x,
+                        pixels,
+                        cols,
+                        (k0, kc),
+                        prologue,
+                        (nr, block),
+                        dst,
+                    );
+                    continue;
+                }
+                let at = if pairs.is_some() { 0 } else { j * kc_max * nr };
+                let panel = &mut buf[at..][..kc_max * nr];
+                pack_pixels(
+                    x,
+                    &g,
+                    p0,
+                    nr.min(p_end - p0),
+                    k0,
+                    kc,
+                    nr,
+                    block,
+                    self.isa,
+                    prologue,
+                    panel,
+                );
+                if pairs.is_some() {
+                    let dst = &mut paired[j * paired_len..][..paired_len];
+                    super::pairs::pair_rows(&panel[..kc * nr], kc, nr, dst);
+                }
+            }
+        };
+        // Where groups of output channels share pixel blocks, each block is packed once for
+        // all of them, before the GEMMs (as Winograd's shared input transform).
+        let k_blocks = k.div_ceil(kc_max);
+        let (f32_unit, pairs_unit) = (per_block * kc_max * nr, per_block * paired_len);
+        let unit_bytes = match pairs {
+            Some(_) => pairs_unit * size_of::<u32>(),
+            None => f32_unit * size_of::<f32>(),
+        };
+        let share = groups > 1 && !in_place && blocks * k_blocks * unit_bytes <= SHARED_PANELS;
+        #[cfg(test)]
+        let share = share && !tests::PER_TASK_PACKING.get();
+        #[cfg(test)]
+        tests::SHARED_PACKING.set(tests::SHARED_PACKING.get() + share as usize);
+        SHARED.with(|cell| {
+            let mut held = cell.try_borrow_mut();
+            let mut fresh = (Vec::new(), Vec::new());
+            let (all_f32, all_pairs) = match held.as_mut() {
+                Ok(held) => {
+                    let (f, p) = &mut **held;
+                    (f, p)
+                }
+                Err(_) => (&mut fresh.0, &mut fresh.1),
+            };
+            let units = blocks * k_blocks;
+            let shared = share.then(|| {
+                if pairs.is_some() {
+                    all_pairs.resize(all_pairs.len().max(units * pairs_unit), 0);
+                    all_pairs[..units * pairs_unit]
+                        .par_chunks_mut(pairs_unit)
+                        .enumerate()
+                        .for_each(|(u, paired)| {
+                            PANELS.with_borrow_mut(|buf| {
+                                buf.resize(buf.len().max(kc_max * nr), 0.0);
+                                pack_block(u / k_blocks, u % k_blocks * kc_max, buf, paired);
+                            })
+                        });
+                } else {
+                    all_f32.resize(all_f32.len().max(units * f32_unit), 0.0);
+                    all_f32[..units * f32_unit]
+                        .par_chunks_mut(f32_unit)
+                        .enumerate()
+                        .for_each(|(u, buf)| {
+                            pack_block(u / k_blocks, u % k_blocks * kc_max, buf, &mut [])
+                        });
+                }
+                (&all_f32[..], &all_pairs[..])
+            });
+            let out_ptr = OutPtr(out);
+            (0..blocks * groups).into_par_iter().for_each(|task| {
+                // Blocks vary fastest: each thread's half of the tasks holds every block, the
+                // short last one included, once per group.
+                let (blk, grp) = (task % blocks, task / blocks);
+                let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+                let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
+                PANELS.with_borrow_mut(|buf| {
+                    PAIRED.with_borrow_mut(|paired| {
+                        let n_panels = (p_end - p_start).div_ceil(nr);
+                        if shared.is_none() {
+                            if !pair_rows_in_place {
+                                let panels = if pairs.is_some() { 1 } else { n_panels };
+                                buf.resize(buf.len().max(kc_max * nr * panels), 0.0);
                             }
-                            if pair_rows_in_place {
-                                let dst = &mut paired[j * paired_len..][..paired_len];
-                                let cols = (p0, nr.min(p_end - p0));
-                                super::pairs::pair_channels(
-                                    x,
-                                    pixels,
-                                    cols,
-                                    (k0, kc),
-                                    prologue,
-                                    (nr, block),
-                                    dst,
-                                );
-                                continue;
-                            }
-                            let panel = &mut buf[j * kc_max * nr..][..kc_max * nr];
-                            pack_pixels(
-                                x,
-                                &g,
-                                p0,
-                                nr.min(p_end - p0),
-                                k0,
-                                kc,
-                                nr,
-                                block,
-                                self.isa,
-                                prologue,
-                                panel,
-                            );
                             if pairs.is_some() {
-                                let dst = &mut paired[j * paired_len..][..paired_len];
-                                super::pairs::pair_rows(&panel[..kc * nr], kc, nr, dst);
+                                paired.resize(paired.len().max(paired_len * n_panels), 0);
                             }
                         }
-                        let last = k0 + kc == k;
-                        for j in 0..n_panels {
-                            let p0 = p_start + j * nr;
-                            let cols = nr.min(p_end - p0);
-                            for i in i0..i1 {
-                                let rows = mr.min(self.c_out - i * mr);
-                                let start = if k0 == 0 {
-                                    kernel::Start::Bias(&self.bias[i * mr..][..mr])
-                                } else {
-                                    kernel::Start::Accumulate
-                                };
-                                let act = if last {
-                                    self.activation
-                                } else {
-                                    Activation::Identity
-                                };
-                                // SAFETY: tile (i, p0) lies inside `out` when full; partial tiles
-                                // go through a local buffer. Tasks own disjoint tiles. A bf16 form
-                                // is made only for the AVX-512 tile on AVX512_BF16.
-                                unsafe {
-                                    let c = out_ptr.get().add(i * mr * pixels + p0);
-                                    if let Some(pw) = pairs {
-                                        let (kp, kcp) = (k.div_ceil(2), kc.div_ceil(2));
-                                        let at = |i: usize| (i * kp + k0 / 2) * mr;
-                                        let a = &pw[at(i)..][..kcp * mr];
-                                        let next =
-                                            kernel::ahead(pw, (i + 1 < i1).then(|| at(i + 1)));
-                                        let b = &paired[j * paired_len..][..kcp * nr];
-                                        let tile = (c, pixels);
-                                        super::pairs::tile(
-                                            kcp,
-                                            (a, next),
-                                            b,
-                                            tile,
-                                            (rows, cols),
-                                            start,
-                                            act,
-                                        );
+                        let mut k0 = 0;
+                        while k0 < k {
+                            let kc = kc_max.min(k - k0);
+                            let (panels, paired): (&[f32], &[u32]) = match shared {
+                                Some((all_f32, all_pairs)) => {
+                                    let unit = blk * k_blocks + k0 / kc_max;
+                                    if pairs.is_some() {
+                                        (&[], &all_pairs[unit * pairs_unit..][..pairs_unit])
                                     } else {
-                                        let b = if in_place && cols == nr {
-                                            (&x[k0 * pixels + p0..], pixels)
+                                        (&all_f32[unit * f32_unit..][..f32_unit], &[])
+                                    }
+                                }
+                                None => {
+                                    pack_block(blk, k0, buf, paired);
+                                    (&buf[..], &paired[..])
+                                }
+                            };
+                            let last = k0 + kc == k;
+                            for j in 0..n_panels {
+                                let p0 = p_start + j * nr;
+                                let cols = nr.min(p_end - p0);
+                                for i in i0..i1 {
+                                    let rows = mr.min(self.c_out - i * mr);
+                                    let start = if k0 == 0 {
+                                        kernel::Start::Bias(&self.bias[i * mr..][..mr])
+                                    } else {
+                                        kernel::Start::Accumulate
+                                    };
+                                    let act = if last {
+                                        self.activation
+                                    } else {
+                                        Activation::Identity
+                                    };
+                                    // SAFETY: tile (i, p0) lies inside `out` when full; partial
+                                    // tiles go through a local buffer. Tasks own disjoint tiles.
+                                    // A bf16 form is made only for the AVX-512 tile on
+                                    // AVX512_BF16.
+                                    unsafe {
+                                        let c = out_ptr.get().add(i * mr * pixels + p0);
+                                        if let Some(pw) = pairs {
+                                            let (kp, kcp) = (k.div_ceil(2), kc.div_ceil(2));
+                                            let at = |i: usize| (i * kp + k0 / 2) * mr;
+                                            let a = &pw[at(i)..][..kcp * mr];
+                                            let next =
+                                                kernel::ahead(pw, (i + 1 < i1).then(|| at(i + 1)));
+                                            let b = &paired[j * paired_len..][..kcp * nr];
+                                            let tile = (c, pixels);
+                                            super::pairs::tile(
+                                                kcp,
+                                                (a, next),
+                                                b,
+                                                tile,
+                                                (rows, cols),
+                                                start,
+                                                act,
+                                            );
                                         } else {
-                                            (&buf[j * kc_max * nr..][..kc * nr], nr)
-                                        };
-                                        let at = |i: usize| i * k * mr + k0 * mr;
-                                        let a = &self.weights[at(i)..][..kc * mr];
-                                        // The next panel's weights, fetched as these run.
-                                        let next = (i + 1 < i1).then(|| at(i + 1));
-                                        let next = kernel::ahead(&self.weights, next);
-                                        let a = (a, next);
-                                        self.tile(kc, a, b, c, pixels, rows, cols, start, act);
+                                            let b = if in_place && cols == nr {
+                                                (&x[k0 * pixels + p0..], pixels)
+                                            } else {
+                                                (&panels[j * kc_max * nr..][..kc * nr], nr)
+                                            };
+                                            let at = |i: usize| i * k * mr + k0 * mr;
+                                            let a = &self.weights[at(i)..][..kc * mr];
+                                            // The next panel's weights, fetched as these run.
+                                            let next = (i + 1 < i1).then(|| at(i + 1));
+                                            let next = kernel::ahead(&self.weights, next);
+                                            let a = (a, next);
+                                            self.tile(kc, a, b, c, pixels, rows, cols, start, act);
+                                        }
                                     }
                                 }
                             }
+                            k0 += kc;
                         }
-                        k0 += kc;
-                    }
+                    });
                 });
             });
         });
@@ -410,5 +490,18 @@ impl PackedConv {
         // SAFETY: every image's output values were written above.
         unsafe { out.set_len(n * out_len) };
         Ok((out, oh, ow))
+    }
+}
+
+#[cfg(test)]
+pub(super) mod tests {
+    use std::cell::Cell;
+
+    thread_local! {
+        /// Makes this thread's calls pack their pixels in each task (the reference of the test
+        /// in `conv::tests::packing`).
+        pub(in crate::conv) static PER_TASK_PACKING: Cell<bool> = const { Cell::new(false) };
+        /// This thread's calls that packed their pixels once for all their groups.
+        pub(in crate::conv) static SHARED_PACKING: Cell<usize> = const { Cell::new(0) };
     }
 }
