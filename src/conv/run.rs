@@ -105,6 +105,14 @@ impl PackedConv {
         })
     }
 
+    /// The path a call on one `h x w` image takes (inside [`with_products_in`]`(Precision::Bf16,
+    /// ..)`, the one in bf16), as `bench --layers` records it.
+    ///
+    /// [`Precision::Bf16`]: crate::precision::Precision::Bf16
+    pub fn path_for(&self, h: usize, w: usize) -> Result<profile::Path> {
+        Ok(self.path(&self.geometry(h, w)?, false))
+    }
+
     /// The path a call on `g` (with a prologue or not) takes.
     pub(super) fn path(&self, g: &Geometry, prologue: bool) -> profile::Path {
         if self.planes_apply(g) {
