@@ -123,6 +123,19 @@ impl OutPtr {
     }
 }
 
+/// Runs `f` on the calling thread's buffer in `key`: a call's work shared by its tasks, kept
+/// from call to call; on a fresh one where an outer call on this thread holds it (a task of
+/// that call run by this thread while it waits on its own tasks).
+fn with_held<T: Default + 'static, R>(
+    key: &'static std::thread::LocalKey<std::cell::RefCell<T>>,
+    f: impl FnOnce(&mut T) -> R,
+) -> R {
+    key.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut held) => f(&mut held),
+        Err(_) => f(&mut T::default()),
+    })
+}
+
 /// The activation fused after the bias.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {

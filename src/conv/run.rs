@@ -274,16 +274,7 @@ impl PackedConv {
         let share = share && !tests::PER_TASK_PACKING.get();
         #[cfg(test)]
         tests::SHARED_PACKING.set(tests::SHARED_PACKING.get() + share as usize);
-        SHARED.with(|cell| {
-            let mut held = cell.try_borrow_mut();
-            let mut fresh = (Vec::new(), Vec::new());
-            let (all_f32, all_pairs) = match held.as_mut() {
-                Ok(held) => {
-                    let (f, p) = &mut **held;
-                    (f, p)
-                }
-                Err(_) => (&mut fresh.0, &mut fresh.1),
-            };
+        with_held(&SHARED, |(all_f32, all_pairs)| {
             let units = blocks * k_blocks;
             let shared = share.then(|| {
                 if pairs.is_some() {

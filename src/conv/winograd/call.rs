@@ -153,15 +153,8 @@ impl PackedConv {
                 v,
             );
         };
-        // A shared transform is made in a buffer of the calling thread (a fresh one where a
-        // task of an outer call on this thread holds it).
-        SHARED_INPUT.with(|cell| {
-            let mut held = cell.try_borrow_mut();
-            let mut fresh = Vec::new();
-            let all: &mut Vec<f32> = match held.as_mut() {
-                Ok(held) => held,
-                Err(_) => &mut fresh,
-            };
+        // A shared transform is made in a buffer of the calling thread.
+        crate::conv::with_held(&SHARED_INPUT, |all| {
             let shared = share.then(|| {
                 all.resize(all.len().max(panels * blocks * block), 0.0);
                 all[..panels * blocks * block]
