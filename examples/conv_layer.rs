@@ -15,7 +15,7 @@
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use usv_vision::conv::{Activation, Isa, PackedConv, Winograd, with_products_in};
 use usv_vision::precision::Precision;
 use usv_vision::{Error, Result};
@@ -46,29 +46,14 @@ struct Args {
     /// Winograd forms kept for a 3x3, stride-1, padding-1 layer (as the models keep them:
     /// yolov5s `both`, the generator `lazy` or `only`).
     #[arg(long, value_enum, default_value = "both")]
-    winograd: Form,
-    /// Products in f32, or in bf16 (the core's bf16 path where the CPU has AVX512_BF16).
+    winograd: Winograd,
+    /// Products in f32, or in bf16 (the core's bf16 path where the CPU has AVX512_BF16); f16 is
+    /// wgpu's, refused here.
     #[arg(long, value_enum, default_value = "f32")]
-    precision: Products,
+    precision: Precision,
     /// Timed runs (after 2 warm-ups).
     #[arg(long, default_value_t = 20)]
     runs: usize,
-}
-
-/// [`Winograd`] on the command line.
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum Form {
-    Off,
-    Both,
-    Only,
-    Lazy,
-}
-
-/// The precision of the products.
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum Products {
-    F32,
-    Bf16,
 }
 
 fn main() -> ExitCode {
@@ -83,6 +68,11 @@ fn run(a: &Args) -> Result<()> {
     if a.runs == 0 || k == 0 || s == 0 || a.c_in == 0 || a.c_out == 0 {
         return Err(Error::InvalidInput(
             "--runs, --kernel, --stride, --c-in and --c-out must be at least 1".into(),
+        ));
+    }
+    if a.precision == Precision::F16 {
+        return Err(Error::InvalidInput(
+            "--precision f16 runs on wgpu only; the CPU core multiplies in f32 or bf16".into(),
         ));
     }
     // Fixed pseudo-random values in [-0.05, 0.05) and [0, 1).
@@ -100,22 +90,17 @@ fn run(a: &Args) -> Result<()> {
         Activation::Silu,
         Isa::detect(),
     )?;
-    let conv = match a.winograd {
-        _ if !(k == 3 && s == 1 && pad == 1) => conv,
-        Form::Off => conv.with_winograd(Winograd::Off),
-        Form::Both => conv.with_winograd(Winograd::Both),
-        Form::Only => conv.with_winograd(Winograd::Only),
-        Form::Lazy => conv.with_winograd(Winograd::Lazy),
+    let conv = if k == 3 && s == 1 && pad == 1 {
+        conv.with_winograd(a.winograd)
+    } else {
+        conv
     };
     let g = conv.geometry(h, w)?;
     let (oh, ow) = (g.oh(), g.ow());
     let inputs: [Vec<f32>; 2] =
         std::array::from_fn(|n| (0..a.c_in * h * w).map(|i| value(i + n, 104_729)).collect());
     let mut out = vec![0f32; a.c_out * oh * ow];
-    let precision = match a.precision {
-        Products::F32 => Precision::F32,
-        Products::Bf16 => Precision::Bf16,
-    };
+    let precision = a.precision;
     let mut times = Vec::with_capacity(a.runs);
     for i in 0..a.runs + 2 {
         let t = Instant::now();

@@ -60,6 +60,21 @@ fn bad_arguments_are_named() {
             ][..],
             "a 9x9 convolution (padding 0) over a 4x4 input",
         ),
+        (
+            &[
+                "--c-in",
+                "8",
+                "--c-out",
+                "16",
+                "--kernel",
+                "3",
+                "--size",
+                "8x8",
+                "--precision",
+                "f16",
+            ][..],
+            "--precision f16 runs on wgpu only",
+        ),
     ] {
         let out = conv_layer(args);
         let stderr = String::from_utf8_lossy(&out.stderr);

@@ -177,6 +177,13 @@ pub enum Winograd {
     Lazy,
 }
 
+named_values!(Winograd, "Winograd form", {
+    Off => "off",
+    Both => "both",
+    Only => "only",
+    Lazy => "lazy",
+});
+
 /// The most weight panels per pixel panel for which a 1x1 convolution reads its input in
 /// place instead of packing it (see [`PackedConv::compute`]).
 const IN_PLACE_PANELS: usize = 4;
