@@ -197,7 +197,7 @@ impl PackedConv {
 /// kh` rows at once, which the hardware prefetcher cannot foresee, and the rest of each row
 /// it follows.
 fn next_row_start(x: &[f32], g: &Geometry, oy: usize) {
-    if oy + 1 >= g.oh() || g.kh * g.kw == 1 {
+    if oy + 1 >= g.oh() {
         return;
     }
     let row0 = (oy * g.stride + g.kh) as isize - g.pad as isize;

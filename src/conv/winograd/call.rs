@@ -138,20 +138,10 @@ impl PackedConv {
         };
         // Lanes of no tile (a last, partial panel) hold whatever an earlier call left: finite,
         // lane-independent in the GEMMs, and never transformed back.
-        let transform = |pn: usize, b: usize, v: &mut [f32]| {
-            let (runs, n_runs, _) = panel(pn);
+        let transform = |runs: &[winograd::Run], b: usize, v: &mut [f32]| {
             let k0 = b * kc_max;
             let kc = kc_max.min(c_in - k0);
-            winograd::transform_input(
-                x,
-                (h, w),
-                &runs[..n_runs],
-                (k0, kc),
-                nr,
-                self.isa,
-                prologue,
-                v,
-            );
+            winograd::transform_input(x, (h, w), runs, (k0, kc), nr, self.isa, prologue, v);
         };
         // A shared transform is made in a buffer of the calling thread.
         crate::conv::with_held(&SHARED_INPUT, |all| {
@@ -160,7 +150,10 @@ impl PackedConv {
                 all[..panels * blocks * block]
                     .par_chunks_mut(block)
                     .enumerate()
-                    .for_each(|(unit, v)| transform(unit / blocks, unit % blocks, v));
+                    .for_each(|(unit, v)| {
+                        let (runs, n_runs, _) = panel(unit / blocks);
+                        transform(&runs[..n_runs], unit % blocks, v)
+                    });
                 &all[..panels * blocks * block]
             });
             let out_ptr = OutPtr(out);
@@ -179,7 +172,7 @@ impl PackedConv {
                         let v: &[f32] = match shared {
                             Some(all) => &all[(pn * blocks + k0 / kc_max) * block..][..block],
                             None => {
-                                transform(pn, k0 / kc_max, v);
+                                transform(runs, k0 / kc_max, v);
                                 v
                             }
                         };
