@@ -216,14 +216,18 @@ pub(crate) fn bf16_products() -> bool {
 
 /// Runs `f` on the first thread of rayon's pool (at once where the caller is that thread),
 /// with the caller's [`with_burn_operations`] and
-/// [`with_products_in`](crate::conv::with_products_in) choices: a step's serial work between its
-/// parallel passes then shares the cores with the pool's other threads only, where from a thread outside
-/// the pool it would compete with all of them as they look for work (measured: a training step
-/// 0.90-0.94x its time so, BENCHMARKS.md). Always the same thread, because a BatchNorm's running
+/// [`with_products_in`](crate::conv::with_products_in) choices: a step's or a forward pass's
+/// serial work between its parallel passes then shares the cores with the pool's other threads
+/// only, and each pass hands its tasks to them from inside the pool, where from a thread outside
+/// it every pass would wake the pool and sleep until the pool is done (measured: a training step
+/// 0.90-0.94x its time so, a forward pass of YOLOv5 or the generator about 0.95x, BENCHMARKS.md;
+/// the models' `forward` run on it). Always the same thread, because a BatchNorm's running
 /// statistics (burn's `RunningState`) keep one pending update per thread and average them when
 /// read: steps on whichever thread was free made a run's statistics, and so its resumption,
 /// depend on the threads' timing.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    #[cfg(test)]
+    ON_POOL_CALLS.set(ON_POOL_CALLS.get() + 1);
     if rayon::current_thread_index() == Some(0) {
         return f();
     }
@@ -248,6 +252,12 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         .ok()
         .flatten()
         .expect("the pool's first thread ran the task (a panic in it propagates first)")
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Calls of [`on_pool`] made on this thread: tests' proof that a pass goes through it.
+    pub(crate) static ON_POOL_CALLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
 /// Sets glibc's malloc up for programs that train through [`on_pool`]. One arena: a step's

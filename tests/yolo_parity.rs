@@ -59,6 +59,52 @@ fn bf16_detections_match_detect_py_in_count_class_and_confidence() {
     assert!(matched >= 30, "only {matched} golden detections checked");
 }
 
+/// The forward pass runs on the CPU pool's first thread whoever calls it
+/// (`usv_vision::cpu::on_pool`): the same rows bit for bit from the main thread, from that
+/// thread itself, from another of the pool's and from a thread of the caller's own; and a bf16
+/// detector's choice travels with it (its rows are not the f32 ones).
+#[test]
+fn a_forward_pass_gives_the_same_rows_from_any_calling_thread_and_keeps_its_precision() {
+    use usv_vision::precision::Precision;
+    let device = usv_vision::device::select_device("cpu").unwrap();
+    let image = load_rgb(fixture("yolo/images/giraffe.png")).unwrap();
+    let f32_detector = Detector::load(yolov5s_weights(), &device).unwrap();
+    let bf16_detector = Detector::load(yolov5s_weights(), &device)
+        .unwrap()
+        .with_precision(Precision::Bf16)
+        .unwrap();
+    let mut rows = Vec::new();
+    for detector in [&f32_detector, &bf16_detector] {
+        let rows_of = || detector.predict(&image).unwrap().0;
+        let here = rows_of();
+        let on_first = usv_vision::cpu::on_pool(rows_of);
+        let on_other = rayon::broadcast(|ctx| (ctx.index() == 1).then(rows_of))
+            .into_iter()
+            .flatten()
+            .next();
+        let own_thread = std::thread::scope(|s| s.spawn(rows_of).join().unwrap());
+        assert!(
+            here == on_first && here == own_thread,
+            "{:?}",
+            detector.precision()
+        );
+        if rayon::current_num_threads() > 1 {
+            assert!(
+                on_other.as_ref() == Some(&here),
+                "{:?}",
+                detector.precision()
+            );
+        }
+        rows.push(here);
+    }
+    let differ = rows[0].iter().zip(&rows[1]).filter(|(a, b)| a != b).count();
+    assert!(
+        differ > rows[0].len() / 10,
+        "bf16 rows equal f32's: {differ} of {} differ",
+        rows[0].len()
+    );
+}
+
 #[test]
 fn every_backend_gives_the_same_detections() {
     let image = load_rgb(fixture("yolo/images/giraffe.png")).unwrap();

@@ -256,12 +256,15 @@ impl TorchNames for GeneratorNames {
 }
 
 impl Generator {
-    /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32). The f16 form takes
-    /// it in any float type and returns f32.
+    /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32), on the CPU pool's
+    /// first thread ([`crate::cpu::on_pool`]). The f16 form takes it in any float type and
+    /// returns f32.
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
-        self.precision.run(|| {
-            let features = self.trunk(x.clone(), Tail::Refinement)?;
-            self.forward_tail(Tail::Refinement, features, x)
+        crate::cpu::on_pool(|| {
+            self.precision.run(|| {
+                let features = self.trunk(x.clone(), Tail::Refinement)?;
+                self.forward_tail(Tail::Refinement, features, x)
+            })
         })
     }
 
@@ -488,6 +491,17 @@ mod tests {
         assert_eq!(Tail::Quarter.layers().len(), 10);
         assert_eq!(Tail::Half.layers()[0], "res71.");
         assert_eq!(Tail::Refinement.layers(), ["conv_refin.", "refout."]);
+    }
+
+    /// A forward pass runs on the CPU pool's first thread, whoever calls it.
+    #[test]
+    fn a_forward_pass_goes_through_the_pool() {
+        let device = crate::device::select_device("cpu").unwrap();
+        let g = GeneratorConfig::new().init(&device);
+        let x = Tensor::<4>::random([1, 3, 32, 32], Distribution::Uniform(-1.0, 1.0), &device);
+        let before = crate::cpu::ON_POOL_CALLS.get();
+        g.forward(x).unwrap();
+        assert_eq!(crate::cpu::ON_POOL_CALLS.get(), before + 1);
     }
 
     /// Each of `F16_LAYERS` names a layer, and together they hold most of the weights: what

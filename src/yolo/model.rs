@@ -43,15 +43,19 @@ impl Yolov5 {
         Ok(self.neck.forward(self.backbone.forward(x)))
     }
 
-    /// The raw per-level head maps (before the sigmoid) for a `[B, 3, H, W]` batch in [0, 1].
+    /// The raw per-level head maps (before the sigmoid) for a `[B, 3, H, W]` batch in [0, 1],
+    /// computed on the CPU pool's first thread ([`crate::cpu::on_pool`]).
     pub fn forward_raw(&self, x: Tensor<4>) -> Result<[Tensor<4>; 3]> {
         check_image_batch(&x, "YOLOv5")?;
-        let features = self.features(x)?;
-        // The head's 1x1 convolutions regress the boxes: in f32 whatever the caller's products.
-        let f32 = crate::precision::Precision::F32;
-        Ok(crate::conv::with_products_in(f32, || {
-            self.head.forward_raw(features)
-        }))
+        crate::cpu::on_pool(|| {
+            let features = self.features(x)?;
+            // The head's 1x1 convolutions regress the boxes: in f32 whatever the caller's
+            // products.
+            let f32 = crate::precision::Precision::F32;
+            Ok(crate::conv::with_products_in(f32, || {
+                self.head.forward_raw(features)
+            }))
+        })
     }
 
     /// The decoded predictions `[B, rows, nc + 5]` (boxes as centre, size in input pixels;
@@ -82,5 +86,25 @@ impl Yolov5 {
     /// (yolov5s: 7,225,885): conv weights, one bias per folded norm channel, the head's biases.
     pub fn fused_param_count(&self) -> usize {
         crate::weights::count_params(self, |name| matches!(name, "weight" | "bias" | "gamma"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A forward pass runs on the CPU pool's first thread, whoever calls it: the head's three
+    /// maps at strides 8, 16 and 32.
+    #[test]
+    fn a_forward_pass_goes_through_the_pool() {
+        let device = crate::device::select_device("cpu").unwrap();
+        let config = Yolov5Config::preset("n").unwrap();
+        let model = config.init(&device).unwrap().fuse();
+        let x = Tensor::<4>::zeros([1, 3, 64, 64], &device);
+        let before = crate::cpu::ON_POOL_CALLS.get();
+        let maps = model.forward_raw(x).unwrap();
+        assert_eq!(crate::cpu::ON_POOL_CALLS.get(), before + 1);
+        let sides = maps.map(|m| m.dims()[2]);
+        assert_eq!(sides, [8, 4, 2]);
     }
 }
