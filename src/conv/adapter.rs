@@ -183,6 +183,18 @@ impl CoreConv {
         self.conv.forward_image_with(x, h, w, self.prologue(), out)
     }
 
+    /// Adds the convolution of one image `[c_in][h][w]` to `out` (`[c_out][oh][ow]`), after
+    /// the activation ([`PackedConv::forward_image_adding`]): a residual block's sum.
+    pub fn forward_image_adding(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+    ) -> Result<()> {
+        self.conv.into_image(x, h, w, self.prologue(), out, true)
+    }
+
     /// Runs it on a tensor of the CPU backend (see [`on_core`]).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         conv2d_with(x, &self.conv, self.prologue())

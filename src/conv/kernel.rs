@@ -139,12 +139,9 @@ fn exp512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     for c in [0.008_333_5, 0.041_666_41, 0.166_666_67, 0.5, 1.0, 1.0] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }
-    let bits = _mm512_sub_epi32(
-        _mm512_castps_si512(t),
-        _mm512_set1_epi32(SHIFT.to_bits() as i32),
-    );
-    let scale = _mm512_slli_epi32::<23>(_mm512_add_epi32(bits, _mm512_set1_epi32(127)));
-    _mm512_mul_ps(p, _mm512_castsi512_ps(scale))
+    // `p * 2^n` in one instruction, where building 2^n's exponent bits takes four: after the
+    // clamp n lies in [-126, 127], so either way the product is exact.
+    _mm512_scalef_ps(p, n)
 }
 
 /// The fused activation on 16 lanes.

@@ -37,6 +37,33 @@ impl PackedConv {
         prologue: Option<Prologue>,
         out: &mut [f32],
     ) -> Result<()> {
+        self.into_image(x, h, w, prologue, out, false)
+    }
+
+    /// Adds the convolution of one image `x` (`[c_in][h][w]`) to `out` (`[c_out][oh][ow]`),
+    /// after the activation: a residual block's `out + act(conv(x))`. Winograd's form adds as
+    /// it writes each output, so the sum costs no pass of its own.
+    pub fn forward_image_adding(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+    ) -> Result<()> {
+        self.into_image(x, h, w, None, out, true)
+    }
+
+    /// [`Self::forward_image_with`], or with `adding` [`Self::forward_image_adding`] (with the
+    /// prologue).
+    pub(super) fn into_image(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        prologue: Option<Prologue>,
+        out: &mut [f32],
+        adding: bool,
+    ) -> Result<()> {
         let g = self.checked(x, h, w, prologue, 1)?;
         if out.len() != self.c_out * g.oh() * g.ow() {
             return Err(Error::InvalidInput(format!(
@@ -48,7 +75,7 @@ impl PackedConv {
             )));
         }
         // SAFETY: `out` holds the whole output (checked above), `x` the input (checked).
-        unsafe { self.compute(x, &g, prologue, out.as_mut_ptr()) };
+        unsafe { self.compute(x, &g, prologue, out.as_mut_ptr(), adding) };
         Ok(())
     }
 
@@ -82,11 +109,20 @@ impl PackedConv {
     }
 
     /// Convolves one checked image into `out`, writing every one of its `c_out * oh * ow`
-    /// values (it never reads one it has not written, so `out` may be uninitialised).
+    /// values (it never reads one it has not written, so `out` may be uninitialised); with
+    /// `adding`, adds them to the values `out` holds instead.
     ///
     /// # Safety
-    /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output.
-    unsafe fn compute(&self, x: &[f32], g: &Geometry, prologue: Option<Prologue>, out: *mut f32) {
+    /// `x` must hold `c_in * h * w` values of `g` and `out` be valid for writes of the output
+    /// (and reads, with `adding`).
+    unsafe fn compute(
+        &self,
+        x: &[f32],
+        g: &Geometry,
+        prologue: Option<Prologue>,
+        out: *mut f32,
+        adding: bool,
+    ) {
         let path = self.path(g, prologue.is_some());
         let layer = || profile::LayerTime {
             c_in: self.c_in,
@@ -101,7 +137,15 @@ impl PackedConv {
         };
         // SAFETY: the caller's contract, forwarded.
         profile::timed(layer, || unsafe {
-            self.compute_path(path, x, g, prologue, out)
+            if !adding || path == profile::Path::Winograd {
+                return self.compute_path(path, x, g, prologue, out, adding);
+            }
+            // The other paths write their tiles as they are: into a buffer, then added.
+            let len = self.c_out * g.oh() * g.ow();
+            let mut y = Vec::with_capacity(len);
+            self.compute_path(path, x, g, prologue, y.as_mut_ptr(), false);
+            y.set_len(len);
+            crate::cpu::add_in_place(std::slice::from_raw_parts_mut(out, len), &y);
         })
     }
 
@@ -144,13 +188,15 @@ impl PackedConv {
         g: &Geometry,
         prologue: Option<Prologue>,
         out: *mut f32,
+        adding: bool,
     ) {
+        debug_assert!(!adding || path == profile::Path::Winograd);
         match path {
             profile::Path::Winograd => {
                 let at_call = self.winograd_at_call(g);
                 let u = self.winograd.as_deref().or(at_call.as_deref());
                 // SAFETY: the caller's contract, forwarded.
-                unsafe { self.compute_winograd(x, g, prologue, out, u) };
+                unsafe { self.compute_winograd(x, g, prologue, (out, adding), u) };
                 return;
             }
             profile::Path::Planes => {
@@ -483,6 +529,7 @@ impl PackedConv {
                     &g,
                     prologue,
                     out.as_mut_ptr().add(i * out_len),
+                    false,
                 )
             };
         }

@@ -207,6 +207,9 @@ pub struct OutImage {
     pub h: usize,
     /// Output width.
     pub w: usize,
+    /// Whether each output is added to the value there (after the activation) rather than
+    /// written over it.
+    pub adding: bool,
 }
 
 /// Transforms `rows` output channels, `co0 ..`, from `m` (`[point][m_rows][nr]`, channel `co0`
@@ -257,7 +260,13 @@ pub unsafe fn transform_output(
                     // SAFETY: pixel (co0 + r, y0 + yy, x0 .. x0 + n) lies in the image.
                     unsafe {
                         let dst = out.ptr.add(((co0 + r) * h + y0 + yy) * w + x0);
-                        std::ptr::copy_nonoverlapping(y.as_ptr(), dst, n);
+                        if out.adding {
+                            for (i, v) in y[..n].iter().enumerate() {
+                                *dst.add(i) += v;
+                            }
+                        } else {
+                            std::ptr::copy_nonoverlapping(y.as_ptr(), dst, n);
+                        }
                     }
                 }
             }
@@ -524,7 +533,13 @@ mod avx512 {
                             if c >= end {
                                 break;
                             }
-                            _mm512_mask_storeu_ps(dst.offset(c), lanes(0, end - c), v);
+                            let m = lanes(0, end - c);
+                            let v = if out.adding {
+                                _mm512_add_ps(_mm512_maskz_loadu_ps(m, dst.offset(c)), v)
+                            } else {
+                                v
+                            };
+                            _mm512_mask_storeu_ps(dst.offset(c), m, v);
                         }
                     }
                 }

@@ -10,9 +10,7 @@
 use burn::tensor::{Tensor, TensorData};
 
 use crate::conv::{CoreConv, PACKED_FITS};
-use crate::cpu::{
-    add_in_place, leaky_relu_in_place, on_core, sigmoid_in_place, tanh_in_place, with_host_values,
-};
+use crate::cpu::{leaky_relu_in_place, on_core, sigmoid_in_place, tanh_in_place, with_host_values};
 
 /// One bottleneck of a C3: its two convolutions and whether it adds its input back.
 pub type Bottleneck<'a> = (&'a CoreConv, &'a CoreConv, bool);
@@ -41,8 +39,8 @@ pub fn csp(
             // Fresh buffers, not zeroed ones: the core writes every value.
             let (mid, _, _) = c1.forward_host(main, 1, h, w).expect(PACKED_FITS);
             if *add {
-                let (y, _, _) = c2.forward_host(&mid, 1, h, w).expect(PACKED_FITS);
-                add_in_place(main, &y);
+                c2.forward_image_adding(&mid, h, w, main)
+                    .expect(PACKED_FITS);
             } else {
                 c2.forward_image(&mid, h, w, main).expect(PACKED_FITS);
             }

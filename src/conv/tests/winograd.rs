@@ -87,3 +87,58 @@ fn a_shared_input_transform_and_smaller_blocks_give_the_per_task_outputs_bit_for
         }
     }
 }
+
+/// `forward_image_adding` is `out + act(conv(x))` bit for bit, the sum made in Winograd's
+/// output transform and, on the other paths, after them: on a map Winograd takes (both forms,
+/// a partial panel of tiles), one it does not, a 1x1 layer and a direct 3x3 one (broadcast on
+/// AVX-512).
+#[test]
+fn adding_the_output_to_a_residual_is_writing_it_then_adding() {
+    let mut rng = Rng::new(41);
+    for isa in isas() {
+        for (c_in, c_out, k, h, w, form) in [
+            (32, 24, 3, 20, 28, Winograd::Only),
+            (32, 24, 3, 20, 28, Winograd::Lazy),
+            (16, 40, 3, 6, 7, Winograd::Both),
+            (48, 32, 1, 9, 30, Winograd::Off),
+            (24, 32, 3, 10, 40, Winograd::Off),
+        ] {
+            let x = random(&mut rng, c_in * h * w, 2.0);
+            let wt = random(&mut rng, c_out * c_in * k * k, 0.5);
+            let b = random(&mut rng, c_out, 1.0);
+            let pad = k / 2;
+            let conv = PackedConv::new(
+                &wt,
+                [c_out, c_in, k, k],
+                Some(&b),
+                1,
+                pad,
+                Activation::Silu,
+                isa,
+            )
+            .unwrap()
+            .with_winograd(form);
+            let path = conv.path(&conv.geometry(h, w).unwrap(), false);
+            let case = format!("{isa:?} {c_in}->{c_out} k{k} @{h}x{w} {form:?} {path:?}");
+            println!("{case}");
+            let residual = random(&mut rng, c_out * h * w, 3.0);
+            let mut want = vec![0.0; c_out * h * w];
+            conv.forward_image(&x, h, w, &mut want).unwrap();
+            want.iter_mut()
+                .zip(&residual)
+                .for_each(|(y, r)| *y = r + *y);
+            let mut got = residual.clone();
+            conv.forward_image_adding(&x, h, w, &mut got).unwrap();
+            let differ = got
+                .iter()
+                .zip(&want)
+                .filter(|(a, b)| a.to_bits() != b.to_bits());
+            assert_eq!(differ.count(), 0, "{case}");
+            let mut short = vec![0.0; c_out * h * w - 1];
+            assert!(
+                conv.forward_image_adding(&x, h, w, &mut short).is_err(),
+                "{case}"
+            );
+        }
+    }
+}

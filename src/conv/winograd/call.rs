@@ -102,7 +102,7 @@ impl PackedConv {
         x: &[f32],
         g: &Geometry,
         prologue: Option<Prologue>,
-        out: *mut f32,
+        (out, adding): (*mut f32, bool),
         u: Option<&[f32]>,
     ) {
         use winograd::POINTS;
@@ -246,6 +246,7 @@ impl PackedConv {
                         ptr: out_ptr.get(),
                         h,
                         w,
+                        adding,
                     };
                     // SAFETY: `out` holds the whole output (the caller's contract); this task owns
                     // its tiles of channels co0 .. co0 + rows.
