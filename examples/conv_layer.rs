@@ -5,7 +5,12 @@
 //! ```text
 //! cargo run --release --example conv_layer -- --c-in 128 --c-out 128 --kernel 3 --stride 1
 //!     --size 40x40 [--pad P] [--winograd off|both|only|lazy] [--precision f32|bf16] [--runs N]
+//!     [--layout nchw|blocked]
 //! ```
+//!
+//! `--layout blocked` times the same layer on channel-blocked images instead
+//! (`PackedConv::forward_blocked`: the broadcast path's tile, input and output in NCHW16c,
+//! converted before the clock starts), to measure what that layout gives a layer.
 //!
 //! Prints one line: the path taken, `median_ms=<m> min_ms=<m>` and the direct convolution's
 //! GFLOP/s at the median. Weights, bias and input are fixed pseudo-random values, the bias
@@ -15,8 +20,8 @@
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::Parser;
-use usv_vision::conv::{Activation, Isa, PackedConv, Winograd, with_products_in};
+use clap::{Parser, ValueEnum};
+use usv_vision::conv::{Activation, Isa, PackedConv, Winograd, to_blocked, with_products_in};
 use usv_vision::precision::Precision;
 use usv_vision::{Error, Result};
 
@@ -54,6 +59,18 @@ struct Args {
     /// Timed runs (after 2 warm-ups).
     #[arg(long, default_value_t = 20)]
     runs: usize,
+    /// The images' memory layout.
+    #[arg(long, value_enum, default_value = "nchw")]
+    layout: Layout,
+}
+
+/// How the layer's input and output lie in memory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Layout {
+    /// `[c][h][w]`, as the models keep them: the path the core picks.
+    Nchw,
+    /// `[c / 16][h][w][16]`, the input with its zero padding: the blocked path (f32, AVX-512).
+    Blocked,
 }
 
 fn main() -> ExitCode {
@@ -101,11 +118,32 @@ fn run(a: &Args) -> Result<()> {
         std::array::from_fn(|n| (0..a.c_in * h * w).map(|i| value(i + n, 104_729)).collect());
     let mut out = vec![0f32; a.c_out * oh * ow];
     let precision = a.precision;
+    let blocked = a.layout == Layout::Blocked;
+    if blocked && (precision != Precision::F32 || !conv.takes_blocked(h, w)) {
+        return Err(Error::InvalidInput(format!(
+            "--layout blocked runs f32 products on AVX-512, input channels in blocks of 16, \
+             output channels in blocks of 32, stride 1 or 2: not {}->{} s{s} in {} here",
+            a.c_in,
+            a.c_out,
+            precision.name()
+        )));
+    }
+    let inputs = if blocked {
+        let [x0, x1] = &inputs;
+        let block = |x: &[f32]| to_blocked(x, a.c_in, (h, w), pad);
+        [block(x0)?, block(x1)?]
+    } else {
+        inputs
+    };
     let mut times = Vec::with_capacity(a.runs);
     for i in 0..a.runs + 2 {
         let t = Instant::now();
         with_products_in(precision, || {
-            conv.forward_image(&inputs[i % 2], h, w, &mut out)
+            if blocked {
+                conv.forward_blocked(&inputs[i % 2], h, w, &mut out)
+            } else {
+                conv.forward_image(&inputs[i % 2], h, w, &mut out)
+            }
         })?;
         if i >= 2 {
             times.push(t.elapsed().as_secs_f64());
@@ -120,7 +158,11 @@ fn run(a: &Args) -> Result<()> {
         a.c_in,
         a.c_out,
         precision.name(),
-        with_products_in(precision, || conv.path_for(h, w))?,
+        if blocked {
+            usv_vision::conv::profile::Path::Blocked
+        } else {
+            with_products_in(precision, || conv.path_for(h, w))?
+        },
         a.runs,
         median * 1e3,
         times[0] * 1e3,

@@ -22,7 +22,7 @@ use super::*;
 /// Output pixels of a tile (consecutive, in one row).
 const PX: usize = 12;
 /// Output channels of a tile: two vectors.
-const CH: usize = 32;
+pub(super) const CH: usize = 32;
 
 thread_local! {
     /// Each thread's copy of a border tile's window.
@@ -76,11 +76,8 @@ impl PackedConv {
     pub(super) unsafe fn compute_broadcast(&self, x: &[f32], g: &Geometry, out: *mut f32) {
         // A pointwise layer's pixels are one long row: its tiles run across the image's rows.
         let g = &g.flattened();
-        let (mr, _) = kernel::tile(self.isa);
         let k = g.k();
-        let weights = self
-            .channel_major
-            .get_or_init(|| pack_channel_major(&self.weights, self.c_out, k, mr));
+        let weights = self.channel_major_weights();
         let (oh, ow) = (g.oh(), g.ow());
         let blocks = self.c_out / CH;
         // Step k's offset from a window's first value, in the image and in a copy.
@@ -94,19 +91,11 @@ impl PackedConv {
                 .collect()
         };
         let (in_image, in_copy) = (offsets(g.h * g.w, g.w), offsets(g.kh * span, span));
-        let threads = rayon::current_num_threads();
-        // Rows in chunks, at least four tasks a thread; on short maps, groups of channel blocks.
-        let chunk = (oh / (4 * threads)).max(1);
-        let chunks = oh.div_ceil(chunk);
-        let groups = (4 * threads).div_ceil(chunks).clamp(1, blocks);
-        let per_group = blocks.div_ceil(groups);
-        let groups = blocks.div_ceil(per_group);
+        let split = Split::new(oh, blocks);
         let out_ptr = OutPtr(out);
-        (0..chunks * groups).into_par_iter().for_each(|task| {
-            let (rc, grp) = (task % chunks, task / chunks);
-            let (b0, b1) = (grp * per_group, ((grp + 1) * per_group).min(blocks));
+        (0..split.tasks()).into_par_iter().for_each(|task| {
+            let (rows, (b0, b1)) = split.task(task);
             WINDOW.with_borrow_mut(|window| {
-                let rows = rc * chunk..((rc + 1) * chunk).min(oh);
                 let tiles = rows.flat_map(|oy| row_tiles(ow).map(move |t| (oy, t)));
                 // SAFETY: the tile's rows and pixels lie in `out`, and this task owns them;
                 // the window reads stay in `x` or in `window`.
@@ -138,6 +127,15 @@ impl PackedConv {
                 }
             });
         });
+    }
+
+    /// The direct weights with output channels along the vector (`[c_out / 32][k][32]`), made
+    /// at the first call that needs them.
+    pub(super) fn channel_major_weights(&self) -> &[f32] {
+        let (mr, _) = kernel::tile(self.isa);
+        let k = self.c_in * self.kernel[0] * self.kernel[1];
+        self.channel_major
+            .get_or_init(|| pack_channel_major(&self.weights, self.c_out, k, mr))
     }
 
     /// Where tile `(oy, ox0)` reads its window: its first value, in the image itself when the
@@ -229,10 +227,52 @@ const L1_WINDOW: usize = 48 * 1024;
 /// transposes weigh against a short reduction.
 const MIN_POINTWISE_CHANNELS: usize = 192;
 
+/// A call's tasks: chunks of output rows, at least four tasks a thread, and on short maps
+/// groups of 32-channel blocks.
+#[derive(Clone, Copy)]
+pub(super) struct Split {
+    chunk: usize,
+    chunks: usize,
+    per_group: usize,
+    oh: usize,
+    blocks: usize,
+}
+
+impl Split {
+    /// The split of `oh` output rows and `blocks` blocks of channels over the current pool.
+    pub(super) fn new(oh: usize, blocks: usize) -> Split {
+        let threads = rayon::current_num_threads();
+        let chunk = (oh / (4 * threads)).max(1);
+        let chunks = oh.div_ceil(chunk);
+        let groups = (4 * threads).div_ceil(chunks).clamp(1, blocks);
+        let per_group = blocks.div_ceil(groups);
+        Split {
+            chunk,
+            chunks,
+            per_group,
+            oh,
+            blocks,
+        }
+    }
+
+    /// How many tasks.
+    pub(super) fn tasks(&self) -> usize {
+        self.chunks * self.blocks.div_ceil(self.per_group)
+    }
+
+    /// Task `task`'s output rows and its blocks `(first, end)`.
+    pub(super) fn task(&self, task: usize) -> (std::ops::Range<usize>, (usize, usize)) {
+        let (rc, grp) = (task % self.chunks, task / self.chunks);
+        let b0 = grp * self.per_group;
+        let rows = rc * self.chunk..((rc + 1) * self.chunk).min(self.oh);
+        (rows, (b0, (b0 + self.per_group).min(self.blocks)))
+    }
+}
+
 /// The tiles of an output row `ow` wide (at least 12): `(first column, width)`, 12 wide but
 /// the last, as narrow as 4 or 8 allow, overlapping the one before it where that leaves out
 /// a few columns.
-fn row_tiles(ow: usize) -> impl Iterator<Item = (usize, usize)> + Clone {
+pub(super) fn row_tiles(ow: usize) -> impl Iterator<Item = (usize, usize)> + Clone {
     let full = ow / PX;
     let last = (ow % PX).next_multiple_of(4).min(PX);
     (0..full)
@@ -264,6 +304,40 @@ unsafe fn tile_kernel<const S: usize, const NPX: usize>(
     tile: TileAt,
 ) {
     use std::arch::x86_64::*;
+    // SAFETY: the caller's contract bounds every pointer.
+    unsafe {
+        let acc = products::<S, NPX>(x, offsets, weights, bias);
+        let store = pack::lanes(0, NPX as isize);
+        for (half, vectors) in acc.iter().enumerate() {
+            let mut m = [_mm512_setzero_ps(); 16];
+            for (p, v) in vectors.iter().enumerate() {
+                m[p] = kernel::act512(act, *v);
+            }
+            transpose16(&mut m);
+            for (o, v) in m.iter().enumerate() {
+                _mm512_mask_storeu_ps(tile.out.add((half * 16 + o) * tile.plane), store, *v);
+            }
+        }
+    }
+}
+
+/// A tile's sums: `NPX` pixels (their input values `S` floats apart) x 32 channels (two
+/// vectors), from the bias, over the reduction of a window at `x` (step k reads `x +
+/// offsets[k]` against the k-th 32 weights), in the packed path's order.
+///
+/// # Safety
+/// The window and `weights` (`offsets.len() * 32`) must be in bounds; the CPU must have
+/// AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(super) unsafe fn products<const S: usize, const NPX: usize>(
+    x: *const f32,
+    offsets: &[usize],
+    weights: &[f32],
+    bias: &[f32],
+) -> [[std::arch::x86_64::__m512; NPX]; 2] {
+    use std::arch::x86_64::*;
     debug_assert!(weights.len() >= offsets.len() * CH && bias.len() >= CH);
     // SAFETY: the caller's contract bounds every pointer.
     unsafe {
@@ -283,17 +357,7 @@ unsafe fn tile_kernel<const S: usize, const NPX: usize>(
                 *hi = _mm512_fmadd_ps(w1, v, *hi);
             }
         }
-        let store = pack::lanes(0, NPX as isize);
-        for (half, vectors) in acc.iter().enumerate() {
-            let mut m = [_mm512_setzero_ps(); 16];
-            for (p, v) in vectors.iter().enumerate() {
-                m[p] = kernel::act512(act, *v);
-            }
-            transpose16(&mut m);
-            for (o, v) in m.iter().enumerate() {
-                _mm512_mask_storeu_ps(tile.out.add((half * 16 + o) * tile.plane), store, *v);
-            }
-        }
+        acc
     }
 }
 

@@ -22,6 +22,8 @@ pub enum Path {
     Planes,
     /// Winograd's F(4x4, 3x3).
     Winograd,
+    /// The broadcast path's tile on channel-blocked images (`PackedConv::forward_blocked`).
+    Blocked,
 }
 
 /// One layer shape's record: every call of that shape and path, summed.

@@ -37,7 +37,7 @@ impl PackedConv {
         prologue: Option<Prologue>,
         out: &mut [f32],
     ) -> Result<()> {
-        self.into_image(x, h, w, prologue, out, false)
+        self.convolve_image(x, h, w, prologue, out, false)
     }
 
     /// Adds the convolution of one image `x` (`[c_in][h][w]`) to `out` (`[c_out][oh][ow]`),
@@ -50,12 +50,12 @@ impl PackedConv {
         w: usize,
         out: &mut [f32],
     ) -> Result<()> {
-        self.into_image(x, h, w, None, out, true)
+        self.convolve_image(x, h, w, None, out, true)
     }
 
     /// [`Self::forward_image_with`], or with `adding` [`Self::forward_image_adding`] (with the
     /// prologue).
-    pub(super) fn into_image(
+    pub(super) fn convolve_image(
         &self,
         x: &[f32],
         h: usize,

@@ -7,6 +7,7 @@ use crate::rng::Rng;
 use burn::tensor::{Device, Tensor, TensorData};
 
 mod bf16;
+mod blocked;
 mod packing;
 mod winograd;
 
