@@ -192,7 +192,8 @@ impl CoreConv {
         w: usize,
         out: &mut [f32],
     ) -> Result<()> {
-        self.conv.convolve_image(x, h, w, self.prologue(), out, true)
+        self.conv
+            .convolve_image(x, h, w, self.prologue(), out, true)
     }
 
     /// Runs it on a tensor of the CPU backend (see [`on_core`]).

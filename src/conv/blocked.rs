@@ -23,17 +23,86 @@ pub const BLOCK: usize = 16;
 /// `[c / 16][h + 2 pad][w + 2 pad][16]`, the channels past `c` in the last block zero.
 pub fn to_blocked(x: &[f32], c: usize, (h, w): (usize, usize), pad: usize) -> Result<Vec<f32>> {
     check_len("an image to block", x.len(), c * h * w)?;
-    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
-    let mut out = vec![0.0; c.div_ceil(BLOCK) * hp * wp * BLOCK];
-    for (ci, plane) in x.chunks_exact(h * w.max(1)).enumerate().take(c) {
-        let block = &mut out[ci / BLOCK * hp * wp * BLOCK..][..hp * wp * BLOCK];
-        for (y, row) in plane.chunks_exact(w).enumerate() {
-            for (xx, &v) in row.iter().enumerate() {
-                block[((y + pad) * wp + xx + pad) * BLOCK + ci % BLOCK] = v;
-            }
-        }
-    }
+    let mut out = Vec::new();
+    block_into(x, c, (h, w), pad, Isa::detect(), &mut out);
     Ok(out)
+}
+
+/// [`to_blocked`] into `out` (resized, every value written): rows of a block in parallel,
+/// with `isa` AVX-512 16 pixels of 16 channels at a time transposed in registers.
+pub(super) fn block_into(
+    x: &[f32],
+    c: usize,
+    (h, w): (usize, usize),
+    pad: usize,
+    isa: Isa,
+    out: &mut Vec<f32>,
+) {
+    assert!(x.len() >= c * h * w);
+    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+    out.resize(c.div_ceil(BLOCK) * hp * wp * BLOCK, 0.0);
+    let row_len = wp * BLOCK;
+    out.par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(r, row)| {
+            let (cb, y) = (r / hp, r % hp);
+            if y < pad || y >= h + pad {
+                row.fill(0.0);
+                return;
+            }
+            row[..pad * BLOCK].fill(0.0);
+            row[(w + pad) * BLOCK..].fill(0.0);
+            let channels = BLOCK.min(c - cb * BLOCK);
+            let src = &x[(cb * BLOCK * h + y - pad) * w..];
+            let dst = &mut row[pad * BLOCK..][..w * BLOCK];
+            #[cfg(target_arch = "x86_64")]
+            if isa == Isa::Avx512 && isa.supported() {
+                // SAFETY: AVX-512F is present; the reads stay in `channels` rows of `w` values
+                // a plane apart, the writes in `dst`.
+                unsafe { block_row_avx512(src, h * w, channels, dst) };
+                return;
+            }
+            for (p, px) in dst.chunks_exact_mut(BLOCK).enumerate() {
+                for (ci, v) in px.iter_mut().enumerate() {
+                    *v = if ci < channels {
+                        src[ci * h * w + p]
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        });
+}
+
+/// One row of a block: `channels` input rows (`plane` apart, from `src`) into `dst`'s
+/// pixels of 16 channels, the lanes past `channels` zero.
+///
+/// # Safety
+/// AVX-512F; `src` must hold `channels` rows of `dst.len() / 16` values, `plane` apart.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn block_row_avx512(src: &[f32], plane: usize, channels: usize, dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let w = dst.len() / BLOCK;
+    let mut x0 = 0;
+    while x0 < w {
+        let n = BLOCK.min(w - x0);
+        let m = super::pack::lanes(0, n as isize);
+        // SAFETY: the masked loads read `n` values of each of the `channels` rows.
+        let mut v: [__m512; 16] = std::array::from_fn(|ci| unsafe {
+            if ci < channels {
+                _mm512_maskz_loadu_ps(m, src.as_ptr().add(ci * plane + x0))
+            } else {
+                _mm512_setzero_ps()
+            }
+        });
+        super::broadcast::transpose16(&mut v);
+        for (p, px) in v.iter().take(n).enumerate() {
+            // SAFETY: pixel x0 + p lies in `dst`.
+            unsafe { _mm512_storeu_ps(dst.as_mut_ptr().add((x0 + p) * BLOCK), *px) };
+        }
+        x0 += n;
+    }
 }
 
 /// The `[c][h][w]` image of a channel-blocked one with a border of `pad` pixels (see
@@ -130,15 +199,7 @@ impl PackedConv {
         // A pointwise layer's pixels are one long row, as in the broadcast path.
         let g = &g.flattened();
         let (oh, ow) = (g.oh(), g.ow());
-        let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
-        let plane = hp * wp * BLOCK;
-        // Step (c, ky, kx)'s offset from a window's first value.
-        let offsets: Vec<usize> = (0..g.k())
-            .map(|kk| {
-                let (c, r) = (kk / (g.kh * g.kw), kk % (g.kh * g.kw));
-                c / BLOCK * plane + (r / g.kw * wp + r % g.kw) * BLOCK + c % BLOCK
-            })
-            .collect();
+        let offsets = offsets(g);
         let blocks = self.c_out / CH;
         let split = Split::new(oh, blocks);
         let out_ptr = OutPtr(out);
@@ -147,8 +208,7 @@ impl PackedConv {
                 let (rows, (b0, b1)) = split.task(task);
                 for oy in rows {
                     for (ox0, npx) in row_tiles(ow) {
-                        let at = (oy * g.stride * wp + ox0 * g.stride) * BLOCK;
-                        let src = xb[at..].as_ptr();
+                        let src = xb[window_start(g, oy, ox0)..].as_ptr();
                         for b in b0..b1 {
                             let w = &weights[b * offsets.len() * CH..][..offsets.len() * CH];
                             let bias = &self.bias[b * CH..][..CH];
@@ -184,6 +244,24 @@ impl PackedConv {
             })
         });
     }
+}
+
+/// Step `(c, ky, kx)`'s offset, for each step of `g`'s reduction in the packed path's order,
+/// from a window's first value in `g`'s padded blocked input.
+pub(super) fn offsets(g: &Geometry) -> Vec<usize> {
+    let wp = g.w + 2 * g.pad;
+    let plane = (g.h + 2 * g.pad) * wp * BLOCK;
+    (0..g.k())
+        .map(|kk| {
+            let (c, r) = (kk / (g.kh * g.kw), kk % (g.kh * g.kw));
+            c / BLOCK * plane + (r / g.kw * wp + r % g.kw) * BLOCK + c % BLOCK
+        })
+        .collect()
+}
+
+/// Where the window of the tile at output `(oy, ox0)` starts in `g`'s padded blocked input.
+pub(super) fn window_start(g: &Geometry, oy: usize, ox0: usize) -> usize {
+    (oy * g.stride * (g.w + 2 * g.pad) + ox0 * g.stride) * BLOCK
 }
 
 /// One tile of `NPX` pixels x two blocks of 16 channels: the broadcast path's sums, each

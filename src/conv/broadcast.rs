@@ -27,6 +27,8 @@ pub(super) const CH: usize = 32;
 thread_local! {
     /// Each thread's copy of a border tile's window.
     static WINDOW: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// The calling thread's channel-blocked input of a stride-2 call.
+    static BLOCKED_INPUT: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// The direct weights reordered for this path: `[c_out / 32][k][32]`.
@@ -63,9 +65,23 @@ impl PackedConv {
             && self.c_out.is_multiple_of(CH)
             && (g.kh * g.kw > 1
                 && (g.stride == 1 || g.stride == 2)
-                && g.c_in * g.kh * WINDOW_ROW_BYTES <= L1_WINDOW
+                && (g.c_in * g.kh * WINDOW_ROW_BYTES <= L1_WINDOW || self.reads_blocked(g))
                 || g.is_pointwise() && g.c_in >= MIN_POINTWISE_CHANNELS)
             && g.flattened().ow() >= MIN_BROADCAST_WIDTH
+    }
+
+    /// Whether a call on `g` by this path reads its input channel-blocked (`conv::blocked`),
+    /// converted once for the call: a stride-2 layer of input channels in whole blocks, at
+    /// most [`BLOCKED_CHANNELS`], and at least [`BLOCKED_OUTPUTS`] output channels. A window
+    /// is then a few runs of whole cache lines, where on NCHW planes it is `c_in * kh` rows a
+    /// plane apart; the conversion, one pass over the input, pays where that many output
+    /// channels read it (measured on yolov5s's stride-2 layers, BENCHMARKS.md).
+    pub(super) fn reads_blocked(&self, g: &Geometry) -> bool {
+        g.stride == 2
+            && g.kh * g.kw > 1
+            && g.c_in.is_multiple_of(blocked::BLOCK)
+            && g.c_in <= BLOCKED_CHANNELS
+            && self.c_out >= BLOCKED_OUTPUTS
     }
 
     /// [`Self::compute`] by this path.
@@ -91,40 +107,55 @@ impl PackedConv {
                 .collect()
         };
         let (in_image, in_copy) = (offsets(g.h * g.w, g.w), offsets(g.kh * span, span));
-        let split = Split::new(oh, blocks);
-        let out_ptr = OutPtr(out);
-        (0..split.tasks()).into_par_iter().for_each(|task| {
-            let (rows, (b0, b1)) = split.task(task);
-            WINDOW.with_borrow_mut(|window| {
-                let tiles = rows.flat_map(|oy| row_tiles(ow).map(move |t| (oy, t)));
-                // SAFETY: the tile's rows and pixels lie in `out`, and this task owns them;
-                // the window reads stay in `x` or in `window`.
-                let mut run = |b: usize, (oy, (ox0, npx)): (usize, (usize, usize))| unsafe {
-                    let (src, copied) = self.tile_input(x, g, (oy, ox0, npx), window);
-                    let offsets = if copied { &in_copy } else { &in_image };
-                    let tile = TileAt {
-                        out: out_ptr.get().add(b * CH * oh * ow + oy * ow + ox0),
-                        plane: oh * ow,
+        with_held(&BLOCKED_INPUT, |xb| {
+            let in_blocks = self.reads_blocked(g).then(|| {
+                blocked::block_into(x, g.c_in, (g.h, g.w), g.pad, self.isa, xb);
+                (&xb[..], blocked::offsets(g))
+            });
+            let split = Split::new(oh, blocks);
+            let out_ptr = OutPtr(out);
+            (0..split.tasks()).into_par_iter().for_each(|task| {
+                let (rows, (b0, b1)) = split.task(task);
+                WINDOW.with_borrow_mut(|window| {
+                    let tiles = rows.flat_map(|oy| row_tiles(ow).map(move |t| (oy, t)));
+                    // SAFETY: the tile's rows and pixels lie in `out`, and this task owns them;
+                    // the window reads stay in `x`, in `window` or in the blocked input.
+                    let mut run = |b: usize, (oy, (ox0, npx)): (usize, (usize, usize))| unsafe {
+                        let tile = TileAt {
+                            out: out_ptr.get().add(b * CH * oh * ow + oy * ow + ox0),
+                            plane: oh * ow,
+                        };
+                        let w = &weights[b * k * CH..][..k * CH];
+                        let bias = &self.bias[b * CH..][..CH];
+                        let act = self.activation;
+                        if let Some((xb, offsets)) = &in_blocks {
+                            let src = xb[blocked::window_start(g, oy, ox0)..].as_ptr();
+                            const S: usize = 2 * blocked::BLOCK;
+                            return match npx {
+                                4 => tile_kernel::<S, 4>(src, offsets, w, bias, act, tile),
+                                8 => tile_kernel::<S, 8>(src, offsets, w, bias, act, tile),
+                                _ => tile_kernel::<S, PX>(src, offsets, w, bias, act, tile),
+                            };
+                        }
+                        let (src, copied) = self.tile_input(x, g, (oy, ox0, npx), window);
+                        let offsets = if copied { &in_copy } else { &in_image };
+                        match (g.stride, npx) {
+                            (1, 4) => tile_kernel::<1, 4>(src, offsets, w, bias, act, tile),
+                            (1, 8) => tile_kernel::<1, 8>(src, offsets, w, bias, act, tile),
+                            (1, _) => tile_kernel::<1, PX>(src, offsets, w, bias, act, tile),
+                            (_, 4) => tile_kernel::<2, 4>(src, offsets, w, bias, act, tile),
+                            (_, 8) => tile_kernel::<2, 8>(src, offsets, w, bias, act, tile),
+                            _ => tile_kernel::<2, PX>(src, offsets, w, bias, act, tile),
+                        }
                     };
-                    let w = &weights[b * k * CH..][..k * CH];
-                    let bias = &self.bias[b * CH..][..CH];
-                    let act = self.activation;
-                    match (g.stride, npx) {
-                        (1, 4) => tile_kernel::<1, 4>(src, offsets, w, bias, act, tile),
-                        (1, 8) => tile_kernel::<1, 8>(src, offsets, w, bias, act, tile),
-                        (1, _) => tile_kernel::<1, PX>(src, offsets, w, bias, act, tile),
-                        (_, 4) => tile_kernel::<2, 4>(src, offsets, w, bias, act, tile),
-                        (_, 8) => tile_kernel::<2, 8>(src, offsets, w, bias, act, tile),
-                        _ => tile_kernel::<2, PX>(src, offsets, w, bias, act, tile),
+                    // Each tile's window is read once, for every block of the group in turn.
+                    for tile in tiles {
+                        if tile.1.0 == 0 && in_blocks.is_none() {
+                            next_row_start(x, g, tile.0);
+                        }
+                        (b0..b1).for_each(|b| run(b, tile));
                     }
-                };
-                // Each tile's window is read once, for every block of the group in turn.
-                for tile in tiles {
-                    if tile.1.0 == 0 {
-                        next_row_start(x, g, tile.0);
-                    }
-                    (b0..b1).for_each(|b| run(b, tile));
-                }
+                });
             });
         });
     }
@@ -222,6 +253,14 @@ const WINDOW_ROW_BYTES: usize = 128;
 /// reduction reads them from L1 (48 KiB here). Measured on yolov5s's stride-2 layers
 /// (BENCHMARKS.md): 128 input channels (48 KiB) about even with the packed path, 256 slower.
 const L1_WINDOW: usize = 48 * 1024;
+/// The most input channels of a layer that reads its input channel-blocked
+/// ([`PackedConv::reads_blocked`]): measured up to yolov5s's 256.
+const BLOCKED_CHANNELS: usize = 256;
+/// The fewest output channels of a layer that reads its input channel-blocked: measured on
+/// yolov5s's stride-2 layers, a gain from 256 on (0.75-0.9x the time), about even at 128 and
+/// a loss at 64, where the conversion weighs against few products.
+const BLOCKED_OUTPUTS: usize = 256;
+
 /// The fewest input channels a pointwise layer takes this path with. Measured on yolov5s's
 /// 1x1 layers: faster from 256 on, even at 128, slower at 32 and 64, where the epilogue's
 /// transposes weigh against a short reduction.
@@ -365,7 +404,7 @@ pub(super) unsafe fn products<const S: usize, const NPX: usize>(
 /// vector j.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn transpose16(m: &mut [std::arch::x86_64::__m512; 16]) {
+pub(super) fn transpose16(m: &mut [std::arch::x86_64::__m512; 16]) {
     use std::arch::x86_64::*;
     // Pairs of rows interleaved by 32 bits, then groups of four by 64: u[4g + j] holds, in
     // its 128-bit lane l, column j + 4l of rows 4g .. 4g + 4.
@@ -453,7 +492,12 @@ pub(super) mod tests {
             (128, 40, 40, 32, 3, 2, 1), // rows of 20: a last tile of 8
             (4, 12, 50, 32, 3, 2, 1),   // rows of 25: a last tile of 4 over 3 columns again
             (200, 7, 11, 64, 1, 1, 0),  // pointwise: tiles across rows
+            // Read channel-blocked: a partial last block of channels' worth of rows, and a
+            // window wider than L1 on NCHW planes.
+            (48, 11, 70, 256, 3, 2, 1),
+            (256, 9, 40, 256, 3, 2, 1),
         ];
+        let mut read_blocked = 0;
         let mut rng = crate::rng::Rng::new(11);
         for &(c_in, h, w, c_out, k, stride, pad) in &cases {
             for act in [Activation::Identity, Activation::Silu] {
@@ -476,6 +520,7 @@ pub(super) mod tests {
                     conv.takes_broadcast(&g, false, false),
                     "case {c_in} {h}x{w} k{k}"
                 );
+                read_blocked += conv.reads_blocked(&g) as usize;
                 let (ours, ..) = conv.forward(&x, 1, h, w).unwrap();
                 PACKED_ONLY.set(true);
                 let (packed, ..) = conv.forward(&x, 1, h, w).unwrap();
@@ -488,5 +533,9 @@ pub(super) mod tests {
                 );
             }
         }
+        assert_eq!(
+            read_blocked, 4,
+            "the last two cases read their input channel-blocked"
+        );
     }
 }

@@ -19,6 +19,28 @@ fn blocking_round_trips_and_pads_with_zeros() {
     assert_eq!(at(1, 3 + pad, 4 + pad, 1), x[(17 * h + 3) * w + 4]);
     let nonzero = (0..2 * 9 * 11 * 16).filter(|&i| xb[i] != 0.0).count();
     assert_eq!(nonzero, x.iter().filter(|v| **v != 0.0).count());
+    // Every value against the layout's formula, on each kernel's conversion.
+    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+    let want: Vec<f32> = (0..xb.len())
+        .map(|i| {
+            let (lane, px) = (i % 16, i / 16);
+            let (b, y, xx) = (px / (hp * wp), px / wp % hp, px % wp);
+            let (ci, inside) = (
+                b * 16 + lane,
+                (pad..h + pad).contains(&y) && (pad..w + pad).contains(&xx),
+            );
+            if ci < c && inside {
+                x[(ci * h + y - pad) * w + xx - pad]
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    for isa in isas() {
+        let mut got = vec![f32::NAN; 3];
+        crate::conv::blocked::block_into(&x, c, (h, w), pad, isa, &mut got);
+        assert_eq!(got, want, "{isa:?}");
+    }
     let err = to_blocked(&x[1..], c, (h, w), pad).unwrap_err().to_string();
     assert!(err.contains(&format!("expected {}", c * h * w)), "{err}");
     assert!(from_blocked(&xb[1..], c, (h, w), pad).is_err());

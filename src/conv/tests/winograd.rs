@@ -124,9 +124,7 @@ fn adding_the_output_to_a_residual_is_writing_it_then_adding() {
             let residual = random(&mut rng, c_out * h * w, 3.0);
             let mut want = vec![0.0; c_out * h * w];
             conv.forward_image(&x, h, w, &mut want).unwrap();
-            want.iter_mut()
-                .zip(&residual)
-                .for_each(|(y, r)| *y += r);
+            want.iter_mut().zip(&residual).for_each(|(y, r)| *y += r);
             let mut got = residual.clone();
             conv.forward_image_adding(&x, h, w, &mut got).unwrap();
             let differ = got
