@@ -9,8 +9,8 @@
 //! ```
 //!
 //! `--layout blocked` times the same layer on channel-blocked images instead
-//! (`PackedConv::forward_blocked`: the broadcast path's tile, input and output in NCHW16c,
-//! converted before the clock starts), to measure what that layout gives a layer.
+//! (`PackedConv::forward_layouts`: the broadcast path's tile, input and output in NCHW16c,
+//! the input converted before the clock starts), to measure what that layout gives a layer.
 //!
 //! Prints one line: the path taken, `median_ms=<m> min_ms=<m>` and the direct convolution's
 //! GFLOP/s at the median. Weights, bias and input are fixed pseudo-random values, the bias
@@ -21,7 +21,9 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Parser, ValueEnum};
-use usv_vision::conv::{Activation, Isa, PackedConv, Winograd, to_blocked, with_products_in};
+use usv_vision::conv::{
+    Activation, Isa, Layout, PackedConv, Winograd, to_blocked, with_products_in,
+};
 use usv_vision::precision::Precision;
 use usv_vision::{Error, Result};
 
@@ -61,12 +63,12 @@ struct Args {
     runs: usize,
     /// The images' memory layout.
     #[arg(long, value_enum, default_value = "nchw")]
-    layout: Layout,
+    layout: LayoutArg,
 }
 
-/// How the layer's input and output lie in memory.
+/// `--layout`: how the layer's input and output lie in memory.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-enum Layout {
+enum LayoutArg {
     /// `[c][h][w]`, as the models keep them: the path the core picks.
     Nchw,
     /// `[c / 16][h][w][16]`, the input with its zero padding: the blocked path (f32, AVX-512).
@@ -118,8 +120,9 @@ fn run(a: &Args) -> Result<()> {
         std::array::from_fn(|n| (0..a.c_in * h * w).map(|i| value(i + n, 104_729)).collect());
     let mut out = vec![0f32; a.c_out * oh * ow];
     let precision = a.precision;
-    let blocked = a.layout == Layout::Blocked;
-    if blocked && (precision != Precision::F32 || !conv.takes_blocked(h, w)) {
+    let blocked = a.layout == LayoutArg::Blocked;
+    let (from, into) = (Layout::Blocked { pad }, Layout::Blocked { pad: 0 });
+    if blocked && (precision != Precision::F32 || !conv.takes_layouts(h, w, from, into)) {
         return Err(Error::InvalidInput(format!(
             "--layout blocked runs f32 products on AVX-512, input channels in blocks of 16, \
              output channels in blocks of 32, stride 1 or 2: not {}->{} s{s} in {} here",
@@ -140,7 +143,7 @@ fn run(a: &Args) -> Result<()> {
         let t = Instant::now();
         with_products_in(precision, || {
             if blocked {
-                conv.forward_blocked(&inputs[i % 2], h, w, &mut out)
+                conv.forward_layouts((&inputs[i % 2], from), h, w, (&mut out, into))
             } else {
                 conv.forward_image(&inputs[i % 2], h, w, &mut out)
             }

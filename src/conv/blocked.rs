@@ -7,13 +7,15 @@
 //! two differ in the memory layout alone: its output is the broadcast path's, bit for bit. The
 //! input carries its zero padding, so no window needs a copy.
 //!
-//! The models keep NCHW between layers; this path is reached through
-//! [`PackedConv::forward_blocked`] and [`to_blocked`] / [`from_blocked`], to measure one
-//! layer in this layout (`examples/conv_layer --layout blocked`).
+//! The models keep NCHW planes between layers; [`PackedConv::forward_layouts`] runs a layer
+//! from and into either layout, for chains of layers that hand each other blocked images
+//! (YOLOv5's stem into its first stride-2 layer), and to time a layer in this layout
+//! (`examples/conv_layer --layout blocked`). Stride-2 layers with many output channels also
+//! read their input blocked, converted once per call (`broadcast`).
 
 use rayon::prelude::*;
 
-use super::broadcast::{CH, Split, row_tiles};
+use super::broadcast::{CH, MIN_BROADCAST_WIDTH};
 use super::*;
 
 /// Channels of a block: one AVX-512 vector.
@@ -136,54 +138,97 @@ fn check_len(what: &str, got: usize, want: usize) -> Result<()> {
     }
 }
 
+/// How an image lies in memory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// NCHW planes, `[c][h][w]`: what the models keep between layers.
+    Planes,
+    /// Channel-blocked, `[c / 16][h + 2 pad][w + 2 pad][16]`, with a zero border of `pad`
+    /// pixels (a convolution reading it: its own padding).
+    Blocked {
+        /// The border's width in pixels.
+        pad: usize,
+    },
+}
+
+impl Layout {
+    /// Values of a `c x h x w` image in this layout.
+    pub fn len(self, c: usize, (h, w): (usize, usize)) -> usize {
+        match self {
+            Layout::Planes => c * h * w,
+            Layout::Blocked { pad } => c.div_ceil(BLOCK) * (h + 2 * pad) * (w + 2 * pad) * BLOCK,
+        }
+    }
+}
+
 impl PackedConv {
-    /// Whether [`Self::forward_blocked`] runs this layer on an `h x w` image: AVX-512, input
-    /// channels in whole blocks of 16 and output channels in whole tiles of 32, stride 1 or 2,
-    /// the direct weights kept, and output rows of at least 16 pixels (a pointwise layer's:
-    /// all its pixels).
-    pub fn takes_blocked(&self, h: usize, w: usize) -> bool {
+    /// Whether [`Self::forward_layouts`] runs this layer on an `h x w` image from layout `from`
+    /// to layout `into`: planes to planes always (any path); otherwise on the broadcast path's
+    /// tile (AVX-512, whole blocks of 32 output channels, stride 1 or 2, output rows of 16
+    /// pixels and more, a bordered output's own rows too) with a blocked input's channels in
+    /// whole blocks of 16 and its border the layer's padding.
+    pub fn takes_layouts(&self, h: usize, w: usize, from: Layout, into: Layout) -> bool {
         let Ok(g) = self.geometry(h, w) else {
             return false;
         };
-        cfg!(target_arch = "x86_64")
-            && self.isa == Isa::Avx512
-            && !self.weights.is_empty()
-            && self.c_in.is_multiple_of(BLOCK)
-            && self.c_out.is_multiple_of(CH)
-            && (g.stride == 1 || g.stride == 2)
-            && g.flattened().ow() >= 16
+        // A bordered output's rows are apart: a pointwise layer's tiles cannot run across them.
+        if matches!(into, Layout::Blocked { pad } if pad > 0) && g.ow() < MIN_BROADCAST_WIDTH {
+            return false;
+        }
+        match (from, into) {
+            (Layout::Planes, Layout::Planes) => true,
+            (Layout::Planes, Layout::Blocked { .. }) => self.tile_applies(&g),
+            (Layout::Blocked { pad }, _) => {
+                self.tile_applies(&g) && pad == g.pad && self.c_in.is_multiple_of(BLOCK)
+            }
+        }
     }
 
-    /// Convolves one channel-blocked image `xb` (`[c_in / 16][h + 2 pad][w + 2 pad][16]`, its
-    /// border zero: [`to_blocked`] with this layer's padding) into `out`, channel-blocked
-    /// without a border (`[c_out / 16][oh][ow][16]`), with the bias and activation.
-    pub fn forward_blocked(&self, xb: &[f32], h: usize, w: usize, out: &mut [f32]) -> Result<()> {
-        if !self.takes_blocked(h, w) {
+    /// Convolves one image `x` in layout `from` into `out` in layout `into` (a blocked
+    /// output's border written as zeros), with the bias and activation: for chains of layers
+    /// that hand each other blocked images, and to time a layer in that layout. The same
+    /// outputs, bit for bit, as [`Self::forward_image`] on the same image.
+    pub fn forward_layouts(
+        &self,
+        (x, from): (&[f32], Layout),
+        h: usize,
+        w: usize,
+        (out, into): (&mut [f32], Layout),
+    ) -> Result<()> {
+        if !self.takes_layouts(h, w, from, into) {
             return Err(Error::InvalidInput(format!(
-                "the blocked path does not run {self:?} on {h}x{w}: it needs AVX-512, input \
-                 channels in blocks of {BLOCK}, output channels in blocks of {CH}, stride 1 or \
-                 2 and output rows of 16 pixels or more"
+                "{}->{} k{}x{} s{} from {from:?} into {into:?} on {h}x{w}: a blocked image \
+                 needs AVX-512, output channels in blocks of {CH}, input channels in blocks \
+                 of {BLOCK}, stride 1 or 2, output rows of 16 pixels or more, and a blocked \
+                 input's border as wide as the layer's padding",
+                self.c_in, self.c_out, self.kernel[0], self.kernel[1], self.stride
             )));
         }
         let g = self.geometry(h, w)?;
-        let (hp, wp) = (h + 2 * g.pad, w + 2 * g.pad);
-        check_len("a blocked input", xb.len(), self.c_in * hp * wp)?;
-        check_len("a blocked output", out.len(), self.c_out * g.oh() * g.ow())?;
+        check_len("the input", x.len(), from.len(self.c_in, (h, w)))?;
+        check_len(
+            "the output",
+            out.len(),
+            into.len(self.c_out, (g.oh(), g.ow())),
+        )?;
+        if (from, into) == (Layout::Planes, Layout::Planes) {
+            return self.forward_image(x, h, w, out);
+        }
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: the lengths are checked above and the CPU has AVX-512F (`takes_blocked`).
+        // SAFETY: the lengths are checked above; `takes_layouts` checked the tile's conditions
+        // (AVX-512F among them) and a blocked input's border.
         unsafe {
-            self.compute_blocked(xb, &g, out.as_mut_ptr())
+            self.compute_blocked((x, from), &g, (out.as_mut_ptr(), into))
         };
         Ok(())
     }
 
-    /// [`Self::forward_blocked`] on checked buffers, timed as a call of its own path.
+    /// [`Self::forward_layouts`] on checked buffers, timed as a call of the blocked path.
     ///
     /// # Safety
-    /// `xb` must hold the padded blocked input of `g` and `out` the blocked output; the CPU
-    /// must have AVX-512F.
+    /// As for [`Self::compute_layouts`].
     #[cfg(target_arch = "x86_64")]
-    unsafe fn compute_blocked(&self, xb: &[f32], g: &Geometry, out: *mut f32) {
+    unsafe fn compute_blocked(&self, x: (&[f32], Layout), g: &Geometry, out: (*mut f32, Layout)) {
         let layer = || profile::LayerTime {
             c_in: self.c_in,
             c_out: self.c_out,
@@ -195,54 +240,32 @@ impl PackedConv {
             seconds: 0.0,
             flop: 2.0 * (self.c_out * g.k() * g.oh() * g.ow()) as f64,
         };
-        let weights = self.channel_major_weights();
-        // A pointwise layer's pixels are one long row, as in the broadcast path.
-        let g = &g.flattened();
-        let (oh, ow) = (g.oh(), g.ow());
-        let offsets = offsets(g);
-        let blocks = self.c_out / CH;
-        let split = Split::new(oh, blocks);
-        let out_ptr = OutPtr(out);
-        profile::timed(layer, || {
-            (0..split.tasks()).into_par_iter().for_each(|task| {
-                let (rows, (b0, b1)) = split.task(task);
-                for oy in rows {
-                    for (ox0, npx) in row_tiles(ow) {
-                        let src = xb[window_start(g, oy, ox0)..].as_ptr();
-                        for b in b0..b1 {
-                            let w = &weights[b * offsets.len() * CH..][..offsets.len() * CH];
-                            let bias = &self.bias[b * CH..][..CH];
-                            // SAFETY: the window lies in `xb` (its border holds the padding) and
-                            // the tile's two output blocks in `out`, which this task owns.
-                            unsafe {
-                                let out = out_ptr.get().add(((2 * b * oh + oy) * ow + ox0) * BLOCK);
-                                let tile = (out, oh * ow * BLOCK, self.activation);
-                                match (g.stride, npx) {
-                                    (1, 4) => {
-                                        tile_blocked::<BLOCK, 4>(src, &offsets, w, bias, tile)
-                                    }
-                                    (1, 8) => {
-                                        tile_blocked::<BLOCK, 8>(src, &offsets, w, bias, tile)
-                                    }
-                                    (1, _) => {
-                                        tile_blocked::<BLOCK, 12>(src, &offsets, w, bias, tile)
-                                    }
-                                    (_, 4) => tile_blocked::<{ 2 * BLOCK }, 4>(
-                                        src, &offsets, w, bias, tile,
-                                    ),
-                                    (_, 8) => tile_blocked::<{ 2 * BLOCK }, 8>(
-                                        src, &offsets, w, bias, tile,
-                                    ),
-                                    _ => tile_blocked::<{ 2 * BLOCK }, 12>(
-                                        src, &offsets, w, bias, tile,
-                                    ),
-                                }
-                            }
-                        }
-                    }
-                }
-            })
-        });
+        // SAFETY: the caller's contract, forwarded.
+        profile::timed(layer, || unsafe { self.compute_layouts(x, g, out) });
+    }
+}
+
+/// Writes zeros over the border of `pad` pixels of a blocked `c x oh x ow` image at `out`.
+///
+/// # Safety
+/// `out` must be valid for writes of the whole image, its border included.
+pub(super) unsafe fn zero_border(out: *mut f32, c: usize, (oh, ow): (usize, usize), pad: usize) {
+    if pad == 0 {
+        return;
+    }
+    let (hp, wp) = (oh + 2 * pad, ow + 2 * pad);
+    let row = wp * BLOCK;
+    for b in 0..c.div_ceil(BLOCK) {
+        for y in 0..hp {
+            // SAFETY: row y of block b lies in the image (the caller's contract).
+            let r = unsafe { std::slice::from_raw_parts_mut(out.add((b * hp + y) * row), row) };
+            if y < pad || y >= oh + pad {
+                r.fill(0.0);
+            } else {
+                r[..pad * BLOCK].fill(0.0);
+                r[(ow + pad) * BLOCK..].fill(0.0);
+            }
+        }
     }
 }
 
@@ -262,31 +285,4 @@ pub(super) fn offsets(g: &Geometry) -> Vec<usize> {
 /// Where the window of the tile at output `(oy, ox0)` starts in `g`'s padded blocked input.
 pub(super) fn window_start(g: &Geometry, oy: usize, ox0: usize) -> usize {
     (oy * g.stride * (g.w + 2 * g.pad) + ox0 * g.stride) * BLOCK
-}
-
-/// One tile of `NPX` pixels x two blocks of 16 channels: the broadcast path's sums, each
-/// pixel's vector of a block stored where it lies (`out`, the second block `plane` after the
-/// first), after `act`.
-///
-/// # Safety
-/// The window (`S` floats a pixel) and both output blocks must be in bounds; AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn tile_blocked<const S: usize, const NPX: usize>(
-    x: *const f32,
-    offsets: &[usize],
-    weights: &[f32],
-    bias: &[f32],
-    (out, plane, act): (*mut f32, usize, Activation),
-) {
-    use std::arch::x86_64::*;
-    // SAFETY: the caller's contract bounds every pointer.
-    unsafe {
-        let acc = super::broadcast::products::<S, NPX>(x, offsets, weights, bias);
-        for (half, vectors) in acc.iter().enumerate() {
-            for (p, v) in vectors.iter().enumerate() {
-                _mm512_storeu_ps(out.add(half * plane + p * BLOCK), kernel::act512(act, *v));
-            }
-        }
-    }
 }

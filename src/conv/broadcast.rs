@@ -57,16 +57,24 @@ impl PackedConv {
         if tests::PACKED_ONLY.get() {
             return false;
         }
-        cfg!(target_arch = "x86_64")
-            && self.isa == Isa::Avx512
+        self.tile_applies(g)
             && !prologue
             && (!pairs || g.c_in <= F32_IN_BF16_CHANNELS)
-            && !self.weights.is_empty()
-            && self.c_out.is_multiple_of(CH)
             && (g.kh * g.kw > 1
-                && (g.stride == 1 || g.stride == 2)
                 && (g.c_in * g.kh * WINDOW_ROW_BYTES <= L1_WINDOW || self.reads_blocked(g))
                 || g.is_pointwise() && g.c_in >= MIN_POINTWISE_CHANNELS)
+    }
+
+    /// Whether this path's tile can compute a call on `g` at all: AVX-512, the direct weights
+    /// kept, whole blocks of 32 output channels, stride 1 or 2, output rows of 16 pixels and
+    /// more (a pointwise layer's: all its pixels). [`Self::takes_broadcast`] adds where it
+    /// pays.
+    pub(super) fn tile_applies(&self, g: &Geometry) -> bool {
+        cfg!(target_arch = "x86_64")
+            && self.isa == Isa::Avx512
+            && !self.weights.is_empty()
+            && self.c_out.is_multiple_of(CH)
+            && (g.stride == 1 || g.stride == 2)
             && g.flattened().ow() >= MIN_BROADCAST_WIDTH
     }
 
@@ -90,8 +98,40 @@ impl PackedConv {
     /// As for [`Self::compute`], with [`Self::takes_broadcast`] true for `g`.
     #[cfg(target_arch = "x86_64")]
     pub(super) unsafe fn compute_broadcast(&self, x: &[f32], g: &Geometry, out: *mut f32) {
-        // A pointwise layer's pixels are one long row: its tiles run across the image's rows.
-        let g = &g.flattened();
+        let into = Layout::Planes;
+        if !self.reads_blocked(g) {
+            // SAFETY: the caller's contract, forwarded.
+            return unsafe { self.compute_layouts((x, Layout::Planes), g, (out, into)) };
+        }
+        with_held(&BLOCKED_INPUT, |xb| {
+            blocked::block_into(x, g.c_in, (g.h, g.w), g.pad, self.isa, xb);
+            let from = Layout::Blocked { pad: g.pad };
+            // SAFETY: `xb` holds `x` blocked with the layer's padding; the rest forwarded.
+            unsafe { self.compute_layouts((xb, from), g, (out, into)) }
+        })
+    }
+
+    /// This path's tiles from an input in one layout to an output in another: the window read
+    /// from NCHW planes (a border tile's from a copy) or from a blocked image with the layer's
+    /// padding as its border; the tile stored transposed into NCHW planes, or as it is into a
+    /// blocked image with a zero border of `pad` pixels (written too).
+    ///
+    /// # Safety
+    /// `x` must hold the input of `g` in its layout, `out` be valid for writes of the whole
+    /// output in its layout (its border included), a blocked input's border must be zero and
+    /// as wide as `g.pad`; [`Self::takes_broadcast`] true for `g` (blocked: with input
+    /// channels in whole blocks of 16); AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    pub(super) unsafe fn compute_layouts(
+        &self,
+        (x, from): (&[f32], Layout),
+        g: &Geometry,
+        (out, into): (*mut f32, Layout),
+    ) {
+        // A pointwise layer's pixels are one long row: its tiles run across the image's rows
+        // (not into a bordered output's, whose rows are apart).
+        let bordered = matches!(into, Layout::Blocked { pad } if pad > 0);
+        let g = &if bordered { *g } else { g.flattened() };
         let k = g.k();
         let weights = self.channel_major_weights();
         let (oh, ow) = (g.oh(), g.ow());
@@ -106,56 +146,71 @@ impl PackedConv {
                 })
                 .collect()
         };
-        let (in_image, in_copy) = (offsets(g.h * g.w, g.w), offsets(g.kh * span, span));
-        with_held(&BLOCKED_INPUT, |xb| {
-            let in_blocks = self.reads_blocked(g).then(|| {
-                blocked::block_into(x, g.c_in, (g.h, g.w), g.pad, self.isa, xb);
-                (&xb[..], blocked::offsets(g))
-            });
-            let split = Split::new(oh, blocks);
-            let out_ptr = OutPtr(out);
-            (0..split.tasks()).into_par_iter().for_each(|task| {
-                let (rows, (b0, b1)) = split.task(task);
-                WINDOW.with_borrow_mut(|window| {
-                    let tiles = rows.flat_map(|oy| row_tiles(ow).map(move |t| (oy, t)));
-                    // SAFETY: the tile's rows and pixels lie in `out`, and this task owns them;
-                    // the window reads stay in `x`, in `window` or in the blocked input.
-                    let mut run = |b: usize, (oy, (ox0, npx)): (usize, (usize, usize))| unsafe {
-                        let tile = TileAt {
+        let blocked_input = matches!(from, Layout::Blocked { .. });
+        let (in_image, in_copy) = match blocked_input {
+            true => (blocked::offsets(g), Vec::new()),
+            false => (offsets(g.h * g.w, g.w), offsets(g.kh * span, span)),
+        };
+        if let Layout::Blocked { pad } = into {
+            // SAFETY: the border lies in `out` (the caller's contract).
+            unsafe { blocked::zero_border(out, self.c_out, (oh, ow), pad) };
+        }
+        let split = Split::new(oh, blocks);
+        let out_ptr = OutPtr(out);
+        (0..split.tasks()).into_par_iter().for_each(|task| {
+            let (rows, (b0, b1)) = split.task(task);
+            WINDOW.with_borrow_mut(|window| {
+                let tiles = rows.flat_map(|oy| row_tiles(ow).map(move |t| (oy, t)));
+                // SAFETY: the tile's outputs lie in `out`, and this task owns them; the window
+                // reads stay in `x` or in `window`.
+                let mut run = |b: usize, (oy, (ox0, npx)): (usize, (usize, usize))| unsafe {
+                    let tile = match into {
+                        Layout::Planes => TileAt::Planes {
                             out: out_ptr.get().add(b * CH * oh * ow + oy * ow + ox0),
                             plane: oh * ow,
-                        };
-                        let w = &weights[b * k * CH..][..k * CH];
-                        let bias = &self.bias[b * CH..][..CH];
-                        let act = self.activation;
-                        if let Some((xb, offsets)) = &in_blocks {
-                            let src = xb[blocked::window_start(g, oy, ox0)..].as_ptr();
-                            const S: usize = 2 * blocked::BLOCK;
-                            return match npx {
-                                4 => tile_kernel::<S, 4>(src, offsets, w, bias, act, tile),
-                                8 => tile_kernel::<S, 8>(src, offsets, w, bias, act, tile),
-                                _ => tile_kernel::<S, PX>(src, offsets, w, bias, act, tile),
-                            };
-                        }
-                        let (src, copied) = self.tile_input(x, g, (oy, ox0, npx), window);
-                        let offsets = if copied { &in_copy } else { &in_image };
-                        match (g.stride, npx) {
-                            (1, 4) => tile_kernel::<1, 4>(src, offsets, w, bias, act, tile),
-                            (1, 8) => tile_kernel::<1, 8>(src, offsets, w, bias, act, tile),
-                            (1, _) => tile_kernel::<1, PX>(src, offsets, w, bias, act, tile),
-                            (_, 4) => tile_kernel::<2, 4>(src, offsets, w, bias, act, tile),
-                            (_, 8) => tile_kernel::<2, 8>(src, offsets, w, bias, act, tile),
-                            _ => tile_kernel::<2, PX>(src, offsets, w, bias, act, tile),
+                        },
+                        Layout::Blocked { pad } => {
+                            let (hp, wp) = (oh + 2 * pad, ow + 2 * pad);
+                            let px = (2 * b * hp + oy + pad) * wp + ox0 + pad;
+                            TileAt::Blocked {
+                                out: out_ptr.get().add(px * blocked::BLOCK),
+                                plane: hp * wp * blocked::BLOCK,
+                            }
                         }
                     };
-                    // Each tile's window is read once, for every block of the group in turn.
-                    for tile in tiles {
-                        if tile.1.0 == 0 && in_blocks.is_none() {
-                            next_row_start(x, g, tile.0);
-                        }
-                        (b0..b1).for_each(|b| run(b, tile));
+                    let w = &weights[b * k * CH..][..k * CH];
+                    let bias = &self.bias[b * CH..][..CH];
+                    let act = self.activation;
+                    const S1: usize = blocked::BLOCK;
+                    const S2: usize = 2 * blocked::BLOCK;
+                    let (src, offsets) = if blocked_input {
+                        (x[blocked::window_start(g, oy, ox0)..].as_ptr(), &in_image)
+                    } else {
+                        let (src, copied) = self.tile_input(x, g, (oy, ox0, npx), window);
+                        (src, if copied { &in_copy } else { &in_image })
+                    };
+                    match (blocked_input, g.stride, npx) {
+                        (false, 1, 4) => tile_kernel::<1, 4>(src, offsets, w, bias, act, tile),
+                        (false, 1, 8) => tile_kernel::<1, 8>(src, offsets, w, bias, act, tile),
+                        (false, 1, _) => tile_kernel::<1, PX>(src, offsets, w, bias, act, tile),
+                        (false, _, 4) => tile_kernel::<2, 4>(src, offsets, w, bias, act, tile),
+                        (false, _, 8) => tile_kernel::<2, 8>(src, offsets, w, bias, act, tile),
+                        (false, _, _) => tile_kernel::<2, PX>(src, offsets, w, bias, act, tile),
+                        (true, 1, 4) => tile_kernel::<S1, 4>(src, offsets, w, bias, act, tile),
+                        (true, 1, 8) => tile_kernel::<S1, 8>(src, offsets, w, bias, act, tile),
+                        (true, 1, _) => tile_kernel::<S1, PX>(src, offsets, w, bias, act, tile),
+                        (true, _, 4) => tile_kernel::<S2, 4>(src, offsets, w, bias, act, tile),
+                        (true, _, 8) => tile_kernel::<S2, 8>(src, offsets, w, bias, act, tile),
+                        (true, _, _) => tile_kernel::<S2, PX>(src, offsets, w, bias, act, tile),
                     }
-                });
+                };
+                // Each tile's window is read once, for every block of the group in turn.
+                for tile in tiles {
+                    if tile.1.0 == 0 && !blocked_input {
+                        next_row_start(x, g, tile.0);
+                    }
+                    (b0..b1).for_each(|b| run(b, tile));
+                }
             });
         });
     }
@@ -246,7 +301,7 @@ fn next_row_start(x: &[f32], g: &Geometry, oy: usize) {
 pub(super) const F32_IN_BF16_CHANNELS: usize = 32;
 
 /// The narrowest output rows this path takes (a tile and a narrow last one).
-const MIN_BROADCAST_WIDTH: usize = 16;
+pub(super) const MIN_BROADCAST_WIDTH: usize = 16;
 /// Bytes a tile reads of one input row: its 12 pixels at stride 2 span two cache lines.
 const WINDOW_ROW_BYTES: usize = 128;
 /// The most bytes of input rows a tile's window may span (`c_in * kh` rows), so that its
@@ -319,11 +374,14 @@ pub(super) fn row_tiles(ow: usize) -> impl Iterator<Item = (usize, usize)> + Clo
         .chain((last > 0).then_some((ow - last, last)))
 }
 
-/// Where a tile's outputs go: channel `o`'s 12 pixels at `out + o * plane`.
+/// Where a tile's outputs go.
 #[derive(Clone, Copy)]
-struct TileAt {
-    out: *mut f32,
-    plane: usize,
+enum TileAt {
+    /// NCHW planes: channel `o`'s pixels at `out + o * plane`.
+    Planes { out: *mut f32, plane: usize },
+    /// A blocked image: pixel `p`'s 16 channels of the tile's first block at `out + 16 p`,
+    /// of its second at `plane` after them.
+    Blocked { out: *mut f32, plane: usize },
 }
 
 /// One tile: `NPX` (at most 12) output pixels (input columns `S` apart) x 32 channels, over
@@ -352,9 +410,18 @@ unsafe fn tile_kernel<const S: usize, const NPX: usize>(
             for (p, v) in vectors.iter().enumerate() {
                 m[p] = kernel::act512(act, *v);
             }
-            transpose16(&mut m);
-            for (o, v) in m.iter().enumerate() {
-                _mm512_mask_storeu_ps(tile.out.add((half * 16 + o) * tile.plane), store, *v);
+            match tile {
+                TileAt::Planes { out, plane } => {
+                    transpose16(&mut m);
+                    for (o, v) in m.iter().enumerate() {
+                        _mm512_mask_storeu_ps(out.add((half * 16 + o) * plane), store, *v);
+                    }
+                }
+                TileAt::Blocked { out, plane } => {
+                    for (p, v) in m[..NPX].iter().enumerate() {
+                        _mm512_storeu_ps(out.add(half * plane + p * 16), *v);
+                    }
+                }
             }
         }
     }

@@ -55,7 +55,7 @@ pub(crate) use autodiff::conv2d_weights_trained;
 pub(crate) use autodiff::tests::TRACKED;
 pub use autodiff::{CoreConvOps, conv2d_trained, with_products_in};
 pub use backward::{bias_grad, input_grad, patch_forward, weight_grad};
-pub use blocked::{BLOCK, from_blocked, to_blocked};
+pub use blocked::{BLOCK, Layout, from_blocked, to_blocked};
 pub use pack::Geometry;
 
 use crate::error::{Error, Result};

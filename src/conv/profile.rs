@@ -22,7 +22,8 @@ pub enum Path {
     Planes,
     /// Winograd's F(4x4, 3x3).
     Winograd,
-    /// The broadcast path's tile on channel-blocked images (`PackedConv::forward_blocked`).
+    /// The broadcast path's tile from or into channel-blocked images
+    /// (`PackedConv::forward_layouts`).
     Blocked,
 }
 

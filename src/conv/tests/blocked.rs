@@ -1,9 +1,9 @@
-//! The blocked path against the direct paths: the broadcast path's tile and sums on
-//! channel-blocked images, so the same outputs bit for bit once unblocked (the packed and
-//! broadcast paths agree bit for bit, `broadcast::tests`).
+//! Channel-blocked images: the conversion, and the broadcast path's tile from and into them
+//! against the direct paths (the same sums, so the same outputs bit for bit once unblocked;
+//! the packed and broadcast paths agree bit for bit, `broadcast::tests`).
 
 use super::*;
-use crate::conv::{from_blocked, to_blocked};
+use crate::conv::{Layout, from_blocked, to_blocked};
 
 #[test]
 fn blocking_round_trips_and_pads_with_zeros() {
@@ -47,65 +47,106 @@ fn blocking_round_trips_and_pads_with_zeros() {
 }
 
 #[test]
-fn the_blocked_path_gives_the_direct_paths_output_bit_for_bit() {
+fn every_pair_of_layouts_gives_the_direct_paths_output_bit_for_bit() {
     if !Isa::Avx512.supported() {
-        println!("skipped: the blocked path is AVX-512's and this CPU has no AVX-512F");
+        println!("skipped: the blocked layouts are AVX-512's and this CPU has no AVX-512F");
         return;
     }
-    println!("the AVX-512 blocked path against the direct paths");
-    // (c_in, h, w, c_out, k, stride, pad): yolov5s's stride-2 layers, a stride-1 3x3, rows
-    // leaving last tiles of 4, 8 and 12, and pointwise layers (tiles across rows).
+    println!("the AVX-512 broadcast tile from and into blocked images against the direct paths");
+    // (c_in, h, w, c_out, k, stride, pad): yolov5s's stem (planes into blocked) and stride-2
+    // layers, a stride-1 3x3, rows leaving last tiles of 4, 8 and 12, pointwise layers (tiles
+    // across rows).
     let cases = [
+        (3, 30, 130, 32, 6, 2, 2),
         (16, 17, 129, 64, 3, 2, 1),
         (32, 9, 70, 32, 3, 1, 1),
         (64, 40, 40, 32, 3, 2, 1),
         (48, 12, 50, 32, 3, 2, 1),
         (208, 7, 11, 64, 1, 1, 0),
-        (32, 20, 20, 96, 1, 1, 0),
+        (32, 4, 20, 64, 1, 1, 0), // rows of 20: into a bordered image too
     ];
     let mut rng = Rng::new(13);
     for (c_in, h, w, c_out, k, stride, pad) in cases {
-        for act in [Activation::Identity, Activation::Silu] {
-            let case = format!("{c_in} {h}x{w} -> {c_out} k{k} s{stride} {act:?}");
-            let x = random(&mut rng, c_in * h * w, 1.0);
-            let wt = random(&mut rng, c_out * c_in * k * k, 1.0);
-            let b = random(&mut rng, c_out, 1.0);
-            let conv = PackedConv::new(
-                &wt,
-                [c_out, c_in, k, k],
-                Some(&b),
-                stride,
-                pad,
-                act,
-                Isa::Avx512,
-            )
-            .unwrap();
-            assert!(conv.takes_blocked(h, w), "{case}");
-            let (want, oh, ow) = conv.forward(&x, 1, h, w).unwrap();
-            let xb = to_blocked(&x, c_in, (h, w), pad).unwrap();
-            let mut out = vec![f32::NAN; c_out * oh * ow];
-            conv.forward_blocked(&xb, h, w, &mut out).unwrap();
-            let got = from_blocked(&out, c_out, (oh, ow), 0).unwrap();
+        let x = random(&mut rng, c_in * h * w, 1.0);
+        let wt = random(&mut rng, c_out * c_in * k * k, 1.0);
+        let b = random(&mut rng, c_out, 1.0);
+        let conv = PackedConv::new(
+            &wt,
+            [c_out, c_in, k, k],
+            Some(&b),
+            stride,
+            pad,
+            Activation::Silu,
+            Isa::Avx512,
+        )
+        .unwrap();
+        let (want, oh, ow) = conv.forward(&x, 1, h, w).unwrap();
+        let xb = to_blocked(&x, c_in, (h, w), pad).unwrap();
+        let blocked_in = c_in.is_multiple_of(16);
+        let pairs = [
+            (Layout::Planes, Layout::Blocked { pad: 1 }),
+            (Layout::Blocked { pad }, Layout::Planes),
+            (Layout::Blocked { pad }, Layout::Blocked { pad: 0 }),
+        ];
+        for (from, into) in pairs {
+            let case = format!("{c_in} {h}x{w} -> {c_out} k{k} s{stride} {from:?} -> {into:?}");
+            let input = if from == Layout::Planes { &x } else { &xb };
+            let bordered = into == Layout::Blocked { pad: 1 };
+            let applies = (from == Layout::Planes || blocked_in) && (!bordered || ow >= 16);
+            assert_eq!(conv.takes_layouts(h, w, from, into), applies, "{case}");
+            if !applies {
+                continue;
+            }
+            let mut out = vec![f32::NAN; into.len(c_out, (oh, ow))];
+            conv.forward_layouts((input, from), h, w, (&mut out, into))
+                .unwrap();
+            let got = match into {
+                Layout::Planes => out,
+                Layout::Blocked { pad } => from_blocked(&out, c_out, (oh, ow), pad).unwrap(),
+            };
             let differ = got
                 .iter()
                 .zip(&want)
                 .filter(|(a, b)| a.to_bits() != b.to_bits());
             assert_eq!(differ.count(), 0, "{case}: outputs differ");
+            if let Layout::Blocked { pad: 1 } = into {
+                let mut out = vec![f32::NAN; into.len(c_out, (oh, ow))];
+                conv.forward_layouts((input, from), h, w, (&mut out, into))
+                    .unwrap();
+                let border = out.iter().filter(|v| **v == 0.0).count();
+                assert!(
+                    border >= 2 * (oh + ow + 2) * c_out,
+                    "{case}: border not written"
+                );
+                assert!(
+                    out.iter().all(|v| v.is_finite()),
+                    "{case}: values left unwritten"
+                );
+            }
         }
     }
-    // Refused, with what it needs: input channels out of whole blocks, a wrong length.
+    // Refused, with what it needs: input channels out of whole blocks, a blocked input's
+    // border other than the layer's padding, a wrong length.
+    let blocked = Layout::Blocked { pad: 1 };
+    let relu = Activation::Relu;
     let conv = PackedConv::new(
         &[0.0; 32 * 8 * 9],
         [32, 8, 3, 3],
         None,
         1,
         1,
-        Activation::Relu,
+        relu,
         Isa::Avx512,
     )
     .unwrap();
-    assert!(!conv.takes_blocked(20, 20));
-    let err = conv.forward_blocked(&[0.0; 8 * 22 * 22], 20, 20, &mut [0.0; 32 * 400]);
+    assert!(!conv.takes_layouts(20, 20, blocked, Layout::Planes));
+    let mut out = vec![0.0; 32 * 400];
+    let err = conv.forward_layouts(
+        (&[0.0; 16 * 22 * 22], blocked),
+        20,
+        20,
+        (&mut out, Layout::Planes),
+    );
     assert!(err.unwrap_err().to_string().contains("blocks of 16"));
     let conv = PackedConv::new(
         &[0.0; 32 * 16 * 9],
@@ -113,13 +154,20 @@ fn the_blocked_path_gives_the_direct_paths_output_bit_for_bit() {
         None,
         1,
         1,
-        Activation::Relu,
+        relu,
         Isa::Avx512,
     )
     .unwrap();
-    let err = conv.forward_blocked(&[0.0; 16 * 20 * 20], 20, 20, &mut [0.0; 32 * 400]);
+    let unpadded = Layout::Blocked { pad: 0 };
+    assert!(!conv.takes_layouts(20, 20, unpadded, Layout::Planes));
+    let err = conv.forward_layouts(
+        (&[0.0; 16 * 20 * 21], blocked),
+        20,
+        20,
+        (&mut out, Layout::Planes),
+    );
     assert!(
         err.unwrap_err().to_string().contains("expected"),
-        "unpadded input accepted"
+        "a short input accepted"
     );
 }
