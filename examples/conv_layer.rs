@@ -5,12 +5,15 @@
 //! ```text
 //! cargo run --release --example conv_layer -- --c-in 128 --c-out 128 --kernel 3 --stride 1
 //!     --size 40x40 [--pad P] [--winograd off|both|only|lazy] [--precision f32|bf16] [--runs N]
-//!     [--layout nchw|blocked]
+//!     [--layout nchw|blocked] [--cold]
 //! ```
 //!
 //! `--layout blocked` times the same layer on channel-blocked images instead
 //! (`PackedConv::forward_layouts`: the broadcast path's tile, input and output in NCHW16c,
 //! the input converted before the clock starts), to measure what that layout gives a layer.
+//! `--cold` evicts the caches before each run (64 MiB written, untimed), so that the layer
+//! reads its input and writes its output from and to memory, as it does inside a model when
+//! the host's other tenants fill the shared L3.
 //!
 //! Prints one line: the path taken, `median_ms=<m> min_ms=<m>` and the direct convolution's
 //! GFLOP/s at the median. Weights, bias and input are fixed pseudo-random values, the bias
@@ -64,6 +67,9 @@ struct Args {
     /// The images' memory layout.
     #[arg(long, value_enum, default_value = "nchw")]
     layout: LayoutArg,
+    /// Evict the caches before each run (untimed): input and output in memory, not in L3.
+    #[arg(long)]
+    cold: bool,
 }
 
 /// `--layout`: how the layer's input and output lie in memory.
@@ -139,7 +145,17 @@ fn run(a: &Args) -> Result<()> {
         inputs
     };
     let mut times = Vec::with_capacity(a.runs);
+    // Larger than any L3 here: writing it leaves none of the layer's lines cached.
+    let mut evict = if a.cold {
+        vec![0u8; 64 << 20]
+    } else {
+        Vec::new()
+    };
     for i in 0..a.runs + 2 {
+        for (j, line) in evict.chunks_exact_mut(64).enumerate() {
+            line[0] = (i + j) as u8;
+        }
+        std::hint::black_box(&evict);
         let t = Instant::now();
         with_products_in(precision, || {
             if blocked {
@@ -157,7 +173,7 @@ fn run(a: &Args) -> Result<()> {
     let median = times[times.len() / 2];
     let flop = 2.0 * (a.c_out * a.c_in * k * k * oh * ow) as f64;
     println!(
-        "layer {}->{} k{k}x{k} s{s} @{h}x{w} precision={} path={:?} runs={} median_ms={:.3} min_ms={:.3} gflops={:.1}",
+        "layer {}->{} k{k}x{k} s{s} @{h}x{w} precision={} path={:?} layout={} caches={} runs={} median_ms={:.3} min_ms={:.3} gflops={:.1}",
         a.c_in,
         a.c_out,
         precision.name(),
@@ -166,6 +182,8 @@ fn run(a: &Args) -> Result<()> {
         } else {
             with_products_in(precision, || conv.path_for(h, w))?
         },
+        if blocked { "blocked" } else { "nchw" },
+        if a.cold { "cold" } else { "warm" },
         a.runs,
         median * 1e3,
         times[0] * 1e3,

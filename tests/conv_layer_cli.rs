@@ -39,6 +39,43 @@ fn it_times_a_layer_on_the_path_the_core_takes() {
     }
 }
 
+/// `--layout blocked` and `--cold`: the blocked path's line where the CPU has AVX-512, a
+/// message naming what it needs elsewhere and for input channels out of whole blocks.
+#[test]
+fn it_times_a_layer_on_blocked_images_and_with_cold_caches() {
+    let args = [
+        "--c-in", "16", "--c-out", "32", "--kernel", "3", "--stride", "2", "--size", "40x40",
+        "--runs", "2", "--layout", "blocked", "--cold",
+    ];
+    let out = conv_layer(&args);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    if usv_vision::conv::Isa::detect() == usv_vision::conv::Isa::Avx512 {
+        assert!(out.status.success(), "{stdout}{stderr}");
+        assert!(
+            stdout.starts_with("layer 16->32 k3x3 s2 @40x40")
+                && stdout.contains("path=Blocked layout=blocked caches=cold runs=2"),
+            "{stdout}"
+        );
+    } else {
+        assert!(
+            !out.status.success() && stderr.contains("AVX-512"),
+            "{stderr}"
+        );
+        println!("no AVX-512 here: --layout blocked refused ({stderr})");
+    }
+    let mut narrow = args;
+    narrow[1] = "8";
+    let out = conv_layer(&narrow);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("blocks of 16"),
+        "{stderr}"
+    );
+}
+
 #[test]
 fn bad_arguments_are_named() {
     for (args, named) in [
