@@ -8,10 +8,9 @@
 //! input carries its zero padding, so no window needs a copy.
 //!
 //! The models keep NCHW planes between layers; [`PackedConv::forward_layouts`] runs a layer
-//! from and into either layout, for chains of layers that hand each other blocked images
-//! (YOLOv5's stem into its first stride-2 layer), and to time a layer in this layout
-//! (`examples/conv_layer --layout blocked`). Stride-2 layers with many output channels also
-//! read their input blocked, converted once per call (`broadcast`).
+//! from and into either layout, for layers that hand each other blocked images, and to time a
+//! layer in this layout (`examples/conv_layer --layout blocked`). Stride-2 layers with many
+//! output channels read their input blocked, converted once per call (`broadcast`).
 
 use rayon::prelude::*;
 

@@ -139,8 +139,8 @@ fn exp512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     for c in [0.008_333_5, 0.041_666_41, 0.166_666_67, 0.5, 1.0, 1.0] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }
-    // `p * 2^n` in one instruction, where building 2^n's exponent bits takes four: after the
-    // clamp n lies in [-126, 127], so either way the product is exact.
+    // `p * 2^n` in one instruction, where building 2^n's exponent bits and multiplying takes
+    // four: after the clamp n lies in [-126, 127], so either way the product is exact.
     _mm512_scalef_ps(p, n)
 }
 

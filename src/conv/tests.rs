@@ -8,6 +8,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 mod bf16;
 mod blocked;
+mod broadcast;
 mod packing;
 mod winograd;
 

@@ -1,6 +1,6 @@
 //! Channel-blocked images: the conversion, and the broadcast path's tile from and into them
 //! against the direct paths (the same sums, so the same outputs bit for bit once unblocked;
-//! the packed and broadcast paths agree bit for bit, `broadcast::tests`).
+//! the packed and broadcast paths agree bit for bit, `conv::tests::broadcast`).
 
 use super::*;
 use crate::conv::{Layout, from_blocked, to_blocked};
