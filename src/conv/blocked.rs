@@ -228,17 +228,7 @@ impl PackedConv {
     /// As for [`Self::compute_layouts`].
     #[cfg(target_arch = "x86_64")]
     unsafe fn compute_blocked(&self, x: (&[f32], Layout), g: &Geometry, out: (*mut f32, Layout)) {
-        let layer = || profile::LayerTime {
-            c_in: self.c_in,
-            c_out: self.c_out,
-            kernel: self.kernel,
-            stride: self.stride,
-            input: [g.h, g.w],
-            path: profile::Path::Blocked,
-            calls: 0,
-            seconds: 0.0,
-            flop: 2.0 * (self.c_out * g.k() * g.oh() * g.ow()) as f64,
-        };
+        let layer = || self.layer_time(g, profile::Path::Blocked);
         // SAFETY: the caller's contract, forwarded.
         profile::timed(layer, || unsafe { self.compute_layouts(x, g, out) });
     }

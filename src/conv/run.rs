@@ -124,7 +124,26 @@ impl PackedConv {
         adding: bool,
     ) {
         let path = self.path(g, prologue.is_some());
-        let layer = || profile::LayerTime {
+        // SAFETY: the caller's contract, forwarded.
+        profile::timed(
+            || self.layer_time(g, path),
+            || unsafe {
+                if !adding || path == profile::Path::Winograd {
+                    return self.compute_path(path, x, g, prologue, out, adding);
+                }
+                // The other paths write their tiles as they are: into a buffer, then added.
+                let len = self.c_out * g.oh() * g.ow();
+                let mut y = Vec::with_capacity(len);
+                self.compute_path(path, x, g, prologue, y.as_mut_ptr(), false);
+                y.set_len(len);
+                crate::cpu::add_in_place(std::slice::from_raw_parts_mut(out, len), &y);
+            },
+        )
+    }
+
+    /// A call's record for [`profile`]: this layer on `g`'s input by `path`, no time yet.
+    pub(super) fn layer_time(&self, g: &Geometry, path: profile::Path) -> profile::LayerTime {
+        profile::LayerTime {
             c_in: self.c_in,
             c_out: self.c_out,
             kernel: self.kernel,
@@ -134,19 +153,7 @@ impl PackedConv {
             calls: 0,
             seconds: 0.0,
             flop: 2.0 * (self.c_out * g.k() * g.oh() * g.ow()) as f64,
-        };
-        // SAFETY: the caller's contract, forwarded.
-        profile::timed(layer, || unsafe {
-            if !adding || path == profile::Path::Winograd {
-                return self.compute_path(path, x, g, prologue, out, adding);
-            }
-            // The other paths write their tiles as they are: into a buffer, then added.
-            let len = self.c_out * g.oh() * g.ow();
-            let mut y = Vec::with_capacity(len);
-            self.compute_path(path, x, g, prologue, y.as_mut_ptr(), false);
-            y.set_len(len);
-            crate::cpu::add_in_place(std::slice::from_raw_parts_mut(out, len), &y);
-        })
+        }
     }
 
     /// The path a call on one `h x w` image takes (inside [`with_products_in`]`(Precision::Bf16,

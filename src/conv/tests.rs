@@ -86,6 +86,22 @@ fn isas() -> Vec<Isa> {
         .collect()
 }
 
+/// A test layer, `(c_in, h, w, c_out, k, stride, pad)`: a random input and a convolution of
+/// random weights and bias for `isa`, all uniform in `[-1, 1)`.
+pub(super) fn random_layer(
+    rng: &mut Rng,
+    (c_in, h, w, c_out, k, stride, pad): (usize, usize, usize, usize, usize, usize, usize),
+    act: Activation,
+    isa: Isa,
+) -> (Vec<f32>, PackedConv) {
+    let x = random(rng, c_in * h * w, 1.0);
+    let wt = random(rng, c_out * c_in * k * k, 1.0);
+    let b = random(rng, c_out, 1.0);
+    let shape = [c_out, c_in, k, k];
+    let conv = PackedConv::new(&wt, shape, Some(&b), stride, pad, act, isa).unwrap();
+    (x, conv)
+}
+
 /// `n` values uniform in `[-scale, scale)`.
 pub(super) fn random(rng: &mut Rng, n: usize, scale: f32) -> Vec<f32> {
     (0..n)

@@ -66,20 +66,9 @@ fn every_pair_of_layouts_gives_the_direct_paths_output_bit_for_bit() {
         (32, 4, 20, 64, 1, 1, 0), // rows of 20: into a bordered image too
     ];
     let mut rng = Rng::new(13);
-    for (c_in, h, w, c_out, k, stride, pad) in cases {
-        let x = random(&mut rng, c_in * h * w, 1.0);
-        let wt = random(&mut rng, c_out * c_in * k * k, 1.0);
-        let b = random(&mut rng, c_out, 1.0);
-        let conv = PackedConv::new(
-            &wt,
-            [c_out, c_in, k, k],
-            Some(&b),
-            stride,
-            pad,
-            Activation::Silu,
-            Isa::Avx512,
-        )
-        .unwrap();
+    for case in cases {
+        let (c_in, h, w, c_out, k, stride, pad) = case;
+        let (x, conv) = random_layer(&mut rng, case, Activation::Silu, Isa::Avx512);
         let (want, oh, ow) = conv.forward(&x, 1, h, w).unwrap();
         let xb = to_blocked(&x, c_in, (h, w), pad).unwrap();
         let blocked_in = c_in.is_multiple_of(16);

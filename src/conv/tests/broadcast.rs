@@ -63,19 +63,8 @@ fn it_gives_the_packed_paths_output_bit_for_bit() {
     let mut rng = crate::rng::Rng::new(11);
     for &(c_in, h, w, c_out, k, stride, pad) in &cases {
         for act in [Activation::Identity, Activation::Silu] {
-            let x = random(&mut rng, c_in * h * w, 1.0);
-            let wt = random(&mut rng, c_out * c_in * k * k, 1.0);
-            let b = random(&mut rng, c_out, 1.0);
-            let conv = PackedConv::new(
-                &wt,
-                [c_out, c_in, k, k],
-                Some(&b),
-                stride,
-                pad,
-                act,
-                Isa::Avx512,
-            )
-            .unwrap();
+            let case = (c_in, h, w, c_out, k, stride, pad);
+            let (x, conv) = random_layer(&mut rng, case, act, Isa::Avx512);
             let g = conv.geometry(h, w).unwrap();
             assert!(
                 conv.takes_broadcast(&g, false, false),

@@ -103,21 +103,9 @@ fn adding_the_output_to_a_residual_is_writing_it_then_adding() {
             (48, 32, 1, 9, 30, Winograd::Off),
             (24, 32, 3, 10, 40, Winograd::Off),
         ] {
-            let x = random(&mut rng, c_in * h * w, 2.0);
-            let wt = random(&mut rng, c_out * c_in * k * k, 0.5);
-            let b = random(&mut rng, c_out, 1.0);
-            let pad = k / 2;
-            let conv = PackedConv::new(
-                &wt,
-                [c_out, c_in, k, k],
-                Some(&b),
-                1,
-                pad,
-                Activation::Silu,
-                isa,
-            )
-            .unwrap()
-            .with_winograd(form);
+            let layer = (c_in, h, w, c_out, k, 1, k / 2);
+            let (x, conv) = random_layer(&mut rng, layer, Activation::Silu, isa);
+            let conv = conv.with_winograd(form);
             let path = conv.path(&conv.geometry(h, w).unwrap(), false);
             let case = format!("{isa:?} {c_in}->{c_out} k{k} @{h}x{w} {form:?} {path:?}");
             println!("{case}");
