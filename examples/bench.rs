@@ -343,6 +343,6 @@ fn bench(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
-    usv_vision::cpu::malloc_for_training();
+    usv_vision::cpu::malloc_for_the_pool();
     support::exit_with("bench", bench(&Args::parse()))
 }

@@ -318,6 +318,6 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    usv_vision::cpu::malloc_for_training();
+    usv_vision::cpu::malloc_for_the_pool();
     support::exit_with("train_dehazer", run(&Args::parse()))
 }

@@ -221,7 +221,7 @@ pub(crate) fn bf16_products() -> bool {
 /// only, and each pass hands its tasks to them from inside the pool, where from a thread outside
 /// it every pass would wake the pool and sleep until the pool is done (measured: a training step
 /// 0.90-0.94x its time so, a forward pass of YOLOv5 or the generator about 0.95x, BENCHMARKS.md;
-/// the models' `forward` run on it). Always the same thread, because a BatchNorm's running
+/// the models' `forward` run on it where [`forward_on_pool`] says). Always the same thread, because a BatchNorm's running
 /// statistics (burn's `RunningState`) keep one pending update per thread and average them when
 /// read: steps on whichever thread was free made a run's statistics, and so its resumption,
 /// depend on the threads' timing.
@@ -258,24 +258,30 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 thread_local! {
     /// Calls of [`on_pool`] made on this thread: tests' proof that a pass goes through it.
     pub(crate) static ON_POOL_CALLS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    /// This thread's choice for [`forward_on_pool`], over the process's arena (tests).
+    pub(crate) static FORWARD_ON_POOL: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
 }
 
-/// Sets glibc's malloc up for programs that train through [`on_pool`]. One arena: a step's
-/// buffers are allocated on the pool's threads, and glibc gives each thread an arena of its own,
-/// which freed tensors of one step leave fragmented for the next (a 256x192 step's peak memory
-/// 925-1172 MiB against 768 with one arena, at the same speed). Buffers up to glibc's largest
-/// threshold (32 MiB) from the heap and no trimming of it: otherwise each step maps and unmaps
-/// its large tensors afresh, and the kernel's page faults and TLB shootdowns cost more than
-/// Adam's arithmetic (BENCHMARKS.md). A process-wide setting, so a library does not make it for
-/// its users: the crate's examples call it first thing. Returns whether all was set (false off
-/// glibc).
-pub fn malloc_for_training() -> bool {
+/// Sets glibc's malloc up for programs that run the models on the pool ([`on_pool`]): training
+/// steps always, forward passes once this is set ([`forward_on_pool`]). One arena: the buffers
+/// are allocated on the pool's threads, and glibc gives each thread an arena of its own, which
+/// freed tensors of one step leave fragmented for the next (a 256x192 step's peak memory
+/// 925-1172 MiB against 768 with one arena, at the same speed; a forward pass's 11-31 MiB more).
+/// Buffers up to glibc's largest threshold (32 MiB) from the heap and no trimming of it:
+/// otherwise each step maps and unmaps its large tensors afresh, and the kernel's page faults
+/// and TLB shootdowns cost more than Adam's arithmetic (BENCHMARKS.md). A process-wide setting,
+/// so a library does not make it for its users: `bench` and `train_dehazer` call it first
+/// thing. Returns whether all was set (false off glibc).
+pub fn malloc_for_the_pool() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         const MMAP_THRESHOLD_MAX: libc::c_int = 32 << 20;
         // SAFETY: mallopt only sets options of the allocator, each one of glibc's, in range.
+        let one_arena = unsafe { libc::mallopt(libc::M_ARENA_MAX, 1) == 1 };
+        ONE_ARENA.store(one_arena, std::sync::atomic::Ordering::Relaxed);
+        // SAFETY: as above.
         unsafe {
-            libc::mallopt(libc::M_ARENA_MAX, 1) == 1
+            one_arena
                 && libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX) == 1
                 && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
         }
@@ -284,6 +290,26 @@ pub fn malloc_for_training() -> bool {
     {
         false
     }
+}
+
+/// Whether [`malloc_for_the_pool`] gave the process one malloc arena.
+static ONE_ARENA: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Runs a model's forward pass `f` on the pool's first thread ([`on_pool`]) where the process
+/// has one malloc arena ([`malloc_for_the_pool`]), on the calling thread otherwise. On the pool
+/// each parallel pass hands its tasks to the other threads from inside it, where from outside
+/// it wakes the pool and sleeps until the pool is done (measured: a forward pass of YOLOv5 or
+/// the generator about 0.95x its time, BENCHMARKS.md); but with glibc's arena per thread the
+/// pass's buffers would come from the pool thread's own arena, beside the caller's, for 11-31
+/// MiB more at the peak, which a library does not impose.
+pub(crate) fn forward_on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    #[cfg(test)]
+    let pool = FORWARD_ON_POOL
+        .get()
+        .unwrap_or_else(|| ONE_ARENA.load(std::sync::atomic::Ordering::Relaxed));
+    #[cfg(not(test))]
+    let pool = ONE_ARENA.load(std::sync::atomic::Ordering::Relaxed);
+    if pool { on_pool(f) } else { f() }
 }
 
 /// Host views of burn-flex tensors and their recording in burn's autodiff graph, for the core's

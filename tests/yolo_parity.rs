@@ -59,13 +59,15 @@ fn bf16_detections_match_detect_py_in_count_class_and_confidence() {
     assert!(matched >= 30, "only {matched} golden detections checked");
 }
 
-/// The forward pass runs on the CPU pool's first thread whoever calls it
-/// (`usv_vision::cpu::on_pool`): the same rows bit for bit from the main thread, from that
-/// thread itself, from another of the pool's and from a thread of the caller's own; and a bf16
-/// detector's choice travels with it (its rows are not the f32 ones).
+/// With one malloc arena the forward pass runs on the CPU pool's first thread whoever calls it
+/// (`usv_vision::cpu::malloc_for_the_pool`, `on_pool`): the same rows bit for bit from the main
+/// thread, from that thread itself, from another of the pool's and from a thread of the
+/// caller's own; and a bf16 detector's choice travels with it (its rows are not the f32 ones).
 #[test]
 fn a_forward_pass_gives_the_same_rows_from_any_calling_thread_and_keeps_its_precision() {
     use usv_vision::precision::Precision;
+    // This test binary's other tests then run their passes on the pool too: the same outputs.
+    usv_vision::cpu::malloc_for_the_pool();
     let device = usv_vision::device::select_device("cpu").unwrap();
     let image = load_rgb(fixture("yolo/images/giraffe.png")).unwrap();
     let f32_detector = Detector::load(yolov5s_weights(), &device).unwrap();

@@ -257,10 +257,10 @@ impl TorchNames for GeneratorNames {
 
 impl Generator {
     /// Dehazes a `[B, 3, H, W]` batch in [-1, 1] (H, W multiples of 32), on the CPU pool's
-    /// first thread ([`crate::cpu::on_pool`]). The f16 form takes it in any float type and
-    /// returns f32.
+    /// first thread where the process has one malloc arena ([`crate::cpu::malloc_for_the_pool`]),
+    /// on the caller's otherwise. The f16 form takes it in any float type and returns f32.
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
-        crate::cpu::on_pool(|| {
+        crate::cpu::forward_on_pool(|| {
             self.precision.run(|| {
                 let features = self.trunk(x.clone(), Tail::Refinement)?;
                 self.forward_tail(Tail::Refinement, features, x)
@@ -493,15 +493,21 @@ mod tests {
         assert_eq!(Tail::Refinement.layers(), ["conv_refin.", "refout."]);
     }
 
-    /// A forward pass runs on the CPU pool's first thread, whoever calls it.
+    /// A forward pass runs on the CPU pool's first thread where the process has one malloc
+    /// arena, on the caller's otherwise.
     #[test]
-    fn a_forward_pass_goes_through_the_pool() {
+    fn a_forward_pass_goes_through_the_pool_with_one_malloc_arena() {
         let device = crate::device::select_device("cpu").unwrap();
         let g = GeneratorConfig::new().init(&device);
         let x = Tensor::<4>::random([1, 3, 32, 32], Distribution::Uniform(-1.0, 1.0), &device);
-        let before = crate::cpu::ON_POOL_CALLS.get();
-        g.forward(x).unwrap();
-        assert_eq!(crate::cpu::ON_POOL_CALLS.get(), before + 1);
+        use crate::cpu::{FORWARD_ON_POOL, ON_POOL_CALLS};
+        for one_arena in [true, false] {
+            FORWARD_ON_POOL.set(Some(one_arena));
+            let before = ON_POOL_CALLS.get();
+            g.forward(x.clone()).unwrap();
+            FORWARD_ON_POOL.set(None);
+            assert_eq!(ON_POOL_CALLS.get(), before + one_arena as usize);
+        }
     }
 
     /// Each of `F16_LAYERS` names a layer, and together they hold most of the weights: what

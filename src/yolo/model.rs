@@ -44,10 +44,11 @@ impl Yolov5 {
     }
 
     /// The raw per-level head maps (before the sigmoid) for a `[B, 3, H, W]` batch in [0, 1],
-    /// computed on the CPU pool's first thread ([`crate::cpu::on_pool`]).
+    /// computed on the CPU pool's first thread where the process has one malloc arena
+    /// ([`crate::cpu::malloc_for_the_pool`]), on the caller's otherwise.
     pub fn forward_raw(&self, x: Tensor<4>) -> Result<[Tensor<4>; 3]> {
         check_image_batch(&x, "YOLOv5")?;
-        crate::cpu::on_pool(|| {
+        crate::cpu::forward_on_pool(|| {
             let features = self.features(x)?;
             // The head's 1x1 convolutions regress the boxes: in f32 whatever the caller's
             // products.
@@ -93,18 +94,23 @@ impl Yolov5 {
 mod tests {
     use super::*;
 
-    /// A forward pass runs on the CPU pool's first thread, whoever calls it: the head's three
-    /// maps at strides 8, 16 and 32.
+    /// A forward pass runs on the CPU pool's first thread where the process has one malloc
+    /// arena, on the caller's otherwise: the head's three maps at strides 8, 16 and 32 either way.
     #[test]
-    fn a_forward_pass_goes_through_the_pool() {
+    fn a_forward_pass_goes_through_the_pool_with_one_malloc_arena() {
         let device = crate::device::select_device("cpu").unwrap();
         let config = Yolov5Config::preset("n").unwrap();
         let model = config.init(&device).unwrap().fuse();
+        use crate::cpu::{FORWARD_ON_POOL, ON_POOL_CALLS};
         let x = Tensor::<4>::zeros([1, 3, 64, 64], &device);
-        let before = crate::cpu::ON_POOL_CALLS.get();
-        let maps = model.forward_raw(x).unwrap();
-        assert_eq!(crate::cpu::ON_POOL_CALLS.get(), before + 1);
-        let sides = maps.map(|m| m.dims()[2]);
-        assert_eq!(sides, [8, 4, 2]);
+        for one_arena in [true, false] {
+            FORWARD_ON_POOL.set(Some(one_arena));
+            let before = ON_POOL_CALLS.get();
+            let maps = model.forward_raw(x.clone()).unwrap();
+            FORWARD_ON_POOL.set(None);
+            assert_eq!(ON_POOL_CALLS.get(), before + one_arena as usize);
+            let sides = maps.map(|m| m.dims()[2]);
+            assert_eq!(sides, [8, 4, 2]);
+        }
     }
 }
