@@ -1,6 +1,8 @@
-//! Winograd's plan against the per-task transform: the input transformed once for all the
-//! groups of output channels, and the smaller reduction blocks of tasks with few outputs,
-//! give the same output bit for bit (the same products, summed in the same order).
+//! Winograd's form: against a direct convolution on every kernel, the layers and maps it takes;
+//! its plan against the per-task transform (the input transformed once for all the groups of
+//! output channels, and the smaller reduction blocks of tasks with few outputs, give the same
+//! output bit for bit: the same products, summed in the same order); and a residual summed in
+//! its output transform.
 
 use super::*;
 use crate::conv::winograd::{
@@ -127,4 +129,116 @@ fn adding_the_output_to_a_residual_is_writing_it_then_adding() {
             );
         }
     }
+}
+
+#[test]
+fn winograd_matches_a_direct_convolution_on_every_kernel() {
+    // (c_in, h, w, c_out): partial tiles, rows of more than 16 tiles, several reduction
+    // blocks, several output-channel groups, several panels of tiles, a single pixel.
+    let cases = [
+        (5, 1, 1, 3),
+        (7, 4, 4, 9),
+        (16, 13, 70, 24),
+        (130, 9, 11, 17),
+        (3, 25, 30, 200),
+        (20, 40, 41, 8),
+        (9, 6, 5, 16),
+    ];
+    let mut rng = Rng::new(17);
+    for isa in isas() {
+        for &(c_in, h, w, c_out) in &cases {
+            let forms = [Activation::Identity, Activation::Relu, Activation::Silu]
+                .into_iter()
+                .flat_map(|act| [(act, Winograd::Only), (act, Winograd::Lazy)]);
+            for (act, form) in forms {
+                let x = random(&mut rng, 2 * c_in * h * w, 2.0);
+                let wt = random(&mut rng, c_out * c_in * 9, 0.5);
+                let b = random(&mut rng, c_out, 1.0);
+                let pre = (random(&mut rng, c_in, 1.5), random(&mut rng, c_in, 1.0));
+                let conv = PackedConv::new(&wt, [c_out, c_in, 3, 3], Some(&b), 1, 1, act, isa)
+                    .unwrap()
+                    .with_winograd(form);
+                // The lazy form transforms the direct weights at each use.
+                let lazy = form == Winograd::Lazy;
+                assert!(conv.winograd.is_some() != lazy && conv.weights.is_empty() != lazy);
+                if lazy && !conv.takes_winograd(h, w) {
+                    continue;
+                }
+                let with_pre = act == Activation::Relu;
+                let core = CoreConv::new(conv.clone());
+                let core = if with_pre {
+                    core.with_prologue(pre.0.clone(), pre.1.clone()).unwrap()
+                } else {
+                    core
+                };
+                let (got, oh, ow) = core
+                    .conv
+                    .forward_with(&x, 2, h, w, core.prologue())
+                    .unwrap();
+                assert_eq!((oh, ow), (h, w));
+                for img in 0..2 {
+                    let want = direct(
+                        &x[img * c_in * h * w..][..c_in * h * w],
+                        [c_in, h, w],
+                        &wt,
+                        [c_out, 3, 3],
+                        &b,
+                        1,
+                        1,
+                        act,
+                        with_pre.then_some((&pre.0[..], &pre.1[..])),
+                    );
+                    let got = &got[img * c_out * h * w..][..c_out * h * w];
+                    let case = (c_in, h, w, c_out);
+                    assert_close(got, &want, || {
+                        format!("{isa:?} {act:?} {form:?} case {case:?}")
+                    });
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn winograd_applies_to_3x3_stride_1_padding_1_only() {
+    let a = Activation::Identity;
+    let isa = Isa::Portable;
+    let w = [0.5f32; 2 * 9];
+    for (k, stride, pad, applies) in [(3, 1, 1, true), (3, 2, 1, false), (3, 1, 0, false)] {
+        let wt = &w[..2 * k * k];
+        let conv = PackedConv::new(wt, [1, 2, k, k], None, stride, pad, a, isa).unwrap();
+        assert_eq!(conv.winograd_applies(), applies);
+        let conv = conv.with_winograd(Winograd::Only);
+        assert_eq!(conv.winograd.is_some(), applies);
+        assert_eq!(
+            conv.weights.is_empty(),
+            applies,
+            "direct weights kept where it does not apply"
+        );
+    }
+}
+
+#[test]
+fn both_forms_take_winograd_on_large_maps_only() {
+    let w = vec![0.25f32; 4 * 3 * 9];
+    let conv = PackedConv::new(
+        &w,
+        [4, 3, 3, 3],
+        None,
+        1,
+        1,
+        Activation::Identity,
+        Isa::detect(),
+    )
+    .unwrap();
+    assert_eq!(conv.direct_weights().as_deref(), Some(&w[..]));
+    let both = conv.clone().with_winograd(Winograd::Both);
+    assert!(!both.takes_winograd(8, 8), "4 tiles: direct");
+    assert!(both.takes_winograd(40, 40), "100 tiles: Winograd");
+    let only = conv.clone().with_winograd(Winograd::Only);
+    assert!(only.takes_winograd(1, 1) && only.direct_weights().is_none());
+    let lazy = conv.clone().with_winograd(Winograd::Lazy);
+    assert!(!lazy.takes_winograd(8, 8) && lazy.takes_winograd(40, 40));
+    assert!(lazy.winograd.is_none() && lazy.direct_weights().as_deref() == Some(&w[..]));
+    assert!(!conv.with_winograd(Winograd::Off).takes_winograd(40, 40));
 }
