@@ -221,10 +221,11 @@ pub(crate) fn bf16_products() -> bool {
 /// only, and each pass hands its tasks to them from inside the pool, where from a thread outside
 /// it every pass would wake the pool and sleep until the pool is done (measured: a training step
 /// 0.90-0.94x its time so, a forward pass of YOLOv5 or the generator about 0.95x, BENCHMARKS.md;
-/// the models' `forward` run on it where [`forward_on_pool`] says). Always the same thread, because a BatchNorm's running
-/// statistics (burn's `RunningState`) keep one pending update per thread and average them when
-/// read: steps on whichever thread was free made a run's statistics, and so its resumption,
-/// depend on the threads' timing.
+/// the models' `forward` run on it where the process has one malloc arena,
+/// [`malloc_for_the_pool`]). Always the same thread, because a BatchNorm's running statistics
+/// (burn's `RunningState`) keep one pending update per thread and average them when read: steps
+/// on whichever thread was free made a run's statistics, and so its resumption, depend on the
+/// threads' timing.
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     #[cfg(test)]
     ON_POOL_CALLS.set(ON_POOL_CALLS.get() + 1);
@@ -263,7 +264,7 @@ thread_local! {
 }
 
 /// Sets glibc's malloc up for programs that run the models on the pool ([`on_pool`]): training
-/// steps always, forward passes once this is set ([`forward_on_pool`]). One arena: the buffers
+/// steps always, forward passes once this is set (`forward_on_pool`). One arena: the buffers
 /// are allocated on the pool's threads, and glibc gives each thread an arena of its own, which
 /// freed tensors of one step leave fragmented for the next (a 256x192 step's peak memory
 /// 925-1172 MiB against 768 with one arena, at the same speed; a forward pass's 11-31 MiB more).

@@ -119,8 +119,8 @@ impl PackedConv {
     /// # Safety
     /// `x` must hold the input of `g` in its layout, `out` be valid for writes of the whole
     /// output in its layout (its border included), a blocked input's border must be zero and
-    /// as wide as `g.pad`; [`Self::takes_broadcast`] true for `g` (blocked: with input
-    /// channels in whole blocks of 16); AVX-512F.
+    /// as wide as `g.pad`; [`Self::tile_applies`] true for `g` (a blocked input's channels in
+    /// whole blocks of 16, a bordered output's rows of 16 pixels and more); AVX-512F.
     #[cfg(target_arch = "x86_64")]
     pub(super) unsafe fn compute_layouts(
         &self,
