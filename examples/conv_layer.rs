@@ -128,12 +128,10 @@ fn run(a: &Args) -> Result<()> {
     let precision = a.precision;
     let blocked = a.layout == LayoutArg::Blocked;
     let (from, into) = (Layout::Blocked { pad }, Layout::Blocked { pad: 0 });
-    if blocked && (precision != Precision::F32 || !conv.takes_layouts(h, w, from, into)) {
+    // What else the blocked path needs, `forward_layouts` names when it refuses the layer.
+    if blocked && precision != Precision::F32 {
         return Err(Error::InvalidInput(format!(
-            "--layout blocked runs f32 products on AVX-512, input channels in blocks of 16, \
-             output channels in blocks of 32, stride 1 or 2: not {}->{} s{s} in {} here",
-            a.c_in,
-            a.c_out,
+            "--layout blocked runs f32 products, not {}",
             precision.name()
         )));
     }

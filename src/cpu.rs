@@ -304,12 +304,9 @@ static ONE_ARENA: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool:
 /// pass's buffers would come from the pool thread's own arena, beside the caller's, for 11-31
 /// MiB more at the peak, which a library does not impose.
 pub(crate) fn forward_on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    #[cfg(test)]
-    let pool = FORWARD_ON_POOL
-        .get()
-        .unwrap_or_else(|| ONE_ARENA.load(std::sync::atomic::Ordering::Relaxed));
-    #[cfg(not(test))]
     let pool = ONE_ARENA.load(std::sync::atomic::Ordering::Relaxed);
+    #[cfg(test)]
+    let pool = FORWARD_ON_POOL.get().unwrap_or(pool);
     if pool { on_pool(f) } else { f() }
 }
 
