@@ -168,6 +168,10 @@ impl PackedConv {
                         Layout::Planes => TileAt::Planes {
                             out: out_ptr.get().add(b * CH * oh * ow + oy * ow + ox0),
                             plane: oh * ow,
+                            // A later tile of the row (this task's) writes the columns after
+                            // this one's, so its rows may be stored whole: plain stores, cheaper
+                            // than masked ones (on AMD's cores).
+                            whole: ox0 + npx < ow && ox0 + 16 <= ow,
                         },
                         Layout::Blocked { pad } => {
                             let (hp, wp) = (oh + 2 * pad, ow + 2 * pad);
@@ -377,8 +381,13 @@ pub(super) fn row_tiles(ow: usize) -> impl Iterator<Item = (usize, usize)> + Clo
 /// Where a tile's outputs go.
 #[derive(Clone, Copy)]
 enum TileAt {
-    /// NCHW planes: channel `o`'s pixels at `out + o * plane`.
-    Planes { out: *mut f32, plane: usize },
+    /// NCHW planes: channel `o`'s pixels at `out + o * plane`; `whole`: each of the 16 lanes
+    /// may be written (those past the tile's pixels are written again after it).
+    Planes {
+        out: *mut f32,
+        plane: usize,
+        whole: bool,
+    },
     /// A blocked image: pixel `p`'s 16 channels of the tile's first block at `out + 16 p`,
     /// of its second at `plane` after them.
     Blocked { out: *mut f32, plane: usize },
@@ -400,27 +409,55 @@ unsafe fn tile_kernel<const S: usize, const NPX: usize>(
     act: Activation,
     tile: TileAt,
 ) {
-    use std::arch::x86_64::*;
     // SAFETY: the caller's contract bounds every pointer.
     unsafe {
-        let acc = products::<S, NPX>(x, offsets, weights, bias);
-        let store = pack::lanes(0, NPX as isize);
-        for (half, vectors) in acc.iter().enumerate() {
-            let mut m = [_mm512_setzero_ps(); 16];
-            for (p, v) in vectors.iter().enumerate() {
-                m[p] = kernel::act512(act, *v);
-            }
-            match tile {
-                TileAt::Planes { out, plane } => {
-                    transpose16(&mut m);
+        let [lo, hi] = products::<S, NPX>(x, offsets, weights, bias);
+        store_half(lo, act, tile, 0);
+        store_half(hi, act, tile, 1);
+    }
+}
+
+/// Half `half` of a tile's sums (its `NPX` pixels x 16 channels) out to where `tile` says,
+/// after `act`: each half by its own call, so that its vectors stay in registers through the
+/// activation, the transpose and the stores.
+///
+/// # Safety
+/// As for [`tile_kernel`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn store_half<const NPX: usize>(
+    mut sums: [std::arch::x86_64::__m512; NPX],
+    act: Activation,
+    tile: TileAt,
+    half: usize,
+) {
+    use std::arch::x86_64::*;
+    for v in &mut sums {
+        *v = kernel::act512(act, *v);
+    }
+    // SAFETY: the caller's contract bounds every pointer.
+    unsafe {
+        match tile {
+            TileAt::Planes { out, plane, whole } => {
+                let mut m = [_mm512_setzero_ps(); 16];
+                m[..NPX].copy_from_slice(&sums);
+                transpose16(&mut m);
+                let at = |o: usize| out.add((half * 16 + o) * plane);
+                if whole {
                     for (o, v) in m.iter().enumerate() {
-                        _mm512_mask_storeu_ps(out.add((half * 16 + o) * plane), store, *v);
+                        _mm512_storeu_ps(at(o), *v);
+                    }
+                } else {
+                    let store = pack::lanes(0, NPX as isize);
+                    for (o, v) in m.iter().enumerate() {
+                        _mm512_mask_storeu_ps(at(o), store, *v);
                     }
                 }
-                TileAt::Blocked { out, plane } => {
-                    for (p, v) in m[..NPX].iter().enumerate() {
-                        _mm512_storeu_ps(out.add(half * plane + p * 16), *v);
-                    }
+            }
+            TileAt::Blocked { out, plane } => {
+                for (p, v) in sums.iter().enumerate() {
+                    _mm512_storeu_ps(out.add(half * plane + p * 16), *v);
                 }
             }
         }
@@ -471,6 +508,7 @@ pub(super) unsafe fn products<const S: usize, const NPX: usize>(
 /// vector j.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[inline]
 pub(super) fn transpose16(m: &mut [std::arch::x86_64::__m512; 16]) {
     use std::arch::x86_64::*;
     // Pairs of rows interleaved by 32 bits, then groups of four by 64: u[4g + j] holds, in
