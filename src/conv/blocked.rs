@@ -2,7 +2,7 @@
 //! (NCHW16c, the layout ONNX Runtime's and oneDNN's CPU kernels keep between layers): a
 //! pixel's 16 channels of a block fill one cache line, so a tile's window is a few contiguous
 //! runs rather than `c_in * kh` rows a plane apart, and its outputs are whole vectors, stored
-//! as they are. The tile and its arithmetic are the broadcast path's (`broadcast::products`:
+//! as they are. The tile and its arithmetic are the broadcast path's (`tiles::products`:
 //! 12 pixels x 32 channels, the same products summed in the same order from the bias), so the
 //! two differ in the memory layout alone: its output is the broadcast path's, bit for bit. The
 //! input carries its zero padding, so no window needs a copy.
@@ -14,7 +14,8 @@
 
 use rayon::prelude::*;
 
-use super::broadcast::{CH, MIN_BROADCAST_WIDTH};
+use super::broadcast::MIN_BROADCAST_WIDTH;
+use super::tiles::CH;
 use super::*;
 
 /// Channels of a block: one AVX-512 vector.
@@ -97,7 +98,7 @@ unsafe fn block_row_avx512(src: &[f32], plane: usize, channels: usize, dst: &mut
                 _mm512_setzero_ps()
             }
         });
-        super::broadcast::transpose16(&mut v);
+        super::tiles::transpose16(&mut v);
         for (p, px) in v.iter().take(n).enumerate() {
             // SAFETY: pixel x0 + p lies in `dst`.
             unsafe { _mm512_storeu_ps(dst.as_mut_ptr().add((x0 + p) * BLOCK), *px) };
@@ -125,16 +126,6 @@ pub fn from_blocked(xb: &[f32], c: usize, (h, w): (usize, usize), pad: usize) ->
         }
     }
     Ok(out)
-}
-
-fn check_len(what: &str, got: usize, want: usize) -> Result<()> {
-    if got == want {
-        Ok(())
-    } else {
-        Err(Error::InvalidInput(format!(
-            "{what}: expected {want} values, got {got}"
-        )))
-    }
 }
 
 /// How an image lies in memory.

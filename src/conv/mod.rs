@@ -36,12 +36,14 @@ mod correlate;
 mod kernel;
 mod pack;
 mod packed;
+mod pair;
 mod pairs;
 mod patches;
 pub mod peak;
 mod planes;
 pub mod profile;
 mod run;
+mod tiles;
 mod winograd;
 
 pub(crate) use adapter::PACKED_FITS;
@@ -122,6 +124,17 @@ impl OutPtr {
     /// Through a method, so closures capture the whole (Sync) wrapper, not its raw field.
     fn get(self) -> *mut f32 {
         self.0
+    }
+}
+
+/// An error naming `what` unless it holds `want` values.
+fn check_len(what: &str, got: usize, want: usize) -> Result<()> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(Error::InvalidInput(format!(
+            "{what}: expected {want} values, got {got}"
+        )))
     }
 }
 

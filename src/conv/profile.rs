@@ -25,6 +25,9 @@ pub enum Path {
     /// The broadcast path's tile from or into channel-blocked images
     /// (`PackedConv::forward_layouts`).
     Blocked,
+    /// The broadcast path on this layer and the next, a band of rows at a time
+    /// (`PackedConv::forward_pair`): the record's time and multiply-adds are both layers'.
+    Banded,
 }
 
 /// One layer shape's record: every call of that shape and path, summed.

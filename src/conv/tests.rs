@@ -10,6 +10,7 @@ mod bf16;
 mod blocked;
 mod broadcast;
 mod packing;
+mod pair;
 mod winograd;
 
 /// `act(bias + conv(pre(x)))` computed the obvious way.

@@ -1,7 +1,7 @@
 //! The inference forms that keep a block's activations in one host buffer, on the CPU core:
 //! YOLOv5's C3 and Detect decode, DenseNet's dense block; and those that run a block a band of
-//! rows at a time, so that its widest maps never exist whole: the generator's bottleneck and
-//! refinement. Each gives what its block's burn operations give (tested against them in the
+//! rows at a time, so that its widest maps never exist whole: YOLOv5's first two layers, the
+//! generator's bottleneck and refinement. Each gives what its block's burn operations give (tested against them in the
 //! blocks' modules) without the concatenations and copies those make, and `None` off the CPU
 //! backend or where a part is not packed, so the block keeps its one burn form for everything
 //! else. A core error here is a bug in the block, as it would be in burn's own convolution: it
@@ -49,6 +49,24 @@ pub fn csp(
     let (out, oh, ow) = cv3.forward_host(&both, n, h, w).expect(PACKED_FITS);
     Some(Tensor::from_data(
         TensorData::new(out, [n, cv3.c_out(), oh, ow]),
+        &x.device(),
+    ))
+}
+
+/// Two convolutions, `second(first(x))`, a band of rows at a time where the core's broadcast
+/// tiles run both ([`PackedConv::forward_pair`](crate::conv::PackedConv::forward_pair)): the
+/// first's output, yolov5s's widest map, is never made whole. `None` off the CPU backend,
+/// where either has a prologue, or where the pair does not run in bands.
+pub fn pair(first: &CoreConv, second: &CoreConv, x: &Tensor<4>) -> Option<Tensor<4>> {
+    let [n, _, h, w] = x.dims();
+    let (a, b) = (first.packed(), second.packed());
+    if !on_core(x) || first.has_prologue() || second.has_prologue() || !a.pairs_with(b, h, w) {
+        return None;
+    }
+    let (out, oh, ow) =
+        with_host_values(x, |v| a.forward_pair(b, v, n, (h, w)))?.expect(PACKED_FITS);
+    Some(Tensor::from_data(
+        TensorData::new(out, [n, b.c_out(), oh, ow]),
         &x.device(),
     ))
 }

@@ -5,6 +5,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::blocks::{C3, C3Config, Conv, ConvConfig, Sppf, SppfConfig};
 use super::config::Yolov5Config;
+use crate::nn::in_place;
 
 /// Layers 0-9: a 6x6 stem, four stride-2 stages with C3 blocks, and SPPF.
 #[derive(Module, Debug)]
@@ -95,9 +96,14 @@ impl Backbone {
         // The stem reads the frame itself, whose levels bf16 would round by up to a quarter
         // of one: in f32 whatever the caller's products (a hazy frame's vessel is a few levels
         // above the fog; measured: twice the confidence error on the dataset's hazy frames).
-        let f32 = crate::precision::Precision::F32;
-        let x = crate::conv::with_products_in(f32, || self.stem.forward(x));
-        let x = self.down1.forward(x);
+        let x = match self.start_in_bands(&x) {
+            Some(y) => y,
+            None => {
+                let f32 = crate::precision::Precision::F32;
+                let x = crate::conv::with_products_in(f32, || self.stem.forward(x));
+                self.down1.forward(x)
+            }
+        };
         let x = self.down2.forward(self.stage1.forward(x));
         let c3 = self.stage2.forward(x);
         let c4 = self.stage3.forward(self.down3.forward(c3.clone()));
@@ -105,5 +111,52 @@ impl Backbone {
             .sppf
             .forward(self.stage4.forward(self.down4.forward(c4.clone())));
         BackboneFeatures { c3, c4, c5 }
+    }
+}
+
+impl Backbone {
+    /// The stem and `down1` a band of rows at a time on the CPU core ([`in_place::pair`]),
+    /// where both run on its broadcast tiles, whose products are f32 in either precision (the
+    /// stem's, as above): the stem's output, the widest map, is never made whole.
+    fn start_in_bands(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
+        in_place::pair(self.stem.conv.packed()?, self.down1.conv.packed()?, x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Distribution;
+
+    use super::*;
+
+    /// The stem and `down1` in bands give the two layers' output bit for bit, in a batch, and
+    /// the unfused backbone (on burn's operations) takes its own form.
+    #[test]
+    fn the_first_two_layers_in_bands_give_the_two_layers_output_bit_for_bit() {
+        let device = Device::flex();
+        // yolov5s: the stem's 32 output channels, one block of the tiles (yolov5n's 16 are not).
+        let cfg = Yolov5Config::preset("s").unwrap();
+        let backbone = Backbone::init(&cfg, &device);
+        assert!(
+            backbone
+                .start_in_bands(&Tensor::zeros([1, 3, 64, 64], &device))
+                .is_none()
+        );
+        let backbone = backbone.fuse();
+        let x = Tensor::<4>::random([2, 3, 96, 128], Distribution::Uniform(0.0, 1.0), &device);
+        let f32 = crate::precision::Precision::F32;
+        let stem = crate::conv::with_products_in(f32, || backbone.stem.forward(x.clone()));
+        let want = backbone.down1.forward(stem);
+        let Some(got) = backbone.start_in_bands(&x) else {
+            assert!(
+                !crate::conv::Isa::Avx512.supported(),
+                "the pair runs on the broadcast tiles wherever there is AVX-512"
+            );
+            println!("skipped: no AVX-512, the first two layers run one after the other");
+            return;
+        };
+        assert_eq!(got.dims(), [2, 64, 24, 32]);
+        let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(values(got), values(want));
     }
 }

@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::conv::broadcast::tests::PACKED_ONLY;
-use crate::conv::broadcast::transpose16;
+use crate::conv::tiles::transpose16;
 
 #[test]
 fn the_transpose_moves_lane_j_of_vector_i_to_lane_i_of_vector_j() {
