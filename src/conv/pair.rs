@@ -1,13 +1,11 @@
 //! Two layers a band of rows at a time: each task makes the rows of the first layer's output
-//! that a band of the second's output rows reads, into a buffer it keeps (in its core's L2),
+//! that a band of the second's output rows reads, into a buffer of its own (in its core's L2),
 //! and runs the second layer on them at once, so the first layer's output never exists
 //! whole: yolov5s's stem writes 13 MB at 640x640 that its first stride-2 layer reads back,
 //! from memory on a busy machine. A band's first rows are those the band before it read last
 //! (one for a 3x3 stride-2 second layer), made again: the same sums, so the same values. Both
 //! layers run on the broadcast path's tiles, whose outputs are the same whatever the rows a
 //! task runs: the pair's output is the two calls' in turn, bit for bit.
-
-use std::cell::RefCell;
 
 use rayon::prelude::*;
 
@@ -16,11 +14,6 @@ use super::*;
 
 /// Bytes of the first layer's output a band holds, within L2 beside the rest a task reads.
 const BAND_BYTES: usize = 512 * 1024;
-
-thread_local! {
-    /// Each thread's band of the first layer's output.
-    static BAND: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-}
 
 impl PackedConv {
     /// Whether [`Self::forward_pair`] runs `self` and then `next` on an `h x w` image a band
@@ -137,22 +130,25 @@ impl PackedConv {
         (0..oh.div_ceil(band)).into_par_iter().for_each(|task| {
             let (r0, r1) = (task * band, ((task + 1) * band).min(oh));
             let rows = reads(r0, r1);
-            with_held(&BAND, |buf| {
-                buf.resize(self.c_out * rows.count * w1, 0.0);
-                let input = (x, Layout::Planes, Rows::whole(g.h));
-                let made = (OutPtr(buf.as_mut_ptr()), Layout::Planes, rows);
-                // SAFETY: the band holds rows `rows` of the first layer's output, which this
-                // task alone writes; the input is whole (the caller's contract).
-                unsafe {
-                    Tiles::new(self, *g, input, made)
-                        .rows(rows.first..rows.first + rows.count, (0, self.c_out / CH))
-                };
-                let band = (&buf[..], Layout::Planes, rows);
-                let into = (out, Layout::Planes, Rows::whole(oh));
-                // SAFETY: output rows `r0 .. r1` are this task's and read only rows `rows`
-                // of the first layer's output (`reads`); `out` holds the whole output.
-                unsafe { Tiles::new(next, *g2, band, into).rows(r0..r1, (0, next.c_out / CH)) };
-            });
+            // A task's own band, freed as it ends (a buffer held by each thread would sit in
+            // the heap between a pass's maps and raise its peak); not zeroed: the first
+            // layer's tiles write every value of its rows.
+            let len = self.c_out * rows.count * w1;
+            let mut buf = Vec::<f32>::with_capacity(len);
+            let input = (x, Layout::Planes, Rows::whole(g.h));
+            let made = (OutPtr(buf.as_mut_ptr()), Layout::Planes, rows);
+            // SAFETY: the band's capacity holds rows `rows` of the first layer's output, which
+            // this task alone writes, every value; the input is whole (the caller's contract).
+            unsafe {
+                Tiles::new(self, *g, input, made)
+                    .rows(rows.first..rows.first + rows.count, (0, self.c_out / CH));
+                buf.set_len(len);
+            }
+            let band = (&buf[..], Layout::Planes, rows);
+            let into = (out, Layout::Planes, Rows::whole(oh));
+            // SAFETY: output rows `r0 .. r1` are this task's and read only rows `rows` of the
+            // first layer's output (`reads`); `out` holds the whole output.
+            unsafe { Tiles::new(next, *g2, band, into).rows(r0..r1, (0, next.c_out / CH)) };
         });
     }
 }
