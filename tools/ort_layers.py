@@ -9,7 +9,6 @@ Usage: python3 tools/ort_layers.py MODEL.onnx H W [--runs 12] [--threads 2] [--t
 (needs onnxruntime and numpy).
 """
 
-import argparse
 import collections
 import json
 import os
@@ -19,16 +18,11 @@ import tempfile
 import numpy as np
 import onnxruntime as ort
 
+from peer_layers import arguments
+
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("model")
-    ap.add_argument("h", type=int)
-    ap.add_argument("w", type=int)
-    ap.add_argument("--runs", type=int, default=12)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--top", type=int, default=60)
-    a = ap.parse_args()
+    a = arguments(__doc__)
     so = ort.SessionOptions()
     so.intra_op_num_threads = a.threads
     so.inter_op_num_threads = 1

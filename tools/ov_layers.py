@@ -12,13 +12,14 @@ Usage: python3 tools/ov_layers.py MODEL.onnx H W [--runs 12] [--threads 2] [--pr
 [--top 60] (needs openvino and numpy).
 """
 
-import argparse
 import collections
 import statistics
 import time
 
 import numpy as np
 import openvino as ov
+
+from peer_layers import arguments
 
 
 def conv_shapes(model):
@@ -35,15 +36,7 @@ def conv_shapes(model):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("model")
-    ap.add_argument("h", type=int)
-    ap.add_argument("w", type=int)
-    ap.add_argument("--runs", type=int, default=12)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", choices=["f32", "bf16"], default="bf16")
-    ap.add_argument("--top", type=int, default=60)
-    a = ap.parse_args()
+    a = arguments(__doc__, precision=True)
     core = ov.Core()
     model = core.read_model(a.model)
     model.reshape({model.inputs[0].get_any_name(): [1, 3, a.h, a.w]})
