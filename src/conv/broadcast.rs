@@ -10,7 +10,9 @@ use std::cell::RefCell;
 
 use rayon::prelude::*;
 
-use super::tiles::{CH, Rows, Tiles};
+use super::tiles::CH;
+#[cfg(target_arch = "x86_64")]
+use super::tiles::{Rows, Tiles};
 use super::*;
 
 thread_local! {

@@ -7,8 +7,10 @@
 //! layers run on the broadcast path's tiles, whose outputs are the same whatever the rows a
 //! task runs: the pair's output is the two calls' in turn, bit for bit.
 
+#[cfg(target_arch = "x86_64")]
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
 use super::tiles::{CH, Rows, Tiles};
 use super::*;
 
