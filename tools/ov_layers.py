@@ -62,8 +62,9 @@ def main():
             if p.status == p.Status.EXECUTED:
                 nodes[(p.node_name, p.node_type, p.exec_type)].append(p.real_time.total_seconds())
     rows = sorted(((statistics.median(v), k) for k, v in nodes.items()), reverse=True)
+    run_ms = statistics.median(runs[2:]) * 1e3
     print(f"model={a.model.split('/')[-1]} size={a.w}x{a.h} threads={a.threads} "
-          f"precision={a.precision} runs={a.runs} run_median_ms={statistics.median(runs[2:]) * 1e3:.2f} "
+          f"precision={a.precision} runs={a.runs} run_median_ms={run_ms:.2f} "
           f"node_sum_ms={sum(r[0] for r in rows) * 1e3:.2f}")
     for s, (name, kind, exec_type) in rows[: a.top]:
         layer = shapes.get(name, "")

@@ -36,10 +36,10 @@ impl PackedConv {
         next.c_in == self.c_out && banded(self, &g) && banded(next, &g2)
     }
 
-    /// `next`'s convolution of `self`'s convolution of a batch of `n` images `x` (`[n][c_in][h][w]`):
-    /// `next`'s output and its height and width, as [`Self::forward`] gives them; a band at a
-    /// time where [`Self::pairs_with`], else the two calls in turn; the same values either
-    /// way, bit for bit.
+    /// `next`'s convolution of `self`'s convolution of a batch of `n` images `x`
+    /// (`[n][c_in][h][w]`): `next`'s output and its height and width, as [`Self::forward`]
+    /// gives them; a band at a time where [`Self::pairs_with`], else the two calls in turn; the
+    /// same values either way, bit for bit.
     pub fn forward_pair(
         &self,
         next: &PackedConv,
