@@ -103,6 +103,15 @@ pub(super) fn random_layer(
     (x, conv)
 }
 
+/// How many of `got`'s values differ from `want`'s in their bits (the bit-for-bit tests' count,
+/// `-0.0` against `0.0` and every NaN's payload included).
+pub(super) fn bits_differ(got: &[f32], want: &[f32]) -> usize {
+    got.iter()
+        .zip(want)
+        .filter(|(a, b)| a.to_bits() != b.to_bits())
+        .count()
+}
+
 /// `n` values uniform in `[-scale, scale)`.
 pub(super) fn random(rng: &mut Rng, n: usize, scale: f32) -> Vec<f32> {
     (0..n)

@@ -4,8 +4,8 @@
 //! generator's bottleneck and refinement. Each gives what its block's burn operations give
 //! (tested against them in the blocks' modules) without the concatenations and copies those
 //! make, and `None` off the CPU backend or where a part is not packed, so the block keeps its
-//! one burn form for everything else. A core error here is a bug in the block, as it would be in burn's own convolution: it
-//! panics.
+//! one burn form for everything else. A core error here is a bug in the block, as it would be
+//! in burn's own convolution: it panics.
 
 use burn::tensor::{Tensor, TensorData};
 

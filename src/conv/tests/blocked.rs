@@ -93,11 +93,7 @@ fn every_pair_of_layouts_gives_the_direct_paths_output_bit_for_bit() {
                 Layout::Planes => out,
                 Layout::Blocked { pad } => from_blocked(&out, c_out, (oh, ow), pad).unwrap(),
             };
-            let differ = got
-                .iter()
-                .zip(&want)
-                .filter(|(a, b)| a.to_bits() != b.to_bits());
-            assert_eq!(differ.count(), 0, "{case}: outputs differ");
+            assert_eq!(bits_differ(&got, &want), 0, "{case}: outputs differ");
             if let Layout::Blocked { pad: 1 } = into {
                 let mut out = vec![f32::NAN; into.len(c_out, (oh, ow))];
                 conv.forward_layouts((input, from), h, w, (&mut out, into))

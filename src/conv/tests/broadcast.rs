@@ -76,9 +76,7 @@ fn it_gives_the_packed_paths_output_bit_for_bit() {
             let (packed, ..) = conv.forward(&x, 1, h, w).unwrap();
             PACKED_ONLY.set(false);
             assert!(
-                ours.iter()
-                    .zip(&packed)
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                bits_differ(&ours, &packed) == 0,
                 "case {c_in} {h}x{w} -> {c_out} k{k} s{stride} {act:?}: outputs differ"
             );
         }

@@ -32,13 +32,8 @@ fn a_pair_in_bands_gives_the_two_calls_output_bit_for_bit() {
         for band_bytes in [1, 3 * c_mid * g.ow() * 4, usize::MAX / 2] {
             let got = a.forward_pair_in(&b, &x, 1, (h, w), band_bytes).unwrap();
             assert_eq!((got.1, got.2), (want.1, want.2));
-            let same = got
-                .0
-                .iter()
-                .zip(&want.0)
-                .all(|(p, q)| p.to_bits() == q.to_bits());
             assert!(
-                same,
+                bits_differ(&got.0, &want.0) == 0,
                 "case {first:?} in bands of {band_bytes} bytes ({c_in} channels in)"
             );
         }

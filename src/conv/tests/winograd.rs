@@ -62,12 +62,8 @@ fn a_shared_input_transform_and_smaller_blocks_give_the_per_task_outputs_bit_for
                     out.unwrap().0
                 };
                 let (got, want) = (run(false), run(true));
-                let differ = got
-                    .iter()
-                    .zip(&want)
-                    .filter(|(a, b)| a.to_bits() != b.to_bits());
                 assert_eq!(
-                    differ.count(),
+                    bits_differ(&got, &want),
                     0,
                     "{isa:?} {form:?} {case:?}: outputs differ"
                 );
@@ -117,11 +113,7 @@ fn adding_the_output_to_a_residual_is_writing_it_then_adding() {
             want.iter_mut().zip(&residual).for_each(|(y, r)| *y += r);
             let mut got = residual.clone();
             conv.forward_image_adding(&x, h, w, &mut got).unwrap();
-            let differ = got
-                .iter()
-                .zip(&want)
-                .filter(|(a, b)| a.to_bits() != b.to_bits());
-            assert_eq!(differ.count(), 0, "{case}");
+            assert_eq!(bits_differ(&got, &want), 0, "{case}");
             let mut short = vec![0.0; c_out * h * w - 1];
             assert!(
                 conv.forward_image_adding(&x, h, w, &mut short).is_err(),
