@@ -15,7 +15,7 @@
 use rayon::prelude::*;
 
 use super::broadcast::MIN_BROADCAST_WIDTH;
-use super::tiles::CH;
+use super::tiles::{CH, Rows};
 use super::*;
 
 /// Channels of a block: one AVX-512 vector.
@@ -225,20 +225,28 @@ impl PackedConv {
     }
 }
 
-/// Writes zeros over the border of `pad` pixels of a blocked `c x oh x ow` image at `out`.
+/// Writes zeros over the border of `pad` pixels of a blocked `c x oh x ow` image at `out`,
+/// which holds the rows `rows` of the image with its border.
 ///
 /// # Safety
-/// `out` must be valid for writes of the whole image, its border included.
-pub(super) unsafe fn zero_border(out: *mut f32, c: usize, (oh, ow): (usize, usize), pad: usize) {
+/// `out` must be valid for writes of those rows, their border included.
+pub(super) unsafe fn zero_border(
+    out: *mut f32,
+    c: usize,
+    (oh, ow): (usize, usize),
+    pad: usize,
+    rows: Rows,
+) {
     if pad == 0 {
         return;
     }
-    let (hp, wp) = (oh + 2 * pad, ow + 2 * pad);
+    let wp = ow + 2 * pad;
     let row = wp * BLOCK;
     for b in 0..c.div_ceil(BLOCK) {
-        for y in 0..hp {
-            // SAFETY: row y of block b lies in the image (the caller's contract).
-            let r = unsafe { std::slice::from_raw_parts_mut(out.add((b * hp + y) * row), row) };
+        for (i, y) in (rows.first..rows.first + rows.count).enumerate() {
+            // SAFETY: row y of block b lies in the buffer (the caller's contract).
+            let at = (b * rows.count + i) * row;
+            let r = unsafe { std::slice::from_raw_parts_mut(out.add(at), row) };
             if y < pad || y >= oh + pad {
                 r.fill(0.0);
             } else {
@@ -250,10 +258,11 @@ pub(super) unsafe fn zero_border(out: *mut f32, c: usize, (oh, ow): (usize, usiz
 }
 
 /// Step `(c, ky, kx)`'s offset, for each step of `g`'s reduction in the packed path's order,
-/// from a window's first value in `g`'s padded blocked input.
-pub(super) fn offsets(g: &Geometry) -> Vec<usize> {
+/// from a window's first value in `g`'s padded blocked input, of which the buffer holds
+/// `rows` rows (its border's included).
+pub(super) fn offsets(g: &Geometry, rows: usize) -> Vec<usize> {
     let wp = g.w + 2 * g.pad;
-    let plane = (g.h + 2 * g.pad) * wp * BLOCK;
+    let plane = rows * wp * BLOCK;
     (0..g.k())
         .map(|kk| {
             let (c, r) = (kk / (g.kh * g.kw), kk % (g.kh * g.kw));
@@ -262,7 +271,8 @@ pub(super) fn offsets(g: &Geometry) -> Vec<usize> {
         .collect()
 }
 
-/// Where the window of the tile at output `(oy, ox0)` starts in `g`'s padded blocked input.
-pub(super) fn window_start(g: &Geometry, oy: usize, ox0: usize) -> usize {
-    (oy * g.stride * (g.w + 2 * g.pad) + ox0 * g.stride) * BLOCK
+/// Where the window of the tile at output `(oy, ox0)` starts in `g`'s padded blocked input,
+/// held from its row `first` (its border's rows counted).
+pub(super) fn window_start(g: &Geometry, (oy, ox0): (usize, usize), first: usize) -> usize {
+    ((oy * g.stride - first) * (g.w + 2 * g.pad) + ox0 * g.stride) * BLOCK
 }

@@ -121,11 +121,11 @@ impl PackedConv {
         // (not into a bordered output's, whose rows are apart).
         let bordered = matches!(into, Layout::Blocked { pad } if pad > 0);
         let g = if bordered { *g } else { g.flattened() };
+        let (input, output) = (Rows::whole_in(from, g.h), Rows::whole_in(into, g.oh()));
         if let Layout::Blocked { pad } = into {
             // SAFETY: the border lies in `out` (the caller's contract).
-            unsafe { blocked::zero_border(out, self.c_out, (g.oh(), g.ow()), pad) };
+            unsafe { blocked::zero_border(out, self.c_out, (g.oh(), g.ow()), pad, output) };
         }
-        let (input, output) = (Rows::whole(g.h), Rows::whole(g.oh()));
         let tiles = Tiles::new(self, g, (x, from, input), (OutPtr(out), into, output));
         let split = Split::new(g.oh(), self.c_out / CH);
         (0..split.tasks()).into_par_iter().for_each(|task| {

@@ -3,9 +3,11 @@
 //! and runs the second layer on them at once, so the first layer's output never exists
 //! whole: yolov5s's stem writes 13 MB at 640x640 that its first stride-2 layer reads back,
 //! from memory on a busy machine. A band's first rows are those the band before it read last
-//! (one for a 3x3 stride-2 second layer), made again: the same sums, so the same values. Both
-//! layers run on the broadcast path's tiles, whose outputs are the same whatever the rows a
-//! task runs: the pair's output is the two calls' in turn, bit for bit.
+//! (one for a 3x3 stride-2 second layer), made again: the same sums, so the same values. The
+//! band is channel-blocked (`conv::blocked`) with the second layer's padding as its border.
+//! Both layers run on the broadcast path's tiles, whose outputs are the same whatever the
+//! rows a task runs and whatever the layout: the pair's output is the two calls' in turn, bit
+//! for bit.
 
 #[cfg(target_arch = "x86_64")]
 use rayon::prelude::*;
@@ -112,18 +114,22 @@ impl PackedConv {
     ) {
         let (h1, w1) = (g.oh(), g.ow());
         let oh = g2.oh();
-        // The first layer's rows a band of output rows `r0 .. r1` reads.
+        let pad = g2.pad;
+        let bordered = Layout::Blocked { pad };
+        // The rows of the first layer's output, its border's counted, that a band of output
+        // rows `r0 .. r1` reads; and those of them inside the map, by the map's count.
         let reads = |r0: usize, r1: usize| {
-            let first = (r0 * g2.stride).saturating_sub(g2.pad);
-            let end = ((r1 - 1) * g2.stride + g2.kh)
-                .saturating_sub(g2.pad)
-                .min(h1);
+            let first = r0 * g2.stride;
+            let end = ((r1 - 1) * g2.stride + g2.kh).min(h1 + 2 * pad);
             Rows {
                 first,
                 count: end - first,
             }
         };
-        let held = (band_bytes / (self.c_out * w1 * size_of::<f32>()).max(1)).max(g2.kh);
+        let made =
+            |rows: Rows| (rows.first.max(pad) - pad)..(rows.first + rows.count - pad).min(h1);
+        let row_bytes = self.c_out * (w1 + 2 * pad) * size_of::<f32>();
+        let held = (band_bytes / row_bytes.max(1)).max(g2.kh);
         let threads = rayon::current_num_threads();
         let band = ((held - g2.kh) / g2.stride + 1)
             .min(oh.div_ceil(4 * threads))
@@ -132,21 +138,24 @@ impl PackedConv {
         (0..oh.div_ceil(band)).into_par_iter().for_each(|task| {
             let (r0, r1) = (task * band, ((task + 1) * band).min(oh));
             let rows = reads(r0, r1);
-            // A task's own band, freed as it ends (a buffer held by each thread would sit in
+            // A task's own band, blocked with the second layer's padding as its border (its
+            // windows then read whole cache lines, and the first layer's tiles store as they
+            // are, untransposed), freed as it ends (a buffer held by each thread would sit in
             // the heap between a pass's maps and raise its peak); not zeroed: the first
-            // layer's tiles write every value of its rows.
-            let len = self.c_out * rows.count * w1;
+            // layer's tiles and the border write every value of its rows.
+            let len = self.c_out * rows.count * (w1 + 2 * pad);
             let mut buf = Vec::<f32>::with_capacity(len);
             let input = (x, Layout::Planes, Rows::whole(g.h));
-            let made = (OutPtr(buf.as_mut_ptr()), Layout::Planes, rows);
-            // SAFETY: the band's capacity holds rows `rows` of the first layer's output, which
-            // this task alone writes, every value; the input is whole (the caller's contract).
+            let band = (OutPtr(buf.as_mut_ptr()), bordered, rows);
+            // SAFETY: the band's capacity holds rows `rows` of the first layer's blocked
+            // output, which this task alone writes, every value (the border, then the tiles of
+            // its rows inside the map); the input is whole (the caller's contract).
             unsafe {
-                Tiles::new(self, *g, input, made)
-                    .rows(rows.first..rows.first + rows.count, (0, self.c_out / CH));
+                blocked::zero_border(buf.as_mut_ptr(), self.c_out, (h1, w1), pad, rows);
+                Tiles::new(self, *g, input, band).rows(made(rows), (0, self.c_out / CH));
                 buf.set_len(len);
             }
-            let band = (&buf[..], Layout::Planes, rows);
+            let band = (&buf[..], bordered, rows);
             let into = (out, Layout::Planes, Rows::whole(oh));
             // SAFETY: output rows `r0 .. r1` are this task's and read only rows `rows` of the
             // first layer's output (`reads`); `out` holds the whole output.

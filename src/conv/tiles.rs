@@ -28,8 +28,9 @@ thread_local! {
 
 /// The rows of a map that a buffer of NCHW planes holds: rows `first .. first + count` of
 /// the map, so its channel planes are `count` rows apart (a whole map's: from row 0, all of
-/// them). A band of rows lets a task run a layer on rows that another layer made into a
-/// buffer of its own (`conv::pair`).
+/// them); of a blocked image, rows of the image with its border (row 0 the border's first),
+/// its blocks' planes `count` rows apart. A band of rows lets a task run a layer on rows that
+/// another layer made into a buffer of its own (`conv::pair`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) struct Rows {
     /// The map's row the buffer's first row is.
@@ -42,6 +43,14 @@ impl Rows {
     /// All `h` rows of a map.
     pub(super) fn whole(h: usize) -> Rows {
         Rows { first: 0, count: h }
+    }
+
+    /// All rows of an `h`-row map in `layout` (a blocked image's border included).
+    pub(super) fn whole_in(layout: Layout, h: usize) -> Rows {
+        match layout {
+            Layout::Planes => Rows::whole(h),
+            Layout::Blocked { pad } => Rows::whole(h + 2 * pad),
+        }
     }
 
     /// Where the buffer holds row `y` of channel `c`'s plane, rows `w` wide.
@@ -90,7 +99,7 @@ impl<'a> Tiles<'a> {
                 .collect()
         };
         let (in_image, in_copy) = match from {
-            Layout::Blocked { .. } => (blocked::offsets(&g), Vec::new()),
+            Layout::Blocked { .. } => (blocked::offsets(&g, input.count), Vec::new()),
             Layout::Planes => (offsets(input.count * g.w, g.w), offsets(g.kh * span, span)),
         };
         Tiles {
@@ -129,7 +138,7 @@ impl<'a> Tiles<'a> {
     /// rest as for [`PackedConv::compute_layouts`]).
     pub(super) unsafe fn row(&self, oy: usize, (b0, b1): (usize, usize), window: &mut Vec<f32>) {
         let (g, conv) = (&self.g, self.conv);
-        let (oh, ow) = (g.oh(), g.ow());
+        let ow = g.ow();
         let k = g.k();
         let blocked_input = matches!(self.from, Layout::Blocked { .. });
         if !blocked_input {
@@ -137,7 +146,7 @@ impl<'a> Tiles<'a> {
         }
         for (ox0, npx) in row_tiles(ow) {
             let (src, offsets) = if blocked_input {
-                let at = blocked::window_start(g, oy, ox0);
+                let at = blocked::window_start(g, (oy, ox0), self.input.first);
                 (self.x[at..].as_ptr(), &self.in_image)
             } else {
                 // SAFETY: AVX-512F (the caller's contract).
@@ -165,8 +174,8 @@ impl<'a> Tiles<'a> {
                         whole: ox0 + npx < ow && ox0 + 16 <= ow,
                     },
                     Layout::Blocked { pad } => {
-                        let (hp, wp) = (oh + 2 * pad, ow + 2 * pad);
-                        let px = (2 * b * hp + oy + pad) * wp + ox0 + pad;
+                        let (hp, wp) = (self.output.count, ow + 2 * pad);
+                        let px = (2 * b * hp + oy + pad - self.output.first) * wp + ox0 + pad;
                         TileAt::Blocked {
                             out: self.out.get().wrapping_add(px * blocked::BLOCK),
                             plane: hp * wp * blocked::BLOCK,
