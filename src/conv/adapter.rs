@@ -196,6 +196,20 @@ impl CoreConv {
             .convolve_image(x, h, w, self.prologue(), out, true)
     }
 
+    /// Output rows `rows` of one `h x w` image from a buffer of its input rows into a buffer
+    /// of its output rows, with the prologue ([`PackedConv::forward_rows`]).
+    pub fn forward_rows(
+        &self,
+        x: (&[f32], usize),
+        (h, w): (usize, usize),
+        rows: std::ops::Range<usize>,
+        out: (&mut [f32], usize),
+        adding: bool,
+    ) -> Result<()> {
+        self.conv
+            .forward_rows_with(x, (h, w), rows, out, self.prologue(), adding)
+    }
+
     /// Runs it on a tensor of the CPU backend (see [`on_core`]).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         conv2d_with(x, &self.conv, self.prologue())

@@ -42,6 +42,7 @@ mod patches;
 pub mod peak;
 mod planes;
 pub mod profile;
+mod rows;
 mod run;
 mod tiles;
 mod winograd;
@@ -61,6 +62,10 @@ pub use blocked::{BLOCK, Layout, from_blocked, to_blocked};
 pub use pack::Geometry;
 
 use crate::error::{Error, Result};
+
+/// Output rows of one of Winograd's tiles: a band of rows ([`PackedConv::forward_rows`])
+/// starts and ends on them.
+pub const WINOGRAD_TILE: usize = winograd::TILE;
 
 /// The instruction set a micro-kernel is written for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -11,6 +11,7 @@ mod blocked;
 mod broadcast;
 mod packing;
 mod pair;
+mod rows;
 mod winograd;
 
 /// `act(bias + conv(pre(x)))` computed the obvious way.

@@ -54,7 +54,7 @@ impl Rows {
     }
 
     /// Where the buffer holds row `y` of channel `c`'s plane, rows `w` wide.
-    fn at(self, c: usize, y: usize, w: usize) -> usize {
+    pub(super) fn at(self, c: usize, y: usize, w: usize) -> usize {
         debug_assert!(y >= self.first && y < self.first + self.count);
         (c * self.count + y - self.first) * w
     }

@@ -11,6 +11,7 @@
 //! output tile, where bias and activation are applied.
 
 use super::pack::Prologue;
+use super::tiles::Rows;
 use super::{Activation, Isa};
 
 /// Output pixels per tile side.
@@ -55,6 +56,14 @@ pub fn runs(tw: usize, t0: usize, nt: usize) -> impl Iterator<Item = Run> {
             run
         })
     })
+}
+
+/// Whether `held` holds every row inside an `h`-row image that `run`'s tiles read (from the
+/// row above their first to the row below their last).
+pub fn reads_held(run: &Run, h: usize, held: Rows) -> bool {
+    let first = (run.ty * TILE).saturating_sub(1);
+    let end = (run.ty * TILE + TILE + 1).min(h);
+    first >= end || (held.first <= first && end <= held.first + held.count)
 }
 
 /// `B^T` applied to six values (a column, then a row, of an input tile).
@@ -135,13 +144,14 @@ impl<const N: usize> Lanes for [f32; N] {
     }
 }
 
-/// Transforms input channels `k0 .. k0 + kc` of the image `x` (`[c_in][h][w]`) under the
+/// Transforms input channels `k0 .. k0 + kc` of the `h x w` image `x` (`[c_in][rows][w]`, the
+/// rows `held` of the image: every row inside the image that the runs' tiles read) under the
 /// panel's runs into `v` as `[kc][point][nr]` (a channel's 36 points together, so that its
 /// transform stores one run; the point GEMMs read their rows `POINTS * nr` apart), the
 /// prologue (if any) applied to the image's values; lanes of no run are left as they are.
 #[allow(clippy::too_many_arguments)]
 pub fn transform_input(
-    x: &[f32],
+    (x, held): (&[f32], Rows),
     (h, w): (usize, usize),
     runs: &[Run],
     (k0, kc): (usize, usize),
@@ -150,19 +160,20 @@ pub fn transform_input(
     prologue: Option<Prologue>,
     v: &mut [f32],
 ) {
-    assert!(x.len() >= (k0 + kc) * h * w && v.len() >= POINTS * kc * nr);
+    assert!(x.len() >= (k0 + kc) * held.count * w && v.len() >= POINTS * kc * nr);
     assert!(runs.iter().all(|r| r.len <= 16 && r.lane + r.len <= nr));
+    assert!(runs.iter().all(|r| reads_held(r, h, held)));
     #[cfg(target_arch = "x86_64")]
     if isa == Isa::Avx512 {
         // SAFETY: AVX-512F is present (checked when the convolution was packed); the sizes
         // were asserted above and the loads are masked to the image.
-        unsafe { avx512::transform_input(x, (h, w), runs, (k0, kc), nr, prologue, v) };
+        unsafe { avx512::transform_input((x, held), (h, w), runs, (k0, kc), nr, prologue, v) };
         return;
     }
     let _ = isa;
     for kk in 0..kc {
         let ci = k0 + kk;
-        let plane = &x[ci * h * w..][..h * w];
+        let plane = &x[ci * held.count * w..][..held.count * w];
         let act = prologue.map(|p| (p.scale[ci], p.shift[ci]));
         for run in runs {
             for t in 0..run.len {
@@ -174,7 +185,7 @@ pub fn transform_input(
                     };
                     for (c, val) in row.iter_mut().enumerate() {
                         if let Some(ix) = (x0 + c).checked_sub(1).filter(|&ix| ix < w) {
-                            let value = plane[iy * w + ix];
+                            let value = plane[(iy - held.first) * w + ix];
                             *val = act.map_or(value, |(s, b)| (value * s + b).max(0.0));
                         }
                     }
@@ -197,16 +208,18 @@ pub fn transform_input(
     }
 }
 
-/// Where the output transform writes: an `[c_out][h][w]` image shared by tasks that write
-/// disjoint tiles.
+/// Where the output transform writes: an `[c_out][h][w]` image, or the rows `held` of it
+/// (`[c_out][rows][w]`), shared by tasks that write disjoint tiles.
 #[derive(Clone, Copy)]
 pub struct OutImage {
-    /// The image's first value.
+    /// The buffer's first value.
     pub ptr: *mut f32,
     /// Output height.
     pub h: usize,
     /// Output width.
     pub w: usize,
+    /// The rows of the output the buffer holds.
+    pub held: Rows,
     /// Whether each output is added to the value there (after the activation) rather than
     /// written over it.
     pub adding: bool,
@@ -217,7 +230,8 @@ pub struct OutImage {
 /// and applying `act`.
 ///
 /// # Safety
-/// `out` must address a whole `[c_out][h][w]` image with `co0 + rows <= c_out`, `m` hold
+/// `out` must address the rows `out.held` of a `[c_out][h][w]` image, the rows of the runs'
+/// tiles inside the image among them, with `co0 + rows <= c_out`, `m` hold
 /// `POINTS * m_rows * nr + 16` values, and no other thread write these tiles.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn transform_output(
@@ -257,9 +271,9 @@ pub unsafe fn transform_output(
                     let mut y = at(row).map(|v| v + bias);
                     let n = (w - x0).min(TILE);
                     act.apply(&mut y[..n]);
-                    // SAFETY: pixel (co0 + r, y0 + yy, x0 .. x0 + n) lies in the image.
+                    // SAFETY: pixel (co0 + r, y0 + yy, x0 .. x0 + n) lies in the rows held.
                     unsafe {
-                        let dst = out.ptr.add(((co0 + r) * h + y0 + yy) * w + x0);
+                        let dst = out.ptr.add(out.held.at(co0 + r, y0 + yy, w) + x0);
                         if out.adding {
                             for (i, v) in y[..n].iter().enumerate() {
                                 *dst.add(i) += v;
@@ -282,7 +296,7 @@ mod avx512 {
 
     use super::super::kernel::{self, act512};
     use super::super::pack::lanes;
-    use super::{ALPHA, Activation, Lanes, OutImage, POINTS, Prologue, Run, TILE, at, bt};
+    use super::{ALPHA, Activation, Lanes, OutImage, POINTS, Prologue, Rows, Run, TILE, at, bt};
     use std::arch::x86_64::*;
 
     #[derive(Clone, Copy)]
@@ -384,15 +398,16 @@ mod avx512 {
     /// transform otherwise waits on their first loads.
     const CHANNELS_AHEAD: usize = 2;
 
-    /// Asks for the rows of `plane` (an `h x w` image) that the runs' tiles read, into L1.
-    fn ask_for_rows(plane: *const f32, (h, w): (isize, isize), runs: &[Run]) {
+    /// Asks for the rows of `plane` (rows `first ..` of an `h x w` image) that the runs'
+    /// tiles read, into L1.
+    fn ask_for_rows(plane: *const f32, (h, w): (isize, isize), first: isize, runs: &[Run]) {
         for run in runs {
             let y0 = (run.ty * TILE) as isize - 1;
             let col = ((run.tx * TILE) as isize - 1).max(0);
             let end = ((run.tx + run.len) * TILE) as isize + 1;
             let bytes = (end.min(w) - col) as usize * size_of::<f32>();
             for iy in y0.max(0)..(y0 + ALPHA as isize).min(h) {
-                let at = plane.wrapping_offset(iy * w + col);
+                let at = plane.wrapping_offset((iy - first) * w + col);
                 kernel::prefetch::<{ kernel::INTO_L1 }>(at, bytes);
             }
         }
@@ -404,7 +419,7 @@ mod avx512 {
     /// AVX-512F, and the sizes `super::transform_input` asserts.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn transform_input(
-        x: &[f32],
+        (x, held): (&[f32], Rows),
         (h, w): (usize, usize),
         runs: &[Run],
         (k0, kc): (usize, usize),
@@ -413,6 +428,7 @@ mod avx512 {
         v: &mut [f32],
     ) {
         let (h, w) = (h as isize, w as isize);
+        let (first, plane_len) = (held.first as isize, held.count * w as usize);
         let zero = _mm512_setzero_ps();
         // The B^T-transformed rows of a run: 96 columns from 16 before its first tile.
         let mut rows = [[0f32; 96]; ALPHA];
@@ -421,11 +437,12 @@ mod avx512 {
         unsafe {
             for kk in 0..kc {
                 let ci = k0 + kk;
-                let plane = x.as_ptr().add(ci * (h * w) as usize);
+                let plane = x.as_ptr().add(ci * plane_len);
                 if kk + CHANNELS_AHEAD < kc {
                     ask_for_rows(
-                        plane.wrapping_add(CHANNELS_AHEAD * (h * w) as usize),
+                        plane.wrapping_add(CHANNELS_AHEAD * plane_len),
                         (h, w),
+                        first,
                         runs,
                     );
                 }
@@ -448,7 +465,7 @@ mod avx512 {
                             if valid == 0 || iy < 0 || iy >= h {
                                 continue;
                             }
-                            let src = plane.wrapping_offset(iy * w + col);
+                            let src = plane.wrapping_offset((iy - first) * w + col);
                             let mut val = _mm512_maskz_loadu_ps(valid, src);
                             if let Some((s, b)) = act {
                                 val = _mm512_maskz_max_ps(valid, _mm512_fmadd_ps(val, s, b), zero);
@@ -527,7 +544,7 @@ mod avx512 {
                             break;
                         }
                         let y = at(*row).map(|v| act512(act, _mm512_add_ps(v.0, b)));
-                        let dst = out.ptr.add(((co0 + r) * h + y0 + yy) * w + x0);
+                        let dst = out.ptr.add(out.held.at(co0 + r, y0 + yy, w) + x0);
                         for (c, v) in interleave(y).into_iter().enumerate() {
                             let c = 16 * c as isize;
                             if c >= end {

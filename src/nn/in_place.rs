@@ -1,13 +1,16 @@
 //! The inference forms that keep a block's activations in one host buffer, on the CPU core:
 //! YOLOv5's C3 and Detect decode, DenseNet's dense block; and those that run a block a band of
-//! rows at a time, so that its widest maps never exist whole: YOLOv5's first two layers, the
-//! generator's bottleneck and refinement. Each gives what its block's burn operations give
+//! rows at a time, so that its widest maps never exist whole: YOLOv5's first two layers and
+//! its C3 on large maps, the generator's bottleneck and refinement. Each gives what its block's burn operations give
 //! (tested against them in the blocks' modules) without the concatenations and copies those
 //! make, and `None` off the CPU backend or where a part is not packed, so the block keeps its
 //! one burn form for everything else. A core error here is a bug in the block, as it would be
 //! in burn's own convolution: it panics.
 
+use std::ops::Range;
+
 use burn::tensor::{Tensor, TensorData};
+use rayon::prelude::*;
 
 use crate::conv::{CoreConv, PACKED_FITS};
 use crate::cpu::{leaky_relu_in_place, on_core, sigmoid_in_place, tanh_in_place, with_host_values};
@@ -18,7 +21,8 @@ pub type Bottleneck<'a> = (&'a CoreConv, &'a CoreConv, bool);
 /// ultralytics' C3, `cv3(cat(m(cv1(x)), cv2(x)))`, with `pair` cv1 and cv2 stacked (see
 /// [`super::stack`]): they read the input once, as one convolution whose output is the
 /// concatenation cv3 reads, and each bottleneck writes its result back over cv1's channels
-/// (NCHW keeps an image's leading channels contiguous), so nothing is concatenated.
+/// (NCHW keeps an image's leading channels contiguous), so nothing is concatenated. On large
+/// maps the block runs a band of rows at a time ([`csp_in_bands`]).
 pub fn csp(
     pair: &CoreConv,
     bottlenecks: &[Option<Bottleneck>],
@@ -30,12 +34,30 @@ pub fn csp(
     }
     let m: Vec<Bottleneck> = bottlenecks.iter().copied().collect::<Option<_>>()?;
     let [n, _, h, w] = x.dims();
-    let (mut both, h, w) =
-        with_host_values(x, |v| pair.forward_host(v, n, h, w))?.expect(PACKED_FITS);
+    let (out, oh, ow) = with_host_values(x, |v| {
+        csp_in_bands(pair, &m, cv3, v, (n, h, w), CSP_BAND_BYTES)
+            .map(|out| (out, h, w))
+            .unwrap_or_else(|| csp_whole(pair, &m, cv3, v, (n, h, w)))
+    })?;
+    Some(Tensor::from_data(
+        TensorData::new(out, [n, cv3.c_out(), oh, ow]),
+        &x.device(),
+    ))
+}
+
+/// [`csp`] over the whole map, layer after layer: the output and its size.
+fn csp_whole(
+    pair: &CoreConv,
+    m: &[Bottleneck],
+    cv3: &CoreConv,
+    x: &[f32],
+    (n, h, w): (usize, usize, usize),
+) -> (Vec<f32>, usize, usize) {
+    let (mut both, h, w) = pair.forward_host(x, n, h, w).expect(PACKED_FITS);
     let hidden = pair.c_out() / 2;
     for image in both.chunks_exact_mut(2 * hidden * h * w) {
         let main = &mut image[..hidden * h * w];
-        for (c1, c2, add) in &m {
+        for (c1, c2, add) in m {
             // Fresh buffers, not zeroed ones: the core writes every value.
             let (mid, _, _) = c1.forward_host(main, 1, h, w).expect(PACKED_FITS);
             if *add {
@@ -46,11 +68,173 @@ pub fn csp(
             }
         }
     }
-    let (out, oh, ow) = cv3.forward_host(&both, n, h, w).expect(PACKED_FITS);
-    Some(Tensor::from_data(
-        TensorData::new(out, [n, cv3.c_out(), oh, ow]),
-        &x.device(),
-    ))
+    cv3.forward_host(&both, n, h, w).expect(PACKED_FITS)
+}
+
+/// Bytes of cv1's and cv2's output that a band of [`csp_in_bands`] holds at most: with the
+/// rest a band's layers read and write, a few MiB a core, in its L2 and its share of L3.
+/// Measured on yolov5s (BENCHMARKS.md): 2-3 MiB, which bands the C3 at 160x160 alone, gains
+/// most; smaller bands, which band the 80x80 ones too, gain less or lose.
+pub const CSP_BAND_BYTES: usize = 2 << 20;
+
+/// The fewest bands [`csp_in_bands`] runs a map in: on fewer, the rows made again and the
+/// calls on small bands cost about what the cache saves (measured on yolov5s).
+const CSP_LEAST_BANDS: usize = 3;
+
+/// The share of a map's rows, `1 / CSP_REMADE`, that [`csp_in_bands`] makes again at most:
+/// each band makes the rows its bottlenecks' 3x3 layers read beyond it, which the bands beside
+/// it make too.
+const CSP_REMADE: usize = 4;
+
+/// [`csp`] a band of output rows at a time, the bands over threads, so that cv1's and cv2's
+/// output, the bottlenecks' maps and Winograd's transformed tiles stay in a core's caches
+/// from layer to layer, where over the whole map they go to memory and back between layers
+/// on a busy machine. Each band makes the rows of each map that the next layer's rows read,
+/// every 3x3 layer on the whole map's 4-row tiles ([`CoreConv::forward_rows`]), so the
+/// output is the whole map's, bit for bit. `None` where the block does not run so (a
+/// bottleneck's 3x3 layer off Winograd's form, cv1/cv2 or cv3 not pointwise), where the map
+/// is under [`CSP_LEAST_BANDS`] bands of `band_bytes` of cv1's and cv2's output, or where
+/// the rows made again would pass a quarter of the map's.
+pub fn csp_in_bands(
+    pair: &CoreConv,
+    m: &[Bottleneck],
+    cv3: &CoreConv,
+    x: &[f32],
+    (n, h, w): (usize, usize, usize),
+    band_bytes: usize,
+) -> Option<Vec<f32>> {
+    let pointwise = |conv: &CoreConv| conv.packed().geometry(h, w).is_ok_and(|g| g.is_pointwise());
+    let hidden = pair.c_out() / 2;
+    let fits = pointwise(pair)
+        && pointwise(cv3)
+        && cv3.c_in() == pair.c_out()
+        && x.len() == n * pair.c_in() * h * w
+        && !m.is_empty()
+        && m.iter().all(|(c1, c2, _)| {
+            pointwise(c1)
+                && c1.c_in() == hidden
+                && c2.c_in() == c1.c_out()
+                && c2.c_out() == hidden
+                && c2.packed().runs_rows(h, w)
+        });
+    if !fits {
+        return None;
+    }
+    let bands = CspBand::plan(
+        h,
+        m.len(),
+        band_bytes / (pair.c_out() * w * size_of::<f32>()),
+    )?;
+    let (c_in, c_out) = (pair.c_in(), cv3.c_out());
+    // Not zeroed: the bands' output rows cover every plane's rows.
+    let mut out = Vec::<f32>::with_capacity(n * c_out * h * w);
+    let at = OutPtr(out.as_mut_ptr());
+    for (i, image) in x.chunks_exact(c_in * h * w).enumerate() {
+        bands.par_iter().for_each(|band| {
+            let y = band.run(pair, m, cv3, image, (h, w));
+            let rows = band.made.len() * w;
+            let (skip, len) = ((band.out.start - band.made.start) * w, band.out.len() * w);
+            for (c, plane) in y.chunks_exact(rows).enumerate() {
+                let to = (i * c_out + c) * h * w + band.out.start * w;
+                // SAFETY: the band's output rows of plane `c` of image `i` lie in `out`'s
+                // capacity; no other band writes them.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(plane[skip..].as_ptr(), at.get().add(to), len)
+                };
+            }
+        });
+    }
+    // SAFETY: the bands' output rows, `0 .. h` one after the other, were written above in
+    // every plane of every image.
+    unsafe { out.set_len(n * c_out * h * w) };
+    Some(out)
+}
+
+/// Where the bands of [`csp_in_bands`] write: each its own rows of the output.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: the bands write disjoint rows through it, and the buffer outlives them.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// The pointer (a method, so that a closure captures the whole `OutPtr`).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// One band of [`csp_in_bands`]: its output rows, the rows each bottleneck's 3x3 layer makes
+/// (whole 4-row tiles covering what the next layer reads), and the rows of every map it makes
+/// (those the first bottleneck's 3x3 layer reads).
+struct CspBand {
+    out: Range<usize>,
+    tiles: Vec<Range<usize>>,
+    made: Range<usize>,
+}
+
+impl CspBand {
+    /// The bands over an `h`-row map with `bottlenecks` 3x3 layers: as few as hold at most
+    /// `rows` rows each, on 4-row tiles and about equal; `None` where that is fewer than
+    /// [`CSP_LEAST_BANDS`] or the rows made again pass `1 / CSP_REMADE` of the map's.
+    fn plan(h: usize, bottlenecks: usize, rows: usize) -> Option<Vec<CspBand>> {
+        let tile = crate::conv::WINOGRAD_TILE;
+        let tiles = h.div_ceil(tile);
+        let count = tiles.div_ceil((rows / tile).max(1));
+        if count < CSP_LEAST_BANDS {
+            return None;
+        }
+        let bands: Vec<CspBand> = (0..count)
+            .map(|i| {
+                let (t0, t1) = (i * tiles / count, (i + 1) * tiles / count);
+                CspBand::new(t0 * tile..(t1 * tile).min(h), bottlenecks, h)
+            })
+            .collect();
+        let made: usize = bands.iter().map(|b| b.made.len()).sum();
+        (made * CSP_REMADE <= h * (CSP_REMADE + 1)).then_some(bands)
+    }
+
+    fn new(out: Range<usize>, bottlenecks: usize, h: usize) -> CspBand {
+        let tile = crate::conv::WINOGRAD_TILE;
+        let mut need = out.clone();
+        let mut tiles = vec![0..0; bottlenecks];
+        for t in tiles.iter_mut().rev() {
+            *t = need.start / tile * tile..need.end.next_multiple_of(tile).min(h);
+            need = t.start.saturating_sub(1)..(t.end + 1).min(h);
+        }
+        CspBand {
+            out,
+            tiles,
+            made: need,
+        }
+    }
+
+    /// cv3's output over the band's rows made (`[c_out][made][w]`), from the block's input
+    /// image `x` (`[c_in][h][w]`).
+    fn run(
+        &self,
+        pair: &CoreConv,
+        m: &[Bottleneck],
+        cv3: &CoreConv,
+        x: &[f32],
+        (h, w): (usize, usize),
+    ) -> Vec<f32> {
+        let rows = self.made.len();
+        let mut band = Vec::with_capacity(pair.c_in() * rows * w);
+        for plane in x.chunks_exact(h * w) {
+            band.extend_from_slice(&plane[self.made.start * w..self.made.end * w]);
+        }
+        // Fresh buffers, not zeroed ones: the core writes every value.
+        let (mut both, _, _) = pair.forward_host(&band, 1, rows, w).expect(PACKED_FITS);
+        let main = &mut both[..pair.c_out() / 2 * rows * w];
+        for ((c1, c2, add), tiles) in m.iter().zip(&self.tiles) {
+            let (mid, _, _) = c1.forward_host(main, 1, rows, w).expect(PACKED_FITS);
+            let first = self.made.start;
+            c2.forward_rows((&mid, first), (h, w), tiles.clone(), (main, first), *add)
+                .expect(PACKED_FITS);
+        }
+        cv3.forward_host(&both, 1, rows, w).expect(PACKED_FITS).0
+    }
 }
 
 /// Two convolutions, `second(first(x))`, a band of rows at a time where the core's broadcast

@@ -350,4 +350,64 @@ mod tests {
             assert_eq!(rebuilt.into_data(), reference_cv2.into_data());
         }
     }
+
+    /// C3 a band of rows at a time against the whole map's block: bit for bit, with one and two
+    /// bottlenecks, with and without the residuals, over a batch; and not in bands where the
+    /// rows made again would be too many or the map too small.
+    #[test]
+    fn c3_in_bands_is_the_whole_maps_block_bit_for_bit() {
+        let device = Device::flex();
+        // (bottlenecks, shortcut, h, w, rows a band): bands of 8 rows with one bottleneck; of
+        // 40 with two, whose first 3x3 layer makes whole tiles around the second's rows.
+        let cases = [
+            (1, true, 48, 20, 8),
+            (1, false, 44, 24, 8),
+            (2, true, 120, 16, 40),
+        ];
+        for (repeats, shortcut, h, w, rows) in cases {
+            let block = C3Config::new(16, 32)
+                .with_repeats(repeats)
+                .with_shortcut(shortcut)
+                .init(&device)
+                .fuse();
+            let x = Tensor::<4>::random([2, 16, h, w], Distribution::Uniform(-2.0, 2.0), &device);
+            // The whole map's form: one band's worth of the default budget.
+            let want = block
+                .forward(x.clone())
+                .into_data()
+                .try_into_vec::<f32>()
+                .unwrap();
+            let pair = block.pair.as_deref().unwrap();
+            let cv3 = block.cv3.conv.packed().unwrap();
+            let m: Vec<in_place::Bottleneck> = block
+                .m
+                .iter()
+                .map(|b| {
+                    (
+                        b.cv1.conv.packed().unwrap(),
+                        b.cv2.conv.packed().unwrap(),
+                        b.add,
+                    )
+                })
+                .collect();
+            let xv = x.into_data().try_into_vec::<f32>().unwrap();
+            let row_bytes = pair.c_out() * w * size_of::<f32>();
+            let case = (repeats, shortcut, h, w, rows);
+            let got = in_place::csp_in_bands(pair, &m, cv3, &xv, (2, h, w), rows * row_bytes)
+                .unwrap_or_else(|| panic!("{case:?}: not in bands"));
+            let differ = got
+                .iter()
+                .zip(&want)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!((got.len(), differ), (want.len(), 0), "{case:?}");
+            // Two bottlenecks in bands of 8 rows remake more than a quarter of the map; a map
+            // of two bands (of a tile less than the map) or one is left whole.
+            let none = |rows: usize| {
+                in_place::csp_in_bands(pair, &m, cv3, &xv, (2, h, w), rows * row_bytes).is_none()
+            };
+            assert_eq!(none(8), repeats == 2, "{case:?}");
+            assert!(none(h - 4) && none(h), "{case:?}");
+        }
+    }
 }

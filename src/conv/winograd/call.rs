@@ -3,10 +3,12 @@
 //! point GEMMs per block of the reduction; the output transform with bias and activation.
 
 use std::cell::RefCell;
+use std::ops::Range;
 
 use rayon::prelude::*;
 
 use crate::conv::pack::Prologue;
+use crate::conv::tiles::Rows;
 use crate::conv::{Activation, Geometry, OutPtr, PackedConv, kernel, winograd};
 
 /// Input channels of one block of a Winograd reduction: the block's transformed input, 36
@@ -105,12 +107,39 @@ impl PackedConv {
         (out, adding): (*mut f32, bool),
         u: Option<&[f32]>,
     ) {
+        let whole = Rows::whole(g.h);
+        let tile_rows = 0..winograd::tiles(g.h, g.w).0;
+        // SAFETY: the caller's contract, for the whole image.
+        unsafe {
+            self.compute_winograd_rows((x, whole), g, prologue, (out, whole, adding), tile_rows, u)
+        }
+    }
+
+    /// [`Self::compute_winograd`] on the tile rows `tile_rows` of the image alone, from a
+    /// buffer of the input's rows `held` into one of the output's rows `into`: each tile's
+    /// values are those of the whole image's call, bit for bit (its transforms read the same
+    /// rows, its GEMMs sum in the same order).
+    ///
+    /// # Safety
+    /// `x` must hold the rows `held` of `g`'s input, every row those tiles read inside the
+    /// image among them; `out` be valid for writes (and reads, with `adding`) of the rows
+    /// `into` of the output, those tiles' rows inside the image among them.
+    pub(in crate::conv) unsafe fn compute_winograd_rows(
+        &self,
+        (x, held): (&[f32], Rows),
+        g: &Geometry,
+        prologue: Option<Prologue>,
+        (out, into, adding): (*mut f32, Rows, bool),
+        tile_rows: Range<usize>,
+        u: Option<&[f32]>,
+    ) {
         use winograd::POINTS;
         const ZERO: [f32; 8] = [0.0; 8];
         let (h, w) = (g.h, g.w);
         let (mr, nr) = kernel::tile(self.isa);
-        let (th, tw) = winograd::tiles(h, w);
-        let n_tiles = th * tw;
+        let tw = winograd::tiles(h, w).1;
+        let first_tile = tile_rows.start * tw;
+        let n_tiles = tile_rows.len() * tw;
         let c_in = self.c_in;
         let Plan {
             panels,
@@ -130,7 +159,7 @@ impl PackedConv {
             let tiles = nr.min(n_tiles - t0);
             let mut runs = [winograd::Run::default(); 64];
             let mut n_runs = 0;
-            for run in winograd::runs(tw, t0, tiles) {
+            for run in winograd::runs(tw, first_tile + t0, tiles) {
                 runs[n_runs] = run;
                 n_runs += 1;
             }
@@ -141,7 +170,7 @@ impl PackedConv {
         let transform = |runs: &[winograd::Run], b: usize, v: &mut [f32]| {
             let k0 = b * kc_max;
             let kc = kc_max.min(c_in - k0);
-            winograd::transform_input(x, (h, w), runs, (k0, kc), nr, self.isa, prologue, v);
+            winograd::transform_input((x, held), (h, w), runs, (k0, kc), nr, self.isa, prologue, v);
         };
         // A shared transform is made in a buffer of the calling thread.
         crate::conv::with_held(&SHARED_INPUT, |all| {
@@ -246,10 +275,11 @@ impl PackedConv {
                         ptr: out_ptr.get(),
                         h,
                         w,
+                        held: into,
                         adding,
                     };
-                    // SAFETY: `out` holds the whole output (the caller's contract); this task owns
-                    // its tiles of channels co0 .. co0 + rows.
+                    // SAFETY: `out` holds the rows of these tiles (the caller's contract); this
+                    // task owns its tiles of channels co0 .. co0 + rows.
                     unsafe {
                         winograd::transform_output(
                             m,
