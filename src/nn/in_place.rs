@@ -129,9 +129,11 @@ pub fn csp_in_bands(
     // Not zeroed: the bands' output rows cover every plane's rows.
     let mut out = Vec::<f32>::with_capacity(n * c_out * h * w);
     let at = OutPtr(out.as_mut_ptr());
+    // The caller's products (f32 or bf16), which the bands' threads take for their calls.
+    let bf16 = crate::cpu::bf16_products();
     for (i, image) in x.chunks_exact(c_in * h * w).enumerate() {
         bands.par_iter().for_each(|band| {
-            let y = band.run(pair, m, cv3, image, (h, w));
+            let y = crate::cpu::with_bf16_products(bf16, || band.run(pair, m, cv3, image, (h, w)));
             let rows = band.made.len() * w;
             let (skip, len) = ((band.out.start - band.made.start) * w, band.out.len() * w);
             for (c, plane) in y.chunks_exact(rows).enumerate() {

@@ -352,31 +352,31 @@ mod tests {
     }
 
     /// C3 a band of rows at a time against the whole map's block: bit for bit, with one and two
-    /// bottlenecks, with and without the residuals, over a batch; and not in bands where the
-    /// rows made again would be too many or the map too small.
+    /// bottlenecks, with and without the residuals, over a batch, in f32 and in bf16 products
+    /// (the bands' threads take the caller's); and not in bands where the rows made again
+    /// would be too many or the map too small.
     #[test]
     fn c3_in_bands_is_the_whole_maps_block_bit_for_bit() {
+        use crate::precision::Precision::{Bf16, F32};
         let device = Device::flex();
-        // (bottlenecks, shortcut, h, w, rows a band): bands of 8 rows with one bottleneck; of
-        // 40 with two, whose first 3x3 layer makes whole tiles around the second's rows.
+        // (bottlenecks, shortcut, h, w, rows a band, products): bands of 8 rows with one
+        // bottleneck; of 40 with two, whose first 3x3 layer makes whole tiles around the
+        // second's rows.
         let cases = [
-            (1, true, 48, 20, 8),
-            (1, false, 44, 24, 8),
-            (2, true, 120, 16, 40),
+            (1, true, 48, 20, 8, F32),
+            (1, false, 44, 24, 8, F32),
+            (2, true, 120, 16, 40, F32),
+            (1, true, 48, 20, 8, Bf16),
+            (2, false, 120, 16, 40, Bf16),
         ];
-        for (repeats, shortcut, h, w, rows) in cases {
+        for case in cases {
+            let (repeats, shortcut, h, w, rows, products) = case;
             let block = C3Config::new(16, 32)
                 .with_repeats(repeats)
                 .with_shortcut(shortcut)
                 .init(&device)
                 .fuse();
             let x = Tensor::<4>::random([2, 16, h, w], Distribution::Uniform(-2.0, 2.0), &device);
-            // The whole map's form: one band's worth of the default budget.
-            let want = block
-                .forward(x.clone())
-                .into_data()
-                .try_into_vec::<f32>()
-                .unwrap();
             let pair = block.pair.as_deref().unwrap();
             let cv3 = block.cv3.conv.packed().unwrap();
             let m: Vec<in_place::Bottleneck> = block
@@ -390,11 +390,19 @@ mod tests {
                     )
                 })
                 .collect();
-            let xv = x.into_data().try_into_vec::<f32>().unwrap();
+            let xv = x.clone().into_data().try_into_vec::<f32>().unwrap();
             let row_bytes = pair.c_out() * w * size_of::<f32>();
-            let case = (repeats, shortcut, h, w, rows);
-            let got = in_place::csp_in_bands(pair, &m, cv3, &xv, (2, h, w), rows * row_bytes)
-                .unwrap_or_else(|| panic!("{case:?}: not in bands"));
+            let banded = |rows: usize| {
+                crate::conv::with_products_in(products, || {
+                    in_place::csp_in_bands(pair, &m, cv3, &xv, (2, h, w), rows * row_bytes)
+                })
+            };
+            // The whole map's form: one band's worth of the default budget.
+            let want = crate::conv::with_products_in(products, || block.forward(x.clone()))
+                .into_data()
+                .try_into_vec::<f32>()
+                .unwrap();
+            let got = banded(rows).unwrap_or_else(|| panic!("{case:?}: not in bands"));
             let differ = got
                 .iter()
                 .zip(&want)
@@ -403,11 +411,8 @@ mod tests {
             assert_eq!((got.len(), differ), (want.len(), 0), "{case:?}");
             // Two bottlenecks in bands of 8 rows remake more than a quarter of the map; a map
             // of two bands (of a tile less than the map) or one is left whole.
-            let none = |rows: usize| {
-                in_place::csp_in_bands(pair, &m, cv3, &xv, (2, h, w), rows * row_bytes).is_none()
-            };
-            assert_eq!(none(8), repeats == 2, "{case:?}");
-            assert!(none(h - 4) && none(h), "{case:?}");
+            assert_eq!(banded(8).is_none(), repeats == 2, "{case:?}");
+            assert!(banded(h - 4).is_none() && banded(h).is_none(), "{case:?}");
         }
     }
 }
