@@ -54,6 +54,21 @@ pub fn tanh_in_place(values: &mut [f32]) {
 /// costs little beside the work.
 pub(crate) const CHUNK: usize = 16 * 1024;
 
+/// A raw pointer to an output buffer that parallel tasks share, each writing its own part
+/// (tiles, rows) and none another's.
+#[derive(Clone, Copy)]
+pub(crate) struct OutPtr(pub(crate) *mut f32);
+// SAFETY: every task writes its own part of the output, never another's.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// Through a method, so closures capture the whole (Sync) wrapper, not its raw field.
+    pub(crate) fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 /// `len` zeros, written over threads in chunks: a large buffer's zeroing is otherwise one
 /// thread's `memset` while the others wait.
 pub(crate) fn zeros(len: usize) -> Vec<f32> {

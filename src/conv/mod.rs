@@ -118,19 +118,7 @@ pub enum Operands {
     Bf16,
 }
 
-/// A raw pointer to the output that tasks writing disjoint tiles share.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: every task writes its own rows x columns of the output, never another's.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// Through a method, so closures capture the whole (Sync) wrapper, not its raw field.
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
+use crate::cpu::OutPtr;
 
 /// An error naming `what` unless it holds `want` values.
 fn check_len(what: &str, got: usize, want: usize) -> Result<()> {

@@ -1,10 +1,10 @@
 //! The inference forms that keep a block's activations in one host buffer, on the CPU core:
 //! YOLOv5's C3 and Detect decode, DenseNet's dense block; and those that run a block a band of
 //! rows at a time, so that its widest maps never exist whole: YOLOv5's first two layers and
-//! its C3 on large maps, the generator's bottleneck and refinement. Each gives what its block's burn operations give
-//! (tested against them in the blocks' modules) without the concatenations and copies those
-//! make, and `None` off the CPU backend or where a part is not packed, so the block keeps its
-//! one burn form for everything else. A core error here is a bug in the block, as it would be
+//! its C3 on large maps, the generator's bottleneck and refinement. Each gives what its
+//! block's burn operations give (tested against them in the blocks' modules) without the
+//! concatenations and copies those make, and `None` off the CPU backend or where a part is not
+//! packed, so the block keeps its one burn form for everything else. A core error here is a bug in the block, as it would be
 //! in burn's own convolution: it panics.
 
 use std::ops::Range;
@@ -13,7 +13,9 @@ use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 use crate::conv::{CoreConv, PACKED_FITS};
-use crate::cpu::{leaky_relu_in_place, on_core, sigmoid_in_place, tanh_in_place, with_host_values};
+use crate::cpu::{
+    OutPtr, leaky_relu_in_place, on_core, sigmoid_in_place, tanh_in_place, with_host_values,
+};
 
 /// One bottleneck of a C3: its two convolutions and whether it adds its input back.
 pub type Bottleneck<'a> = (&'a CoreConv, &'a CoreConv, bool);
@@ -73,8 +75,8 @@ fn csp_whole(
 
 /// Bytes of cv1's and cv2's output that a band of [`csp_in_bands`] holds at most: with the
 /// rest a band's layers read and write, a few MiB a core, in its L2 and its share of L3.
-/// Measured on yolov5s (BENCHMARKS.md): 2-3 MiB, which bands the C3 at 160x160 alone, gains
-/// most; smaller bands, which band the 80x80 ones too, gain less or lose.
+/// Measured on yolov5s (BENCHMARKS.md): bands that take the C3 at 160x160 alone gain most;
+/// smaller ones, which take the 80x80 blocks too, gain less or lose.
 pub const CSP_BAND_BYTES: usize = 2 << 20;
 
 /// The fewest bands [`csp_in_bands`] runs a map in: on fewer, the rows made again and the
@@ -93,8 +95,8 @@ const CSP_REMADE: usize = 4;
 /// every 3x3 layer on the whole map's 4-row tiles ([`CoreConv::forward_rows`]), so the
 /// output is the whole map's, bit for bit. `None` where the block does not run so (a
 /// bottleneck's 3x3 layer off Winograd's form, cv1/cv2 or cv3 not pointwise), where the map
-/// is under [`CSP_LEAST_BANDS`] bands of `band_bytes` of cv1's and cv2's output, or where
-/// the rows made again would pass a quarter of the map's.
+/// is under three bands of `band_bytes` of cv1's and cv2's output, or where the rows made
+/// again would pass a quarter of the map's.
 pub fn csp_in_bands(
     pair: &CoreConv,
     m: &[Bottleneck],
@@ -150,20 +152,6 @@ pub fn csp_in_bands(
     // every plane of every image.
     unsafe { out.set_len(n * c_out * h * w) };
     Some(out)
-}
-
-/// Where the bands of [`csp_in_bands`] write: each its own rows of the output.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: the bands write disjoint rows through it, and the buffer outlives them.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// The pointer (a method, so that a closure captures the whole `OutPtr`).
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// One band of [`csp_in_bands`]: its output rows, the rows each bottleneck's 3x3 layer makes
