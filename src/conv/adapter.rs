@@ -210,6 +210,24 @@ impl CoreConv {
             .forward_rows_with(x, (h, w), rows, out, self.prologue(), adding)
     }
 
+    /// A pointwise layer on planes lying inside larger ones, with the prologue
+    /// ([`PackedConv::forward_pointwise_planes`]).
+    ///
+    /// # Safety
+    /// As for [`PackedConv::forward_pointwise_planes`].
+    pub(crate) unsafe fn forward_pointwise_planes(
+        &self,
+        x: (&[f32], usize),
+        pixels: usize,
+        out: (*mut f32, usize),
+    ) -> Result<bool> {
+        // SAFETY: the caller's contract, forwarded.
+        unsafe {
+            self.conv
+                .forward_pointwise_planes(x, pixels, self.prologue(), out)
+        }
+    }
+
     /// Runs it on a tensor of the CPU backend (see [`on_core`]).
     pub fn forward(&self, x: Tensor<4>) -> Result<Tensor<4>> {
         conv2d_with(x, &self.conv, self.prologue())

@@ -129,11 +129,12 @@ fn panel_runs(g: &Geometry, p0: usize, np: usize) -> ([Run; 64], usize) {
 
 /// Packs output pixels `p0 .. p0 + np` (row-major over the output) for reduction indices
 /// `k0 .. k0 + kc` into `dst` as `[kc][nr]`, lanes past `np` zero. `x` is one image,
-/// `[c_in][h][w]`; the input of the pixels `ahead_pixels` on is prefetched. Convolutions
-/// packed for AVX-512 (checked when they were made) pack with it at strides 1 and 2.
+/// `[c_in][h][w]` with its channel planes `plane_len` values apart (`h * w` for a whole image);
+/// the input of the pixels `ahead_pixels` on is prefetched. Convolutions packed for AVX-512
+/// (checked when they were made) pack with it at strides 1 and 2.
 #[allow(clippy::too_many_arguments)]
 pub fn pack_pixels(
-    x: &[f32],
+    (x, plane_len): (&[f32], usize),
     g: &Geometry,
     p0: usize,
     np: usize,
@@ -146,7 +147,8 @@ pub fn pack_pixels(
     dst: &mut [f32],
 ) {
     debug_assert!(np <= nr && np > 0 && dst.len() >= kc * nr);
-    assert!(nr <= 64 && x.len() >= g.c_in * g.h * g.w && (k0 + kc) <= g.k());
+    assert!(nr <= 64 && plane_len >= g.h * g.w && (k0 + kc) <= g.k());
+    assert!(x.len() >= (g.c_in - 1) * plane_len + g.h * g.w);
     let (runs, n_runs) = panel_runs(g, p0, np);
     #[cfg(target_arch = "x86_64")]
     if isa == super::Isa::Avx512 && nr.is_multiple_of(16) && (g.stride == 1 || g.stride == 2) {
@@ -154,7 +156,20 @@ pub fn pack_pixels(
         // `x` holds the whole image and `dst` kc rows of nr (asserted above); the masked
         // loads touch only in-bounds input elements.
         let ahead = (ahead_pixels * g.stride * g.stride) as isize;
-        unsafe { pack_avx512(x, g, &runs[..n_runs], np, k0, kc, nr, ahead, prologue, dst) };
+        unsafe {
+            pack_avx512(
+                (x, plane_len),
+                g,
+                &runs[..n_runs],
+                np,
+                k0,
+                kc,
+                nr,
+                ahead,
+                prologue,
+                dst,
+            )
+        };
         return;
     }
     let runs = &runs[..n_runs];
@@ -164,7 +179,7 @@ pub fn pack_pixels(
         let k = k0 + kk;
         let ci = k / khw;
         let (ky, kx) = ((k % khw / g.kw) as isize, (k % g.kw) as isize);
-        let plane = &x[ci * g.h * g.w..][..g.h * g.w];
+        let plane = &x[ci * plane_len..][..g.h * g.w];
         let act = prologue.map(|p| (p.scale[ci], p.shift[ci]));
         row[np..].fill(0.0);
         for run in runs {
@@ -231,7 +246,7 @@ pub(super) fn lanes(lo: isize, hi: isize) -> u16 {
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn pack_avx512(
-    x: &[f32],
+    (x, plane_len): (&[f32], usize),
     g: &Geometry,
     runs: &[Run],
     np: usize,
@@ -263,7 +278,7 @@ unsafe fn pack_avx512(
                 _mm512_mask_storeu_ps(row.add(lane), lanes(0, n as isize), zero);
                 lane += n;
             }
-            let plane = x.as_ptr().add(ci * g.h * g.w);
+            let plane = x.as_ptr().add(ci * plane_len);
             let act = prologue.map(|p| (_mm512_set1_ps(p.scale[ci]), _mm512_set1_ps(p.shift[ci])));
             for run in runs {
                 let iy = run.oy as isize * s + ky - pad;

@@ -116,3 +116,51 @@ fn held_rows(what: &str, len: usize, row_len: usize, first: usize, h: usize) -> 
     }
     Ok(Rows { first, count })
 }
+
+impl PackedConv {
+    /// A pointwise layer on `pixels` pixels of each channel, from `x` holding its input planes
+    /// `in_plane` values apart into `out` holding its output planes `out_plane` apart: a band of
+    /// a map's rows read and written where they lie in larger planes (a block's band buffer,
+    /// the block's whole output), with no copy. The direct paths' values, so the whole map's
+    /// call's bit for bit. `Ok(false)`, nothing written, where the call takes another path
+    /// (one that reads whole planes only); an error where the layer is not pointwise or `x`
+    /// is short.
+    ///
+    /// # Safety
+    /// `out` must be valid for writes of `c_out` runs of `pixels` values, `out_plane` apart,
+    /// which nothing else reads or writes meanwhile.
+    pub(crate) unsafe fn forward_pointwise_planes(
+        &self,
+        (x, in_plane): (&[f32], usize),
+        pixels: usize,
+        prologue: Option<Prologue>,
+        (out, out_plane): (*mut f32, usize),
+    ) -> Result<bool> {
+        let g = self.geometry(1, pixels)?;
+        if !g.is_pointwise() || pixels == 0 {
+            return Err(Error::InvalidInput(format!(
+                "planes of a band run a pointwise layer; this one is {}x{} at stride {} on {pixels} pixels",
+                g.kh, g.kw, g.stride
+            )));
+        }
+        let fits = in_plane >= pixels && out_plane >= pixels;
+        if !fits || x.len() < (self.c_in - 1) * in_plane + pixels {
+            return Err(Error::InvalidInput(format!(
+                "{} input values for {} channels of {pixels} pixels, planes {in_plane} apart \
+                 (output planes {out_plane} apart)",
+                x.len(),
+                self.c_in
+            )));
+        }
+        let path = self.path(&g, prologue.is_some());
+        if !matches!(path, profile::Path::Direct | profile::Path::DirectBf16) {
+            return Ok(false);
+        }
+        profile::timed(
+            || self.layer_time(&g, path),
+            // SAFETY: `x` holds the planes (checked above); `out` the caller's contract.
+            || unsafe { self.compute_direct((x, in_plane), &g, prologue, (out, out_plane)) },
+        );
+        Ok(true)
+    }
+}

@@ -219,6 +219,26 @@ impl PackedConv {
             }
             _ => {}
         }
+        let pixels = g.oh() * g.ow();
+        // SAFETY: the caller's contract, forwarded (a whole image's planes).
+        unsafe { self.compute_direct((x, g.h * g.w), g, prologue, (out, pixels)) }
+    }
+
+    /// [`Self::compute`] by the direct paths (packed, f32 or bf16 pairs), from an input whose
+    /// channel planes are `in_plane` values apart into an output whose planes are `out_plane`
+    /// apart (a whole image's: `h * w` and `oh * ow`; a pointwise layer's band of pixels inside
+    /// larger planes, [`Self::forward_pointwise_planes`]).
+    ///
+    /// # Safety
+    /// `x` must hold `g`'s input, planes `in_plane` apart; `out` be valid for writes of the
+    /// output, planes `out_plane` apart; `in_plane` and `out_plane` at least a plane's pixels.
+    pub(super) unsafe fn compute_direct(
+        &self,
+        (x, in_plane): (&[f32], usize),
+        g: &Geometry,
+        prologue: Option<Prologue>,
+        (out, out_plane): (*mut f32, usize),
+    ) {
         let (oh, ow) = (g.oh(), g.ow());
         let g = g.flattened();
         let (mr, nr) = kernel::tile(self.isa);
@@ -284,7 +304,7 @@ impl PackedConv {
                     let cols = (p0, nr.min(p_end - p0));
                     super::pairs::pair_channels(
                         x,
-                        pixels,
+                        in_plane,
                         cols,
                         (k0, kc),
                         prologue,
@@ -296,7 +316,7 @@ impl PackedConv {
                 let at = if pairs.is_some() { 0 } else { j * kc_max * nr };
                 let panel = &mut buf[at..][..kc_max * nr];
                 pack_pixels(
-                    x,
+                    (x, in_plane),
                     &g,
                     p0,
                     nr.min(p_end - p0),
@@ -409,7 +429,7 @@ impl PackedConv {
                                     // A bf16 form is made only for the AVX-512 tile on
                                     // AVX512_BF16.
                                     unsafe {
-                                        let c = out_ptr.get().add(i * mr * pixels + p0);
+                                        let c = out_ptr.get().add(i * mr * out_plane + p0);
                                         if let Some(pw) = pairs {
                                             let (kp, kcp) = (k.div_ceil(2), kc.div_ceil(2));
                                             let at = |i: usize| (i * kp + k0 / 2) * mr;
@@ -417,7 +437,7 @@ impl PackedConv {
                                             let next =
                                                 kernel::ahead(pw, (i + 1 < i1).then(|| at(i + 1)));
                                             let b = &paired[j * paired_len..][..kcp * nr];
-                                            let tile = (c, pixels);
+                                            let tile = (c, out_plane);
                                             super::pairs::tile(
                                                 kcp,
                                                 (a, next),
@@ -429,7 +449,7 @@ impl PackedConv {
                                             );
                                         } else {
                                             let b = if in_place && cols == nr {
-                                                (&x[k0 * pixels + p0..], pixels)
+                                                (&x[k0 * in_plane + p0..], in_plane)
                                             } else {
                                                 (&panels[j * kc_max * nr..][..kc * nr], nr)
                                             };
@@ -439,7 +459,9 @@ impl PackedConv {
                                             let next = (i + 1 < i1).then(|| at(i + 1));
                                             let next = kernel::ahead(&self.weights, next);
                                             let a = (a, next);
-                                            self.tile(kc, a, b, c, pixels, rows, cols, start, act);
+                                            self.tile(
+                                                kc, a, b, c, out_plane, rows, cols, start, act,
+                                            );
                                         }
                                     }
                                 }

@@ -134,18 +134,13 @@ pub fn csp_in_bands(
     // The caller's products (f32 or bf16), which the bands' threads take for their calls.
     let bf16 = crate::cpu::bf16_products();
     for (i, image) in x.chunks_exact(c_in * h * w).enumerate() {
+        // SAFETY: image `i`'s output lies in `out`'s capacity.
+        let image_out = OutPtr(unsafe { at.get().add(i * c_out * h * w) });
         bands.par_iter().for_each(|band| {
-            let y = crate::cpu::with_bf16_products(bf16, || band.run(pair, m, cv3, image, (h, w)));
-            let rows = band.made.len() * w;
-            let (skip, len) = ((band.out.start - band.made.start) * w, band.out.len() * w);
-            for (c, plane) in y.chunks_exact(rows).enumerate() {
-                let to = (i * c_out + c) * h * w + band.out.start * w;
-                // SAFETY: the band's output rows of plane `c` of image `i` lie in `out`'s
-                // capacity; no other band writes them.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(plane[skip..].as_ptr(), at.get().add(to), len)
-                };
-            }
+            crate::cpu::with_bf16_products(bf16, || {
+                // SAFETY: the band writes its own output rows of image `i`, no other band's.
+                unsafe { band.run(pair, m, cv3, image, (h, w), image_out) }
+            })
         });
     }
     // SAFETY: the bands' output rows, `0 .. h` one after the other, were written above in
@@ -199,31 +194,66 @@ impl CspBand {
         }
     }
 
-    /// cv3's output over the band's rows made (`[c_out][made][w]`), from the block's input
-    /// image `x` (`[c_in][h][w]`).
-    fn run(
+    /// The block on the band: from its input image `x` (`[c_in][h][w]`) into the band's rows
+    /// of its output image `out` (`[c_out][h][w]`). cv1/cv2 read the band's rows where they lie
+    /// in `x` and cv3 writes its rows where they lie in `out`, where the direct paths run them
+    /// (`CoreConv::forward_pointwise_planes`); through copies elsewhere.
+    ///
+    /// # Safety
+    /// `out` must be valid for writes of the output image, the band's rows of which no other
+    /// thread reads or writes meanwhile.
+    unsafe fn run(
         &self,
         pair: &CoreConv,
         m: &[Bottleneck],
         cv3: &CoreConv,
         x: &[f32],
         (h, w): (usize, usize),
-    ) -> Vec<f32> {
+        out: OutPtr,
+    ) {
         let rows = self.made.len();
-        let mut band = Vec::with_capacity(pair.c_in() * rows * w);
-        for plane in x.chunks_exact(h * w) {
-            band.extend_from_slice(&plane[self.made.start * w..self.made.end * w]);
-        }
+        let band = rows * w;
         // Fresh buffers, not zeroed ones: the core writes every value.
-        let (mut both, _, _) = pair.forward_host(&band, 1, rows, w).expect(PACKED_FITS);
-        let main = &mut both[..pair.c_out() / 2 * rows * w];
+        let mut both = Vec::with_capacity(pair.c_out() * band);
+        let from = &x[self.made.start * w..];
+        // SAFETY: `both`'s capacity holds the pair's planes of the band, which the call writes
+        // whole where it returns true.
+        let made = unsafe {
+            pair.forward_pointwise_planes((from, h * w), band, (both.as_mut_ptr(), band))
+        };
+        if made.expect(PACKED_FITS) {
+            // SAFETY: written whole above.
+            unsafe { both.set_len(pair.c_out() * band) };
+        } else {
+            let mut input = Vec::with_capacity(pair.c_in() * band);
+            for plane in x.chunks_exact(h * w) {
+                input.extend_from_slice(&plane[self.made.start * w..self.made.end * w]);
+            }
+            both = pair.forward_host(&input, 1, rows, w).expect(PACKED_FITS).0;
+        }
+        let main = &mut both[..pair.c_out() / 2 * band];
         for ((c1, c2, add), tiles) in m.iter().zip(&self.tiles) {
             let (mid, _, _) = c1.forward_host(main, 1, rows, w).expect(PACKED_FITS);
             let first = self.made.start;
             c2.forward_rows((&mid, first), (h, w), tiles.clone(), (main, first), *add)
                 .expect(PACKED_FITS);
         }
-        cv3.forward_host(&both, 1, rows, w).expect(PACKED_FITS).0
+        let skip = (self.out.start - self.made.start) * w;
+        let (to, len) = (self.out.start * w, self.out.len() * w);
+        // SAFETY: the band's output rows of every plane lie in `out` and are this band's.
+        let wrote = unsafe {
+            cv3.forward_pointwise_planes((&both[skip..], band), len, (out.get().add(to), h * w))
+        };
+        if !wrote.expect(PACKED_FITS) {
+            let (y, _, _) = cv3.forward_host(&both, 1, rows, w).expect(PACKED_FITS);
+            for (c, plane) in y.chunks_exact(band).enumerate() {
+                // SAFETY: as above.
+                unsafe {
+                    let at = out.get().add(c * h * w + to);
+                    std::ptr::copy_nonoverlapping(plane[skip..].as_ptr(), at, len)
+                };
+            }
+        }
     }
 }
 

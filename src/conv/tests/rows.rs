@@ -123,3 +123,65 @@ fn what_a_band_of_rows_cannot_be_is_an_error() {
     let e = err(pointwise.forward_rows((&x, 0), (h, w), 0..4, (&mut out, 0), false));
     assert!(e.contains("Winograd's form"), "{e}");
 }
+
+#[test]
+fn a_pointwise_layer_on_planes_inside_larger_ones_gives_the_whole_calls_rows() {
+    let mut rng = Rng::new(33);
+    let (h, w) = (20, 24);
+    for isa in isas() {
+        for (c_in, c_out) in [(16, 40), (64, 32)] {
+            let layer = (c_in, h, w, c_out, 1, 1, 0);
+            let (x, conv) = random_layer(&mut rng, layer, Activation::Silu, isa);
+            let (whole, ..) = conv.forward(&x, 1, h, w).unwrap();
+            // Rows 5 .. 13 read where they lie in the input, written where they lie in an
+            // output of the whole map's size (the rest left as it was).
+            let (rows, pixels) = (5..13, 8 * w);
+            let mut out = vec![7.0; c_out * h * w];
+            // SAFETY: `out` holds the output's planes, `h * w` apart, from the band's row 5.
+            let wrote = unsafe {
+                let at = out.as_mut_ptr().add(rows.start * w);
+                conv.forward_pointwise_planes(
+                    (&x[rows.start * w..], h * w),
+                    pixels,
+                    None,
+                    (at, h * w),
+                )
+            };
+            let what = format!("{isa:?} {layer:?}");
+            if !wrote.unwrap() {
+                // A path that reads whole planes only (the broadcast tile): nothing written.
+                assert!(out.iter().all(|&v| v == 7.0), "{what}");
+                continue;
+            }
+            let got = band_of(&out, (c_out, h, w), rows.clone());
+            assert_eq!(
+                bits_differ(&got, &band_of(&whole, (c_out, h, w), rows.clone())),
+                0,
+                "{what}"
+            );
+            let outside = band_of(&out, (c_out, h, w), 0..rows.start);
+            assert!(outside.iter().all(|&v| v == 7.0), "{what}");
+        }
+    }
+    // Not pointwise, and a short input: errors.
+    let (x, conv3) = random_layer(
+        &mut rng,
+        (8, h, w, 16, 3, 1, 1),
+        Activation::Silu,
+        Isa::detect(),
+    );
+    let mut out = vec![0.0; 16 * h * w];
+    let e =
+        unsafe { conv3.forward_pointwise_planes((&x, h * w), w, None, (out.as_mut_ptr(), h * w)) };
+    assert!(e.unwrap_err().to_string().contains("pointwise"));
+    let (x, conv1) = random_layer(
+        &mut rng,
+        (8, h, w, 16, 1, 1, 0),
+        Activation::Silu,
+        Isa::detect(),
+    );
+    let e = unsafe {
+        conv1.forward_pointwise_planes((&x[..h * w], h * w), w, None, (out.as_mut_ptr(), h * w))
+    };
+    assert!(e.unwrap_err().to_string().contains("input values"));
+}
