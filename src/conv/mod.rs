@@ -67,6 +67,12 @@ use crate::error::{Error, Result};
 /// starts and ends on them.
 pub const WINOGRAD_TILE: usize = winograd::TILE;
 
+/// The input rows a band of Winograd's output rows reads inside an `h`-row map (the row
+/// above it and the row below it with it): what [`PackedConv::forward_rows`]'s input holds.
+pub fn winograd_rows_read(rows: std::ops::Range<usize>, h: usize) -> std::ops::Range<usize> {
+    winograd::rows_read(rows, h)
+}
+
 /// The instruction set a micro-kernel is written for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {

@@ -67,7 +67,7 @@ impl PackedConv {
             )));
         }
         let held = held_rows("the input", x.len(), self.c_in * w, x_first, h)?;
-        let reads = rows.start.saturating_sub(1)..(rows.end + 1).min(h);
+        let reads = winograd::rows_read(rows.clone(), h);
         let into = held_rows("the output", out.len(), self.c_out * w, out_first, h)?;
         for (what, buffer, need) in [("input", held, reads), ("output", into, rows.clone())] {
             if need.start < buffer.first || need.end > buffer.first + buffer.count {

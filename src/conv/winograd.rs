@@ -58,12 +58,16 @@ pub fn runs(tw: usize, t0: usize, nt: usize) -> impl Iterator<Item = Run> {
     })
 }
 
-/// Whether `held` holds every row inside an `h`-row image that `run`'s tiles read (from the
-/// row above their first to the row below their last).
+/// The input rows inside an `h`-row image that the tiles of output rows `rows` read: from
+/// the row above the first to the row below the last.
+pub fn rows_read(rows: std::ops::Range<usize>, h: usize) -> std::ops::Range<usize> {
+    rows.start.saturating_sub(1)..(rows.end + 1).min(h)
+}
+
+/// Whether `held` holds every row inside an `h`-row image that `run`'s tiles read.
 pub fn reads_held(run: &Run, h: usize, held: Rows) -> bool {
-    let first = (run.ty * TILE).saturating_sub(1);
-    let end = (run.ty * TILE + TILE + 1).min(h);
-    first >= end || (held.first <= first && end <= held.first + held.count)
+    let read = rows_read(run.ty * TILE..run.ty * TILE + TILE, h);
+    read.is_empty() || (held.first <= read.start && read.end <= held.first + held.count)
 }
 
 /// `B^T` applied to six values (a column, then a row, of an input tile).

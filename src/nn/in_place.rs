@@ -185,7 +185,7 @@ impl CspBand {
         let mut tiles = vec![0..0; bottlenecks];
         for t in tiles.iter_mut().rev() {
             *t = need.start / tile * tile..need.end.next_multiple_of(tile).min(h);
-            need = t.start.saturating_sub(1)..(t.end + 1).min(h);
+            need = crate::conv::winograd_rows_read(t.clone(), h);
         }
         CspBand {
             out,
