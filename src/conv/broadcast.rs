@@ -117,10 +117,10 @@ impl PackedConv {
         g: &Geometry,
         (out, into): (*mut f32, Layout),
     ) {
-        // A pointwise layer's pixels are one long row: its tiles run across the image's rows
-        // (not into a bordered output's, whose rows are apart).
+        // A pointwise layer's pixels are rows of several of the image's rows, its tiles
+        // running across them (not into a bordered output's, whose rows are apart).
         let bordered = matches!(into, Layout::Blocked { pad } if pad > 0);
-        let g = if bordered { *g } else { g.flattened() };
+        let g = if bordered { *g } else { pointwise_rows(g) };
         let (input, output) = (Rows::whole_in(from, g.h), Rows::whole_in(into, g.oh()));
         if let Layout::Blocked { pad } = into {
             // SAFETY: the border lies in `out` (the caller's contract).
@@ -151,6 +151,34 @@ impl PackedConv {
 /// pairing the input costs about what the products save, and in f32 they hold the smallest
 /// boxes' accuracy (BENCHMARKS.md, "bf16 inference").
 pub(super) const F32_IN_BF16_CHANNELS: usize = 32;
+
+/// A pointwise layer's pixels as the rows its tasks split: on maps of at least
+/// [`REGROUPED_PIXELS`], rows of the fewest of the map's rows that divide it and make at least
+/// [`POINTWISE_ROW`] pixels, so that a call splits into tasks of rows, each running its blocks
+/// of output channels over its own pixels (the input read from memory about once, where the
+/// tasks of one long row, groups of blocks, each read all of it); on smaller maps one long
+/// row. Any other layer as it is.
+pub(super) fn pointwise_rows(g: &Geometry) -> Geometry {
+    if !g.is_pointwise() {
+        return *g;
+    }
+    let pixels = g.h * g.w;
+    let k = (1..=g.h).find(|&k| g.h.is_multiple_of(k) && k * g.w >= POINTWISE_ROW);
+    match k {
+        Some(k) if pixels >= REGROUPED_PIXELS => Geometry {
+            h: g.h / k,
+            w: g.w * k,
+            ..*g
+        },
+        _ => g.flattened(),
+    }
+}
+
+/// The fewest pixels of a map whose pointwise layers split by rows ([`pointwise_rows`]):
+/// measured on yolov5s's layers (BENCHMARKS.md), its 20x20 maps gain nothing from it.
+const REGROUPED_PIXELS: usize = 1024;
+/// The shortest rows a pointwise layer's pixels are regrouped into: 8 tiles and a narrow one.
+const POINTWISE_ROW: usize = 96;
 
 /// The narrowest output rows this path takes (a tile and a narrow last one).
 pub(super) const MIN_BROADCAST_WIDTH: usize = 16;

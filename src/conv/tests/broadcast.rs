@@ -2,6 +2,7 @@
 //! outputs bit for bit; and its in-register transpose.
 
 use super::*;
+use crate::conv::broadcast::pointwise_rows;
 use crate::conv::broadcast::tests::PACKED_ONLY;
 use crate::conv::tiles::transpose16;
 
@@ -35,6 +36,27 @@ fn the_transpose_moves_lane_j_of_vector_i_to_lane_i_of_vector_j() {
 }
 
 #[test]
+fn a_pointwise_layers_pixels_split_into_rows_of_several_of_the_maps() {
+    let g = |c_in, h, w, k| Geometry {
+        c_in,
+        h,
+        w,
+        kh: k,
+        kw: k,
+        stride: 1,
+        pad: k / 2,
+    };
+    let rows = |g: Geometry| (g.h, g.w);
+    assert_eq!(rows(pointwise_rows(&g(256, 40, 40, 1))), (10, 160));
+    assert_eq!(rows(pointwise_rows(&g(128, 80, 80, 1))), (40, 160));
+    assert_eq!(rows(pointwise_rows(&g(64, 160, 160, 1))), (160, 160));
+    assert_eq!(rows(pointwise_rows(&g(256, 37, 41, 1))), (1, 37 * 41));
+    // Small maps: one long row; other kernels as they are.
+    assert_eq!(rows(pointwise_rows(&g(512, 20, 20, 1))), (1, 400));
+    assert_eq!(rows(pointwise_rows(&g(64, 40, 40, 3))), (40, 40));
+}
+
+#[test]
 fn it_gives_the_packed_paths_output_bit_for_bit() {
     if !Isa::Avx512.supported() {
         println!("skipped: the broadcast path is AVX-512's and this CPU has no AVX-512F");
@@ -54,6 +76,8 @@ fn it_gives_the_packed_paths_output_bit_for_bit() {
         (128, 40, 40, 32, 3, 2, 1), // rows of 20: a last tile of 8
         (4, 12, 50, 32, 3, 2, 1),   // rows of 25: a last tile of 4 over 3 columns again
         (200, 7, 11, 64, 1, 1, 0),  // pointwise: tiles across rows
+        (192, 36, 50, 64, 1, 1, 0), // pointwise, in rows of two (a last tile of 4)
+        (256, 40, 40, 96, 1, 1, 0), // pointwise, in rows of four (yolov5s's 40x40)
         // Read channel-blocked: a partial last block of channels' worth of rows, and a
         // window wider than L1 on NCHW planes.
         (48, 11, 70, 256, 3, 2, 1),
