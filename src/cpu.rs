@@ -240,7 +240,8 @@ pub(crate) fn bf16_products() -> bool {
 /// [`malloc_for_the_pool`]). Always the same thread, because a BatchNorm's running statistics
 /// (burn's `RunningState`) keep one pending update per thread and average them when read: steps
 /// on whichever thread was free made a run's statistics, and so its resumption, depend on the
-/// threads' timing.
+/// threads' timing. After `f`, where [`malloc_for_the_pool`] was set, the heap it grew goes on
+/// huge pages ([`heap_on_huge_pages`]).
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     #[cfg(test)]
     ON_POOL_CALLS.set(ON_POOL_CALLS.get() + 1);
@@ -264,6 +265,9 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
             }
         }
     });
+    if HUGE_HEAP.load(std::sync::atomic::Ordering::Relaxed) {
+        heap_on_huge_pages();
+    }
     out.into_inner()
         .ok()
         .flatten()
@@ -285,9 +289,10 @@ thread_local! {
 /// 925-1172 MiB against 768 with one arena, at the same speed; a forward pass's 11-31 MiB more).
 /// Buffers up to glibc's largest threshold (32 MiB) from the heap and no trimming of it:
 /// otherwise each step maps and unmaps its large tensors afresh, and the kernel's page faults
-/// and TLB shootdowns cost more than Adam's arithmetic (BENCHMARKS.md). A process-wide setting,
-/// so a library does not make it for its users: `bench` and `train_dehazer` call it first
-/// thing. Returns whether all was set (false off glibc).
+/// and TLB shootdowns cost more than Adam's arithmetic (BENCHMARKS.md). And the heap on huge
+/// pages where the kernel has them ([`heap_on_huge_pages`], after each pass on the pool). A
+/// process-wide setting, so a library does not make it for its users: `bench` and
+/// `train_dehazer` call it first thing. Returns whether all was set (false off glibc).
 pub fn malloc_for_the_pool() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
@@ -296,11 +301,13 @@ pub fn malloc_for_the_pool() -> bool {
         let one_arena = unsafe { libc::mallopt(libc::M_ARENA_MAX, 1) == 1 };
         ONE_ARENA.store(one_arena, std::sync::atomic::Ordering::Relaxed);
         // SAFETY: as above.
-        unsafe {
+        let set = unsafe {
             one_arena
                 && libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX) == 1
                 && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
-        }
+        };
+        HUGE_HEAP.store(set, std::sync::atomic::Ordering::Relaxed);
+        set
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     {
@@ -310,6 +317,66 @@ pub fn malloc_for_the_pool() -> bool {
 
 /// Whether [`malloc_for_the_pool`] gave the process one malloc arena.
 static ONE_ARENA: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Whether [`malloc_for_the_pool`] set the process's buffers in the heap, so that passes on the
+/// pool put it on huge pages ([`heap_on_huge_pages`]).
+static HUGE_HEAP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// The size of a transparent huge page (x86-64's and most 64-bit Linux's).
+const HUGE_PAGE: usize = 2 << 20;
+
+/// Asks the kernel to back the heap grown since the last call with huge pages, the parts of it
+/// already touched too (`MADV_HUGEPAGE`, then `MADV_COLLAPSE`, Linux 6.1 and later; a no-op
+/// where the kernel refuses): a model's weights and maps span 100-300 MiB, which on 4 KiB
+/// pages are tens of thousands of TLB entries, and under a hypervisor each miss walks two page
+/// tables (measured in BENCHMARKS.md, stop 48). The heap stops growing
+/// after a pass or two, and then a call costs a comparison. Returns the bytes newly advised.
+pub fn heap_on_huge_pages() -> usize {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        use std::sync::atomic::Ordering;
+        /// Where the heap is on huge pages up to (0: nowhere yet).
+        static ADVISED_TO: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        // SAFETY: `sbrk(0)` returns the current end of the heap and changes nothing.
+        let end = unsafe { libc::sbrk(0) } as usize;
+        let from = ADVISED_TO.load(Ordering::Relaxed);
+        let start = if from == 0 { heap_start() } else { Some(from) };
+        let Some(start) = start else { return 0 };
+        let (a, b) = (
+            start.next_multiple_of(HUGE_PAGE),
+            end / HUGE_PAGE * HUGE_PAGE,
+        );
+        // A range one caller claims, so that two never advise the same pages.
+        if b <= a
+            || ADVISED_TO
+                .compare_exchange(from, b, Ordering::Relaxed, Ordering::Relaxed)
+                .is_err()
+        {
+            return 0;
+        }
+        let at = a as *mut libc::c_void;
+        // SAFETY: `a .. b` lies inside the heap, mapped memory of this process; both advices
+        // change how its pages are backed, never their contents.
+        unsafe {
+            libc::madvise(at, b - a, libc::MADV_HUGEPAGE);
+            libc::madvise(at, b - a, libc::MADV_COLLAPSE);
+        }
+        b - a
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        0
+    }
+}
+
+/// Where the heap (`[heap]` in `/proc/self/maps`) starts, if the process has one.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn heap_start() -> Option<usize> {
+    let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
+    let line = maps.lines().find(|l| l.ends_with("[heap]"))?;
+    let (start, _) = line.split_once('-')?;
+    usize::from_str_radix(start, 16).ok()
+}
 
 /// Runs a model's forward pass `f` on the pool's first thread ([`on_pool`]) where the process
 /// has one malloc arena ([`malloc_for_the_pool`]), on the calling thread otherwise. On the pool
