@@ -329,8 +329,8 @@ const HUGE_PAGE: usize = 2 << 20;
 /// already touched too (`MADV_HUGEPAGE`, then `MADV_COLLAPSE`, Linux 6.1 and later; a no-op
 /// where the kernel refuses): a model's weights and maps span 100-300 MiB, which on 4 KiB
 /// pages are tens of thousands of TLB entries, and under a hypervisor each miss walks two page
-/// tables (measured in BENCHMARKS.md, stop 48). The heap stops growing
-/// after a pass or two, and then a call costs a comparison. Returns the bytes newly advised.
+/// tables (measured in BENCHMARKS.md, stop 48). The heap stops growing after a pass or two, and
+/// then a call costs a comparison. Returns the bytes newly advised.
 pub fn heap_on_huge_pages() -> usize {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
