@@ -285,5 +285,7 @@ fn run(args: &Args) -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    // The models run frame after frame: one malloc arena, the heap on huge pages, as `bench`.
+    usv_vision::cpu::malloc_for_the_pool();
     support::exit_with("evaluate", run(&Args::parse()))
 }

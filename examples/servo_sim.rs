@@ -360,5 +360,7 @@ fn run_sim(args: &Args) -> Result<()> {
 }
 
 fn main() -> std::process::ExitCode {
+    // The models run frame after frame: one malloc arena, the heap on huge pages, as `bench`.
+    usv_vision::cpu::malloc_for_the_pool();
     support::exit_with("servo_sim", run_sim(&Args::parse()))
 }

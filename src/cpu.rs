@@ -291,8 +291,10 @@ thread_local! {
 /// otherwise each step maps and unmaps its large tensors afresh, and the kernel's page faults
 /// and TLB shootdowns cost more than Adam's arithmetic (BENCHMARKS.md). And the heap on huge
 /// pages where the kernel has them ([`heap_on_huge_pages`], after each pass on the pool). A
-/// process-wide setting, so a library does not make it for its users: `bench` and
-/// `train_dehazer` call it first thing. Returns whether all was set (false off glibc).
+/// process-wide setting, so a library does not make it for its users: `bench`, `train_dehazer`
+/// and the examples that run the models frame after frame (`servo_sim`, `servo_sweep`,
+/// `evaluate`, `detect_range`) call it first thing. Returns whether all was set (false off
+/// glibc).
 pub fn malloc_for_the_pool() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
@@ -330,7 +332,8 @@ const HUGE_PAGE: usize = 2 << 20;
 /// where the kernel refuses): a model's weights and maps span 100-300 MiB, which on 4 KiB
 /// pages are tens of thousands of TLB entries, and under a hypervisor each miss walks two page
 /// tables (measured in BENCHMARKS.md, stop 48). The heap stops growing after a pass or two, and
-/// then a call costs a comparison. Returns the bytes newly advised.
+/// then a call costs a comparison. The heap is glibc's main arena: the arenas of threads that
+/// allocated before [`malloc_for_the_pool`] are not covered. Returns the bytes newly advised.
 pub fn heap_on_huge_pages() -> usize {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {

@@ -1,5 +1,8 @@
 //! `cpu::malloc_for_the_pool` puts the heap on huge pages after each pass on the pool
-//! (`cpu::heap_on_huge_pages`). Its own process: the malloc settings are process-wide.
+//! (`cpu::heap_on_huge_pages`). A program of its own (`harness = false`): the malloc settings
+//! are process-wide, and a program makes them first thing, before any other thread exists (a
+//! test harness's threads would each have had a malloc arena of their own by then, and the
+//! pool's thread could take one of those rather than the heap).
 
 /// Whether this kernel can back memory with transparent huge pages on request and collapse
 /// pages already touched into them (`MADV_COLLAPSE`, Linux 6.1): why not, where it cannot.
@@ -41,28 +44,42 @@ fn heap_huge_bytes() -> usize {
     kib * 1024
 }
 
-#[test]
-fn a_pass_on_the_pool_puts_the_heap_it_grew_on_huge_pages() {
+fn main() -> std::process::ExitCode {
+    let set = usv_vision::cpu::malloc_for_the_pool();
+    println!("test a_pass_on_the_pool_puts_the_heap_it_grew_on_huge_pages ...");
     if let Some(why) = huge_pages_unavailable() {
         println!("skipped: {why}");
-        return;
+        return std::process::ExitCode::SUCCESS;
     }
-    assert!(
-        usv_vision::cpu::malloc_for_the_pool(),
-        "glibc's malloc options were refused"
-    );
+    match a_pass_on_the_pool_puts_the_heap_it_grew_on_huge_pages(set) {
+        Ok(()) => {
+            println!("test result: ok. 1 passed; 0 failed");
+            std::process::ExitCode::SUCCESS
+        }
+        Err(why) => {
+            println!("FAILED: {why}\ntest result: FAILED. 0 passed; 1 failed");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn a_pass_on_the_pool_puts_the_heap_it_grew_on_huge_pages(set: bool) -> Result<(), String> {
+    if !set {
+        return Err("glibc's malloc options were refused".into());
+    }
     let before = heap_huge_bytes();
     // A pass that leaves 24 MiB allocated (under the 32 MiB threshold: from the heap), as a
     // model's weights and maps stay between passes.
     let kept: Vec<u8> = usv_vision::cpu::on_pool(|| vec![1u8; 24 << 20]);
     let after = heap_huge_bytes();
     println!("the heap on huge pages: {before} bytes before the pass, {after} after");
-    assert!(
-        after >= before + (16 << 20),
-        "a pass that grew the heap by 24 MiB left {after} bytes of it on huge pages ({before} before)"
-    );
-    assert!(
-        kept.iter().all(|&v| v == 1),
-        "the buffer's contents changed"
-    );
+    if after < before + (16 << 20) {
+        return Err(format!(
+            "a pass that grew the heap by 24 MiB left {after} bytes of it on huge pages ({before} before)"
+        ));
+    }
+    if !kept.iter().all(|&v| v == 1) {
+        return Err("the buffer's contents changed".into());
+    }
+    Ok(())
 }
