@@ -338,15 +338,22 @@ pub fn heap_on_huge_pages() -> usize {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         use std::sync::atomic::Ordering;
-        /// Where the heap is on huge pages up to (0: nowhere yet).
+        /// Where the heap starts, read once it exists: it never moves.
+        static HEAP_START: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+        /// Where the heap is on huge pages up to.
         static ADVISED_TO: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let start = match HEAP_START.get() {
+            Some(&start) => start,
+            None => match heap_start() {
+                Some(start) => *HEAP_START.get_or_init(|| start),
+                None => return 0,
+            },
+        };
         // SAFETY: `sbrk(0)` returns the current end of the heap and changes nothing.
         let end = unsafe { libc::sbrk(0) } as usize;
         let from = ADVISED_TO.load(Ordering::Relaxed);
-        let start = if from == 0 { heap_start() } else { Some(from) };
-        let Some(start) = start else { return 0 };
         let (a, b) = (
-            start.next_multiple_of(HUGE_PAGE),
+            from.max(start.next_multiple_of(HUGE_PAGE)),
             end / HUGE_PAGE * HUGE_PAGE,
         );
         // A range one caller claims, so that two never advise the same pages.
