@@ -547,7 +547,15 @@ mod avx512 {
                         if y0 + yy >= h {
                             break;
                         }
-                        let y = at(*row).map(|v| act512(act, _mm512_add_ps(v.0, b)));
+                        let y = at(*row).map(|v| {
+                            let v = _mm512_add_ps(v.0, b);
+                            // The cheap activations inline: a call per vector costs more.
+                            match act {
+                                Activation::Identity => v,
+                                Activation::Relu => _mm512_max_ps(v, _mm512_setzero_ps()),
+                                Activation::Silu => act512(act, v),
+                            }
+                        });
                         let dst = out.ptr.add(out.held.at(co0 + r, y0 + yy, w) + x0);
                         for (c, v) in interleave(y).into_iter().enumerate() {
                             let c = 16 * c as isize;
