@@ -115,36 +115,42 @@ pub(super) fn pair_rows(src: &[f32], k: usize, width: usize, dst: &mut [u32]) {
     }
 }
 
-/// Input channels `k0 .. k0 + kc` (the reduction rows of a 1x1, stride-1 convolution) of pixels
-/// `p0 .. p0 + cols`, straight from the image `x` (`[c_in][pixels]`, `prologue` applied), as
-/// `[ceil(kc / 2)][nr]` pairs, lanes past `cols` zero: the pairs panel with no f32 panel first.
-/// The pixels `ahead` further on are prefetched.
+/// Input channels `k0 .. k0 + kc` (the reduction rows of a 1x1, stride-1 convolution) of the
+/// pixels `p0 .. p0 + len`, straight from the image `x` (`[c_in][pixels]`, `prologue` applied),
+/// as one `[ceil(kc / 2)][nr]` panel of pairs per `nr` pixels, panels `panel` values apart in
+/// `dst`, lanes past `len` zero: the pairs panels with no f32 panel first. A channel pair's run
+/// is paired across all the panels before the next pair: each channel's pixels are read as one
+/// stream (a panel at a time, the pairs of a panel each a row from a different page, left the
+/// hardware's prefetchers nothing to follow). Each channel's run `ahead` pixels further on is
+/// asked for into L2, for the block that pairs it next.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn pair_channels(
     x: &[f32],
     pixels: usize,
-    (p0, cols): (usize, usize),
+    (p0, len): (usize, usize),
     (k0, kc): (usize, usize),
     prologue: Option<super::pack::Prologue>,
-    (nr, ahead): (usize, usize),
+    (nr, panel, ahead): (usize, usize, usize),
     dst: &mut [u32],
 ) {
     let half = |c: usize| {
         if c >= k0 + kc {
             return Half::Zero;
         }
-        let row = &x[c * pixels + p0..][..cols];
-        // The same channel's pixels `ahead` on, fetched for the block that packs them.
-        kernel::prefetch::<{ kernel::INTO_L1 }>(row.as_ptr().wrapping_add(ahead), 4 * cols);
+        let row = &x[c * pixels + p0..][..len];
+        kernel::prefetch::<{ kernel::INTO_L2 }>(row.as_ptr().wrapping_add(ahead), 4 * len);
         Half::channel(row, prologue, c)
     };
-    for (t, row) in uninit(dst)[..kc.div_ceil(2) * nr]
-        .chunks_exact_mut(nr)
-        .enumerate()
-    {
+    let dst = uninit(dst);
+    for t in 0..kc.div_ceil(2) {
         let c = k0 + 2 * t;
-        pair_run(half(c), half(c + 1), &mut row[..cols]);
-        row[cols..].fill(std::mem::MaybeUninit::new(0));
+        let (lo, hi) = (half(c), half(c + 1));
+        for (j, q0) in (0..len).step_by(nr).enumerate() {
+            let cols = nr.min(len - q0);
+            let row = &mut dst[j * panel + t * nr..][..nr];
+            pair_run(lo.from(q0), hi.from(q0), &mut row[..cols]);
+            row[cols..].fill(std::mem::MaybeUninit::new(0));
+        }
     }
 }
 
@@ -173,6 +179,14 @@ impl<'a> Half<'a> {
         c: usize,
     ) -> Self {
         Half::Values(values, prologue.map(|p| (p.scale[c], p.shift[c])))
+    }
+
+    /// The values from the `i`-th on (zeros stay zeros).
+    fn from(self, i: usize) -> Self {
+        match self {
+            Half::Values(v, act) => Half::Values(&v[i..], act),
+            Half::Zero => Half::Zero,
+        }
     }
 
     /// The `i`-th value, the prologue applied.

@@ -294,23 +294,23 @@ impl PackedConv {
         let pack_block = |blk: usize, k0: usize, buf: &mut [f32], paired: &mut [u32]| {
             let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
             let kc = kc_max.min(k - k0);
+            if pair_rows_in_place {
+                // The whole block at once: each channel's pixels read as one run.
+                let (pixels, panels) = ((p_start, p_end - p_start), (nr, paired_len, block));
+                super::pairs::pair_channels(
+                    x,
+                    in_plane,
+                    pixels,
+                    (k0, kc),
+                    prologue,
+                    panels,
+                    paired,
+                );
+                return;
+            }
             for j in 0..(p_end - p_start).div_ceil(nr) {
                 let p0 = p_start + j * nr;
                 if in_place && p_end - p0 >= nr {
-                    continue;
-                }
-                if pair_rows_in_place {
-                    let dst = &mut paired[j * paired_len..][..paired_len];
-                    let cols = (p0, nr.min(p_end - p0));
-                    super::pairs::pair_channels(
-                        x,
-                        in_plane,
-                        cols,
-                        (k0, kc),
-                        prologue,
-                        (nr, block),
-                        dst,
-                    );
                     continue;
                 }
                 let at = if pairs.is_some() { 0 } else { j * kc_max * nr };

@@ -124,12 +124,14 @@ fn bf16_pairs_apply_the_prologue_then_round_and_keep_the_padding_zero() {
     let bf16 = crate::conv::bf16::rounded;
     // An odd channel count (the last paired with zeros) and a map several tiles wide: a 3x3
     // layer on planes, a 1x1 one pairing its input rows in place (reduction blocks of 128 pairs,
-    // the last short).
-    for (c_in, k, path) in [
-        (35, 3, profile::Path::Planes),
-        (301, 1, profile::Path::DirectBf16),
+    // the last short; blocks of several panels, the last partial), and a 1x1 one on a small map
+    // with enough output channels that its blocks are paired once for two groups of them.
+    for (c_in, k, path, (h, w, c_out)) in [
+        (35, 3, profile::Path::Planes, (21, 37, 17)),
+        (301, 1, profile::Path::DirectBf16, (21, 37, 17)),
+        (301, 1, profile::Path::DirectBf16, (5, 37, 64)),
     ] {
-        let (h, w, c_out, pad) = (21, 37, 17, k / 2);
+        let pad = k / 2;
         let x = random(&mut rng, c_in * h * w, 2.0);
         let wt = bf16(&random(&mut rng, c_out * c_in * k * k, 0.5));
         let b = random(&mut rng, c_out, 1.0);
@@ -152,7 +154,14 @@ fn bf16_pairs_apply_the_prologue_then_round_and_keep_the_padding_zero() {
             scale: &scale,
             shift: &shift,
         };
+        let shared = crate::conv::run::tests::SHARED_PACKING.get();
         let (got, _, _) = conv.forward_with(&x, 1, h, w, Some(prologue)).unwrap();
+        let shared = crate::conv::run::tests::SHARED_PACKING.get() > shared;
+        assert_eq!(
+            shared,
+            c_out == 64,
+            "{c_in}->{c_out} @{h}x{w}: paired once for its groups"
+        );
         // The prologue in f32 (a fused multiply-add, as the kernels), then bf16's rounding.
         let pre: Vec<f32> = x
             .iter()
