@@ -181,8 +181,8 @@ impl<'a> Half<'a> {
         Half::Values(values, prologue.map(|p| (p.scale[c], p.shift[c])))
     }
 
-    /// The values from the `i`-th on (zeros stay zeros).
-    fn from(self, i: usize) -> Self {
+    /// The values from the `i`-th on (zeros stay zeros): a run that starts further in.
+    pub(super) fn from(self, i: usize) -> Self {
         match self {
             Half::Values(v, act) => Half::Values(&v[i..], act),
             Half::Zero => Half::Zero,

@@ -73,18 +73,12 @@ fn fill_plane<'a>(
     row: usize,
 ) {
     let zero = std::mem::MaybeUninit::new(0);
-    let rows = |half: Half<'a>, y: usize| -> Half<'a> {
-        match half {
-            Half::Values(v, act) => Half::Values(&v[y * w..][..w], act),
-            Half::Zero => Half::Zero,
-        }
-    };
     plane[..pad * row].fill(zero);
     for y in 0..h {
         let dst = &mut plane[(pad + y) * row..][..row];
         dst[..pad].fill(zero);
         dst[pad + w..].fill(zero);
-        pair_run(rows(lo, y), rows(hi, y), &mut dst[pad..pad + w]);
+        pair_run(lo.from(y * w), hi.from(y * w), &mut dst[pad..pad + w]);
     }
     plane[(pad + h) * row..].fill(zero);
 }

@@ -154,9 +154,9 @@ fn bf16_pairs_apply_the_prologue_then_round_and_keep_the_padding_zero() {
             scale: &scale,
             shift: &shift,
         };
-        let shared = crate::conv::run::tests::SHARED_PACKING.get();
+        let packed_before = crate::conv::run::tests::SHARED_PACKING.get();
         let (got, _, _) = conv.forward_with(&x, 1, h, w, Some(prologue)).unwrap();
-        let shared = crate::conv::run::tests::SHARED_PACKING.get() > shared;
+        let shared = crate::conv::run::tests::SHARED_PACKING.get() > packed_before;
         assert_eq!(
             shared,
             c_out == 64,
