@@ -257,6 +257,7 @@ fn bench(args: &Args) -> Result<()> {
     let input = || Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
     // The peak of the multiply-add the convolutions run on, measured before the runs.
     let unit = match precision {
+        Precision::Bf16 if usv_vision::conv::bf16_kernel() == "amx" => Unit::Amx,
         Precision::Bf16 => Unit::Bf16,
         _ => Unit::F32,
     };

@@ -27,6 +27,7 @@
 //! [`peak`] measures the peak rate of the multiply-adds the kernels are built on.
 
 mod adapter;
+mod amx;
 mod autodiff;
 mod backward;
 mod bf16;
@@ -52,6 +53,7 @@ pub use adapter::{
     CoreConv, PackedSource, batch_norm_affine, batch_norm_scale_shift, conv2d, share_folded_weight,
     share_weight, share_weight_rows,
 };
+pub use amx::bf16_kernel;
 pub(crate) use autodiff::conv2d_weights_trained;
 /// Convolutions recorded on the core's autodiff operation (tests' proof that it ran).
 #[cfg(test)]
@@ -236,6 +238,12 @@ pub struct PackedConv {
     /// The direct weights as bf16 pairs of neighbouring input channels at each tap
     /// (`[panel][c_in / 2][taps][mr]`, `conv::planes`), made at the first call on that path.
     plane_pairs: std::sync::OnceLock<Vec<u32>>,
+    /// The bf16 pairs as AMX weight tiles (`[panel][steps][mr][16]`, `conv::amx`), made at the
+    /// first call on AMX.
+    amx: std::sync::OnceLock<Vec<u32>>,
+    /// Tests: run the AMX tiles on the emulated unit, whatever the CPU.
+    #[cfg(test)]
+    amx_emulated: bool,
     /// The direct weights with output channels along the vector (`[c_out / 32][k][32]`), made
     /// at the first call that takes that path (`conv::broadcast`).
     channel_major: std::sync::OnceLock<Vec<f32>>,

@@ -55,6 +55,9 @@ impl PackedConv {
             bf16: false,
             pairs: std::sync::OnceLock::new(),
             plane_pairs: std::sync::OnceLock::new(),
+            amx: std::sync::OnceLock::new(),
+            #[cfg(test)]
+            amx_emulated: false,
             channel_major: std::sync::OnceLock::new(),
             bias: padded_bias,
         })
@@ -124,6 +127,39 @@ impl PackedConv {
             self.pairs
                 .get_or_init(|| super::pairs::pack_panels(&self.weights, k, mr)),
         )
+    }
+
+    /// The tile unit and weight tiles of a bf16 call on the packed pairs: AMX where the CPU
+    /// has it (the emulation in tests that ask for it), `None` for the `VDPBF16PS` kernel.
+    pub(super) fn amx_for_call(&self) -> Option<(super::amx::Unit, &[u32])> {
+        let unit = self.amx_unit()?;
+        let pairs = self.pairs_for_call()?;
+        let kp = (self.c_in * self.kernel[0] * self.kernel[1]).div_ceil(2);
+        Some((
+            unit,
+            self.amx.get_or_init(|| super::amx::pack_weights(pairs, kp)),
+        ))
+    }
+
+    #[cfg(not(test))]
+    fn amx_unit(&self) -> Option<super::amx::Unit> {
+        super::amx::available().then_some(super::amx::Unit::Hardware)
+    }
+
+    #[cfg(test)]
+    fn amx_unit(&self) -> Option<super::amx::Unit> {
+        use super::amx::{Unit, available};
+        if self.amx_emulated {
+            return Some(Unit::Emulated);
+        }
+        available().then_some(Unit::Hardware)
+    }
+
+    /// Tests: the AMX tiles of this convolution's bf16 calls on the emulated unit.
+    #[cfg(test)]
+    pub(super) fn with_emulated_amx(mut self) -> Self {
+        self.amx_emulated = true;
+        self
     }
 
     /// The weights in PyTorch's layout (`[c_out][c_in][kh][kw]`, any folded BatchNorm included),

@@ -20,6 +20,9 @@ pub enum Unit {
     F32,
     /// bf16 pair dot products into f32, `VDPBF16PS` zmm (AVX512_BF16).
     Bf16,
+    /// AMX's tile products, `TDPBF16PS` on the pairs kernel's tiles (8 x 16 sums of 16 pairs),
+    /// three independent accumulators.
+    Amx,
 }
 
 impl Unit {
@@ -28,6 +31,7 @@ impl Unit {
         match self {
             Unit::F32 => "f32",
             Unit::Bf16 => "bf16",
+            Unit::Amx => "amx",
         }
     }
 }
@@ -39,6 +43,7 @@ pub fn gflops(unit: Unit, threads: usize) -> Option<f64> {
         Unit::F32 if super::Isa::Avx512.supported() => 2 * 16 * CHAINS,
         Unit::F32 if super::Isa::Avx2.supported() => 2 * 8 * CHAINS,
         Unit::Bf16 if super::pairs::available() => 2 * 32 * CHAINS,
+        Unit::Amx if super::amx::available() => super::amx::PEAK_FLOP_PER_STEP,
         _ => return None,
     };
     let threads = threads.max(1);
@@ -65,6 +70,10 @@ fn run(unit: Unit) {
             Unit::F32 if super::Isa::Avx512.supported() => black_box(fma512()),
             Unit::F32 => black_box(fma256()),
             Unit::Bf16 => black_box(dpbf16()),
+            Unit::Amx => {
+                super::amx::peak_chains(STEPS);
+                0.0
+            }
         };
     }
     #[cfg(not(target_arch = "x86_64"))]

@@ -258,6 +258,12 @@ impl PackedConv {
             (true, false) => kc_max.next_multiple_of(2),
             (false, _) => kc_max,
         };
+        // On AMX every block but the last starts a tile step (16 pairs).
+        let amx = pairs.and_then(|_| self.amx_for_call());
+        let kc_max = match amx {
+            Some(_) => kc_max.next_multiple_of(2 * super::amx::STEP),
+            None => kc_max,
+        };
         let pixels = oh * ow;
         // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
         // tasks a thread on small maps, groups of output channels (each group packs its
@@ -379,6 +385,11 @@ impl PackedConv {
                 let (blk, grp) = (task % blocks, task / blocks);
                 let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
                 let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
+                // SAFETY: the unit runs here (`amx_for_call`); this task's tiles are the
+                // thread's until its end.
+                if let Some((unit, _)) = amx {
+                    unsafe { unit.begin() };
+                }
                 PANELS.with_borrow_mut(|buf| {
                     PAIRED.with_borrow_mut(|paired| {
                         let n_panels = (p_end - p_start).div_ceil(nr);
@@ -438,6 +449,23 @@ impl PackedConv {
                                                 kernel::ahead(pw, (i + 1 < i1).then(|| at(i + 1)));
                                             let b = &paired[j * paired_len..][..kcp * nr];
                                             let tile = (c, out_plane);
+                                            if let Some((unit, tiles)) = amx {
+                                                let step = super::amx::STEP * mr;
+                                                let steps = kp.div_ceil(super::amx::STEP);
+                                                let first = i * steps + k0 / 2 / super::amx::STEP;
+                                                let a = &tiles[first * step..]
+                                                    [..kcp.div_ceil(super::amx::STEP) * step];
+                                                unit.tile(
+                                                    kcp,
+                                                    a,
+                                                    b,
+                                                    tile,
+                                                    (rows, cols),
+                                                    start,
+                                                    act,
+                                                );
+                                                continue;
+                                            }
                                             super::pairs::tile(
                                                 kcp,
                                                 (a, next),
@@ -470,6 +498,10 @@ impl PackedConv {
                         }
                     });
                 });
+                if let Some((unit, _)) = amx {
+                    // SAFETY: begun above, on this thread.
+                    unsafe { unit.end() };
+                }
             });
         });
     }

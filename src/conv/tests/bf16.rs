@@ -219,3 +219,61 @@ fn pairs_run_here() -> bool {
     }
     here
 }
+
+/// The packed pairs path with its tiles on AMX (the emulated unit here, whatever the CPU):
+/// 1x1 layers pairing their rows in place and stride-2 ones pairing their patches, reductions
+/// of whole and partial tile steps over several blocks, partial channel and pixel panels, both
+/// starts, each activation; the same sums as the `VDPBF16PS` kernel's, within the f32 order of
+/// their additions.
+#[test]
+fn amx_tiles_match_a_direct_convolution_of_the_rounded_values() {
+    if !pairs_run_here() {
+        return;
+    }
+    eprintln!("bf16 kernel of this CPU: {}", crate::conv::bf16_kernel());
+    let mut rng = Rng::new(18);
+    let bf16 = crate::conv::bf16::rounded;
+    // (c_in, h, w, c_out, k, stride, pad)
+    for &(c_in, h, w, c_out, k, stride, pad) in &[
+        (300, 6, 7, 19, 1, 1, 0),  // blocks of 160 pairs and a short last one
+        (64, 12, 10, 16, 1, 1, 0), // two whole steps
+        (37, 9, 11, 8, 1, 1, 0),   // an odd channel count: a partial last step
+        (40, 17, 13, 24, 3, 2, 1), // patches, 180 pairs
+        (301, 5, 37, 64, 1, 1, 0), // blocks paired once for two groups of channels
+    ] {
+        for act in [Activation::Identity, Activation::Relu, Activation::Silu] {
+            let x = bf16(&random(&mut rng, c_in * h * w, 2.0));
+            let wt = bf16(&random(&mut rng, c_out * c_in * k * k, 0.5));
+            let b = random(&mut rng, c_out, 1.0);
+            let conv = PackedConv::new(
+                &wt,
+                [c_out, c_in, k, k],
+                Some(&b),
+                stride,
+                pad,
+                act,
+                Isa::Avx512,
+            )
+            .unwrap()
+            .with_operands(Operands::Bf16)
+            .with_emulated_amx();
+            let g = conv.geometry(h, w).unwrap();
+            assert_eq!(conv.path(&g, false), profile::Path::DirectBf16);
+            let (got, _, _) = conv.forward(&x, 1, h, w).unwrap();
+            assert!(conv.amx.get().is_some(), "the AMX tiles ran");
+            let want = direct(
+                &x,
+                [c_in, h, w],
+                &wt,
+                [c_out, k, k],
+                &b,
+                stride,
+                pad,
+                act,
+                None,
+            );
+            let case = (c_in, h, w, c_out, k, stride, pad);
+            assert_close(&got, &want, || format!("AMX {act:?} case {case:?}"));
+        }
+    }
+}
