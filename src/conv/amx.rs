@@ -15,6 +15,12 @@ use super::Activation;
 use super::kernel::Start;
 use super::pairs::{MR, NR};
 
+mod emulated;
+#[cfg(test)]
+mod tests;
+
+use emulated::Emulated;
+
 /// Pairs of the reduction in one tile step: a tile row is 64 bytes.
 pub(super) const STEP: usize = 16;
 /// Bytes of a tile row.
@@ -405,6 +411,43 @@ impl Unit {
     }
 }
 
+/// A call's weight tiles ([`pack_weights`]) on the unit that runs them.
+#[derive(Clone, Copy)]
+pub(super) struct Weights<'a> {
+    /// The unit.
+    pub(super) unit: Unit,
+    /// `[panel][ceil(kp / 16)][MR][16]` pairs.
+    pub(super) tiles: &'a [u32],
+    /// Pairs of the whole reduction.
+    pub(super) kp: usize,
+}
+
+impl Weights<'_> {
+    /// [`tile`] for weight panel `panel` over the pairs `t0 .. t0 + kc` (`t0` a multiple of 16).
+    ///
+    /// # Safety
+    /// As [`Unit::tile`].
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    pub(super) unsafe fn tile(
+        self,
+        panel: usize,
+        (t0, kc): (usize, usize),
+        b: &[u32],
+        c: (*mut f32, usize),
+        shape: (usize, usize),
+        start: Start,
+        act: Activation,
+    ) {
+        debug_assert_eq!(t0 % STEP, 0);
+        let step = STEP * MR;
+        let first = panel * self.kp.div_ceil(STEP) + t0 / STEP;
+        let a = &self.tiles[first * step..][..kc.div_ceil(STEP) * step];
+        // SAFETY: the caller's contract.
+        unsafe { self.unit.tile(kc, a, b, c, shape, start, act) }
+    }
+}
+
 /// Runs `body` with the kernel's tile configuration loaded, released after.
 ///
 /// # Safety
@@ -492,289 +535,5 @@ pub(super) unsafe fn tile<U: Tiles>(
             act.apply(row);
             std::ptr::copy_nonoverlapping(row.as_ptr(), c.add(r * ldc), cols);
         }
-    }
-}
-
-/// The tile instructions in plain Rust, as the architecture defines them (Intel SDM, `TDPBF16PS`:
-/// each pair's two products added to the sum one after the other, rounded to nearest; the
-/// shapes' rules as faults, here panics).
-pub(super) struct Emulated {
-    cfg: Option<TileConfig>,
-    tiles: [[u8; 1024]; 8],
-}
-
-impl Default for Emulated {
-    fn default() -> Self {
-        Emulated {
-            cfg: None,
-            tiles: [[0; 1024]; 8],
-        }
-    }
-}
-
-impl Emulated {
-    fn shape(&self, t: u8) -> (usize, usize) {
-        let cfg = self
-            .cfg
-            .as_ref()
-            .expect("tile instruction before LDTILECFG");
-        let (rows, colsb) = (
-            cfg.rows[t as usize] as usize,
-            cfg.colsb[t as usize] as usize,
-        );
-        assert!(rows > 0 && colsb > 0, "tile {t} is not configured");
-        (rows, colsb)
-    }
-
-    fn f32_at(&self, t: u8, row: usize, col: usize) -> f32 {
-        let at = row * 64 + 4 * col;
-        f32::from_le_bytes(self.tiles[t as usize][at..at + 4].try_into().unwrap())
-    }
-
-    fn bf16_at(&self, t: u8, row: usize, i: usize) -> f32 {
-        let at = row * 64 + 2 * i;
-        let bits = u16::from_le_bytes(self.tiles[t as usize][at..at + 2].try_into().unwrap());
-        f32::from_bits(u32::from(bits) << 16)
-    }
-}
-
-impl Tiles for Emulated {
-    unsafe fn configure(&mut self, cfg: &TileConfig) {
-        assert_eq!(cfg.palette, 1, "palette 1 is the only one with tiles");
-        assert!(cfg.reserved.iter().all(|&b| b == 0) && cfg.start_row == 0);
-        for t in 0..16 {
-            let (rows, colsb) = (cfg.rows[t] as usize, cfg.colsb[t] as usize);
-            assert!(
-                t < 8 || (rows == 0 && colsb == 0),
-                "palette 1 has eight tiles"
-            );
-            assert!(
-                rows <= 16 && colsb <= 64 && colsb % 4 == 0,
-                "tile {t}: {rows} x {colsb}"
-            );
-            assert_eq!(rows == 0, colsb == 0, "tile {t}: {rows} x {colsb}");
-        }
-        self.cfg = Some(*cfg);
-        self.tiles = [[0; 1024]; 8];
-    }
-
-    unsafe fn load(&mut self, t: u8, p: *const u8, stride: usize) {
-        let (rows, colsb) = self.shape(t);
-        for r in 0..rows {
-            // SAFETY: the caller's contract.
-            let src = unsafe { std::slice::from_raw_parts(p.add(r * stride), colsb) };
-            self.tiles[t as usize][r * 64..][..colsb].copy_from_slice(src);
-        }
-    }
-
-    unsafe fn store(&mut self, t: u8, p: *mut u8, stride: usize) {
-        let (rows, colsb) = self.shape(t);
-        for r in 0..rows {
-            let src = &self.tiles[t as usize][r * 64..][..colsb];
-            // SAFETY: the caller's contract.
-            unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), p.add(r * stride), colsb) };
-        }
-    }
-
-    unsafe fn dot(&mut self, c: u8, a: u8, b: u8) {
-        let ((m, n4), (ma, k4), (kb, nb4)) = (self.shape(c), self.shape(a), self.shape(b));
-        assert!(c != a && c != b && a != b, "TDPBF16PS takes three tiles");
-        assert_eq!(m, ma, "C and A rows");
-        assert_eq!(n4, nb4, "C and B bytes per row");
-        assert_eq!(k4, 4 * kb, "A's pairs per row and B's rows");
-        for row in 0..m {
-            for col in 0..n4 / 4 {
-                let mut sum = self.f32_at(c, row, col);
-                for k in 0..kb {
-                    sum += self.bf16_at(a, row, 2 * k) * self.bf16_at(b, k, 2 * col);
-                    sum += self.bf16_at(a, row, 2 * k + 1) * self.bf16_at(b, k, 2 * col + 1);
-                }
-                let at = row * 64 + 4 * col;
-                self.tiles[c as usize][at..at + 4].copy_from_slice(&sum.to_le_bytes());
-            }
-        }
-    }
-
-    unsafe fn release(&mut self) {
-        self.cfg = None;
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn values(len: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed;
-        (0..len)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                ((s >> 8) as f32 / (1u32 << 24) as f32 - 0.5) * 2.0
-            })
-            .collect()
-    }
-
-    /// Pairs, and the values bf16 keeps of them (low half first).
-    type Paired = (Vec<u32>, Vec<f32>);
-
-    /// `[kc][MR]` and `[kc][NR]` pairs of random values.
-    fn operands(kc: usize, seed: u32) -> (Paired, Paired) {
-        let pairs = |v: &[f32]| -> Paired {
-            let p: Vec<u32> = v
-                .chunks_exact(2)
-                .map(|c| super::super::pairs::pair(c[0], c[1]))
-                .collect();
-            let kept = p
-                .iter()
-                .flat_map(|&p| [f32::from_bits(p << 16), f32::from_bits(p & 0xffff_0000)])
-                .collect();
-            (p, kept)
-        };
-        // Pairs along the reduction: row t of a panel holds (value 2t, value 2t+1) per lane.
-        let panel = |width: usize, seed: u32| {
-            let v = values(2 * kc * width, seed);
-            let mut along = vec![0f32; 2 * kc * width];
-            for t in 0..kc {
-                for l in 0..width {
-                    along[2 * (t * width + l)] = v[(2 * t) * width + l];
-                    along[2 * (t * width + l) + 1] = v[(2 * t + 1) * width + l];
-                }
-            }
-            pairs(&along)
-        };
-        (panel(MR, seed), panel(NR, seed + 1))
-    }
-
-    /// The tile on the emulated unit against sums in f64 of the bf16 values: every shape of
-    /// partial tile and step, both starts, each activation.
-    #[test]
-    fn the_tile_kernel_sums_the_pairs_as_the_f64_reference() {
-        run_against_reference(&mut Emulated::default(), "emulated");
-        if available() {
-            println!("AMX: the hardware tile unit ran too");
-            #[cfg(target_arch = "x86_64")]
-            run_against_reference(&mut Hardware, "hardware");
-        } else {
-            println!(
-                "skipped on the hardware: no AMX-BF16 here; bf16 runs {}",
-                bf16_kernel()
-            );
-        }
-    }
-
-    fn run_against_reference(unit: &mut impl Tiles, name: &str) {
-        for kc in [1, 15, 16, 17, 40, 64] {
-            let ((a, av), (b, bv)) = operands(kc, kc as u32);
-            let tiles = pack_weights(&a, kc);
-            for (rows, cols) in [(MR, NR), (5, 37), (1, 1), (MR, 17)] {
-                for act in [Activation::Identity, Activation::Relu, Activation::Silu] {
-                    for accumulate in [false, true] {
-                        let ldc = NR + 3;
-                        let before = values(MR * ldc, 99);
-                        let mut c = before.clone();
-                        let bias = values(MR, 7);
-                        let start = if accumulate {
-                            Start::Accumulate
-                        } else {
-                            Start::Bias(&bias)
-                        };
-                        // SAFETY: the emulation, or AMX where `available` said so; `c` holds
-                        // `MR` rows `ldc` apart.
-                        unsafe {
-                            with_tiles(unit, |u| {
-                                tile(
-                                    u,
-                                    kc,
-                                    &tiles,
-                                    &b,
-                                    (c.as_mut_ptr(), ldc),
-                                    (rows, cols),
-                                    start,
-                                    act,
-                                )
-                            })
-                        };
-                        for r in 0..MR {
-                            for col in 0..ldc {
-                                let got = c[r * ldc + col];
-                                if r >= rows || col >= cols {
-                                    assert_eq!(
-                                        got,
-                                        before[r * ldc + col],
-                                        "{name}: outside the tile"
-                                    );
-                                    continue;
-                                }
-                                let mut sum = if accumulate {
-                                    before[r * ldc + col]
-                                } else {
-                                    bias[r]
-                                } as f64;
-                                let mut size = sum.abs();
-                                for t in 0..kc {
-                                    for h in 0..2 {
-                                        let p = av[2 * (t * MR + r) + h] as f64
-                                            * bv[2 * (t * NR + col) + h] as f64;
-                                        sum += p;
-                                        size += p.abs();
-                                    }
-                                }
-                                let want = match act {
-                                    Activation::Identity => sum,
-                                    Activation::Relu => sum.max(0.0),
-                                    Activation::Silu => sum / (1.0 + (-sum).exp()),
-                                };
-                                assert!(
-                                    (got as f64 - want).abs() <= 1e-5 * (1.0 + size),
-                                    "{name}: kc {kc} {rows}x{cols} {act:?} accumulate {accumulate} \
-                                     ({r}, {col}): {got} vs {want}"
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn weight_tiles_hold_each_channels_consecutive_pairs() {
-        let kp = 21;
-        let pairs: Vec<u32> = (0..(2 * kp * MR) as u32).map(|i| i + 1).collect();
-        let tiles = pack_weights(&pairs, kp);
-        let steps = kp.div_ceil(STEP);
-        assert_eq!(tiles.len(), 2 * steps * MR * STEP);
-        for panel in 0..2 {
-            for m in 0..MR {
-                for t in 0..steps * STEP {
-                    let got = tiles[((panel * steps + t / STEP) * MR + m) * STEP + t % STEP];
-                    let want = if t < kp {
-                        pairs[(panel * kp + t) * MR + m]
-                    } else {
-                        0
-                    };
-                    assert_eq!(got, want, "panel {panel} channel {m} pair {t}");
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn the_configuration_is_what_ldtilecfg_takes() {
-        let cfg = TileConfig::kernel();
-        assert_eq!(size_of::<TileConfig>(), 64);
-        // SAFETY: plain bytes of a repr(C) struct.
-        let bytes: [u8; 64] = unsafe { std::mem::transmute(cfg) };
-        assert_eq!(bytes[0], 1, "palette");
-        assert_eq!(
-            &bytes[16..18],
-            &64u16.to_le_bytes(),
-            "tile 0's bytes per row"
-        );
-        assert_eq!(bytes[48 + 4], STEP as u8, "tile 4's rows");
-        assert_eq!(bytes[48 + 3], MR as u8, "tile 3's rows");
-        let mut unit = Emulated::default();
-        // SAFETY: the emulation.
-        unsafe { unit.configure(&cfg) };
     }
 }

@@ -131,14 +131,12 @@ impl PackedConv {
 
     /// The tile unit and weight tiles of a bf16 call on the packed pairs: AMX where the CPU
     /// has it (the emulation in tests that ask for it), `None` for the `VDPBF16PS` kernel.
-    pub(super) fn amx_for_call(&self) -> Option<(super::amx::Unit, &[u32])> {
+    pub(super) fn amx_for_call(&self) -> Option<super::amx::Weights<'_>> {
         let unit = self.amx_unit()?;
         let pairs = self.pairs_for_call()?;
         let kp = (self.c_in * self.kernel[0] * self.kernel[1]).div_ceil(2);
-        Some((
-            unit,
-            self.amx.get_or_init(|| super::amx::pack_weights(pairs, kp)),
-        ))
+        let tiles = self.amx.get_or_init(|| super::amx::pack_weights(pairs, kp));
+        Some(super::amx::Weights { unit, tiles, kp })
     }
 
     #[cfg(not(test))]

@@ -260,10 +260,7 @@ impl PackedConv {
         };
         // On AMX every block but the last starts a tile step (16 pairs).
         let amx = pairs.and_then(|_| self.amx_for_call());
-        let kc_max = match amx {
-            Some(_) => kc_max.next_multiple_of(2 * super::amx::STEP),
-            None => kc_max,
-        };
+        let kc_max = amx.map_or(kc_max, |_| kc_max.next_multiple_of(2 * super::amx::STEP));
         let pixels = oh * ow;
         // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
         // tasks a thread on small maps, groups of output channels (each group packs its
@@ -387,8 +384,8 @@ impl PackedConv {
                 let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
                 // SAFETY: the unit runs here (`amx_for_call`); this task's tiles are the
                 // thread's until its end.
-                if let Some((unit, _)) = amx {
-                    unsafe { unit.begin() };
+                if let Some(amx) = amx {
+                    unsafe { amx.unit.begin() };
                 }
                 PANELS.with_borrow_mut(|buf| {
                     PAIRED.with_borrow_mut(|paired| {
@@ -449,21 +446,10 @@ impl PackedConv {
                                                 kernel::ahead(pw, (i + 1 < i1).then(|| at(i + 1)));
                                             let b = &paired[j * paired_len..][..kcp * nr];
                                             let tile = (c, out_plane);
-                                            if let Some((unit, tiles)) = amx {
-                                                let step = super::amx::STEP * mr;
-                                                let steps = kp.div_ceil(super::amx::STEP);
-                                                let first = i * steps + k0 / 2 / super::amx::STEP;
-                                                let a = &tiles[first * step..]
-                                                    [..kcp.div_ceil(super::amx::STEP) * step];
-                                                unit.tile(
-                                                    kcp,
-                                                    a,
-                                                    b,
-                                                    tile,
-                                                    (rows, cols),
-                                                    start,
-                                                    act,
-                                                );
+                                            if let Some(amx) = amx {
+                                                let reduction = (k0 / 2, kcp);
+                                                let shape = (rows, cols);
+                                                amx.tile(i, reduction, b, tile, shape, start, act);
                                                 continue;
                                             }
                                             super::pairs::tile(
@@ -498,9 +484,9 @@ impl PackedConv {
                         }
                     });
                 });
-                if let Some((unit, _)) = amx {
+                if let Some(amx) = amx {
                     // SAFETY: begun above, on this thread.
-                    unsafe { unit.end() };
+                    unsafe { amx.unit.end() };
                 }
             });
         });
