@@ -1,5 +1,5 @@
 //! AMX's tile multiply for the bf16 pairs path: `TDPBF16PS` multiplies a tile of 8 rows of
-//! 16 weight pairs by a tile of 16 pixel-pair rows into 8 x 16 f32 sums, the work of 64
+//! 16 weight pairs by a tile of 16 pixel-pair rows into 8 x 16 f32 sums, the work of 128
 //! `VDPBF16PS` in one instruction. The pairs kernel's tile (`MR x NR` = 8 x 48, over `kc`
 //! pairs) keeps its shape: three accumulator tiles side by side, one weight tile and three
 //! pixel tiles a step of 16 pairs. The pixel panels are the pairs kernel's own, already in the
@@ -7,9 +7,10 @@
 //! weights are laid out again once, a tile's rows each holding 16 consecutive pairs
 //! ([`pack_weights`]).
 //!
-//! The tile instructions are issued through [`Tiles`]: [`Hardware`] by `asm!`, and in tests an
-//! emulation of the same instructions, with the architecture's shape rules, so that the
-//! layout, strides and configuration are checked on CPUs without AMX too.
+//! The tile instructions are issued through [`Tiles`]: [`Hardware`] by `asm!`, or an emulation
+//! of the same instructions with the architecture's shape rules ([`Emulated`]), which tests run
+//! on CPUs without AMX too (the layout, strides and configuration) and against which the
+//! hardware's first product is checked before the pairs path uses it.
 
 use super::Activation;
 use super::kernel::Start;

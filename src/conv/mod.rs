@@ -9,7 +9,8 @@
 //! In bf16 on AVX512_BF16 the kernels multiply pairs of bf16 values (`pairs`): 1x1 layers pair
 //! their input rows as they pack them, stride-1 layers larger than 1x1 read their input
 //! converted once into zero-padded planes of channel pairs, with no patch panels (`planes`);
-//! Winograd's form stays f32.
+//! Winograd's form stays f32. On CPUs with AMX-BF16 the packed pairs' tiles run on the tile
+//! unit instead (`amx`).
 //! For training, [`conv2d_trained`] makes it an operation of burn's autodiff with its own
 //! backward pass ([`input_grad`], [`weight_grad`], [`bias_grad`]).
 //!
@@ -18,11 +19,12 @@
 //! on any other backend.
 
 //!
-//! The files, bottom up: `kernel` (micro-kernels), `pack` (weight and pixel panels),
-//! `winograd`, `packed` (construction), `run` (the forward paths) and `backward` (the
-//! gradients, for training) work on host slices and name no burn type; `adapter` is the burn
-//! side for inference (from `Conv2d` and `BatchNorm`, tensors in and out, weights shared with
-//! burn's modules) and `autodiff` for training (the core as an operation of burn's autodiff).
+//! The files, bottom up: `kernel` (micro-kernels; `pairs` and `amx` in bf16), `pack` (weight
+//! and pixel panels), `winograd`, `packed` (construction), `run` (the forward paths) and
+//! `backward` (the gradients, for training) work on host slices and name no burn type;
+//! `adapter` is the burn side for inference (from `Conv2d` and `BatchNorm`, tensors in and out,
+//! weights shared with burn's modules) and `autodiff` for training (the core as an operation of
+//! burn's autodiff).
 //! For benchmarks, [`profile`] records each call's wall time by layer shape and path, and
 //! [`peak`] measures the peak rate of the multiply-adds the kernels are built on.
 
