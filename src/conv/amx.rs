@@ -347,13 +347,23 @@ thread_local! {
     static EMULATED: std::cell::RefCell<Emulated> = std::cell::RefCell::new(Emulated::default());
 }
 
+thread_local! {
+    /// How many [`Unit::begin`]s on this thread await their [`Unit::end`]: a task that waits
+    /// inside another (a pool's stolen work) must not release the tiles the outer one uses.
+    static BEGUN: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
 impl Unit {
-    /// Loads the kernel's configuration on this thread: before its first [`Unit::tile`].
+    /// Loads the kernel's configuration on this thread, where no earlier `begin` has: before
+    /// its first [`Unit::tile`].
     ///
     /// # Safety
     /// For [`Unit::Hardware`], [`available`]; nothing else configures this thread's tiles
-    /// until [`Unit::end`].
+    /// until the matching [`Unit::end`].
     pub(super) unsafe fn begin(self) {
+        if BEGUN.replace(BEGUN.get() + 1) > 0 {
+            return;
+        }
         let cfg = TileConfig::kernel();
         // SAFETY: the caller's contract.
         match self {
@@ -366,11 +376,16 @@ impl Unit {
         }
     }
 
-    /// Releases this thread's tiles.
+    /// Releases this thread's tiles at the last [`Unit::begin`]'s end.
     ///
     /// # Safety
     /// After [`Unit::begin`] on this thread.
     pub(super) unsafe fn end(self) {
+        let left = BEGUN.get() - 1;
+        BEGUN.set(left);
+        if left > 0 {
+            return;
+        }
         // SAFETY: the caller's contract.
         match self {
             #[cfg(target_arch = "x86_64")]

@@ -171,3 +171,30 @@ fn the_configuration_is_what_ldtilecfg_takes() {
     // SAFETY: the emulation.
     unsafe { unit.configure(&cfg) };
 }
+
+/// A task begun inside another on the same thread (a pool's stolen work) leaves the tiles
+/// configured until the outer task ends.
+#[test]
+fn a_nested_begin_keeps_the_tiles_until_the_outer_end() {
+    let kc = STEP;
+    let ((a, _), (b, _)) = operands(kc, 3);
+    let tiles = pack_weights(&a, kc);
+    let bias = [0f32; MR];
+    let run = || {
+        let mut c = vec![0f32; MR * NR];
+        let (start, act) = (Start::Bias(&bias), Activation::Identity);
+        // SAFETY: the emulation; `c` holds the tile.
+        unsafe { Unit::Emulated.tile(kc, &tiles, &b, (c.as_mut_ptr(), NR), (MR, NR), start, act) }
+    };
+    // SAFETY: the emulation.
+    unsafe {
+        Unit::Emulated.begin();
+        Unit::Emulated.begin();
+        Unit::Emulated.end();
+    }
+    run();
+    // SAFETY: as above.
+    unsafe { Unit::Emulated.end() };
+    let released = std::panic::catch_unwind(std::panic::AssertUnwindSafe(run));
+    assert!(released.is_err(), "the tiles are released at the outer end");
+}
