@@ -121,8 +121,8 @@ pub(super) fn pair_rows(src: &[f32], k: usize, width: usize, dst: &mut [u32]) {
 /// `dst`, lanes past `len` zero: the pairs panels with no f32 panel first. A channel pair's run
 /// is paired across all the panels before the next pair: each channel's pixels are read as one
 /// stream (a panel at a time, the pairs of a panel each a row from a different page, left the
-/// hardware's prefetchers nothing to follow). Each channel's run `ahead` pixels further on is
-/// asked for into L2, for the block that pairs it next.
+/// hardware's prefetchers nothing to follow). The values `ahead` of each channel's run are
+/// asked for into L2 as it is read: the caller's next run to pair.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn pair_channels(
     x: &[f32],
@@ -130,7 +130,7 @@ pub(super) fn pair_channels(
     (p0, len): (usize, usize),
     (k0, kc): (usize, usize),
     prologue: Option<super::pack::Prologue>,
-    (nr, panel, ahead): (usize, usize, usize),
+    (nr, panel, ahead): (usize, usize, isize),
     dst: &mut [u32],
 ) {
     let half = |c: usize| {
@@ -138,7 +138,7 @@ pub(super) fn pair_channels(
             return Half::Zero;
         }
         let row = &x[c * pixels + p0..][..len];
-        kernel::prefetch::<{ kernel::INTO_L2 }>(row.as_ptr().wrapping_add(ahead), 4 * len);
+        kernel::prefetch::<{ kernel::INTO_L2 }>(row.as_ptr().wrapping_offset(ahead), 4 * len);
         Half::channel(row, prologue, c)
     };
     let dst = uninit(dst);

@@ -298,8 +298,14 @@ impl PackedConv {
             let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
             let kc = kc_max.min(k - k0);
             if pair_rows_in_place {
-                // The whole block at once: each channel's pixels read as one run.
-                let (pixels, panels) = ((p_start, p_end - p_start), (nr, paired_len, block));
+                // The whole block at once: each channel's pixels read as one run, and the run
+                // the block pairs next asked for: the next reduction block's channel at these
+                // pixels, or after the last, the next pixel block's first channels.
+                let ahead = match k0 + kc < k {
+                    true => (kc * in_plane) as isize,
+                    false => block as isize - (k0 * in_plane) as isize,
+                };
+                let (pixels, panels) = ((p_start, p_end - p_start), (nr, paired_len, ahead));
                 super::pairs::pair_channels(
                     x,
                     in_plane,
