@@ -20,6 +20,9 @@ use super::{Activation, OutPtr, kernel};
 pub(super) const MR: usize = 8;
 /// Columns of a tile: three vectors of 16 f32 lanes.
 pub(super) const NR: usize = 48;
+/// Channels ahead of the one being paired whose run a 1x1 layer's pairing asks for into L1:
+/// the far request (L2, a block ahead) does not always arrive in time on large inputs.
+const CHANNELS_AHEAD: usize = 4;
 /// Pairs of the reduction per block: a right-hand panel (`KC x NR` pairs, 24 KiB) stays in
 /// the L1 cache while every left-hand panel streams past it.
 const KC: usize = 128;
@@ -122,7 +125,8 @@ pub(super) fn pair_rows(src: &[f32], k: usize, width: usize, dst: &mut [u32]) {
 /// is paired across all the panels before the next pair: each channel's pixels are read as one
 /// stream (a panel at a time, the pairs of a panel each a row from a different page, left the
 /// hardware's prefetchers nothing to follow). The values `ahead` of each channel's run are
-/// asked for into L2 as it is read: the caller's next run to pair.
+/// asked for into L2 as it is read (the caller's next run to pair), and the run of the channel
+/// [`CHANNELS_AHEAD`] further into L1.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn pair_channels(
     x: &[f32],
@@ -139,6 +143,10 @@ pub(super) fn pair_channels(
         }
         let row = &x[c * pixels + p0..][..len];
         kernel::prefetch::<{ kernel::INTO_L2 }>(row.as_ptr().wrapping_offset(ahead), 4 * len);
+        if c + CHANNELS_AHEAD < k0 + kc {
+            let near = row.as_ptr().wrapping_add(CHANNELS_AHEAD * pixels);
+            kernel::prefetch::<{ kernel::INTO_L1 }>(near, 4 * len);
+        }
         Half::channel(row, prologue, c)
     };
     let dst = uninit(dst);
