@@ -234,3 +234,41 @@ fn both_forms_take_winograd_on_large_maps_only() {
     assert!(lazy.winograd.is_none() && lazy.direct_weights().as_deref() == Some(&w[..]));
     assert!(!conv.with_winograd(Winograd::Off).takes_winograd(40, 40));
 }
+
+/// The lazy form's weight transform, a block of input channels at a time (two channels a
+/// step, an odd one last), against the whole transform made at load time: each panel's
+/// points for channels `k0 .. k0 + kc`, within float rounding (f32 against f64).
+#[test]
+fn a_weight_panel_transformed_at_use_is_the_load_time_transform() {
+    let mut rng = Rng::new(44);
+    let (c_out, c_in) = (13, 7);
+    let weight = random(&mut rng, c_out * c_in * 9, 1.0);
+    for mr in [8, 4] {
+        let packed = crate::conv::pack::pack_weights(&weight, c_out, 9 * c_in, mr);
+        let whole = winograd::transform_weights(&weight, c_out, c_in, mr);
+        for (k0, kc) in [(0, c_in), (2, 5), (3, 3), (6, 1)] {
+            for p in 0..c_out.div_ceil(mr) {
+                let mut u = vec![f32::NAN; winograd::POINTS * kc * mr];
+                winograd::transform_weight_panel(
+                    &packed[p * 9 * c_in * mr..],
+                    mr,
+                    (k0, kc),
+                    &mut u,
+                );
+                for point in 0..winograd::POINTS {
+                    for kk in 0..kc {
+                        for r in 0..mr {
+                            let got = u[(point * kc + kk) * mr + r];
+                            let want =
+                                whole[((p * winograd::POINTS + point) * c_in + k0 + kk) * mr + r];
+                            assert!(
+                                (got - want).abs() <= 1e-6 * (1.0 + want.abs()),
+                                "mr {mr} block {k0}+{kc} panel {p} point {point} channel {kk} row {r}: {got} vs {want}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

@@ -126,35 +126,62 @@ fn g3<T: Lanes>(d: [T; 3]) -> [T; ALPHA] {
 /// of rounding of [`transform_weights`].
 pub fn transform_weight_panel(panel: &[f32], mr: usize, (k0, kc): (usize, usize), out: &mut [f32]) {
     assert!(panel.len() >= (k0 + kc) * 9 * mr && out.len() >= POINTS * kc * mr);
-    // Compiled for the widest vectors the CPU has (8 or 4 lanes of a channel's taps at once).
+    // Compiled for the widest vectors the CPU has: two channels' taps at once (16 or 8 lanes).
     crate::cpu::multiversion(
         #[inline(always)]
         || match mr {
-            8 => weight_panel::<8>(panel, k0, kc, out),
-            4 => weight_panel::<4>(panel, k0, kc, out),
+            8 => weight_panel::<8, 16>(panel, k0, kc, out),
+            4 => weight_panel::<4, 8>(panel, k0, kc, out),
             _ => unreachable!("the micro-kernels are 4 or 8 rows tall"),
         },
     )
 }
 
+/// [`transform_weight_panel`] a step of `L / MR` channels at a time, whose outputs lie side by
+/// side (`[point][kc][mr]`), the last channels one at a time.
 #[inline(always)]
-fn weight_panel<const MR: usize>(panel: &[f32], k0: usize, kc: usize, out: &mut [f32]) {
-    for kk in 0..kc {
-        let taps = &panel[(k0 + kk) * 9 * MR..][..9 * MR];
-        let tap = |t: usize| -> [f32; MR] {
-            let mut v = [0.0; MR];
-            v.copy_from_slice(&taps[t * MR..][..MR]);
-            v
-        };
-        let mut cols = [[[0.0; MR]; ALPHA]; 3];
-        for (x, col) in cols.iter_mut().enumerate() {
-            *col = g3([tap(x), tap(3 + x), tap(6 + x)]);
+fn weight_panel<const MR: usize, const L: usize>(
+    panel: &[f32],
+    k0: usize,
+    kc: usize,
+    out: &mut [f32],
+) {
+    let mut kk = 0;
+    while kk < kc {
+        if kk + L / MR <= kc {
+            weight_channels::<MR, L>(panel, k0 + kk, (kk, kc), out);
+            kk += L / MR;
+        } else {
+            weight_channels::<MR, MR>(panel, k0 + kk, (kk, kc), out);
+            kk += 1;
         }
-        for i in 0..ALPHA {
-            let row = g3([cols[0][i], cols[1][i], cols[2][i]]);
-            for (j, v) in row.iter().enumerate() {
-                out[((i * ALPHA + j) * kc + kk) * MR..][..MR].copy_from_slice(v);
-            }
+    }
+}
+
+/// `G g G^T` of the `L / MR` channels from `c` of a weight panel, into their slots `kk ..` of
+/// `out`'s `kc` a point.
+#[inline(always)]
+fn weight_channels<const MR: usize, const L: usize>(
+    panel: &[f32],
+    c: usize,
+    (kk, kc): (usize, usize),
+    out: &mut [f32],
+) {
+    let tap = |t: usize| -> [f32; L] {
+        let mut v = [0.0; L];
+        for (i, lanes) in v.chunks_exact_mut(MR).enumerate() {
+            lanes.copy_from_slice(&panel[((c + i) * 9 + t) * MR..][..MR]);
+        }
+        v
+    };
+    let mut cols = [[[0.0; L]; ALPHA]; 3];
+    for (x, col) in cols.iter_mut().enumerate() {
+        *col = g3([tap(x), tap(3 + x), tap(6 + x)]);
+    }
+    for i in 0..ALPHA {
+        let row = g3([cols[0][i], cols[1][i], cols[2][i]]);
+        for (j, v) in row.iter().enumerate() {
+            out[((i * ALPHA + j) * kc + kk) * MR..][..L].copy_from_slice(v);
         }
     }
 }
