@@ -397,6 +397,16 @@ impl Unit {
         }
     }
 
+    /// [`Unit::begin`], and [`Unit::end`] when the guard drops.
+    ///
+    /// # Safety
+    /// As [`Unit::begin`].
+    pub(super) unsafe fn begun(self) -> Begun {
+        // SAFETY: the caller's contract.
+        unsafe { self.begin() };
+        Begun(self, std::marker::PhantomData)
+    }
+
     /// [`tile`] on this unit.
     ///
     /// # Safety
@@ -424,6 +434,17 @@ impl Unit {
                 EMULATED.with_borrow_mut(|e| unsafe { tile(e, kc, a, b, c, shape, start, act) })
             }
         }
+    }
+}
+
+/// A thread's tiles configured by [`Unit::begun`], released as it drops (on this thread: a
+/// raw pointer's marker keeps it from being sent).
+pub(super) struct Begun(Unit, std::marker::PhantomData<*const ()>);
+
+impl Drop for Begun {
+    fn drop(&mut self) {
+        // SAFETY: made by `Unit::begun` on this thread, which it never leaves.
+        unsafe { self.0.end() }
     }
 }
 

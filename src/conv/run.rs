@@ -298,13 +298,8 @@ impl PackedConv {
             let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
             let kc = kc_max.min(k - k0);
             if pair_rows_in_place {
-                // The whole block at once: each channel's pixels read as one run, and the run
-                // the block pairs next asked for: the next reduction block's channel at these
-                // pixels, or after the last, the next pixel block's first channels.
-                let ahead = match k0 + kc < k {
-                    true => (kc * in_plane) as isize,
-                    false => block as isize - (k0 * in_plane) as isize,
-                };
+                // The whole block at once: each channel's pixels read as one run.
+                let ahead = super::pairs::next_run(k, (k0, kc), in_plane, block);
                 let (pixels, panels) = ((p_start, p_end - p_start), (nr, paired_len, ahead));
                 super::pairs::pair_channels(
                     x,
@@ -389,10 +384,8 @@ impl PackedConv {
                 let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
                 let (p_start, p_end) = (blk * block, ((blk + 1) * block).min(pixels));
                 // SAFETY: the unit runs here (`amx_for_call`); this task's tiles are the
-                // thread's until its end.
-                if let Some(amx) = amx {
-                    unsafe { amx.unit.begin() };
-                }
+                // thread's until the guard drops, at its end.
+                let _tiles = amx.map(|amx| unsafe { amx.unit.begun() });
                 PANELS.with_borrow_mut(|buf| {
                     PAIRED.with_borrow_mut(|paired| {
                         let n_panels = (p_end - p_start).div_ceil(nr);
@@ -490,10 +483,6 @@ impl PackedConv {
                         }
                     });
                 });
-                if let Some(amx) = amx {
-                    // SAFETY: begun above, on this thread.
-                    unsafe { amx.unit.end() };
-                }
             });
         });
     }
