@@ -21,6 +21,12 @@ impl Default for Emulated {
 }
 
 impl Emulated {
+    /// Whether a configuration is loaded (between `LDTILECFG` and `TILERELEASE`).
+    #[cfg(test)]
+    pub(super) fn configured(&self) -> bool {
+        self.cfg.is_some()
+    }
+
     fn shape(&self, t: u8) -> (usize, usize) {
         let cfg = self
             .cfg

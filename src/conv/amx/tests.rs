@@ -173,28 +173,26 @@ fn the_configuration_is_what_ldtilecfg_takes() {
 }
 
 /// A task begun inside another on the same thread (a pool's stolen work) leaves the tiles
-/// configured until the outer task ends.
+/// configured until the outer task ends, and a guard ends what it began as it drops.
 #[test]
 fn a_nested_begin_keeps_the_tiles_until_the_outer_end() {
-    let kc = STEP;
-    let ((a, _), (b, _)) = operands(kc, 3);
-    let tiles = pack_weights(&a, kc);
-    let bias = [0f32; MR];
-    let run = || {
-        let mut c = vec![0f32; MR * NR];
-        let (start, act) = (Start::Bias(&bias), Activation::Identity);
-        // SAFETY: the emulation; `c` holds the tile.
-        unsafe { Unit::Emulated.tile(kc, &tiles, &b, (c.as_mut_ptr(), NR), (MR, NR), start, act) }
-    };
+    let configured = || EMULATED.with_borrow(|e| e.configured());
     // SAFETY: the emulation.
     unsafe {
         Unit::Emulated.begin();
         Unit::Emulated.begin();
         Unit::Emulated.end();
     }
-    run();
+    assert!(configured(), "the outer task's tiles stay");
     // SAFETY: as above.
     unsafe { Unit::Emulated.end() };
-    let released = std::panic::catch_unwind(std::panic::AssertUnwindSafe(run));
-    assert!(released.is_err(), "the tiles are released at the outer end");
+    assert!(!configured(), "released at the outer end");
+    {
+        // SAFETY: as above.
+        let _outer = unsafe { Unit::Emulated.begun() };
+        let inner = unsafe { Unit::Emulated.begun() };
+        drop(inner);
+        assert!(configured(), "the outer guard's tiles stay");
+    }
+    assert!(!configured(), "released as the outer guard drops");
 }
