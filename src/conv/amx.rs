@@ -16,10 +16,13 @@ use super::Activation;
 use super::kernel::Start;
 use super::pairs::{MR, NR};
 
+// The emulation serves the hardware's check (Linux on x86-64) and the tests.
+#[cfg(any(test, all(target_arch = "x86_64", target_os = "linux")))]
 mod emulated;
 #[cfg(test)]
 mod tests;
 
+#[cfg(any(test, all(target_arch = "x86_64", target_os = "linux")))]
 use emulated::Emulated;
 
 /// Pairs of the reduction in one tile step: a tile row is 64 bytes.
@@ -253,6 +256,7 @@ fn self_check() -> bool {
 }
 
 /// Small exact values: weights `[ceil(kc/16)][MR][16]` pairs, a pixel panel `[kc][NR]`.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 fn probe(kc: usize) -> (Vec<u32>, Vec<u32>) {
     let value = |i: usize| ((i * 37 % 17) as f32 - 8.0) / 8.0;
     let pair = |i: usize| super::pairs::pair(value(2 * i), value(2 * i + 1));
@@ -269,6 +273,7 @@ fn probe(kc: usize) -> (Vec<u32>, Vec<u32>) {
     (a, b)
 }
 
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 fn probe_product(unit: &mut impl Tiles, kc: usize, a: &[u32], b: &[u32]) -> Vec<f32> {
     let mut c = vec![0f32; MR * NR];
     let bias = [0.5f32; MR];

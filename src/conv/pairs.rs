@@ -162,10 +162,9 @@ pub(super) fn pair_channels(
     }
 }
 
-/// The offset from each channel's run of a block's pixels to the run [`pair_channels`] pairs
-/// next, for a 1x1 layer of `k` input channels `plane` values apart paired in reduction blocks
-/// of pixel blocks of `block`: the next block's channels at these pixels, after the last block
-/// the next pixel block's first channels.
+/// The offset from a channel's run to the run [`pair_channels`] pairs next, for a block of
+/// channels `k0 .. k0 + kc` of `k` (planes `plane` values apart) and pixel blocks of `block`:
+/// the same pixels' next block of channels, or after the last, the next pixel block's first.
 pub(super) fn next_run(k: usize, (k0, kc): (usize, usize), plane: usize, block: usize) -> isize {
     match k0 + kc < k {
         true => (kc * plane) as isize,
