@@ -552,13 +552,15 @@ pub(super) unsafe fn tile<U: Tiles>(
         for (j, &t) in C.iter().enumerate() {
             unit.load(t, base.add(16 * j) as *const u8, stride);
         }
-        let mut tail = [0u32; STEP * NR];
+        // Only a partial last step's rows are copied, into zeros.
+        let mut tail;
         for s in 0..steps {
             unit.load(A, a.as_ptr().add(s * MR * STEP) as *const u8, STEP * 4);
             let left = kc - s * STEP;
             let rows_b = if left >= STEP {
                 b.as_ptr().add(s * STEP * NR)
             } else {
+                tail = [0u32; STEP * NR];
                 tail[..left * NR].copy_from_slice(&b[s * STEP * NR..][..left * NR]);
                 tail.as_ptr()
             };

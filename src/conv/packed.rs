@@ -129,11 +129,11 @@ impl PackedConv {
         )
     }
 
-    /// The tile unit and weight tiles of a bf16 call on the packed pairs: AMX where the CPU
-    /// has it (the emulation in tests that ask for it), `None` for the `VDPBF16PS` kernel.
-    pub(super) fn amx_for_call(&self) -> Option<super::amx::Weights<'_>> {
+    /// The tile unit and weight tiles (from the bf16 `pairs` of [`Self::pairs_for_call`]) of a
+    /// bf16 call on the packed pairs: AMX where the CPU has it (the emulation in tests that ask
+    /// for it), `None` for the `VDPBF16PS` kernel.
+    pub(super) fn amx_for_call<'a>(&'a self, pairs: &'a [u32]) -> Option<super::amx::Weights<'a>> {
         let unit = self.amx_unit()?;
-        let pairs = self.pairs_for_call()?;
         let kp = (self.c_in * self.kernel[0] * self.kernel[1]).div_ceil(2);
         let tiles = self.amx.get_or_init(|| super::amx::pack_weights(pairs, kp));
         Some(super::amx::Weights { unit, tiles, kp })

@@ -259,7 +259,7 @@ impl PackedConv {
             (false, _) => kc_max,
         };
         // On AMX every block but the last starts a tile step (16 pairs).
-        let amx = pairs.and_then(|_| self.amx_for_call());
+        let amx = pairs.and_then(|pw| self.amx_for_call(pw));
         let kc_max = amx.map_or(kc_max, |_| kc_max.next_multiple_of(2 * super::amx::STEP));
         let pixels = oh * ow;
         // Pixel blocks of at most PANELS_PER_BLOCK panels, balanced; then, for at least two
