@@ -86,6 +86,9 @@ fn main() -> ExitCode {
 }
 
 fn run(a: &Args) -> Result<()> {
+    // The allocator as the model-running examples set it, so that a layer's buffers come
+    // from where they come in a model.
+    usv_vision::cpu::malloc_for_the_pool();
     let (w, h) = support::parse_size("--size", &a.size)?;
     let (w, h) = (w as usize, h as usize);
     let (k, s) = (a.kernel, a.stride);

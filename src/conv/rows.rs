@@ -83,9 +83,7 @@ impl PackedConv {
         profile::timed(
             || self.layer_time(&band, path),
             || {
-                // The weights transformed at the call, where the band's tiles are enough to pay.
-                let at_call = self.winograd_at_call(&band);
-                let u = self.winograd.as_deref().or(at_call.as_deref());
+                let u = self.winograd.as_deref();
                 // SAFETY: `held` holds every input row the tiles read inside the map and
                 // `into` their output rows (both checked above), in buffers of those lengths.
                 unsafe {

@@ -200,8 +200,7 @@ impl PackedConv {
         debug_assert!(!adding || path == profile::Path::Winograd);
         match path {
             profile::Path::Winograd => {
-                let at_call = self.winograd_at_call(g);
-                let u = self.winograd.as_deref().or(at_call.as_deref());
+                let u = self.winograd.as_deref();
                 // SAFETY: the caller's contract, forwarded.
                 unsafe { self.compute_winograd(x, g, prologue, (out, adding), u) };
                 return;

@@ -1,13 +1,14 @@
 //! Winograd's form: against a direct convolution on every kernel, the layers and maps it takes;
 //! its plan against the per-task transform (the input transformed once for all the groups of
-//! output channels, and the smaller reduction blocks of tasks with few outputs, give the same
-//! output bit for bit: the same products, summed in the same order); and a residual summed in
-//! its output transform.
+//! output channels, the smaller reduction blocks of tasks with few outputs, and a lazy layer's
+//! weights transformed once a call or in the weights-outer order, give the same output bit for
+//! bit: the same products, summed in the same order); and a residual summed in its output
+//! transform.
 
 use super::*;
 use crate::conv::winograd::{
     self,
-    call::{Plan, tests::PER_TASK},
+    call::{Order, Plan, tests::PER_TASK},
 };
 
 #[test]
@@ -28,10 +29,10 @@ fn a_shared_input_transform_and_smaller_blocks_give_the_per_task_outputs_bit_for
         for (c_in, h, w, c_out) in cases {
             let (mr, nr) = kernel::tile(isa);
             let (th, tw) = winograd::tiles(h, w);
-            let plan = Plan::new(th * tw, c_in, c_out, (mr, nr));
+            let plan = Plan::new(th * tw, c_in, c_out, (mr, nr), false);
             let reference = PER_TASK.with(|p| {
                 p.set(true);
-                let plan = Plan::new(th * tw, c_in, c_out, (mr, nr));
+                let plan = Plan::new(th * tw, c_in, c_out, (mr, nr), false);
                 p.set(false);
                 plan
             });
@@ -82,6 +83,72 @@ fn a_shared_input_transform_and_smaller_blocks_give_the_per_task_outputs_bit_for
                     format!("{isa:?} {form:?} {case:?}")
                 });
             }
+        }
+    }
+}
+
+/// A lazy layer on two and three panels of tiles (its weights transformed a block at a time
+/// in the weights-outer order, then once for the whole call), its reduction in uneven blocks:
+/// bit for bit the per-task transform's output, on a pool of two threads (the plan depends on
+/// the threads).
+#[test]
+fn a_lazy_layer_on_several_panels_gives_the_per_task_outputs_bit_for_bit() {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let mut rng = Rng::new(29);
+    let (c_in, c_out) = (70, 128);
+    for isa in isas() {
+        let (mr, nr) = kernel::tile(isa);
+        // Two and three rows of tiles, `nr - 2` tiles a row: 2 and 3 panels.
+        for (h, order, at_call) in [
+            (8, Order::WeightsOuter, false),
+            (12, Order::TilesOuter, true),
+        ] {
+            let w = 4 * (nr - 2);
+            let case = format!("{isa:?} {c_in}->{c_out} @{h}x{w}");
+            let plan = pool.install(|| Plan::new((h / 4) * (w / 4), c_in, c_out, (mr, nr), true));
+            assert_eq!(plan.panels, h / 4, "{case}");
+            // The byte counts weigh the same on both vector ISAs (48 / 8 = 24 / 4 lanes).
+            if isa != Isa::Portable {
+                assert_eq!(
+                    (plan.order, plan.at_call),
+                    (order, at_call),
+                    "{case}: {plan:?}"
+                );
+            }
+            let (x, conv) = random_layer(
+                &mut rng,
+                (c_in, h, w, c_out, 3, 1, 1),
+                Activation::Silu,
+                isa,
+            );
+            let conv = conv.with_winograd(Winograd::Lazy);
+            let run = |per_task: bool| {
+                pool.install(|| {
+                    PER_TASK.set(per_task);
+                    let mut out = vec![0.0; c_out * h * w];
+                    conv.forward_image(&x, h, w, &mut out).unwrap();
+                    PER_TASK.set(false);
+                    out
+                })
+            };
+            let (got, want) = (run(false), run(true));
+            println!("{case}: {plan:?}");
+            assert_eq!(bits_differ(&got, &want), 0, "{case}: outputs differ");
+            let exact = direct(
+                &x,
+                [c_in, h, w],
+                &conv.direct_weights().unwrap(),
+                [c_out, 3, 3],
+                &conv.bias,
+                1,
+                1,
+                Activation::Silu,
+                None,
+            );
+            assert_close(&got, &exact, || case.clone());
         }
     }
 }

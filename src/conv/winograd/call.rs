@@ -1,6 +1,8 @@
 //! A call of Winograd's form: tasks of one panel of tiles x a group of output channels, the
-//! input transformed per task or, where groups share panels, once for all of them; the 36
-//! point GEMMs per block of the reduction; the output transform with bias and activation.
+//! input transformed per task or, where groups share panels, once for all of them (or, for a
+//! lazy layer's wide weights on a small map, tasks of a group of output channels over all the
+//! panels); the 36 point GEMMs per block of the reduction; the output transform with bias and
+//! activation.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -24,15 +26,40 @@ const FEW_OUTPUTS: usize = 64;
 /// Output channels, in panels, of one task: its transformed outputs (as large as the input
 /// block with 8-channel panels) share the L2 cache with that block.
 const GROUP_PANELS: usize = 16;
-/// The most bytes of a call's transformed input made once for all its tasks.
+/// The most bytes of a call's transformed input made once for all its tasks: a quarter of
+/// the L3 cache of the CPUs measured, where a weights-outer call's tasks each read it again.
+/// Held for the next call, so larger ones would raise the peak memory (BENCHMARKS.md).
 const SHARED_BYTES: usize = 8 << 20;
+/// Panels of tiles from which a lazy layer's call transforms its weights once, not once a
+/// panel ([`Order::TilesOuter`] with [`Plan::at_call`], or [`Order::WeightsOuter`]).
+const AT_CALL_PANELS: usize = 2;
+/// Output-channel panels of a weights-outer task, at most: their transformed block, the
+/// block of one panel of tiles and their transformed outputs for it share the L2 cache.
+const WEIGHTS_OUTER_PANELS: usize = 4;
+/// Input channels of a weights-outer block.
+const KC_WEIGHTS_OUTER: usize = 32;
 
 thread_local! {
-    /// Each thread's buffers (transformed input, transformed output, one panel of weights
-    /// transformed at use).
+    /// Each thread's buffers (transformed input, transformed output, the weight panels
+    /// transformed at use: one, or a weights-outer task's group).
     static BUFFERS: RefCell<[Vec<f32>; 3]> = const { RefCell::new([Vec::new(), Vec::new(), Vec::new()]) };
     /// The calling thread's transformed input shared by a call's tasks.
     static SHARED_INPUT: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// The order of a call's loops.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(in crate::conv) enum Order {
+    /// Tasks of one panel of tiles x a group of output channels, the weights streamed (held
+    /// transformed, or a lazy layer's transformed by each task for the single panel of a
+    /// small map).
+    TilesOuter,
+    /// Tasks of one group of output channels over every panel of tiles, for a lazy layer
+    /// on several panels: each block of its weights transformed once, in L2, while all the
+    /// panels multiply by it, the input transformed once for all the tasks. Transformed once
+    /// per call instead, its weights (four times the direct ones) would go out to memory
+    /// and back.
+    WeightsOuter,
 }
 
 /// How a call splits its work.
@@ -40,29 +67,59 @@ thread_local! {
 pub(in crate::conv) struct Plan {
     /// Panels of `nr` tiles.
     pub panels: usize,
-    /// Groups of output-channel panels (tasks: `panels x groups`).
+    /// Groups of output-channel panels (tasks: `panels x groups`, or `groups` in the
+    /// weights-outer order).
     pub groups: usize,
     /// Output-channel panels of a group (the last may have fewer).
     pub per_group: usize,
     /// Input channels of a reduction block (the last may have fewer).
     pub kc_max: usize,
     /// Whether the input is transformed once for all the groups (several groups, and the
-    /// whole transformed input within [`SHARED_BYTES`]) rather than by each task.
+    /// whole transformed input within [`SHARED_BYTES`], or the weights-outer order) rather
+    /// than by each task.
     pub share: bool,
+    /// The order of the loops.
+    pub order: Order,
+    /// Whether a lazy layer's weights are transformed once for the call, before its tasks.
+    pub at_call: bool,
 }
 
 impl Plan {
     /// The plan for `n_tiles` tiles, `c_in -> c_out` channels and the kernel's `(mr, nr)`
-    /// tile, on the current thread pool: at least two tasks a thread where the channels allow.
+    /// tile, on the current thread pool, the weights `lazy` (transformed at use) or held: at
+    /// least two tasks a thread where the channels allow.
     pub(in crate::conv) fn new(
         n_tiles: usize,
         c_in: usize,
         c_out: usize,
         (mr, nr): (usize, usize),
+        lazy: bool,
     ) -> Plan {
         let panels = n_tiles.div_ceil(nr);
         let co_panels = c_out.div_ceil(mr);
         let want = 2 * rayon::current_num_threads();
+        // A lazy layer on several panels: its weights transformed once, either for the whole
+        // call (written out and read by each panel's tasks) or a block at a time in the
+        // weights-outer order (the transformed input read by each group's task instead),
+        // whichever moves fewer bytes through memory.
+        let several = lazy && panels >= AT_CALL_PANELS;
+        #[cfg(test)]
+        let several = several && !tests::PER_TASK.get();
+        let outer_per_group = co_panels.div_ceil(want).clamp(1, WEIGHTS_OUTER_PANELS);
+        let outer_groups = co_panels.div_ceil(outer_per_group);
+        let transformed = |lanes: usize| lanes * winograd::POINTS * c_in * size_of::<f32>();
+        let (v_bytes, u_bytes) = (transformed(panels * nr), transformed(co_panels * mr));
+        if several && v_bytes * outer_groups <= u_bytes * (panels + 1) && v_bytes <= SHARED_BYTES {
+            return Plan {
+                panels,
+                groups: outer_groups,
+                per_group: outer_per_group,
+                kc_max: c_in.div_ceil(c_in.div_ceil(KC_WEIGHTS_OUTER)),
+                share: true,
+                order: Order::WeightsOuter,
+                at_call: false,
+            };
+        }
         let groups = want
             .div_ceil(panels)
             .max(co_panels.div_ceil(GROUP_PANELS))
@@ -85,6 +142,8 @@ impl Plan {
             per_group,
             kc_max,
             share,
+            order: Order::TilesOuter,
+            at_call: several,
         }
     }
 }
@@ -134,20 +193,24 @@ impl PackedConv {
         u: Option<&[f32]>,
     ) {
         use winograd::POINTS;
-        const ZERO: [f32; 8] = [0.0; 8];
         let (h, w) = (g.h, g.w);
         let (mr, nr) = kernel::tile(self.isa);
         let tw = winograd::tiles(h, w).1;
         let first_tile = tile_rows.start * tw;
         let n_tiles = tile_rows.len() * tw;
         let c_in = self.c_in;
+        let plan = Plan::new(n_tiles, c_in, self.c_out, (mr, nr), u.is_none());
         let Plan {
             panels,
             groups,
             per_group,
             kc_max,
             share,
-        } = Plan::new(n_tiles, c_in, self.c_out, (mr, nr));
+            order,
+            at_call,
+        } = plan;
+        let at_call = at_call.then(|| self.weights_at_call());
+        let u = u.or(at_call.as_deref());
         let co_panels = self.c_out.div_ceil(mr);
         // One panel's transformed input for one block of the reduction.
         let block = POINTS * kc_max * nr;
@@ -172,6 +235,78 @@ impl PackedConv {
             let kc = kc_max.min(c_in - k0);
             winograd::transform_input((x, held), (h, w), runs, (k0, kc), nr, self.isa, prologue, v);
         };
+        let groups_of = |grp: usize| (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+        // One point's GEMM of a block: `kc` channels of the weight panel `i` of the group from
+        // `i0` (its operand `a`, the next one's to fetch) times the panel's transformed input
+        // `v`, into that panel's rows of the group's transformed outputs `m`.
+        let gemm = |(point, i, i0, m_rows): (usize, usize, usize, usize),
+                    (k0, kc): (usize, usize),
+                    a: (&[f32], *const f32),
+                    v: &[f32],
+                    (m, tiles): (&mut [f32], usize)| {
+            const ZERO: [f32; 8] = [0.0; 8];
+            let start = if k0 == 0 {
+                kernel::Start::Bias(&ZERO[..mr])
+            } else {
+                kernel::Start::Accumulate
+            };
+            let b = &v[point * nr..][..(kc - 1) * POINTS * nr + nr];
+            let at = (point * m_rows + (i - i0) * mr) * nr;
+            assert!(m.len() >= at + mr * nr);
+            // SAFETY: the tile lies inside `m` (checked); the ISA was checked when the weights
+            // were packed.
+            unsafe {
+                let c = m.as_mut_ptr().add(at);
+                kernel::run(
+                    self.isa,
+                    kc,
+                    a,
+                    (b, POINTS * nr),
+                    (c, nr),
+                    tiles,
+                    start,
+                    Activation::Identity,
+                );
+            }
+        };
+        let out_ptr = OutPtr(out);
+        // The group's transformed outputs `m` back into the image under a panel's runs.
+        let transform_output = |m: &[f32], (i0, i1): (usize, usize), runs: &[winograd::Run]| {
+            let co0 = i0 * mr;
+            let rows = (i1 * mr).min(self.c_out) - co0;
+            let image = winograd::OutImage {
+                ptr: out_ptr.get(),
+                h,
+                w,
+                held: into,
+                adding,
+            };
+            // SAFETY: `out` holds the rows of these tiles (the caller's contract); this
+            // task owns its tiles of channels co0 .. co0 + rows.
+            unsafe {
+                winograd::transform_output(
+                    m,
+                    (i1 - i0) * mr,
+                    nr,
+                    runs,
+                    (co0, rows),
+                    &self.bias[co0..],
+                    self.activation,
+                    self.isa,
+                    image,
+                )
+            };
+        };
+        // A lazy weight panel's block of channels, transformed into `u` as `[point][kc][mr]`.
+        let transform_weights = |i: usize, (k0, kc): (usize, usize), u: &mut [f32]| {
+            let k = 9 * c_in;
+            winograd::transform_weight_panel(
+                &self.weights[i * k * mr..][..k * mr],
+                mr,
+                (k0, kc),
+                u,
+            );
+        };
         // A shared transform is made in a buffer of the calling thread.
         crate::conv::with_held(&SHARED_INPUT, |all| {
             let shared = share.then(|| {
@@ -185,10 +320,62 @@ impl PackedConv {
                     });
                 &all[..panels * blocks * block]
             });
-            let out_ptr = OutPtr(out);
+            if order == Order::WeightsOuter {
+                let shared = shared.expect("a weights-outer call shares its transformed input");
+                // A task: a group of lazy weight panels, each block of them transformed once
+                // and kept in L2 while every panel of tiles multiplies by it.
+                (0..groups).into_par_iter().for_each(|grp| {
+                    let (i0, i1) = groups_of(grp);
+                    let m_rows = (i1 - i0) * mr;
+                    let per_panel = POINTS * m_rows * nr;
+                    BUFFERS.with_borrow_mut(|[_, m, group_u]| {
+                        m.resize(m.len().max(panels * per_panel + 16), 0.0);
+                        group_u.resize(group_u.len().max(per_group * POINTS * kc_max * mr), 0.0);
+                        for b in 0..blocks {
+                            let k0 = b * kc_max;
+                            let kc = kc_max.min(c_in - k0);
+                            let one = POINTS * kc * mr;
+                            for i in i0..i1 {
+                                transform_weights(i, (k0, kc), &mut group_u[(i - i0) * one..]);
+                            }
+                            for pn in 0..panels {
+                                let (_, _, tiles) = panel(pn);
+                                let v = &shared[(pn * blocks + b) * block..][..block];
+                                let m = &mut m[pn * per_panel..][..per_panel + 16];
+                                // The next panel's block (the next block's first panel after
+                                // the last), asked for into L2 a point's share at a time.
+                                let next = match (pn + 1 < panels, b + 1 < blocks) {
+                                    (true, _) => Some(((pn + 1) * blocks + b) * block),
+                                    (false, true) => Some((b + 1) * block),
+                                    (false, false) => None,
+                                };
+                                let part = block / POINTS;
+                                for point in 0..POINTS {
+                                    if let Some(next) = next {
+                                        let p = shared[next + point * part..].as_ptr();
+                                        let bytes = part * size_of::<f32>();
+                                        kernel::prefetch::<{ kernel::INTO_L2 }>(p, bytes);
+                                    }
+                                    for i in i0..i1 {
+                                        let a = &group_u[(i - i0) * one + point * kc * mr..];
+                                        let a = (&a[..kc * mr], std::ptr::null());
+                                        gemm((point, i, i0, m_rows), (k0, kc), a, v, (m, tiles));
+                                    }
+                                }
+                            }
+                        }
+                        for pn in 0..panels {
+                            let (runs, n_runs, _) = panel(pn);
+                            let m = &m[pn * per_panel..][..per_panel + 16];
+                            transform_output(m, (i0, i1), &runs[..n_runs]);
+                        }
+                    });
+                });
+                return;
+            }
             (0..panels * groups).into_par_iter().for_each(|task| {
                 let (pn, grp) = (task / groups, task % groups);
-                let (i0, i1) = (grp * per_group, ((grp + 1) * per_group).min(co_panels));
+                let (i0, i1) = groups_of(grp);
                 let (runs, n_runs, tiles) = panel(pn);
                 let runs = &runs[..n_runs];
                 let m_rows = (i1 - i0) * mr;
@@ -205,29 +392,8 @@ impl PackedConv {
                                 v
                             }
                         };
-                        let start = if k0 == 0 {
-                            kernel::Start::Bias(&ZERO[..mr])
-                        } else {
-                            kernel::Start::Accumulate
-                        };
                         let mut gemm = |point: usize, i: usize, a: (&[f32], *const f32)| {
-                            let b = &v[point * nr..][..(kc - 1) * POINTS * nr + nr];
-                            let at = (point * m_rows + (i - i0) * mr) * nr;
-                            // SAFETY: the tile lies inside `m` (sized above); the ISA was checked
-                            // when the weights were packed.
-                            unsafe {
-                                let c = m.as_mut_ptr().add(at);
-                                kernel::run(
-                                    self.isa,
-                                    kc,
-                                    a,
-                                    (b, POINTS * nr),
-                                    (c, nr),
-                                    tiles,
-                                    start,
-                                    Activation::Identity,
-                                );
-                            }
+                            gemm((point, i, i0, m_rows), (k0, kc), a, v, (&mut m[..], tiles))
                         };
                         match u {
                             // Each point's block of inputs stays in L1 while the weights stream.
@@ -251,15 +417,9 @@ impl PackedConv {
                             }
                             // A panel's weights, transformed, stay in L2 for its 36 GEMMs.
                             None => {
-                                let k = 9 * c_in;
                                 panel_u.resize(POINTS * kc_max * mr, 0.0);
                                 for i in i0..i1 {
-                                    winograd::transform_weight_panel(
-                                        &self.weights[i * k * mr..][..k * mr],
-                                        mr,
-                                        (k0, kc),
-                                        panel_u,
-                                    );
+                                    transform_weights(i, (k0, kc), panel_u);
                                     for point in 0..POINTS {
                                         let a = &panel_u[point * kc * mr..][..kc * mr];
                                         gemm(point, i, (a, std::ptr::null()));
@@ -269,30 +429,7 @@ impl PackedConv {
                         }
                         k0 += kc;
                     }
-                    let co0 = i0 * mr;
-                    let rows = (i1 * mr).min(self.c_out) - co0;
-                    let image = winograd::OutImage {
-                        ptr: out_ptr.get(),
-                        h,
-                        w,
-                        held: into,
-                        adding,
-                    };
-                    // SAFETY: `out` holds the rows of these tiles (the caller's contract); this
-                    // task owns its tiles of channels co0 .. co0 + rows.
-                    unsafe {
-                        winograd::transform_output(
-                            m,
-                            m_rows,
-                            nr,
-                            runs,
-                            (co0, rows),
-                            &self.bias[co0..],
-                            self.activation,
-                            self.isa,
-                            image,
-                        )
-                    };
+                    transform_output(m, (i0, i1), runs);
                 });
             });
         });
@@ -305,7 +442,8 @@ pub(in crate::conv) mod tests {
 
     thread_local! {
         /// Makes this thread's calls transform their input in each task, in blocks of
-        /// [`super::KC`] channels (the reference of the test in `conv::tests::winograd`).
+        /// [`super::KC`] channels, tiles outer (the reference of the tests in
+        /// `conv::tests::winograd`).
         pub(in crate::conv) static PER_TASK: Cell<bool> = const { Cell::new(false) };
     }
 }

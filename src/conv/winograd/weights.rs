@@ -1,14 +1,11 @@
 //! Winograd's weight transform `U = G g G^T`, made once at load time, or at use
-//! ([`crate::conv::Winograd::Lazy`]: once a call, or a panel at a time), and its inverse.
+//! ([`crate::conv::Winograd::Lazy`]: once a call, or a panel and a block of channels at a
+//! time), and its inverse.
 
 use rayon::prelude::*;
 
 use super::{ALPHA, Lanes, POINTS};
-use crate::conv::{Geometry, PackedConv, Winograd, kernel};
-
-/// Panels of tiles from which [`Winograd::Lazy`] transforms its weights once per call rather
-/// than once per panel.
-const AT_CALL_PANELS: usize = 2;
+use crate::conv::{PackedConv, kernel};
 
 /// `G`: the weight transform's rows.
 const G: [[f64; 3]; ALPHA] = [
@@ -187,17 +184,11 @@ fn weight_channels<const MR: usize, const L: usize>(
 }
 
 impl PackedConv {
-    /// The lazy form's weights transformed once for this call, where its map has several
-    /// panels of tiles: each panel's tasks would transform them again ([`Winograd::Lazy`] keeps
-    /// a weight panel's transform in L2 for the single panel of a small map, where the whole
-    /// transform, four times the weights, would stream from memory). The same f32 arithmetic as
-    /// at use, so the same output.
-    pub(in crate::conv) fn winograd_at_call(&self, g: &Geometry) -> Option<Vec<f32>> {
-        let (mr, nr) = kernel::tile(self.isa);
-        let (th, tw) = super::tiles(g.h, g.w);
-        if self.form != Winograd::Lazy || (th * tw).div_ceil(nr) < AT_CALL_PANELS {
-            return None;
-        }
+    /// The lazy form's weights transformed once for a call on several panels of tiles
+    /// ([`super::call::Plan::at_call`]), as `[panel][point][c_in][mr]`: the same f32
+    /// arithmetic as at use, so the same output.
+    pub(in crate::conv) fn weights_at_call(&self) -> Vec<f32> {
+        let mr = kernel::tile(self.isa).0;
         let (c_in, k) = (self.c_in, 9 * self.c_in);
         let per_panel = POINTS * c_in * mr;
         let mut u = vec![0.0; self.c_out.div_ceil(mr) * per_panel];
@@ -205,6 +196,6 @@ impl PackedConv {
             let panel = &self.weights[i * k * mr..][..k * mr];
             transform_weight_panel(panel, mr, (0, c_in), u);
         });
-        Some(u)
+        u
     }
 }
