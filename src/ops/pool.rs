@@ -127,39 +127,102 @@ fn pool_row(
     acc: &mut [f32],
     dst: &mut [f32],
 ) {
-    let nan_max = |a: f32, b: f32| if a.is_nan() || a > b { a } else { b };
-    let load = |value: f32| act.map_or(value, |(s, t)| (value * s + t).max(0.0));
     let (y0, y1) = win.span(0, oy, h);
-    for (a, &value) in acc.iter_mut().zip(&src[y0 * w..][..w]) {
-        *a = load(value);
+    let first = &src[y0 * w..][..w];
+    // The prologue's branch taken once a row, not once a value.
+    match act {
+        None => acc.copy_from_slice(first),
+        Some((s, t)) => {
+            for (a, &value) in acc.iter_mut().zip(first) {
+                *a = (value * s + t).max(0.0);
+            }
+        }
     }
     for y in y0 + 1..y1 {
         let line = &src[y * w..][..w];
-        match reduce {
-            Reduce::Max => acc
-                .iter_mut()
-                .zip(line)
-                .for_each(|(a, &value)| *a = nan_max(load(value), *a)),
-            Reduce::Mean { .. } => acc
-                .iter_mut()
-                .zip(line)
-                .for_each(|(a, &value)| *a += load(value)),
+        match (reduce, act) {
+            (Reduce::Max, None) => combine(acc, line, |v| v, nan_max),
+            (Reduce::Max, Some((s, t))) => combine(acc, line, |v| (v * s + t).max(0.0), nan_max),
+            (Reduce::Mean { .. }, None) => combine(acc, line, |v| v, |v, a| a + v),
+            (Reduce::Mean { .. }, Some((s, t))) => {
+                combine(acc, line, |v| (v * s + t).max(0.0), |v, a| a + v)
+            }
         }
     }
-    for (ox, o) in dst.iter_mut().enumerate() {
+    let cell = |ox: usize| {
         let (x0, x1) = win.span(1, ox, w);
-        let cells = &acc[x0..x1];
-        *o = match reduce {
-            Reduce::Max => cells.iter().fold(f32::NEG_INFINITY, |m, &a| nan_max(a, m)),
-            Reduce::Mean { count_include_pad } => {
-                let count = if count_include_pad {
-                    win.kernel[0] * win.kernel[1]
-                } else {
-                    (y1 - y0) * (x1 - x0)
-                };
-                cells.iter().sum::<f32>() / count.max(1) as f32
-            }
-        };
+        (x0, x1 - x0)
+    };
+    let rows = y1 - y0;
+    let value = |cells: &[f32]| match reduce {
+        Reduce::Max => cells.iter().fold(f32::NEG_INFINITY, |m, &a| nan_max(a, m)),
+        Reduce::Mean { count_include_pad } => {
+            let count = if count_include_pad {
+                win.kernel[0] * win.kernel[1]
+            } else {
+                rows * cells.len()
+            };
+            cells.iter().sum::<f32>() / count.max(1) as f32
+        }
+    };
+    // The columns whose windows lie whole inside the row take a fixed span: the common
+    // kernels' made with their width known, the same sums in the same order.
+    let (k, s, p) = (win.kernel[1], win.stride[1], win.pad[1]);
+    let inner_from = p.div_ceil(s).min(dst.len());
+    let inner_to = (w + p).checked_sub(k).map_or(inner_from, |room| {
+        (room / s + 1).clamp(inner_from, dst.len())
+    });
+    for ox in (0..inner_from).chain(inner_to..dst.len()) {
+        let (x0, n) = cell(ox);
+        dst[ox] = value(&acc[x0..x0 + n]);
+    }
+    let at = inner_from * s - p;
+    let inner = &mut dst[inner_from..inner_to];
+    match k {
+        2 => fixed::<2>(acc, (at, s), inner, value),
+        3 => fixed::<3>(acc, (at, s), inner, value),
+        _ => fixed_any(acc, (at, s, k), inner, value),
+    }
+}
+
+/// The maximum of two values, `a` if it is NaN (the propagation PyTorch's pools have).
+#[inline(always)]
+fn nan_max(a: f32, b: f32) -> f32 {
+    if a.is_nan() || a > b { a } else { b }
+}
+
+/// One more input row into the pool's row of partial results: `acc[x] = op(load(line[x]),
+/// acc[x])`, a loop the compiler vectorizes.
+#[inline(always)]
+fn combine(acc: &mut [f32], line: &[f32], load: impl Fn(f32) -> f32, op: impl Fn(f32, f32) -> f32) {
+    for (a, &v) in acc.iter_mut().zip(line) {
+        *a = op(load(v), *a);
+    }
+}
+
+/// Output `i` of `dst` from the `K` cells of `acc` at `at + i * stride`.
+#[inline(always)]
+fn fixed<const K: usize>(
+    acc: &[f32],
+    (at, stride): (usize, usize),
+    dst: &mut [f32],
+    value: impl Fn(&[f32]) -> f32,
+) {
+    for (i, o) in dst.iter_mut().enumerate() {
+        let cells: &[f32; K] = acc[at + i * stride..][..K].try_into().expect("K cells");
+        *o = value(cells);
+    }
+}
+
+/// [`fixed`] for a width known only at run time.
+fn fixed_any(
+    acc: &[f32],
+    (at, stride, k): (usize, usize, usize),
+    dst: &mut [f32],
+    value: impl Fn(&[f32]) -> f32,
+) {
+    for (i, o) in dst.iter_mut().enumerate() {
+        *o = value(&acc[at + i * stride..][..k]);
     }
 }
 
@@ -285,7 +348,13 @@ mod tests {
                 );
             }
         };
-        for (k, s, p) in [(3, 2, 1), (2, 2, 0), (3, 1, 1), (4, 3, 2)] {
+        // A map narrower than some windows, whose columns are all at its borders.
+        let narrow = Tensor::<4>::random([1, 2, 3, 2], Distribution::Default, &device);
+        let cases = [(3, 2, 1), (2, 2, 0), (3, 1, 1), (4, 3, 2)];
+        for (x, (k, s, p)) in [x.clone(), narrow]
+            .iter()
+            .flat_map(|x| cases.map(|c| (x, c)))
+        {
             let padding = PaddingConfig2d::Explicit(p, p, p, p);
             let pool = MaxPool2dConfig::new([k, k])
                 .with_strides([s, s])
