@@ -176,7 +176,8 @@ fn pool_row(
         let (x0, n) = cell(ox);
         dst[ox] = value(&acc[x0..x0 + n]);
     }
-    let at = inner_from * s - p;
+    // Where no column is inside (`inner_from` clamped to the row's end), any start serves.
+    let at = (inner_from * s).saturating_sub(p);
     let inner = &mut dst[inner_from..inner_to];
     match k {
         2 => fixed::<2>(acc, (at, s), inner, value),
@@ -348,10 +349,12 @@ mod tests {
                 );
             }
         };
-        // A map narrower than some windows, whose columns are all at its borders.
+        // Maps narrower than some windows, whose columns are all at their borders (one
+        // column: SPPF's 5x5 window on a 32-pixel-wide frame's last map).
         let narrow = Tensor::<4>::random([1, 2, 3, 2], Distribution::Default, &device);
-        let cases = [(3, 2, 1), (2, 2, 0), (3, 1, 1), (4, 3, 2)];
-        for (x, (k, s, p)) in [x.clone(), narrow]
+        let column = Tensor::<4>::random([1, 2, 5, 1], Distribution::Default, &device);
+        let cases = [(3, 2, 1), (2, 2, 0), (3, 1, 1), (4, 3, 2), (5, 1, 2)];
+        for (x, (k, s, p)) in [x.clone(), narrow, column]
             .iter()
             .flat_map(|x| cases.map(|c| (x, c)))
         {
