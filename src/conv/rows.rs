@@ -83,7 +83,6 @@ impl PackedConv {
         profile::timed(
             || self.layer_time(&band, path),
             || {
-                let u = self.winograd.as_deref();
                 // SAFETY: `held` holds every input row the tiles read inside the map and
                 // `into` their output rows (both checked above), in buffers of those lengths.
                 unsafe {
@@ -93,7 +92,6 @@ impl PackedConv {
                         prologue,
                         (out.as_mut_ptr(), into, adding),
                         tile_rows,
-                        u,
                     )
                 }
             },

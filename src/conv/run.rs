@@ -200,9 +200,8 @@ impl PackedConv {
         debug_assert!(!adding || path == profile::Path::Winograd);
         match path {
             profile::Path::Winograd => {
-                let u = self.winograd.as_deref();
                 // SAFETY: the caller's contract, forwarded.
-                unsafe { self.compute_winograd(x, g, prologue, (out, adding), u) };
+                unsafe { self.compute_winograd(x, g, prologue, (out, adding)) };
                 return;
             }
             profile::Path::Planes => {

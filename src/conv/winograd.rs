@@ -23,7 +23,9 @@ pub const POINTS: usize = ALPHA * ALPHA;
 
 pub(super) mod call;
 mod weights;
-pub use weights::{transform_weight_panel, transform_weights, untransform_weights};
+#[cfg(test)]
+pub use weights::transform_weight_panel;
+pub use weights::{transform_weights, untransform_weights};
 
 /// Tiles over an `h x w` output: `(rows, columns)`.
 pub fn tiles(h: usize, w: usize) -> (usize, usize) {

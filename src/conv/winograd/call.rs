@@ -107,14 +107,22 @@ impl Plan {
         let several = several && !tests::PER_TASK.get();
         let outer_per_group = co_panels.div_ceil(want).clamp(1, WEIGHTS_OUTER_PANELS);
         let outer_groups = co_panels.div_ceil(outer_per_group);
-        let transformed = |lanes: usize| lanes * winograd::POINTS * c_in * size_of::<f32>();
-        let (v_bytes, u_bytes) = (transformed(panels * nr), transformed(co_panels * mr));
-        if several && v_bytes * outer_groups <= u_bytes * (panels + 1) && v_bytes <= SHARED_BYTES {
+        // The transformed input shared by a call's tasks, in blocks of `kc_max` channels (the
+        // last one padded), and the lazy weights transformed whole.
+        let kc_max_for = |kc: usize| c_in.div_ceil(c_in.div_ceil(kc));
+        let v_bytes = |kc_max: usize| {
+            panels * c_in.div_ceil(kc_max) * winograd::POINTS * kc_max * nr * size_of::<f32>()
+        };
+        let u_bytes = co_panels * mr * winograd::POINTS * c_in * size_of::<f32>();
+        let outer_kc = kc_max_for(KC_WEIGHTS_OUTER);
+        // The weights-outer order weighed on the input as one block (no padding).
+        let outer_v = v_bytes(c_in);
+        if several && outer_v * outer_groups <= u_bytes * (panels + 1) && outer_v <= SHARED_BYTES {
             return Plan {
                 panels,
                 groups: outer_groups,
                 per_group: outer_per_group,
-                kc_max: c_in.div_ceil(c_in.div_ceil(KC_WEIGHTS_OUTER)),
+                kc_max: outer_kc,
                 share: true,
                 order: Order::WeightsOuter,
                 at_call: false,
@@ -129,11 +137,8 @@ impl Plan {
         let few = per_group * mr <= FEW_OUTPUTS && c_in >= FEW_OUTPUTS;
         #[cfg(test)]
         let few = few && !tests::PER_TASK.get();
-        let kc = if few { KC_FEW_OUTPUTS } else { KC };
-        let kc_max = c_in.div_ceil(c_in.div_ceil(kc));
-        let bytes =
-            panels * c_in.div_ceil(kc_max) * winograd::POINTS * kc_max * nr * size_of::<f32>();
-        let share = groups > 1 && bytes <= SHARED_BYTES;
+        let kc_max = kc_max_for(if few { KC_FEW_OUTPUTS } else { KC });
+        let share = groups > 1 && v_bytes(kc_max) <= SHARED_BYTES;
         #[cfg(test)]
         let share = share && !tests::PER_TASK.get();
         Plan {
@@ -149,12 +154,14 @@ impl Plan {
 }
 
 impl PackedConv {
-    /// [`Self::compute`] by Winograd's F(4x4, 3x3) with the transformed weights `u` (`None`:
-    /// transformed here from the direct ones, a panel at a time): tasks of one panel of tiles x
-    /// a group of output channels ([`Plan`]); per block of input channels, the block's tiles
-    /// are transformed (by the task, or once for all the groups before the tasks start), then
-    /// the 36 point GEMMs accumulate into the group's transformed outputs, which the last step
-    /// transforms into the image with bias and activation.
+    /// [`Self::compute`] by Winograd's F(4x4, 3x3), with the weights transformed at load time
+    /// or, in the lazy form, from the direct ones at the call ([`Plan`]: a panel at a time in
+    /// each task, once for the whole call, or a block at a time in the weights-outer order):
+    /// tasks of one panel of tiles x a group of output channels, or of a group over all the
+    /// panels; per block of input channels, the block's tiles are transformed (by the task, or
+    /// once for all the groups before the tasks start), then the 36 point GEMMs accumulate into
+    /// the group's transformed outputs, which the last step transforms into the image with bias
+    /// and activation.
     ///
     /// # Safety
     /// As for [`Self::compute`].
@@ -164,13 +171,12 @@ impl PackedConv {
         g: &Geometry,
         prologue: Option<Prologue>,
         (out, adding): (*mut f32, bool),
-        u: Option<&[f32]>,
     ) {
         let whole = Rows::whole(g.h);
         let tile_rows = 0..winograd::tiles(g.h, g.w).0;
         // SAFETY: the caller's contract, for the whole image.
         unsafe {
-            self.compute_winograd_rows((x, whole), g, prologue, (out, whole, adding), tile_rows, u)
+            self.compute_winograd_rows((x, whole), g, prologue, (out, whole, adding), tile_rows)
         }
     }
 
@@ -190,7 +196,6 @@ impl PackedConv {
         prologue: Option<Prologue>,
         (out, into, adding): (*mut f32, Rows, bool),
         tile_rows: Range<usize>,
-        u: Option<&[f32]>,
     ) {
         use winograd::POINTS;
         let (h, w) = (g.h, g.w);
@@ -199,7 +204,7 @@ impl PackedConv {
         let first_tile = tile_rows.start * tw;
         let n_tiles = tile_rows.len() * tw;
         let c_in = self.c_in;
-        let plan = Plan::new(n_tiles, c_in, self.c_out, (mr, nr), u.is_none());
+        let plan = Plan::new(n_tiles, c_in, self.c_out, (mr, nr), self.winograd.is_none());
         let Plan {
             panels,
             groups,
@@ -210,16 +215,16 @@ impl PackedConv {
             at_call,
         } = plan;
         let at_call = at_call.then(|| self.weights_at_call());
-        let u = u.or(at_call.as_deref());
+        let u = self.winograd.as_deref().or(at_call.as_deref());
         let co_panels = self.c_out.div_ceil(mr);
         // One panel's transformed input for one block of the reduction.
         let block = POINTS * kc_max * nr;
         let blocks = c_in.div_ceil(kc_max);
         // A panel's runs (at most 48 tiles, so at most 48 runs) and its tiles: a last, partial
         // panel's GEMMs run only the vectors its tiles fill.
+        let tiles_of = |pn: usize| nr.min(n_tiles - pn * nr);
         let panel = |pn: usize| {
-            let t0 = pn * nr;
-            let tiles = nr.min(n_tiles - t0);
+            let (t0, tiles) = (pn * nr, tiles_of(pn));
             let mut runs = [winograd::Run::default(); 64];
             let mut n_runs = 0;
             for run in winograd::runs(tw, first_tile + t0, tiles) {
@@ -297,16 +302,6 @@ impl PackedConv {
                 )
             };
         };
-        // A lazy weight panel's block of channels, transformed into `u` as `[point][kc][mr]`.
-        let transform_weights = |i: usize, (k0, kc): (usize, usize), u: &mut [f32]| {
-            let k = 9 * c_in;
-            winograd::transform_weight_panel(
-                &self.weights[i * k * mr..][..k * mr],
-                mr,
-                (k0, kc),
-                u,
-            );
-        };
         // A shared transform is made in a buffer of the calling thread.
         crate::conv::with_held(&SHARED_INPUT, |all| {
             let shared = share.then(|| {
@@ -336,10 +331,14 @@ impl PackedConv {
                             let kc = kc_max.min(c_in - k0);
                             let one = POINTS * kc * mr;
                             for i in i0..i1 {
-                                transform_weights(i, (k0, kc), &mut group_u[(i - i0) * one..]);
+                                self.transform_lazy_panel(
+                                    i,
+                                    (k0, kc),
+                                    &mut group_u[(i - i0) * one..],
+                                );
                             }
                             for pn in 0..panels {
-                                let (_, _, tiles) = panel(pn);
+                                let tiles = tiles_of(pn);
                                 let v = &shared[(pn * blocks + b) * block..][..block];
                                 let m = &mut m[pn * per_panel..][..per_panel + 16];
                                 // The next panel's block (the next block's first panel after
@@ -419,7 +418,7 @@ impl PackedConv {
                             None => {
                                 panel_u.resize(POINTS * kc_max * mr, 0.0);
                                 for i in i0..i1 {
-                                    transform_weights(i, (k0, kc), panel_u);
+                                    self.transform_lazy_panel(i, (k0, kc), panel_u);
                                     for point in 0..POINTS {
                                         let a = &panel_u[point * kc * mr..][..kc * mr];
                                         gemm(point, i, (a, std::ptr::null()));

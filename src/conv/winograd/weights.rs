@@ -184,18 +184,29 @@ fn weight_channels<const MR: usize, const L: usize>(
 }
 
 impl PackedConv {
+    /// The lazy form's weight panel `i` (output channels `i * mr ..`), input channels
+    /// `k0 .. k0 + kc`, transformed into `u` as `[point][kc][mr]` ([`transform_weight_panel`]).
+    pub(in crate::conv) fn transform_lazy_panel(
+        &self,
+        i: usize,
+        (k0, kc): (usize, usize),
+        u: &mut [f32],
+    ) {
+        let mr = kernel::tile(self.isa).0;
+        let k = 9 * self.c_in;
+        transform_weight_panel(&self.weights[i * k * mr..][..k * mr], mr, (k0, kc), u);
+    }
+
     /// The lazy form's weights transformed once for a call on several panels of tiles
     /// ([`super::call::Plan::at_call`]), as `[panel][point][c_in][mr]`: the same f32
     /// arithmetic as at use, so the same output.
     pub(in crate::conv) fn weights_at_call(&self) -> Vec<f32> {
         let mr = kernel::tile(self.isa).0;
-        let (c_in, k) = (self.c_in, 9 * self.c_in);
-        let per_panel = POINTS * c_in * mr;
+        let per_panel = POINTS * self.c_in * mr;
         let mut u = vec![0.0; self.c_out.div_ceil(mr) * per_panel];
-        u.par_chunks_mut(per_panel).enumerate().for_each(|(i, u)| {
-            let panel = &self.weights[i * k * mr..][..k * mr];
-            transform_weight_panel(panel, mr, (0, c_in), u);
-        });
+        u.par_chunks_mut(per_panel)
+            .enumerate()
+            .for_each(|(i, u)| self.transform_lazy_panel(i, (0, self.c_in), u));
         u
     }
 }
