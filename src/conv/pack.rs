@@ -241,7 +241,10 @@ pub(super) fn lanes(lo: isize, hi: isize) -> u16 {
 }
 
 /// [`pack_pixels`] for strides 1 and 2 with AVX-512 masked loads: out-of-image (padding)
-/// lanes are masked off, so they load as zero and never touch memory outside the image.
+/// lanes are masked off, so they load as zero and never touch memory outside `x`. A run
+/// wholly inside the image loads its last vector whole too where `x` goes on past it (the
+/// lanes past the run are never stored): that spares the tail its mask and the branch
+/// between the two loads, which cost more than the values (measured, BENCHMARKS.md).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -263,6 +266,8 @@ unsafe fn pack_avx512(
         let (s, pad) = (g.stride as isize, g.pad as isize);
         let (h, w) = (g.h as isize, g.w as isize);
         let khw = g.kh * g.kw;
+        // Whole loads may read up to here.
+        let end = x.as_ptr().add(x.len());
         // Even lanes of two vectors: stride 2.
         let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
         let zero = _mm512_setzero_ps();
@@ -286,7 +291,7 @@ unsafe fn pack_avx512(
                 let first = run.ox as isize * s + kx - pad;
                 if s == 1 && iy >= 0 && iy < h && first >= 0 && first + run.len as isize <= w {
                     // Wholly inside the image at stride 1 (every 1x1 layer, and 3x3 away
-                    // from the borders): a straight copy, masked only at the run's tail.
+                    // from the borders): a straight copy, the run's tail stored masked.
                     let src = plane.offset(iy * w + first);
                     if kx == 0 {
                         // Every line of the same run of the next block: a 1x1 layer's rows
@@ -312,18 +317,19 @@ unsafe fn pack_avx512(
                     }
                     if c < run.len {
                         let m = lanes(0, (run.len - c) as isize);
-                        _mm512_mask_storeu_ps(
-                            out.add(c),
-                            m,
-                            act(_mm512_maskz_loadu_ps(m, src.add(c))),
-                        );
+                        let v = if src.add(c + 16) <= end {
+                            _mm512_loadu_ps(src.add(c))
+                        } else {
+                            _mm512_maskz_loadu_ps(m, src.add(c))
+                        };
+                        _mm512_mask_storeu_ps(out.add(c), m, act(v));
                     }
                     continue;
                 }
                 let last = first + 2 * (run.len as isize - 1);
                 if s == 2 && iy >= 0 && iy < h && first >= 0 && last < w {
                     // Wholly inside the image at stride 2: the even elements of 32, loaded
-                    // whole where all 32 lie in the row.
+                    // whole where all 32 lie in the row or in `x` after it.
                     let src = plane.offset(iy * w + first);
                     if kx == 0 {
                         _mm_prefetch::<_MM_HINT_T0>(src.wrapping_offset(ahead) as *const i8);
@@ -334,7 +340,7 @@ unsafe fn pack_avx512(
                     while c < run.len {
                         let n = (run.len - c).min(16) as isize;
                         let at = 2 * c as isize;
-                        let (lo, hi) = if at + 32 <= span {
+                        let (lo, hi) = if at + 32 <= span || src.offset(at + 32) <= end {
                             (
                                 _mm512_loadu_ps(src.offset(at)),
                                 _mm512_loadu_ps(src.offset(at + 16)),
