@@ -127,11 +127,32 @@ fn panel_runs(g: &Geometry, p0: usize, np: usize) -> ([Run; 64], usize) {
     (runs, n_runs)
 }
 
+/// The offset from an input value that a block of the reduction `k0 .. k0 + kc` of `g` reads,
+/// for pixel blocks of `block` output pixels and channel planes `plane` values apart, to the
+/// value the next block packed reads in its place: the same pixels' next block of the
+/// reduction (its first channel about `kc / (kh kw)` planes on), or after the last, the next
+/// pixel block's first. Packing asks for it while it reads this one, so that each block finds
+/// its input in the cache: after a whole sweep of the reduction, the next pixel block's
+/// input would have left it again (measured on stride-2 layers, BENCHMARKS.md).
+pub(super) fn next_block_ahead(
+    g: &Geometry,
+    (k0, kc): (usize, usize),
+    plane: usize,
+    block: usize,
+) -> isize {
+    let taps = g.kh * g.kw;
+    match k0 + kc < g.k() {
+        true => ((kc / taps).max(1) * plane) as isize,
+        false => (block * g.stride * g.stride) as isize - (k0 / taps * plane) as isize,
+    }
+}
+
 /// Packs output pixels `p0 .. p0 + np` (row-major over the output) for reduction indices
 /// `k0 .. k0 + kc` into `dst` as `[kc][nr]`, lanes past `np` zero. `x` is one image,
 /// `[c_in][h][w]` with its channel planes `plane_len` values apart (`h * w` for a whole image);
-/// the input of the pixels `ahead_pixels` on is prefetched. Convolutions packed for AVX-512
-/// (checked when they were made) pack with it at strides 1 and 2.
+/// the input `ahead` values on from what it reads is asked for ([`next_block_ahead`]).
+/// Convolutions packed for AVX-512 (checked when they were made) pack with it at strides 1
+/// and 2.
 #[allow(clippy::too_many_arguments)]
 pub fn pack_pixels(
     (x, plane_len): (&[f32], usize),
@@ -141,7 +162,7 @@ pub fn pack_pixels(
     k0: usize,
     kc: usize,
     nr: usize,
-    ahead_pixels: usize,
+    ahead: isize,
     isa: super::Isa,
     prologue: Option<Prologue>,
     dst: &mut [f32],
@@ -155,7 +176,6 @@ pub fn pack_pixels(
         // SAFETY: the CPU has AVX-512F (a `PackedConv` for it is only made when it does);
         // `x` holds the whole image and `dst` kc rows of nr (asserted above); the masked
         // loads touch only in-bounds input elements.
-        let ahead = (ahead_pixels * g.stride * g.stride) as isize;
         unsafe {
             pack_avx512(
                 (x, plane_len),

@@ -162,16 +162,6 @@ pub(super) fn pair_channels(
     }
 }
 
-/// The offset from a channel's run to the run [`pair_channels`] pairs next, for a block of
-/// channels `k0 .. k0 + kc` of `k` (planes `plane` values apart) and pixel blocks of `block`:
-/// the same pixels' next block of channels, or after the last, the next pixel block's first.
-pub(super) fn next_run(k: usize, (k0, kc): (usize, usize), plane: usize, block: usize) -> isize {
-    match k0 + kc < k {
-        true => (kc * plane) as isize,
-        false => block as isize - (k0 * plane) as isize,
-    }
-}
-
 /// One half of a run of pairs: values, with a prologue's `max(0, scale * v + shift)` applied
 /// first where one is given, or zeros.
 #[derive(Clone, Copy)]

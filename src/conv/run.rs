@@ -5,7 +5,7 @@ use std::cell::RefCell;
 
 use rayon::prelude::*;
 
-use super::pack::{Prologue, pack_pixels};
+use super::pack::{Prologue, next_block_ahead, pack_pixels};
 use super::*;
 
 /// The most bytes of a call's pixel panels packed once for all its groups of output channels.
@@ -297,7 +297,7 @@ impl PackedConv {
             let kc = kc_max.min(k - k0);
             if pair_rows_in_place {
                 // The whole block at once: each channel's pixels read as one run.
-                let ahead = super::pairs::next_run(k, (k0, kc), in_plane, block);
+                let ahead = next_block_ahead(&g, (k0, kc), in_plane, block);
                 let (pixels, panels) = ((p_start, p_end - p_start), (nr, paired_len, ahead));
                 super::pairs::pair_channels(
                     x,
@@ -310,6 +310,7 @@ impl PackedConv {
                 );
                 return;
             }
+            let ahead = next_block_ahead(&g, (k0, kc), in_plane, block);
             for j in 0..(p_end - p_start).div_ceil(nr) {
                 let p0 = p_start + j * nr;
                 if in_place && p_end - p0 >= nr {
@@ -325,7 +326,7 @@ impl PackedConv {
                     k0,
                     kc,
                     nr,
-                    block,
+                    ahead,
                     self.isa,
                     prologue,
                     panel,
