@@ -174,8 +174,8 @@ pub fn pack_pixels(
     #[cfg(target_arch = "x86_64")]
     if isa == super::Isa::Avx512 && nr.is_multiple_of(16) && (g.stride == 1 || g.stride == 2) {
         // SAFETY: the CPU has AVX-512F (a `PackedConv` for it is only made when it does);
-        // `x` holds the whole image and `dst` kc rows of nr (asserted above); the masked
-        // loads touch only in-bounds input elements.
+        // `x` holds the whole image and `dst` kc rows of nr (asserted above); the loads touch
+        // only elements of `x` (masked to the image's, or whole where `x` holds them all).
         unsafe {
             pack_avx512(
                 (x, plane_len),
@@ -337,7 +337,7 @@ unsafe fn pack_avx512(
                     }
                     if c < run.len {
                         let m = lanes(0, (run.len - c) as isize);
-                        let v = if src.add(c + 16) <= end {
+                        let v = if src.wrapping_add(c + 16) <= end {
                             _mm512_loadu_ps(src.add(c))
                         } else {
                             _mm512_maskz_loadu_ps(m, src.add(c))
@@ -360,7 +360,7 @@ unsafe fn pack_avx512(
                     while c < run.len {
                         let n = (run.len - c).min(16) as isize;
                         let at = 2 * c as isize;
-                        let (lo, hi) = if at + 32 <= span || src.offset(at + 32) <= end {
+                        let (lo, hi) = if at + 32 <= span || src.wrapping_offset(at + 32) <= end {
                             (
                                 _mm512_loadu_ps(src.offset(at)),
                                 _mm512_loadu_ps(src.offset(at + 16)),
