@@ -30,12 +30,68 @@ impl PackedConv {
         let Ok(g2) = next.geometry(g.oh(), g.ow()) else {
             return false;
         };
-        let banded = |conv: &PackedConv, g: &Geometry| {
-            conv.path(g, false) == profile::Path::Broadcast
-                && !conv.reads_blocked(g)
-                && !g.is_pointwise()
-        };
-        next.c_in == self.c_out && banded(self, &g) && banded(next, &g2)
+        next.c_in == self.c_out && self.runs_in_bands(&g) && next.runs_in_bands(&g2)
+    }
+
+    /// Whether a call on `g` can run a band of output rows at a time on the broadcast path's
+    /// tiles, from and into NCHW planes: it takes that path, reads its input as it lies (not
+    /// blocked) and is not pointwise (whose tiles run across rows).
+    fn runs_in_bands(&self, g: &Geometry) -> bool {
+        self.path(g, false) == profile::Path::Broadcast
+            && !self.reads_blocked(g)
+            && !g.is_pointwise()
+    }
+
+    /// This convolution of one `h x w` image `x` (`[c_in][h][w]`), a band of output rows at a
+    /// time where its tiles run so ([`Self::runs_in_bands`]): for each of `bands` (ranges of
+    /// output rows), on the pool's threads, the band's rows are made into a buffer of the
+    /// task's own (`[c_out][rows][ow]`) and handed to `consume` with the band's index, so that
+    /// the next layer reads them from the cache and the whole output never exists. The values
+    /// are the whole call's, bit for bit (the same tiles). `Ok(false)`, with nothing run,
+    /// where the tiles do not run in bands.
+    pub fn forward_bands(
+        &self,
+        x: &[f32],
+        (h, w): (usize, usize),
+        bands: &[std::ops::Range<usize>],
+        consume: impl Fn(usize, &[f32]) + Sync,
+    ) -> Result<bool> {
+        let g = self.geometry(h, w)?;
+        check_len("the input", x.len(), self.c_in * h * w)?;
+        if let Some(bad) = bands.iter().find(|b| b.start >= b.end || b.end > g.oh()) {
+            return Err(Error::InvalidInput(format!(
+                "a band of output rows {bad:?} of a map of {} rows",
+                g.oh()
+            )));
+        }
+        if !cfg!(target_arch = "x86_64") || !self.runs_in_bands(&g) {
+            return Ok(false);
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            let layer = || self.layer_time(&g, profile::Path::Banded);
+            profile::timed(layer, || {
+                bands.par_iter().enumerate().for_each(|(i, band)| {
+                    let rows = Rows {
+                        first: band.start,
+                        count: band.len(),
+                    };
+                    let len = self.c_out * rows.count * g.ow();
+                    let mut buf = Vec::<f32>::with_capacity(len);
+                    let input = (x, Layout::Planes, Rows::whole(g.h));
+                    let into = (OutPtr(buf.as_mut_ptr()), Layout::Planes, rows);
+                    // SAFETY: the buffer's capacity holds rows `band` of the output, every
+                    // value of which the band's tiles write; the input is whole (checked);
+                    // `runs_in_bands` checked the tiles.
+                    unsafe {
+                        Tiles::new(self, g, input, into).rows(band.clone(), (0, self.c_out / CH));
+                        buf.set_len(len);
+                    }
+                    consume(i, &buf);
+                })
+            });
+        }
+        Ok(true)
     }
 
     /// `next`'s convolution of `self`'s convolution of a batch of `n` images `x`

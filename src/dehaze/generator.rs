@@ -180,25 +180,31 @@ fn conv3x3_bias(c_in: usize, c_out: usize, device: &Device) -> FusedConv {
     FusedConv::new(conv, Activation::Identity)
 }
 
+/// DenseNet's stem: `conv0` (7x7, stride 2, then the ReLU of the BatchNorm-free model) and
+/// `pool0` (3x3 max, stride 2).
+fn stem(device: &Device) -> (FusedConv, MaxPool2d) {
+    let conv = Conv2dConfig::new([3, 64], [7, 7])
+        .with_stride([2, 2])
+        .with_padding(PaddingConfig2d::Explicit(3, 3, 3, 3))
+        .with_bias(false)
+        .init(device);
+    let pool = MaxPool2dConfig::new([3, 3])
+        .with_strides([2, 2])
+        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+        .init();
+    (FusedConv::new(conv, Activation::Relu), pool)
+}
+
 impl GeneratorConfig {
     /// Builds the generator with freshly initialised weights.
     pub fn init(&self, device: &Device) -> Generator {
         let block = |c_in, layers| DenseBlockConfig::new(c_in, layers).init(device);
         let res = |c| BasicResBlock::new(c, device);
         let pool = |k: usize| AvgPool2dConfig::new([k, k]).init();
+        let (conv0, pool0) = stem(device);
         Generator {
-            conv0: FusedConv::new(
-                Conv2dConfig::new([3, 64], [7, 7])
-                    .with_stride([2, 2])
-                    .with_padding(PaddingConfig2d::Explicit(3, 3, 3, 3))
-                    .with_bias(false)
-                    .init(device),
-                Activation::Relu,
-            ),
-            pool0: MaxPool2dConfig::new([3, 3])
-                .with_strides([2, 2])
-                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-                .init(),
+            conv0,
+            pool0,
             dense_block1: block(64, 6),
             trans_block1: DenseTransition::new(256, 128, device),
             dense_block2: block(128, 12),
@@ -275,8 +281,14 @@ impl Generator {
         let x = self.entering(Precision::F32, x);
         // The stem reads the frame's levels, which bf16 would round by up to a quarter of one:
         // in f32 whatever the caller's products (as YOLOv5's stem).
-        let stem = crate::conv::with_products_in(Precision::F32, || self.conv0.forward(x.clone()));
-        let x0 = max_pool(&self.pool0, stem);
+        let x0 = crate::conv::with_products_in(Precision::F32, || {
+            // The stem's output pooled a band of rows at a time on the core (the widest map
+            // never made whole), or the two operations in turn.
+            let banded = self.conv0.packed();
+            banded
+                .and_then(|conv| crate::nn::in_place::conv_then_max_pool(conv, &self.pool0, &x))
+                .unwrap_or_else(|| max_pool(&self.pool0, self.conv0.forward(x.clone())))
+        });
         let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
         let x2 = self.trans_block2.forward(
             self.dense_block2
@@ -444,6 +456,39 @@ impl Generator {
 mod tests {
     use super::*;
     use burn::tensor::Distribution;
+
+    /// The stem's output pooled a band of rows at a time (one pooled row a band, a few, the
+    /// whole map in one) against the convolution and the pool in turn: the same values, bit
+    /// for bit, on two images of odd sizes. Where the core's tiles do not run (no AVX-512)
+    /// it declines, and the trunk takes the two operations.
+    #[test]
+    fn the_stem_pooled_in_bands_is_the_convolution_then_the_pool() {
+        let device = Device::flex();
+        device.seed(17);
+        let (conv0, pool0) = stem(&device);
+        let conv0 = conv0.pack(Prologue::None, None, Winograd::Off);
+        let x = Tensor::<4>::random([2, 3, 45, 67], Distribution::Normal(0.0, 1.0), &device);
+        let want = max_pool(&pool0, conv0.forward(x.clone()));
+        let row = 64 * 34 * size_of::<f32>();
+        for band_bytes in [1, 2 * row, 5 * row, usize::MAX / 2] {
+            let core = conv0.packed().unwrap();
+            let got = crate::nn::in_place::conv_then_max_pool_in(core, &pool0, &x, band_bytes);
+            let Some(got) = got else {
+                assert!(
+                    !std::arch::is_x86_feature_detected!("avx512f"),
+                    "declined on AVX-512"
+                );
+                return;
+            };
+            assert_eq!(got.dims(), want.dims());
+            let (got, want) = (got.into_data(), want.clone().into_data());
+            assert_eq!(
+                got.as_slice::<f32>().unwrap(),
+                want.as_slice::<f32>().unwrap(),
+                "{band_bytes} bytes a band"
+            );
+        }
+    }
 
     /// The refinement in bands of 12 rows (8 output rows and the two layers' halos, the last
     /// band short) and over the whole frame, against burn's operations: the same values to

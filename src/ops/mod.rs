@@ -9,7 +9,7 @@ mod upsample;
 pub use activation::{
     add_relu_inference, leaky_relu_inference, sigmoid_inference, silu_inference, tanh_inference,
 };
-pub use pool::{avg_pool, avg_pool_with_prologue, max_pool, pooled_concat};
+pub use pool::{MaxPoolRows, avg_pool, avg_pool_with_prologue, max_pool, pooled_concat};
 pub use upsample::{upsample2, upsample2_cat};
 
 #[cfg(test)]

@@ -42,7 +42,7 @@ pub fn pooled_concat(x: &Tensor<4>, kernel: usize, times: usize) -> Option<Tenso
                 .for_each(|(dst, src)| {
                     let mut acc = vec![0f32; w];
                     for (oy, row) in dst.chunks_exact_mut(w).enumerate() {
-                        pool_row(src, (h, w), win, Reduce::Max, None, oy, &mut acc, row);
+                        pool_row((src, 0), (h, w), win, Reduce::Max, None, oy, &mut acc, row);
                     }
                 });
         }
@@ -113,12 +113,13 @@ enum Reduce {
     Mean { count_include_pad: bool },
 }
 
-/// Output row `oy` of one `h x w` plane `src` into `dst`: the window's input rows combined into
-/// `acc` (a scratch row of `w`), then each output's columns of it. `act` is a `max(0, s x + t)`
-/// applied to the input first. The maximum propagates NaN, as PyTorch's does.
+/// Output row `oy` of one `h x w` plane into `dst`, from `src` holding the plane's rows from
+/// `first` on: the window's input rows combined into `acc` (a scratch row of `w`), then each
+/// output's columns of it. `act` is a `max(0, s x + t)` applied to the input first. The
+/// maximum propagates NaN, as PyTorch's does.
 #[allow(clippy::too_many_arguments)]
 fn pool_row(
-    src: &[f32],
+    (src, first): (&[f32], usize),
     (h, w): (usize, usize),
     win: Window,
     reduce: Reduce,
@@ -128,18 +129,18 @@ fn pool_row(
     dst: &mut [f32],
 ) {
     let (y0, y1) = win.span(0, oy, h);
-    let first = &src[y0 * w..][..w];
+    let line = |y: usize| &src[(y - first) * w..][..w];
     // The prologue's branch taken once a row, not once a value.
     match act {
-        None => acc.copy_from_slice(first),
+        None => acc.copy_from_slice(line(y0)),
         Some((s, t)) => {
-            for (a, &value) in acc.iter_mut().zip(first) {
+            for (a, &value) in acc.iter_mut().zip(line(y0)) {
                 *a = (value * s + t).max(0.0);
             }
         }
     }
     for y in y0 + 1..y1 {
-        let line = &src[y * w..][..w];
+        let line = line(y);
         match (reduce, act) {
             (Reduce::Max, None) => combine(acc, line, |v| v, nan_max),
             (Reduce::Max, Some((s, t))) => combine(acc, line, |v| (v * s + t).max(0.0), nan_max),
@@ -260,7 +261,7 @@ fn pool_host(
                     let (plane, oy) = (row / oh, row % oh);
                     let src = &v[plane * h * w..][..h * w];
                     let act = prologue.map(|(s, t)| (s[plane % c], t[plane % c]));
-                    pool_row(src, (h, w), win, reduce, act, oy, acc, dst);
+                    pool_row((src, 0), (h, w), win, reduce, act, oy, acc, dst);
                 },
             );
     })?;
@@ -278,6 +279,63 @@ pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
         .filter(|_| pool.dilation == [1, 1] && !pool.ceil_mode)
         .and_then(|win| pool_host(&x, win, Reduce::Max, None))
         .unwrap_or_else(|| pool.forward(x))
+}
+
+/// A max pool run on bands of its input's rows (host slices): for a producer that makes
+/// its input a band of rows at a time, so that the whole input never exists
+/// ([`crate::nn::in_place::conv_then_max_pool`]). The same values as [`max_pool`].
+#[derive(Clone, Copy, Debug)]
+pub struct MaxPoolRows {
+    win: Window,
+}
+
+impl MaxPoolRows {
+    /// `pool`'s window, where the host path runs it (as [`max_pool`]: dilation 1, floor
+    /// mode, symmetric padding).
+    pub fn of(pool: &MaxPool2d) -> Option<Self> {
+        let win = Window::of(pool.kernel_size, pool.stride, &pool.padding)
+            .filter(|_| pool.dilation == [1, 1] && !pool.ceil_mode)?;
+        Some(MaxPoolRows { win })
+    }
+
+    /// The output's size over an `h x w` input; `None` where the window does not fit.
+    pub fn output(&self, h: usize, w: usize) -> Option<[usize; 2]> {
+        self.win.output(h, w)
+    }
+
+    /// The input rows that output rows `rows` read, of an input `h` rows high.
+    pub fn reads(&self, rows: &std::ops::Range<usize>, h: usize) -> std::ops::Range<usize> {
+        let (lo, _) = self.win.span(0, rows.start, h);
+        let (_, hi) = self.win.span(0, rows.end - 1, h);
+        lo..hi
+    }
+
+    /// Output rows `rows` of one `h x w` plane into `dst` (`rows.len()` rows of the output's
+    /// width), from `src` holding the plane's rows `first ..` (at least those of
+    /// [`Self::reads`]); `acc` is scratch.
+    pub fn rows(
+        &self,
+        (src, first): (&[f32], usize),
+        (h, w): (usize, usize),
+        rows: std::ops::Range<usize>,
+        dst: &mut [f32],
+        acc: &mut Vec<f32>,
+    ) {
+        let ow = dst.len() / rows.len().max(1);
+        acc.resize(w, 0.0);
+        for (oy, row) in rows.zip(dst.chunks_exact_mut(ow)) {
+            pool_row(
+                (src, first),
+                (h, w),
+                self.win,
+                Reduce::Max,
+                None,
+                oy,
+                acc,
+                row,
+            );
+        }
+    }
 }
 
 /// `pool.forward(x)`, on the CPU backend's host buffer where the pool's settings allow (see
