@@ -286,7 +286,7 @@ impl Generator {
             // never made whole), or the two operations in turn.
             let banded = self.conv0.packed();
             banded
-                .and_then(|conv| crate::nn::in_place::conv_then_max_pool(conv, &self.pool0, &x))
+                .and_then(|conv| crate::nn::conv_pool::conv_then_max_pool(conv, &self.pool0, &x))
                 .unwrap_or_else(|| max_pool(&self.pool0, self.conv0.forward(x.clone())))
         });
         let x1 = self.trans_block1.forward(self.dense_block1.forward(x0));
@@ -472,7 +472,7 @@ mod tests {
         let row = 64 * 34 * size_of::<f32>();
         for band_bytes in [1, 2 * row, 5 * row, usize::MAX / 2] {
             let core = conv0.packed().unwrap();
-            let got = crate::nn::in_place::conv_then_max_pool_in(core, &pool0, &x, band_bytes);
+            let got = crate::nn::conv_pool::conv_then_max_pool_in(core, &pool0, &x, band_bytes);
             let Some(got) = got else {
                 assert!(
                     !std::arch::is_x86_feature_detected!("avx512f"),

@@ -1,8 +1,10 @@
 //! What the models are built of above the operations: the fused convolution that chooses
 //! between the CPU core and burn's operations ([`FusedConv`]), the training BatchNorm with its
 //! activation ([`batch_norm_act`]) and LeakyReLU ([`leaky_relu_act`]), the inference forms that keep a
-//! block's activations in one buffer ([`in_place`]), and the precondition of the models' inputs.
+//! block's activations in one buffer ([`in_place`]) or run a convolution and its pool a band of
+//! rows at a time ([`conv_pool`]), and the precondition of the models' inputs.
 
+pub mod conv_pool;
 mod fused_conv;
 pub mod in_place;
 mod projection;

@@ -283,7 +283,7 @@ pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
 
 /// A max pool run on bands of its input's rows (host slices): for a producer that makes
 /// its input a band of rows at a time, so that the whole input never exists
-/// ([`crate::nn::in_place::conv_then_max_pool`]). The same values as [`max_pool`].
+/// ([`crate::nn::conv_pool::conv_then_max_pool`]). The same values as [`max_pool`].
 #[derive(Clone, Copy, Debug)]
 pub struct MaxPoolRows {
     win: Window,
