@@ -25,8 +25,10 @@ pub enum Path {
     /// The broadcast path's tile from or into channel-blocked images
     /// (`PackedConv::forward_layouts`).
     Blocked,
-    /// The broadcast path on this layer and the next, a band of rows at a time
-    /// (`PackedConv::forward_pair`): the record's time and multiply-adds are both layers'.
+    /// The broadcast path a band of rows at a time, each band handed on at once: to the next
+    /// layer (`PackedConv::forward_pair`: the record's time and multiply-adds both layers'),
+    /// or to a consumer such as a pool (`PackedConv::forward_bands`: its time in the
+    /// record's, its multiply-adds the convolution's alone).
     Banded,
 }
 

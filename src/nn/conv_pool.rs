@@ -20,9 +20,9 @@ const POOLED_BAND_BYTES: usize = 2 << 20;
 /// `max_pool(pool, conv(x))`, the convolution's output made a band of rows at a time
 /// ([`PackedConv::forward_bands`](crate::conv::PackedConv::forward_bands)) and pooled as it is
 /// made, so that the whole of it (the generator's widest map) is never written out and read
-/// back. The same values as the two calls, bit for bit. `None` off the CPU
-/// backend, with a prologue, for a pool the host path does not run, or where the
-/// convolution's tiles do not run in bands.
+/// back. The same values as the two calls, bit for bit. `None` off the CPU backend, with a
+/// prologue, for a pool the host path does not run, or where the convolution's tiles do not
+/// run in bands.
 pub fn conv_then_max_pool(conv: &CoreConv, pool: &MaxPool2d, x: &Tensor<4>) -> Option<Tensor<4>> {
     conv_then_max_pool_in(conv, pool, x, POOLED_BAND_BYTES)
 }
