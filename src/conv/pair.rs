@@ -44,12 +44,12 @@ impl PackedConv {
 
     /// This convolution of one `h x w` image `x` (`[c_in][h][w]`), a band of output rows at a
     /// time where its tiles run so (the broadcast path from NCHW planes, as for
-    /// [`Self::pairs_with`]): for each of `bands` (ranges of
-    /// output rows), on the pool's threads, the band's rows are made into a buffer of the
-    /// task's own (`[c_out][rows][ow]`) and handed to `consume` with the band's index, so that
-    /// the next layer reads them from the cache and the whole output never exists. The values
-    /// are the whole call's, bit for bit (the same tiles). `Ok(false)`, with nothing run,
-    /// where the tiles do not run in bands.
+    /// [`Self::pairs_with`]): for each of `bands` (ranges of output rows), on the pool's
+    /// threads, the band's rows are made into a buffer of the task's own (`[c_out][rows][ow]`)
+    /// and handed to `consume` with the band's index, so that the next layer reads them from
+    /// the cache and the whole output never exists. The values are the whole call's, bit for
+    /// bit (the same tiles). `Ok(false)`, with nothing run, where the tiles do not run in
+    /// bands.
     pub fn forward_bands(
         &self,
         x: &[f32],

@@ -284,8 +284,8 @@ impl Generator {
         let x0 = crate::conv::with_products_in(Precision::F32, || {
             // The stem's output pooled a band of rows at a time on the core (the widest map
             // never made whole), or the two operations in turn.
-            let banded = self.conv0.packed();
-            banded
+            self.conv0
+                .packed()
                 .and_then(|conv| crate::nn::conv_pool::conv_then_max_pool(conv, &self.pool0, &x))
                 .unwrap_or_else(|| max_pool(&self.pool0, self.conv0.forward(x.clone())))
         });
@@ -459,8 +459,8 @@ mod tests {
 
     /// The stem's output pooled a band of rows at a time (one pooled row a band, a few, the
     /// whole map in one) against the convolution and the pool in turn: the same values, bit
-    /// for bit, on two images of odd sizes. Where the core's tiles do not run (no AVX-512)
-    /// it declines, and the trunk takes the two operations.
+    /// for bit, on a batch of two images of an odd size. Where the core's tiles do not run
+    /// (no AVX-512) it declines, and the trunk takes the two operations.
     #[test]
     fn the_stem_pooled_in_bands_is_the_convolution_then_the_pool() {
         let device = Device::flex();

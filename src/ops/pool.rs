@@ -275,9 +275,8 @@ fn pool_host(
 /// `pool.forward(x)`, on the CPU backend's host buffer where the pool's settings allow (see
 /// `pool_host`: dilation 1, floor mode, symmetric padding).
 pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
-    Window::of(pool.kernel_size, pool.stride, &pool.padding)
-        .filter(|_| pool.dilation == [1, 1] && !pool.ceil_mode)
-        .and_then(|win| pool_host(&x, win, Reduce::Max, None))
+    MaxPoolRows::of(pool)
+        .and_then(|rows| pool_host(&x, rows.win, Reduce::Max, None))
         .unwrap_or_else(|| pool.forward(x))
 }
 
