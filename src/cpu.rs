@@ -82,6 +82,32 @@ pub(crate) fn zeros(len: usize) -> Vec<f32> {
     v
 }
 
+/// Bytes from which glibc's allocator maps a buffer afresh at most (its largest `mmap`
+/// threshold): such a buffer comes zeroed from the kernel, page by page as it is written.
+const FRESHLY_MAPPED: usize = 32 << 20;
+
+/// `len` zeros for a block's output that its layers then write: a large buffer by `calloc`,
+/// whose pages come zeroed from the kernel (zeroing them again would be a whole extra pass),
+/// a smaller one, which the allocator may hand back from freed memory and `calloc` would clear
+/// with one thread's `memset`, zeroed over threads ([`zeros`]).
+pub(crate) fn zeroed(len: usize) -> Vec<f32> {
+    if len * size_of::<f32>() >= FRESHLY_MAPPED {
+        vec![0.0; len]
+    } else {
+        zeros(len)
+    }
+}
+
+/// `dst.copy_from_slice(src)` in chunks over threads: a map copied into a block's output is
+/// otherwise one thread's `memcpy` while the others wait.
+pub(crate) fn copy_over_threads(dst: &mut [f32], src: &[f32]) {
+    use rayon::prelude::*;
+    assert_eq!(dst.len(), src.len(), "a copy between buffers of one length");
+    dst.par_chunks_mut(CHUNK)
+        .zip(src.par_chunks(CHUNK))
+        .for_each(|(d, s)| d.copy_from_slice(s));
+}
+
 /// `a += b` elementwise, split over threads: a residual added on the host.
 pub fn add_in_place(a: &mut [f32], b: &[f32]) {
     zip_in_place(a, b, |a, b| a + b)
@@ -504,11 +530,23 @@ mod tests {
     }
 
     #[test]
-    fn zeros_are_zeros_at_every_length() {
+    fn a_copy_over_threads_is_the_copy_at_every_length() {
         for len in [0, 1, CHUNK - 1, CHUNK, 3 * CHUNK + 5] {
-            let z = zeros(len);
-            assert_eq!(z.len(), len);
-            assert!(z.iter().all(|&v| v == 0.0));
+            let src: Vec<f32> = (0..len).map(|i| i as f32 * 0.5 - 7.0).collect();
+            let mut dst = vec![f32::NAN; len];
+            copy_over_threads(&mut dst, &src);
+            assert_eq!(dst, src, "{len} values");
+        }
+    }
+
+    #[test]
+    fn zeros_are_zeros_at_every_length() {
+        let mapped = FRESHLY_MAPPED / size_of::<f32>();
+        for len in [0, 1, CHUNK - 1, CHUNK, 3 * CHUNK + 5, mapped - 1, mapped] {
+            for z in [zeros(len), zeroed(len)] {
+                assert_eq!(z.len(), len);
+                assert!(z.iter().all(|&v| v == 0.0));
+            }
         }
     }
 }

@@ -6,7 +6,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::{Device, Tensor};
 
 use crate::conv::{Activation, Winograd};
-use crate::nn::{FusedConv, Projection, Prologue, in_place};
+use crate::nn::{FusedConv, Projection, Prologue, bands};
 use crate::ops::{add_relu_inference, upsample2};
 
 fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -57,10 +57,10 @@ impl BottleneckBlock {
         Tensor::cat(vec![x, y], 1)
     }
 
-    /// The block in one buffer, in bands of rows, on the CPU core ([`in_place::bottleneck`]),
+    /// The block in one buffer, in bands of rows, on the CPU core ([`bands::bottleneck`]),
     /// where it is packed.
     fn in_bands(&self, x: &Tensor<4>) -> Option<Tensor<4>> {
-        in_place::bottleneck(self.conv1.packed()?, self.conv2.packed()?, x)
+        bands::bottleneck(self.conv1.packed()?, self.conv2.packed()?, x)
     }
 }
 
@@ -147,7 +147,7 @@ mod tests {
         );
         let few_rows = 8 * 4 * c1.c_out() * 13;
         for band_bytes in [few_rows, usize::MAX / 2] {
-            let got = in_place::bottleneck_in_bands(c1, c2, &x, band_bytes).unwrap();
+            let got = bands::bottleneck_in_bands(c1, c2, &x, band_bytes).unwrap();
             assert_eq!(got.dims(), [2, 10, 21, 13]);
             let diff: f32 = (got - want.clone()).abs().max().into_scalar();
             assert!(diff < 1e-4, "{band_bytes} bytes a band: off by {diff}");
@@ -158,19 +158,36 @@ mod tests {
         );
         // Shapes that do not chain are refused, not run: an output of the wrong size, an input
         // of other channels, an empty map.
-        let image = vec![0.5f32; 6 * 21 * 13];
-        let stages: [in_place::Stage; 2] = [(c1, None), (c2, None)];
+        let image: Vec<f32> = (0..6 * 21 * 13)
+            .map(|i| (i % 17) as f32 * 0.25 - 2.0)
+            .collect();
+        // The first stage reads a band where it lies: the values of the layer on the band's
+        // copy, bit for bit; a 3x3 layer or rows past the map are refused.
+        let rows = 3..11;
+        let band: Vec<f32> = image
+            .chunks_exact(21 * 13)
+            .flat_map(|plane| plane[rows.start * 13..rows.end * 13].to_vec())
+            .collect();
+        let (want_band, _, _) = c1.forward_host(&band, 1, rows.len(), 13).unwrap();
+        assert_eq!(
+            bands::pointwise_band(c1, &image, (rows.clone(), 13)),
+            Some(want_band)
+        );
+        let mid = vec![0.5f32; 16 * 21 * 13];
+        assert_eq!(bands::pointwise_band(c2, &mid, (rows, 13)), None);
+        assert_eq!(bands::pointwise_band(c1, &image, (20..22, 13)), None);
+        let stages: [bands::Stage; 2] = [(c1, None), (c2, None)];
         let mut y = vec![0f32; 4 * 21 * 13];
-        assert!(in_place::chain_in_bands(&[&image], (21, 13), &stages, &mut y, 1 << 20).is_some());
+        assert!(bands::chain_in_bands(&[&image], (21, 13), &stages, &mut y, 1 << 20).is_some());
         assert!(
-            in_place::chain_in_bands(&[&image], (21, 13), &stages, &mut y[1..], 1 << 20).is_none()
+            bands::chain_in_bands(&[&image], (21, 13), &stages, &mut y[1..], 1 << 20).is_none()
         );
         assert!(
-            in_place::chain_in_bands(&[&image[..5 * 21 * 13]], (21, 13), &stages, &mut y, 1 << 20)
+            bands::chain_in_bands(&[&image[..5 * 21 * 13]], (21, 13), &stages, &mut y, 1 << 20)
                 .is_none()
         );
-        assert!(in_place::chain_in_bands(&[&image], (0, 13), &stages, &mut y, 1 << 20).is_none());
+        assert!(bands::chain_in_bands(&[&image], (0, 13), &stages, &mut y, 1 << 20).is_none());
         let empty = Tensor::<4>::zeros([1, 6, 0, 13], &device);
-        assert!(in_place::bottleneck(c1, c2, &empty).is_none());
+        assert!(bands::bottleneck(c1, c2, &empty).is_none());
     }
 }

@@ -14,7 +14,7 @@ use super::blocks::{BasicResBlock, BottleneckBlock, TransitionBlock};
 use super::densenet::{DenseBlock, DenseBlockConfig, DenseTransition};
 use crate::conv::{Activation, Winograd};
 use crate::error::Result;
-use crate::nn::{FusedConv, Prologue, check_image_batch, in_place, leaky_relu_act};
+use crate::nn::{FusedConv, Prologue, bands, check_image_batch, leaky_relu_act};
 use crate::ops::{avg_pool, max_pool, tanh_inference};
 use crate::precision::{self, Precision};
 use crate::weights::{Family, TorchNames, WeightsFile};
@@ -334,12 +334,12 @@ impl Generator {
         Ok(tanh_inference(self.refout.forward(refin)))
     }
 
-    /// The refinement on the CPU core, in bands of rows ([`in_place::refinement`]), where it
+    /// The refinement on the CPU core, in bands of rows ([`bands::refinement`]), where it
     /// is packed.
     fn banded_refinement(&self, features: &Tensor<4>, x: &Tensor<4>) -> Option<Tensor<4>> {
         let slope = self.refine_slope as f32;
         let (refin, refout) = (self.conv_refin.packed()?, self.refout.packed()?);
-        in_place::refinement(refin, refout, slope, features, x)
+        bands::refinement(refin, refout, slope, features, x)
     }
 
     /// The decoder's stages at 1/4 and 1/2 of the input's resolution that lie between the
@@ -511,9 +511,8 @@ mod tests {
         let (c1, c2) = (refin.packed().unwrap(), refout.packed().unwrap());
         let few_rows = 8 * 4 * 20 * 11;
         for band_bytes in [few_rows, usize::MAX / 2] {
-            let got =
-                in_place::refinement_in_bands(c1, c2, slope as f32, (&features, &x), band_bytes)
-                    .unwrap();
+            let got = bands::refinement_in_bands(c1, c2, slope as f32, (&features, &x), band_bytes)
+                .unwrap();
             assert_eq!(got.dims(), [2, 3, 19, 11]);
             let diff: f32 = (got - want.clone()).abs().max().into_scalar();
             assert!(diff < 1e-5, "{band_bytes} bytes a band: off by {diff}");

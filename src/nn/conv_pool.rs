@@ -51,7 +51,7 @@ pub(crate) fn conv_then_max_pool_in(
         .collect();
     let reads: Vec<Range<usize>> = bands.iter().map(|b| pooled.reads(b, ch)).collect();
     let (in_len, out_len) = (conv.c_in() * h * w, c * oh * ow);
-    let mut out = vec![0f32; n * out_len];
+    let mut out = crate::cpu::zeroed(n * out_len);
     let ptr = OutPtr(out.as_mut_ptr());
     with_host_values(x, |v| {
         for i in 0..n {

@@ -1,9 +1,11 @@
 //! What the models are built of above the operations: the fused convolution that chooses
 //! between the CPU core and burn's operations ([`FusedConv`]), the training BatchNorm with its
-//! activation ([`batch_norm_act`]) and LeakyReLU ([`leaky_relu_act`]), the inference forms that keep a
-//! block's activations in one buffer ([`in_place`]) or run a convolution and its pool a band of
-//! rows at a time ([`conv_pool`]), and the precondition of the models' inputs.
+//! activation ([`batch_norm_act`]) and LeakyReLU ([`leaky_relu_act`]), the inference forms that
+//! keep a block's activations in one buffer ([`in_place`]) or run a chain of convolutions
+//! ([`bands`]) or a convolution and its pool ([`conv_pool`]) a band of rows at a time, and the
+//! precondition of the models' inputs.
 
+pub mod bands;
 pub mod conv_pool;
 mod fused_conv;
 pub mod in_place;
