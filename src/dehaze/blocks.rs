@@ -157,7 +157,7 @@ mod tests {
             "the packed block runs in bands"
         );
         // Shapes that do not chain are refused, not run: an output of the wrong size, an input
-        // of other channels, an empty map.
+        // of other channels, an empty map, no stages.
         let image: Vec<f32> = (0..6 * 21 * 13)
             .map(|i| (i % 17) as f32 * 0.25 - 2.0)
             .collect();
@@ -187,6 +187,9 @@ mod tests {
                 .is_none()
         );
         assert!(bands::chain_in_bands(&[&image], (0, 13), &stages, &mut y, 1 << 20).is_none());
+        // No stages: nothing to run.
+        let mut same = vec![0f32; 6 * 21 * 13];
+        assert!(bands::chain_in_bands(&[&image], (21, 13), &[], &mut same, 1 << 20).is_none());
         let empty = Tensor::<4>::zeros([1, 6, 0, 13], &device);
         assert!(bands::bottleneck(c1, c2, &empty).is_none());
     }

@@ -162,8 +162,8 @@ pub fn chain_in_bands(
         let whole = (a0, a1) == (0, h);
         // A single input's band is read where it lies by a pointwise first stage (no copy
         // of the band), and copied out for any other.
-        let mut y = match (inputs, &stages[0]) {
-            ([input], (conv, map)) if !whole => {
+        let mut y = match (inputs, stages.first()) {
+            ([input], Some((conv, map))) if !whole => {
                 pointwise_band(conv, input, (a0..a1, w)).map(|mut made| {
                     if let Some(map) = map {
                         map(&mut made);
