@@ -82,8 +82,9 @@ pub(crate) fn zeros(len: usize) -> Vec<f32> {
     v
 }
 
-/// Bytes from which glibc's allocator maps a buffer afresh at most (its largest `mmap`
-/// threshold): such a buffer comes zeroed from the kernel, page by page as it is written.
+/// The size from which glibc's allocator always maps a buffer afresh (its `mmap` threshold
+/// grows to this at most): such a buffer comes zeroed from the kernel, page by page as it is
+/// first written.
 const FRESHLY_MAPPED: usize = 32 << 20;
 
 /// `len` zeros for a block's output that its layers then write: a large buffer by `calloc`,
