@@ -156,8 +156,6 @@ mod tests {
             packed.in_bands(&x).is_some(),
             "the packed block runs in bands"
         );
-        // Shapes that do not chain are refused, not run: an output of the wrong size, an input
-        // of other channels, an empty map, no stages.
         let image: Vec<f32> = (0..6 * 21 * 13)
             .map(|i| (i % 17) as f32 * 0.25 - 2.0)
             .collect();
@@ -176,6 +174,8 @@ mod tests {
         let mid = vec![0.5f32; 16 * 21 * 13];
         assert_eq!(bands::pointwise_band(c2, &mid, (rows, 13)), None);
         assert_eq!(bands::pointwise_band(c1, &image, (20..22, 13)), None);
+        // Shapes that do not chain are refused, not run: an output of the wrong size, an input
+        // of other channels, an empty map, no stages.
         let stages: [bands::Stage; 2] = [(c1, None), (c2, None)];
         let mut y = vec![0f32; 4 * 21 * 13];
         assert!(bands::chain_in_bands(&[&image], (21, 13), &stages, &mut y, 1 << 20).is_some());
@@ -187,7 +187,6 @@ mod tests {
                 .is_none()
         );
         assert!(bands::chain_in_bands(&[&image], (0, 13), &stages, &mut y, 1 << 20).is_none());
-        // No stages: nothing to run.
         let mut same = vec![0f32; 6 * 21 * 13];
         assert!(bands::chain_in_bands(&[&image], (21, 13), &[], &mut same, 1 << 20).is_none());
         let empty = Tensor::<4>::zeros([1, 6, 0, 13], &device);

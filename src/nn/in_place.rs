@@ -2,11 +2,11 @@
 //! YOLOv5's C3 and Detect decode, DenseNet's dense block; and those that run a block a band of
 //! rows at a time, so that its widest maps never exist whole: YOLOv5's first two layers and
 //! its C3 on large maps (the generator's bottleneck and refinement: [`super::bands`]; its stem
-//! and pool: [`super::conv_pool`]). Each gives what its block's burn operations give (tested against
-//! them in the blocks' modules) without the concatenations and copies those make, and `None`
-//! off the CPU backend or where a part is not packed, so the block keeps its one burn form for
-//! everything else. A core error here is a bug in the block, as it would be in burn's own
-//! convolution: it panics.
+//! and pool: [`super::conv_pool`]). Each gives what its block's burn operations give (tested
+//! against them in the blocks' modules) without the concatenations and copies those make, and
+//! `None` off the CPU backend or where a part is not packed, so the block keeps its one burn
+//! form for everything else. A core error here is a bug in the block, as it would be in burn's
+//! own convolution: it panics.
 
 use std::ops::Range;
 
